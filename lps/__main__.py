@@ -1,0 +1,3 @@
+from lps.cli import main
+
+raise SystemExit(main())

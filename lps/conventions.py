@@ -1,0 +1,119 @@
+"""Frames, units and rotations: the one definition every module uses.
+
+World frame
+    Right-handed, metres, Z up (the ceiling beacons have the largest z). Origin and X/Y axes are
+    those of the room in the scenario file.
+Receiver frame
+    Origin at the centre of the QADA aperture. Z_r along the boresight, toward the beacons (up for
+    a level receiver). X_r and Y_r along the QADA axes: quadrant 1 is (+X_r, +Y_r), quadrant 2
+    (-X_r, +Y_r), quadrant 3 (-X_r, -Y_r), quadrant 4 (+X_r, -Y_r) (Fig. 4.3).
+Rotation
+    ``R = Rz(gamma) @ Ry(beta) @ Rx(alpha)`` maps receiver coordinates to world coordinates; the
+    angles (alpha, beta, gamma) are in radians. A level receiver rotated by gamma about the
+    vertical has ``R = Rz(gamma)``.
+Image points
+    Millimetres on the photodiode plane, a distance h_ap below the aperture. A beacon at world
+    position ``b`` seen from a receiver at position ``t`` with rotation ``R`` images at
+    ``-h_ap * (X / Z, Y / Z)`` with ``(X, Y, Z) = R.T @ (b - t)`` (the pin-hole image is inverted).
+Sensor signals
+    ``p_x = v_LR / v_sum = (A2 + A3 - A1 - A4) / S`` and ``p_y = v_BT / v_sum = (A3 + A4 - A1 - A2) / S``
+    (Eqs. 4.1-4.2); in the linear region the spot centre is ``-(l / 2) * (p_x, p_y)`` (Eq. 4.23).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "rot_x",
+    "rot_y",
+    "rot_z",
+    "rotation_from_euler",
+    "euler_from_rotation",
+    "world_to_receiver",
+    "project",
+    "wrap_angle",
+]
+
+
+def rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rotation_from_euler(alpha: float, beta: float, gamma: float) -> np.ndarray:
+    """Receiver-to-world rotation ``Rz(gamma) @ Ry(beta) @ Rx(alpha)`` (radians).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> R = rotation_from_euler(0.0, 0.0, np.pi / 2)
+    >>> np.round(R @ [1.0, 0.0, 0.0], 12).tolist()
+    [0.0, 1.0, 0.0]
+    """
+    return rot_z(gamma) @ rot_y(beta) @ rot_x(alpha)
+
+
+def euler_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Angles (alpha, beta, gamma) in radians of ``R = Rz(gamma) Ry(beta) Rx(alpha)``.
+
+    beta is in [-pi/2, pi/2], alpha and gamma in (-pi, pi]. At gimbal lock (|beta| = pi/2) alpha is
+    set to 0.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> a = euler_from_rotation(rotation_from_euler(0.1, -0.2, 2.5))
+    >>> np.allclose(a, [0.1, -0.2, 2.5])
+    True
+    """
+    R = np.asarray(R, dtype=float)
+    sb = -R[2, 0]
+    beta = np.arcsin(np.clip(sb, -1.0, 1.0))
+    if abs(sb) < 1.0 - 1e-12:
+        alpha = np.arctan2(R[2, 1], R[2, 2])
+        gamma = np.arctan2(R[1, 0], R[0, 0])
+    else:  # gimbal lock: only alpha +- gamma is determined
+        alpha = 0.0
+        gamma = np.arctan2(-R[0, 1], R[1, 1])
+    return np.array([alpha, beta, gamma])
+
+
+def wrap_angle(a):
+    """Wrap radians to (-pi, pi]."""
+    return -((-np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def world_to_receiver(points_m: np.ndarray, position_m: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Receiver-frame coordinates ``R.T @ (b - t)`` of world points ``b`` (N x 3, metres)."""
+    points_m = np.atleast_2d(np.asarray(points_m, dtype=float))
+    return (points_m - np.asarray(position_m, dtype=float)) @ np.asarray(R, dtype=float)
+
+
+def project(points_m: np.ndarray, position_m: np.ndarray, R: np.ndarray, h_ap_mm: float) -> np.ndarray:
+    """Ideal pin-hole image points (N x 2, mm) of world points seen by the receiver.
+
+    Implements ``p = -h_ap * (X / Z, Y / Z)``, ``(X, Y, Z) = R.T @ (b - t)``. Points behind the
+    aperture (Z <= 0) give NaN rows: callers decide what an invisible beacon means.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> project([[1.0, 0.0, 2.0]], [0.0, 0.0, 0.0], np.eye(3), 2.6).round(3).tolist()
+    [[-1.3, -0.0]]
+    """
+    q = world_to_receiver(points_m, position_m, R)
+    out = np.full((q.shape[0], 2), np.nan)
+    ok = q[:, 2] > 0
+    out[ok] = -h_ap_mm * q[ok, :2] / q[ok, 2:3]
+    return out
