@@ -175,3 +175,42 @@ def test_code_family_errors(family, length, count, key):
         code_family(family, length, count)
     assert info.value.key == key
     assert isinstance(info.value, LpsError)
+
+
+# --- lps codes -----------------------------------------------------------------------------------
+
+def test_cli_writes_json_file(tmp_path):
+    import json
+
+    from lps.codes.cli import main
+
+    out = tmp_path / "ls.json"
+    assert main(["--family", "ls", "--length", "287", "-o", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["family"] == "ls" and data["length"] == 287
+    np.testing.assert_array_equal(np.array(data["codes"]), ls_codes(287))
+
+
+def test_cli_stdout_and_count(capsys):
+    import json
+
+    from lps.codes.cli import main
+
+    assert main(["--family", "kasami", "--length", "1023", "--count", "6"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    np.testing.assert_array_equal(np.array(data["codes"]), kasami(10, count=6))
+
+
+@pytest.mark.parametrize(
+    "argv, key",
+    [(["--family", "gold", "--length", "255"], "--family"),
+     (["--family", "ls", "--length", "1023"], "--length"),
+     (["--family", "ls", "--length", "12x"], "--length"),
+     (["--family", "kasami", "--length", "255", "--count", "17"], "--count")],
+)
+def test_cli_errors_are_one_line(argv, key, capsys):
+    from lps.cli import main as lps_main
+
+    assert lps_main(["codes", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and key in err and "Traceback" not in err
