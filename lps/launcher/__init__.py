@@ -1,1 +1,1 @@
-"""launcher."""
+"""The launcher (`lps up`) and `lps service`."""

@@ -1,1 +1,1 @@
-"""recording."""
+"""MCAP recording, reading, replay and offline reprocessing."""

@@ -1,0 +1,104 @@
+"""Typed publish/subscribe over zenoh: protobuf payloads, the message type in the encoding.
+
+A publisher stamps each message's ``header`` (``topic_seq`` contiguous per key and epoch, publish
+time, source) and puts the serialized bytes with encoding ``application/protobuf;<full name>``.
+A subscriber checks the encoding and the size before decoding and reports what was wrong.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import zenoh
+from google.protobuf.message import DecodeError as PbDecodeError
+from google.protobuf.message import Message
+
+from lps.errors import DecodeError
+from lps.msg import encoding_of, message_class, type_from_encoding
+
+MAX_PAYLOAD_BYTES = 64 << 20  # 64 MiB: larger is an absurd message for this system
+
+
+class TypedPublisher:
+    """Publish messages of one type on one key."""
+
+    def __init__(self, session: zenoh.Session, key: str, msg_cls: type[Message], source: str,
+                 epoch_ns: int | None = None):
+        self.key = key
+        self.msg_cls = msg_cls
+        self.source = source
+        self.encoding = encoding_of(msg_cls)
+        self.epoch_ns = epoch_ns if epoch_ns is not None else time.time_ns()
+        self.seq = 0
+        self._pub = session.declare_publisher(key, encoding=zenoh.Encoding(self.encoding))
+
+    def has_subscribers(self) -> bool:
+        return bool(self._pub.matching_status.matching)
+
+    def wait_for_subscribers(self, timeout_s: float) -> bool:
+        """Wait until some subscriber matches (so the first messages are not lost at start-up)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.has_subscribers():
+                return True
+            time.sleep(0.01)
+        return self.has_subscribers()
+
+    def stamp(self, msg: Message) -> Message:
+        if not isinstance(msg, self.msg_cls):
+            raise TypeError(f"{self.key} carries {self.msg_cls.DESCRIPTOR.full_name}, "
+                            f"not {msg.DESCRIPTOR.full_name}")
+        if "header" in msg.DESCRIPTOR.fields_by_name:
+            h = msg.header
+            h.topic_seq = self.seq
+            h.stamp_ns = time.time_ns()
+            h.source = self.source
+            h.epoch = self.epoch_ns
+        self.seq += 1
+        return msg
+
+    def put(self, msg: Message) -> bytes:
+        payload = self.stamp(msg).SerializeToString()
+        self._pub.put(payload, encoding=zenoh.Encoding(self.encoding))
+        return payload
+
+    def undeclare(self) -> None:
+        try:
+            self._pub.undeclare()
+        except Exception:
+            pass
+
+
+@dataclass
+class Received:
+    key: str
+    msg: Message
+    payload: bytes
+    encoding: str
+
+
+def decode_sample(sample: zenoh.Sample, expected: type[Message] | None) -> Received:
+    """Decode a sample; raise DecodeError saying what was wrong (type, size, bytes).
+
+    ``expected=None`` accepts any registered protobuf type named by the encoding.
+    """
+    key = str(sample.key_expr)
+    enc = str(sample.encoding)
+    payload = sample.payload.to_bytes()
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise DecodeError(f"{key}: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    name = type_from_encoding(enc)
+    if name is None:
+        raise DecodeError(f"{key}: encoding {enc!r} names no protobuf message type")
+    if expected is not None and name != expected.DESCRIPTOR.full_name:
+        raise DecodeError(f"{key}: message type {name}, expected {expected.DESCRIPTOR.full_name}")
+    cls = expected or message_class(name)
+    if cls is None:
+        raise DecodeError(f"{key}: unknown message type {name}")
+    msg = cls()
+    try:
+        msg.ParseFromString(payload)
+    except (PbDecodeError, RuntimeError, ValueError) as exc:
+        raise DecodeError(f"{key}: {len(payload)} bytes do not decode as {name}: {exc}") from exc
+    return Received(key, msg, payload, enc)

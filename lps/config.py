@@ -1,0 +1,109 @@
+"""Deployment configuration files (TOML): loading, and the checks every service shares.
+
+A deployment file has these top-level tables (each service reads its own; see deploy/default.toml):
+``deployment``, ``bus``, ``cell``, ``receivers``, ``acquisition``, ``correlation``, ``image_points``,
+``pose``, ``recorder``, ``viewer``, ``fusion``, ``ultrasonic``, ``centralized``, ``calibration``.
+Unknown tables or keys are errors naming the key: a typo must not silently fall back to a default.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from lps.errors import ConfigError
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CONFIG = REPO_ROOT / "deploy" / "default.toml"
+
+TOP_LEVEL = {
+    "deployment", "bus", "cell", "receivers", "acquisition", "correlation", "image_points", "pose",
+    "recorder", "viewer", "fusion", "ultrasonic", "centralized", "calibration", "targets",
+}
+
+
+@dataclass
+class Deployment:
+    path: Path
+    data: dict[str, Any]
+    services: list[tuple[str, str]] = field(default_factory=list)  # (service, instance) in start order
+
+    def table(self, name: str) -> dict[str, Any]:
+        value = self.data.get(name, {})
+        if not isinstance(value, dict):
+            raise ConfigError(name, "must be a table", str(self.path))
+        return value
+
+    @property
+    def name(self) -> str:
+        return str(self.table("deployment").get("name", self.path.stem))
+
+    @property
+    def receivers(self) -> list[str]:
+        return list(self.table("receivers").keys())
+
+    def resolve(self, value: str | Path) -> Path:
+        """A path from the file, relative to the file's folder."""
+        p = Path(value)
+        return p if p.is_absolute() else (self.path.parent / p).resolve()
+
+
+def take(table: dict[str, Any], key: str, kind, default=None, *, where: str, required: bool = False):
+    """Read ``table[key]`` checking its type; ``where`` is the dotted path of the table."""
+    if key not in table:
+        if required:
+            raise ConfigError(f"{where}.{key}", "is required")
+        return default
+    value = table[key]
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    if float in kinds and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
+        names = " or ".join(k.__name__ for k in kinds)
+        raise ConfigError(f"{where}.{key}", f"expected {names}, got {value!r}")
+    return value
+
+
+def reject_unknown(table: dict[str, Any], allowed: set[str] | frozenset[str], where: str) -> None:
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise ConfigError(f"{where}.{unknown[0]}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+def load_deployment(path: str | Path | None = None) -> Deployment:
+    path = Path(path) if path else DEFAULT_CONFIG
+    if not path.exists():
+        raise ConfigError("--config", f"no such file: {path}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("(file)", f"not valid TOML: {exc}", str(path)) from exc
+    unknown = sorted(set(data) - TOP_LEVEL)
+    if unknown:
+        raise ConfigError(unknown[0], f"unknown table (known: {', '.join(sorted(TOP_LEVEL))})", str(path))
+    dep = Deployment(path=path.resolve(), data=data)
+    dep.services = _services(dep)
+    return dep
+
+
+def _services(dep: Deployment) -> list[tuple[str, str]]:
+    """Start order: recorder and viewer first, then the chain from its end to its source, so that
+    every subscriber exists before its publisher starts (nothing lost at start-up). The cell
+configuration is a queryable, so beacon control can start before its users."""
+    table = dep.table("deployment")
+    listed = take(table, "services", list, None, where="deployment")
+    if listed is not None:
+        out = []
+        for i, item in enumerate(listed):
+            if not isinstance(item, str) or not item:
+                raise ConfigError(f"deployment.services[{i}]", f"expected 'name' or 'name/instance', got {item!r}")
+            name, _, inst = item.partition("/")
+            out.append((name, inst or "main"))
+        return out
+    rxs = dep.receivers
+    out = [("recorder", "main"), ("viewer", "main"), ("beacon_control", str(dep.table("cell").get("id", "cell0")))]
+    for svc in ("pose", "image_points", "correlation", "acquisition"):
+        out += [(svc, rx) for rx in rxs]
+    return out

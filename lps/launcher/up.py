@@ -1,0 +1,332 @@
+"""``lps up``: start every service of a deployment as its own OS process and supervise them.
+
+The launcher opens the zenoh router of the deployment (loopback, a free port unless
+``--listen`` says otherwise) in its own process, then starts the services in the order of
+:func:`lps.config.load_deployment` (subscribers before publishers), each with
+``python -m lps service NAME --config FILE --instance ID`` and waits for its liveliness token.
+A service that dies is restarted at once and the restart is reported (log line and bus Event).
+A status line shows services up, fixes per second and the current error against the simulator's
+truth; on Ctrl-C or after ``--duration`` everything stops cleanly (SIGTERM, then SIGKILL after a
+grace period) and a summary is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict, deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lps.bus import keys
+from lps.bus.session import free_tcp_port, loopback_endpoint, open_router
+from lps.bus.typed import TypedPublisher, decode_sample
+from lps.config import REPO_ROOT, load_deployment
+from lps.errors import DecodeError, LpsError
+from lps.msg import pb
+
+VIEW_MODES = ("none", "save", "web", "spawn")
+
+
+@dataclass
+class Child:
+    service: str
+    instance: str
+    cmd: list[str]
+    env: dict[str, str]
+    log_path: Path | None
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    started_at: float = 0.0
+    log_fh: object = None
+
+    @property
+    def label(self) -> str:
+        return f"{self.service}/{self.instance}"
+
+    def start(self) -> None:
+        if self.log_path is not None:
+            self.log_fh = open(self.log_path, "ab")
+            out = self.log_fh
+        else:
+            out = None
+        self.proc = subprocess.Popen(self.cmd, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None,
+                                     stdin=subprocess.DEVNULL, start_new_session=True)
+        self.started_at = time.monotonic()
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+
+@dataclass
+class Tally:
+    """What the status line and the summary show, fed from the bus."""
+
+    fixes: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    no_fix: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    errors_3d: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    truth: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)
+    pending: dict[tuple[str, int], list[tuple[str, np.ndarray]]] = field(default_factory=lambda: defaultdict(list))
+    fix_times: deque = field(default_factory=lambda: deque(maxlen=2000))
+    last_error: dict[str, float] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def on_truth(self, msg: pb.GroundTruth) -> None:
+        k = (msg.frame.receiver_id, msg.frame.frame_seq)
+        t = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
+        with self.lock:
+            self.truth[k] = t
+            for method, pos in self.pending.pop(k, []):
+                self._score(method, pos, t)
+            if len(self.truth) > 5000:
+                for old in sorted(self.truth)[:1000]:
+                    self.truth.pop(old, None)
+
+    def on_fix(self, msg: pb.Fix) -> None:
+        with self.lock:
+            if msg.status in (pb.FIX_OK, pb.FIX_AMBIGUOUS):
+                self.fixes[msg.method] += 1
+                self.fix_times.append(time.monotonic())
+                pos = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
+                k = (msg.frame.receiver_id, msg.frame.frame_seq)
+                if k in self.truth:
+                    self._score(msg.method, pos, self.truth[k])
+                else:
+                    self.pending[k].append((msg.method, pos))
+            else:
+                self.no_fix[msg.method] += 1
+
+    def _score(self, method: str, pos: np.ndarray, truth: np.ndarray) -> None:
+        e = float(np.linalg.norm(pos - truth))
+        self.errors_3d[method].append(e)
+        self.last_error[method] = e
+
+    def rate(self, window_s: float = 5.0) -> float:
+        now = time.monotonic()
+        with self.lock:
+            n = sum(1 for t in self.fix_times if now - t <= window_s)
+        return n / window_s
+
+
+class Launcher:
+    def __init__(self, args: argparse.Namespace):
+        self.args = args
+        self.config_path = Path(args.config).resolve() if args.config else None
+        self.dep = load_deployment(self.config_path)
+        self.children: list[Child] = []
+        self.tally = Tally()
+        self.stop_requested = threading.Event()
+        self.events: list[str] = []
+        self.record_dir: Path | None = None
+        self.session = None
+
+    # ---- set-up --------------------------------------------------------------------------------
+    def _env(self, endpoint: str) -> dict[str, str]:
+        env = dict(os.environ)
+        env["LPS_ZENOH_CONNECT"] = endpoint
+        env["PYTHONUNBUFFERED"] = "1"
+        env.setdefault("OMP_NUM_THREADS", "1")
+        env.setdefault("OPENBLAS_NUM_THREADS", "1")
+        if self.record_dir is not None:
+            env["LPS_RECORD_DIR"] = str(self.record_dir)
+        env["LPS_VIEW_MODE"] = self.args.view
+        if self.args.view in ("save",):
+            env["LPS_VIEW_DIR"] = str(self.record_dir or (REPO_ROOT / "recordings"))
+        if self.args.bind:
+            env["LPS_VIEW_BIND"] = self.args.bind
+        return env
+
+    def _say(self, text: str) -> None:
+        line = f"[lps up {time.strftime('%H:%M:%S')}] {text}"
+        self.events.append(line)
+        print(line, file=sys.stderr, flush=True)
+
+    def open_bus(self) -> str:
+        endpoint = self.args.listen or loopback_endpoint(free_tcp_port())
+        self.session = open_router(self.args.router_config, listen=[endpoint])
+        self.event_pub = TypedPublisher(self.session, keys.events("launcher", "main"), pb.Event, "launcher/main")
+        self.session.declare_subscriber("lps/v1/rx/*/truth", self._on_truth)
+        self.session.declare_subscriber("lps/v1/rx/*/fix/*", self._on_fix)
+        return endpoint
+
+    def _on_truth(self, sample) -> None:
+        try:
+            self.tally.on_truth(decode_sample(sample, pb.GroundTruth).msg)
+        except DecodeError:
+            pass
+
+    def _on_fix(self, sample) -> None:
+        try:
+            self.tally.on_fix(decode_sample(sample, pb.Fix).msg)
+        except DecodeError:
+            pass
+
+    def _wait_alive(self, child: Child, timeout_s: float) -> bool:
+        key = keys.alive(child.service, child.instance)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not self.stop_requested.is_set():
+            if not child.alive():
+                return False
+            replies = list(self.session.liveliness().get(key, timeout=0.5))
+            if any(r.ok is not None for r in replies):
+                return True
+            time.sleep(0.05)
+        return False
+
+    def start_all(self, endpoint: str) -> None:
+        env = self._env(endpoint)
+        log_dir = self.record_dir / "logs" if self.record_dir else None
+        if log_dir:
+            log_dir.mkdir(parents=True, exist_ok=True)
+        for service, instance in self.dep.services:
+            if service == "viewer" and self.args.view == "none":
+                continue
+            cmd = [sys.executable, "-m", "lps", "service", service, "--config", str(self.dep.path),
+                   "--instance", instance]
+            child = Child(service, instance, cmd, env,
+                          log_dir / f"{service}-{instance}.log" if log_dir else None)
+            self.children.append(child)
+            child.start()
+            if not self._wait_alive(child, self.args.start_timeout):
+                code = child.proc.poll()
+                raise LpsError(f"service {child.label} did not come up within {self.args.start_timeout:.0f} s"
+                               + (f" (exited with code {code}; see {child.log_path})" if code is not None else ""))
+            self._say(f"{child.label} up (pid {child.proc.pid})")
+
+    # ---- supervision ---------------------------------------------------------------------------
+    def supervise_once(self) -> None:
+        for child in self.children:
+            if child.proc is not None and child.proc.poll() is not None and not self.stop_requested.is_set():
+                code = child.proc.returncode
+                child.restarts += 1
+                text = (f"service {child.label} (pid {child.proc.pid}) exited with code {code}; "
+                        f"restarting (restart #{child.restarts})")
+                self._say(text)
+                self.event_pub.put(pb.Event(source="launcher/main", level=pb.EVENT_WARNING, text=text))
+                child.start()
+                self._say(f"{child.label} restarted (pid {child.proc.pid})")
+
+    def status_line(self) -> str:
+        up = sum(1 for c in self.children if c.alive())
+        parts = [f"services {up}/{len(self.children)} up", f"fixes {self.tally.rate():.1f}/s"]
+        with self.tally.lock:
+            for m, e in sorted(self.tally.last_error.items()):
+                parts.append(f"{m} err {e * 100:.1f} cm")
+        return " | ".join(parts)
+
+    def stop_all(self) -> None:
+        self.stop_requested.set()
+        for child in reversed(self.children):  # sources first, so the chain drains into the recorder
+            if child.alive():
+                child.proc.send_signal(signal.SIGTERM)
+                try:
+                    child.proc.wait(timeout=self.args.grace)
+                except subprocess.TimeoutExpired:
+                    self._say(f"{child.label} ignored SIGTERM for {self.args.grace} s; killing it")
+                    child.proc.kill()
+                    child.proc.wait()
+            if child.log_fh:
+                child.log_fh.close()
+
+    def summary(self) -> dict:
+        out = {"deployment": self.dep.name, "services": [c.label for c in self.children],
+               "n_processes": len(self.children),
+               "restarts": {c.label: c.restarts for c in self.children if c.restarts},
+               "methods": {}, "recordings": [], "rrd": []}
+        with self.tally.lock:
+            for m in sorted(set(self.tally.fixes) | set(self.tally.no_fix)):
+                errs = np.array(self.tally.errors_3d.get(m, []))
+                out["methods"][m] = {
+                    "fixes": self.tally.fixes.get(m, 0), "no_fix": self.tally.no_fix.get(m, 0),
+                    "scored": int(errs.size),
+                    "e3d_median_m": float(np.median(errs)) if errs.size else None,
+                    "e3d_p90_m": float(np.percentile(errs, 90)) if errs.size else None,
+                }
+        if self.record_dir is not None:
+            out["recordings"] = sorted(str(p) for p in self.record_dir.glob("*.mcap"))
+            out["rrd"] = sorted(str(p) for p in self.record_dir.glob("*.rrd"))
+        return out
+
+    def run(self) -> int:
+        if self.args.record:
+            self.record_dir = Path(self.args.record).resolve()
+            self.record_dir.mkdir(parents=True, exist_ok=True)
+        endpoint = self.open_bus()
+        self._say(f"deployment {self.dep.name!r} from {self.dep.path}; bus router at {endpoint}")
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.stop_requested.set())
+        try:
+            self.start_all(endpoint)
+            t0 = time.monotonic()
+            next_line = t0
+            tty = sys.stderr.isatty()
+            while not self.stop_requested.is_set():
+                if self.args.duration is not None and time.monotonic() - t0 >= self.args.duration:
+                    break
+                self.supervise_once()
+                if time.monotonic() >= next_line:
+                    line = self.status_line()
+                    print(("\r" + line + " " * 8) if tty else line, end="" if tty else "\n", file=sys.stderr,
+                          flush=True)
+                    next_line = time.monotonic() + (1.0 if tty else 5.0)
+                time.sleep(0.1)
+            if tty:
+                print(file=sys.stderr)
+        finally:
+            self.stop_all()
+            summary = self.summary()
+            try:
+                self.session.close()
+            except Exception:
+                pass
+        self.print_summary(summary)
+        if self.args.summary_json:
+            Path(self.args.summary_json).write_text(json.dumps(summary, indent=2))
+        return 0
+
+    @staticmethod
+    def print_summary(s: dict) -> None:
+        print(f"\n== lps up summary: {s['deployment']} ({s['n_processes']} service processes) ==")
+        for m, r in s["methods"].items():
+            med = f"{r['e3d_median_m'] * 100:.2f} cm" if r["e3d_median_m"] is not None else "n/a"
+            p90 = f"{r['e3d_p90_m'] * 100:.2f} cm" if r["e3d_p90_m"] is not None else "n/a"
+            print(f"  {m:<6} fixes {r['fixes']:>5}  no_fix {r['no_fix']:>4}  3D error median {med}  p90 {p90}")
+        if not s["methods"]:
+            print("  no fixes were published")
+        for label, n in s["restarts"].items():
+            print(f"  restarted: {label} x{n}")
+        for p in s["recordings"]:
+            print(f"  recording: {p}")
+        for p in s["rrd"]:
+            print(f"  rerun:     {p}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lps up", description="Run the whole deployment (simulated by default), "
+                                "each service its own supervised process.")
+    p.add_argument("--config", help="deployment TOML (default deploy/default.toml)")
+    p.add_argument("--duration", type=float, default=None, help="stop after S seconds (default: until Ctrl-C)")
+    p.add_argument("--record", metavar="DIR", help="write the MCAP (and the .rrd with --view save) into DIR")
+    p.add_argument("--view", choices=VIEW_MODES, default="none", help="rerun viewer: none, save (.rrd), web, spawn")
+    p.add_argument("--bind", default=None, help="address the web viewer binds (default 127.0.0.1)")
+    p.add_argument("--listen", default=None, help="router endpoint (default tcp/127.0.0.1:<free port>)")
+    p.add_argument("--router-config", default=None, help="zenoh router config (default deploy/zenoh/router.json5)")
+    p.add_argument("--start-timeout", type=float, default=30.0, help="seconds a service may take to come up")
+    p.add_argument("--grace", type=float, default=5.0, help="seconds between SIGTERM and SIGKILL at stop")
+    p.add_argument("--summary-json", default=None, help="also write the summary as JSON to this file")
+    return p
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    if args.duration is not None and args.duration <= 0:
+        raise LpsError("--duration must be positive")
+    return Launcher(args).run()

@@ -1,0 +1,133 @@
+"""MCAP writer for bus traffic: the exact bytes as they travelled, with their protobuf schemas.
+
+Schema encoding ``protobuf`` (a serialized FileDescriptorSet named by the full message name) and
+message encoding ``protobuf``, so Foxglove, rerun and the mcap CLI decode the file without this
+project. Chunked and compressed (zstd); the file object is flushed after every chunk so that a
+file cut by SIGKILL stays readable up to its last complete chunk. Rotation by size or age.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from mcap.writer import CompressionType, Writer
+
+from lps.msg import file_descriptor_set, message_class
+
+PROFILE = ""  # no ROS profile: plain protobuf
+LIBRARY = "lps-qada"
+
+
+class McapRecorder:
+    """Write (topic, message type, payload) records to MCAP files under ``directory``.
+
+    Parameters
+    ----------
+    directory : folder for the files (created).
+    prefix : file name prefix; files are ``<prefix>-<UTC time>[-<n>].mcap``.
+    rotate_bytes, rotate_s : start a new file past this size or age (None: never).
+    chunk_size : bytes per chunk; smaller loses less on a crash.
+    path : write exactly this file instead (no rotation).
+    """
+
+    def __init__(self, directory: str | Path = "recordings", prefix: str = "lps", *, rotate_bytes: int | None = None,
+                 rotate_s: float | None = None, chunk_size: int = 256 * 1024, compression: str = "zstd",
+                 path: str | Path | None = None):
+        self.directory = Path(directory)
+        self.prefix = prefix
+        self.rotate_bytes = rotate_bytes
+        self.rotate_s = rotate_s
+        self.chunk_size = chunk_size
+        self.compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                            "none": CompressionType.NONE}[compression]
+        self.fixed_path = Path(path) if path else None
+        self.files: list[Path] = []
+        self.messages = 0
+        self.unknown_types = 0
+        self._writer: Writer | None = None
+        self._fh = None
+        self._opened_at = 0.0
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
+        self._seq = 0
+
+    @property
+    def path(self) -> Path | None:
+        return self.files[-1] if self.files else None
+
+    def _open(self) -> None:
+        if self.fixed_path is not None:
+            path = self.fixed_path
+            path.parent.mkdir(parents=True, exist_ok=True)
+        else:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+            path = self.directory / f"{self.prefix}-{stamp}.mcap"
+            n = 1
+            while path.exists():
+                path = self.directory / f"{self.prefix}-{stamp}-{n}.mcap"
+                n += 1
+        self._fh = open(path, "wb")
+        self._writer = Writer(self._fh, chunk_size=self.chunk_size, compression=self.compression)
+        self._writer.start(profile=PROFILE, library=LIBRARY)
+        self._schemas.clear()
+        self._channels.clear()
+        self._opened_at = time.monotonic()
+        self.files.append(path)
+
+    def _maybe_rotate(self) -> None:
+        if self.fixed_path is not None or self._writer is None:
+            return
+        too_big = self.rotate_bytes is not None and self._fh.tell() >= self.rotate_bytes
+        too_old = self.rotate_s is not None and time.monotonic() - self._opened_at >= self.rotate_s
+        if too_big or too_old:
+            self.close()
+
+    def _channel(self, topic: str, type_name: str) -> int | None:
+        key = (topic, type_name)
+        if key in self._channels:
+            return self._channels[key]
+        if type_name not in self._schemas:
+            if message_class(type_name) is None:
+                return None
+            self._schemas[type_name] = self._writer.register_schema(
+                name=type_name, encoding="protobuf", data=file_descriptor_set(type_name))
+        cid = self._writer.register_channel(topic=topic, message_encoding="protobuf",
+                                            schema_id=self._schemas[type_name])
+        self._channels[key] = cid
+        return cid
+
+    def write(self, topic: str, type_name: str, payload: bytes, log_time_ns: int | None = None,
+              publish_time_ns: int | None = None) -> bool:
+        """Record one message; False (and counted) when its type has no known schema."""
+        self._maybe_rotate()
+        if self._writer is None:
+            self._open()
+        cid = self._channel(topic, type_name)
+        if cid is None:
+            self.unknown_types += 1
+            return False
+        now = time.time_ns()
+        before = self._fh.tell()
+        self._writer.add_message(channel_id=cid, log_time=log_time_ns or now,
+                                 publish_time=publish_time_ns or log_time_ns or now, data=payload,
+                                 sequence=self._seq & 0xFFFFFFFF)
+        self._seq += 1
+        self.messages += 1
+        if self._fh.tell() != before:  # a chunk was written: push it to the OS now
+            self._fh.flush()
+        return True
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.finish()
+            self._fh.close()
+            self._writer = None
+            self._fh = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
