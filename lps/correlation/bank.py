@@ -1,0 +1,349 @@
+"""Correlation bank: matched filtering of the three QADA channels with every beacon's waveform (§4.1).
+
+Each channel ``v_sum``, ``v_LR``, ``v_BT`` is correlated with each emitted waveform ``w_i`` (Eq. 3.1):
+``s_i[τ] = Σ_n v_sum[n + τ] w_i[n] / E_i`` (likewise ``r_i`` from ``v_LR`` and ``t_i`` from ``v_BT``),
+with ``E_i = Σ_n w_i[n]²``. A lag τ means "the emission started at sample τ of the frame", so for a
+synchronised frame a beacon's peak is at its emission shift. Dividing by ``E_i`` makes the peak of a
+noise-free, fully overlapped emission of amplitude ``A`` equal to ``A`` (volts): it is the
+matched-filter amplitude estimate of REFERENCES §4, whose noise variance in white noise of variance
+``σ_w²`` is ``σ_w² / E_i`` (``σ_w² / (L·M)`` for a ±1 code of L chips × M samples).
+
+Two exact computations, picked by a cost rule (``method="auto"``):
+
+``"direct"``
+    Only the lags of a small window are needed when the lags are known (sync + shifts). A BPSK
+    waveform is a chip sequence times one pulse of ``P = N_c·M`` samples, ``w = c ⊗ p``; the bank finds
+    that factorisation once. Then ``corr[τ] = Σ_i c[i]·y[τ + i·P]`` with ``y[q] = Σ_p p[p]·v[q + p]``:
+    the pulse filter costs ``n·P`` and the lags ``n_lags·L`` per beacon instead of ``n_lags·L·P``
+    (10× fewer operations than plain dot products for M = 10). The chip sums of all beacons and
+    lags are one matrix product over a strided view.
+``"fft"``
+    Code spectra computed once (``scipy.fft.rfft`` at ``next_fast_len``), one forward transform per
+    channel, the products with all K conjugate spectra batched, one batched inverse transform.
+
+Rule: ``direct`` when ``3·(n_y·P + n_lags·K·L) < 1.8·(3 + 3K)·N·log2(N)`` (MACs of the direct path vs
+the transforms of the FFT path, N the FFT size; the 1.8 is the ratio of the measured costs per unit
+on the development machine, see ``lps bench`` which times both). Both paths agree to float32
+rounding (~1e-6 of the peak); float32 is the default dtype because that costs no accuracy here (the
+ADC has 12 bits; the float32 error is three orders of magnitude below one ADC step).
+
+Examples
+--------
+>>> import numpy as np
+>>> rng = np.random.default_rng(1)
+>>> code = rng.choice([-1.0, 1.0], size=(2, 127))
+>>> pulse = np.array([1.0, 1.0, -1.0, -1.0])
+>>> w = (code[:, :, None] * pulse).reshape(2, -1)
+>>> v = np.zeros((3, 600)); v[:, 20:20 + w.shape[1]] = [[1.0], [0.5], [-0.25]] * w[0]
+>>> bank = CorrelationBank(w, 600, expected_lags=[20, 30], search_halfwidth=8)
+>>> res = bank.correlate(v)
+>>> k = int(np.argmax(res.s[0])); int(res.lags[k]), round(float(res.r[0, k] / res.s[0, k]), 6)
+(20, 0.5)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.fft
+from numpy.lib.stride_tricks import as_strided
+
+from lps.errors import ConfigError, DecodeError
+
+__all__ = ["CorrelationBank", "CorrelationResult", "factor_waveforms", "CHANNELS", "METHODS"]
+
+CHANNELS = ("v_sum", "v_LR", "v_BT")
+METHODS = ("auto", "direct", "fft")
+# Measured ratio (cost of one MAC of the direct path) / (cost of one N·log2 N unit of a transform):
+# 0.33 ns / 0.59 ns on the development machine; the rule only needs the order of magnitude.
+_FFT_TO_DIRECT_COST = 1.8
+
+
+@dataclass(frozen=True)
+class CorrelationResult:
+    """Correlations of the three channels with each beacon's waveform, over a common set of lags.
+
+    Attributes
+    ----------
+    lags : (n_lags,) int64
+        Lag of each column, samples (the emission starts at frame sample ``lag``).
+    corr : (3, K, n_lags) float
+        ``[s, r, t]`` stacked; ``s``, ``r``, ``t`` are views of it (amplitude units: volts).
+    energy : (K,) float64
+        ``E_i = Σ w_i²``.
+    coverage : (K, n_lags) float64
+        Fraction of ``E_i`` that overlaps the frame at each lag (1 inside the frame; less where the
+        waveform runs past either end and the missing samples count as zero).
+    samples_per_chip : int
+        Main-lobe half-width: lags within ``samples_per_chip − 1`` of a peak belong to its main lobe.
+    expected_lags, search_halfwidth
+        The bank's expected lags (K,) and window half-width, or None.
+    method : str
+        ``"direct"`` or ``"fft"``.
+    """
+
+    lags: np.ndarray
+    corr: np.ndarray
+    energy: np.ndarray
+    coverage: np.ndarray
+    samples_per_chip: int
+    expected_lags: np.ndarray | None = None
+    search_halfwidth: int | None = None
+    method: str = "fft"
+
+    @property
+    def s(self) -> np.ndarray:
+        """(K, n_lags) correlation of ``v_sum``."""
+        return self.corr[0]
+
+    @property
+    def r(self) -> np.ndarray:
+        """(K, n_lags) correlation of ``v_LR``."""
+        return self.corr[1]
+
+    @property
+    def t(self) -> np.ndarray:
+        """(K, n_lags) correlation of ``v_BT``."""
+        return self.corr[2]
+
+    @property
+    def n_beacons(self) -> int:
+        return int(self.corr.shape[1])
+
+    def to_traces_proto(self, beacon_ids, msg=None):
+        """``lps.v1.CorrelationTraces`` (float32 [K, n_lags] per channel) for viewers."""
+        from lps.msg import pb
+
+        msg = msg or pb.CorrelationTraces()
+        del msg.beacon_ids[:]
+        msg.beacon_ids.extend(str(b) for b in beacon_ids)
+        msg.first_lag = int(self.lags[0]) if self.lags.size else 0
+        msg.n_lags = int(self.lags.size)
+        c = np.ascontiguousarray(self.corr, dtype="<f4")
+        msg.s, msg.r, msg.t = c[0].tobytes(), c[1].tobytes(), c[2].tobytes()
+        return msg
+
+
+def factor_waveforms(waveforms: np.ndarray, max_chip_len: int | None = None, rtol: float = 1e-6):
+    """All factorisations ``w_k = chips_k ⊗ pulse`` (one pulse shared by every beacon), Eq. 3.1.
+
+    Returns a dict ``{P: (chips (K, Lw/P), pulse (P,))}`` over the divisors P of the waveform length
+    for which every P-sample block of every waveform is a multiple of one common pulse (P = 1 always
+    factors). A BPSK waveform of N_c·M samples per chip factors for P = N_c·M and its divisors that
+    the carrier allows.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> w = np.kron([[1, -1, 1], [-1, -1, 1]], [1.0, 1.0, -1.0, -1.0])
+    >>> sorted(factor_waveforms(w))
+    [1, 2, 4]
+    """
+    w = np.asarray(waveforms, dtype=np.float64)
+    K, n = w.shape
+    tol = rtol * max(float(np.max(np.abs(w))), 1e-300)
+    out = {}
+    top = n if max_chip_len is None else min(n, int(max_chip_len))
+    for P in range(1, top + 1):
+        if n % P:
+            continue
+        blocks = w.reshape(K * (n // P), P)
+        norms = np.einsum("ij,ij->i", blocks, blocks)
+        j = int(np.argmax(norms))
+        if norms[j] <= 0.0:
+            continue
+        pulse = blocks[j] / np.sqrt(norms[j])
+        chips = blocks @ pulse
+        if np.max(np.abs(blocks - chips[:, None] * pulse[None, :])) <= tol:
+            out[P] = (chips.reshape(K, n // P), pulse)
+    return out
+
+
+def _as_lags(values, key: str, k: int) -> np.ndarray:
+    a = np.asarray(values)
+    if a.shape != (k,) or not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
+        raise ConfigError(key, f"expected {k} finite integer lags (one per waveform), got {values!r}")
+    if not np.all(a == np.round(a)):
+        raise ConfigError(key, f"lags must be whole samples, got {a.tolist()}")
+    return a.astype(np.int64)
+
+
+class CorrelationBank:
+    """Matched filters of the three channels ``[v_sum, v_LR, v_BT]`` against K beacon waveforms.
+
+    Parameters
+    ----------
+    waveforms : (K, Lw) array
+        Each beacon's emitted unit waveform (``CellConfig.waveforms()``).
+    n_samples : int
+        Samples per channel of the frames to correlate (``CellConfig.frame_samples``).
+    expected_lags : (K,) ints, optional
+        Where each beacon's peak should be (``CellConfig.expected_lags()``: sync + shifts). With
+        them only the lags ``min(expected) − h … max(expected) + h`` are computed.
+    search_halfwidth : int, optional
+        h; default ``2 · samples_per_chip``. Must be ≥ ``samples_per_chip`` so that every beacon
+        has lags outside its main lobe to estimate the noise floor from.
+    dtype : numpy dtype
+        Working precision, float32 by default (float64 for reference checks).
+    method : {"auto", "direct", "fft"}
+        See the module docstring for the rule ``auto`` applies.
+    lag_range : (int, int), optional
+        Explicit inclusive lag range (overrides the window). Without it and without expected lags
+        the range is the full linear correlation, ``−(Lw − 1) … n_samples − 1`` (as
+        ``scipy.signal.correlate(mode="full")``).
+    samples_per_chip : int, optional
+        Main-lobe width; by default the largest factorisation block with ≥ 2 chips (N_c·M for BPSK).
+
+    Raises
+    ------
+    ConfigError
+        Bad shapes, zero-energy waveforms, non-integer lags, a too small half-width, unknown method.
+    """
+
+    def __init__(self, waveforms, n_samples: int, expected_lags=None, search_halfwidth: int | None = None,
+                 dtype=np.float32, method: str = "auto", lag_range: tuple[int, int] | None = None,
+                 samples_per_chip: int | None = None):
+        w = np.asarray(waveforms, dtype=np.float64)
+        if w.ndim == 1:
+            w = w[None, :]
+        if w.ndim != 2 or w.shape[0] < 1 or w.shape[1] < 1:
+            raise ConfigError("waveforms", f"expected a (K, Lw) array, got shape {np.shape(waveforms)}")
+        if not np.all(np.isfinite(w)):
+            raise ConfigError("waveforms", "non-finite samples")
+        energy = np.einsum("kn,kn->k", w, w)
+        if np.any(energy <= 0.0):
+            raise ConfigError("waveforms", f"waveform(s) {np.flatnonzero(energy <= 0).tolist()} are all zero")
+        if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+            raise ConfigError("n_samples", f"must be an integer >= 1, got {n_samples!r}")
+        if method not in METHODS:
+            raise ConfigError("method", f"must be one of {', '.join(METHODS)}, got {method!r}")
+        self.dtype = np.dtype(dtype)
+        if self.dtype.kind != "f":
+            raise ConfigError("dtype", f"must be a float type, got {self.dtype}")
+        K, Lw = w.shape
+        self.n_beacons, self.waveform_samples, self.n_samples = K, Lw, int(n_samples)
+        self.energy = energy
+
+        factors = factor_waveforms(w)
+        if samples_per_chip is None:
+            chip_lens = [P for P in factors if Lw // P >= 2] or [1]
+            samples_per_chip = max(chip_lens)
+        if isinstance(samples_per_chip, bool) or not isinstance(samples_per_chip, (int, np.integer)) \
+                or samples_per_chip < 1:
+            raise ConfigError("samples_per_chip", f"must be an integer >= 1, got {samples_per_chip!r}")
+        self.samples_per_chip = int(samples_per_chip)
+
+        self.expected_lags = None if expected_lags is None else _as_lags(expected_lags, "expected_lags", K)
+        if search_halfwidth is None:
+            search_halfwidth = 2 * self.samples_per_chip if self.expected_lags is not None else None
+        elif isinstance(search_halfwidth, bool) or not isinstance(search_halfwidth, (int, np.integer)) \
+                or search_halfwidth < self.samples_per_chip:
+            raise ConfigError("search_halfwidth",
+                              f"must be an integer >= samples per chip ({self.samples_per_chip}) so the noise "
+                              f"floor can be measured outside the main lobe, got {search_halfwidth!r}")
+        self.search_halfwidth = None if search_halfwidth is None else int(search_halfwidth)
+
+        if lag_range is not None:
+            lo, hi = (int(x) for x in lag_range)
+            if hi < lo:
+                raise ConfigError("lag_range", f"empty range {lag_range!r}")
+        elif self.expected_lags is not None:
+            lo = int(self.expected_lags.min()) - self.search_halfwidth
+            hi = int(self.expected_lags.max()) + self.search_halfwidth
+        else:
+            lo, hi = -(Lw - 1), self.n_samples - 1
+        self.lags = np.arange(lo, hi + 1, dtype=np.int64)
+        m = self.lags.size
+        self._seg_len = m + Lw - 1      # frame samples lo … hi + Lw − 1 feed these lags
+        self._lo = lo
+
+        # Overlap energy per lag: the waveform samples n with 0 <= n + lag < n_samples.
+        cw = np.concatenate([np.zeros((K, 1)), np.cumsum(w * w, axis=1)], axis=1)
+        first = np.clip(-self.lags, 0, Lw)
+        last = np.clip(self.n_samples - self.lags, 0, Lw)
+        self.coverage = (cw[:, last] - cw[:, np.minimum(first, last)]) / energy[:, None]
+
+        # Direct path: the cheapest factorisation.
+        def direct_cost(P):
+            return 3 * ((m + Lw - P) * P + m * K * (Lw // P))
+
+        self._P = min(factors, key=direct_cost)
+        chips, pulse = factors[self._P]
+        self._chips_T = np.ascontiguousarray((chips / energy[:, None]).T, dtype=self.dtype)  # (L, K), 1/E folded in
+        self._pulse = pulse.astype(self.dtype)
+        # FFT path: conjugate code spectra at one fast size.
+        self._nfft = scipy.fft.next_fast_len(self._seg_len, real=True)
+        cost_fft = (3 + 3 * K) * self._nfft * np.log2(self._nfft)
+        self.cost = {"direct": float(direct_cost(self._P)), "fft": float(_FFT_TO_DIRECT_COST * cost_fft)}
+        self.method = method if method != "auto" else min(self.cost, key=self.cost.get)
+        self._wspec = None
+        self._waveforms = w
+        if self.method == "fft":
+            self._build_fft()
+
+    def _build_fft(self) -> None:
+        if self._wspec is None:
+            ctype = np.result_type(self.dtype, np.complex64)
+            spec = scipy.fft.rfft(self._waveforms / self.energy[:, None], self._nfft, axis=-1)
+            self._wspec = np.conj(spec).astype(ctype)
+
+    def _segment(self, volts: np.ndarray) -> np.ndarray:
+        """Frame samples lo … lo + seg_len − 1 of every channel, zero outside the frame."""
+        lo, n, L = self._lo, self.n_samples, self._seg_len
+        if lo >= 0 and lo + L <= n:
+            return np.ascontiguousarray(volts[:, lo:lo + L], dtype=self.dtype)
+        seg = np.zeros((3, L), dtype=self.dtype)
+        a, b = max(lo, 0), min(lo + L, n)
+        if b > a:
+            seg[:, a - lo:b - lo] = volts[:, a:b]
+        return seg
+
+    def _check(self, volts) -> np.ndarray:
+        v = np.asarray(volts)
+        if v.shape != (3, self.n_samples):
+            raise DecodeError(f"correlate: expected volts of shape (3, {self.n_samples}) "
+                              f"[v_sum, v_LR, v_BT], got {v.shape}")
+        if v.dtype.kind not in "fiu":
+            raise DecodeError(f"correlate: volts must be numeric, got dtype {v.dtype}")
+        if v.dtype.kind == "f" and not np.all(np.isfinite(v)):
+            raise DecodeError("correlate: non-finite samples in the frame")
+        return v
+
+    def correlate(self, volts, method: str | None = None) -> CorrelationResult:
+        """Correlate one frame (3, n_samples) volts (AGC gains already undone); see the class doc.
+
+        ``method`` overrides the bank's choice for this call (used by ``lps bench`` to time both).
+        """
+        v = self._check(volts)
+        method = method or self.method
+        if method == "direct":
+            corr = self._direct(self._segment(v))
+        elif method == "fft":
+            self._build_fft()
+            corr = self._fft(self._segment(v))
+        else:
+            raise ConfigError("method", f"must be 'direct' or 'fft', got {method!r}")
+        return CorrelationResult(self.lags, corr, self.energy, self.coverage, self.samples_per_chip,
+                                 self.expected_lags, self.search_halfwidth, method)
+
+    def _direct(self, seg: np.ndarray) -> np.ndarray:
+        P, m = self._P, self.lags.size
+        L = self.waveform_samples // P
+        ny = m + (L - 1) * P
+        pulse = self._pulse
+        y = pulse[0] * seg[:, 0:ny]
+        for p in range(1, P):               # pulse (carrier period) filter: P axpys, cheap
+            y += pulse[p] * seg[:, p:p + ny]
+        st = y.strides
+        # Y[c, j, i] = y[c, j + i·P]: chip-rate samples of the filtered channel for lag lo + j.
+        Y = np.ascontiguousarray(as_strided(y, shape=(3, m, L), strides=(st[0], st[1], st[1] * P)))
+        out = Y @ self._chips_T             # (3, m, K)
+        return np.ascontiguousarray(out.transpose(0, 2, 1))
+
+    def _fft(self, seg: np.ndarray) -> np.ndarray:
+        m, nf = self.lags.size, self._nfft
+        X = scipy.fft.rfft(seg, nf, axis=-1, workers=1)                 # 3 transforms
+        prod = X[:, None, :] * self._wspec[None, :, :]                   # (3, K, nf/2+1)
+        full = scipy.fft.irfft(prod, nf, axis=-1, workers=1)            # 3K inverse transforms, batched
+        return np.ascontiguousarray(full[:, :, :m], dtype=self.dtype)

@@ -1,0 +1,249 @@
+"""Peak detection on the correlation bank's output, ratios and their quality record (§4.1, Eqs. 4.3–4.4).
+
+Per beacon i (thesis §4.1): the dominant peak of ``s_i`` (largest ``|s_i|``) is found first, because
+the sum channel has the largest amplitude; ``r_i`` and ``t_i`` are then read at that same lag (the
+beacon's emission reaches all three channels with the same delay), and
+
+    p_x = r_i / s_i   (Eq. 4.3),      p_y = t_i / s_i   (Eq. 4.4),
+
+signs as in :mod:`lps.conventions` (``p_x = v_LR / v_sum``, ``p_y = v_BT / v_sum``). No sub-sample
+refinement: sampling is synchronous with the emission, and a fractional delay scales s, r and t alike
+(same front-end filter on every channel), which leaves the ratios unchanged.
+
+Noise and the ratio covariance
+------------------------------
+The noise floor is measured in the frame itself, from the correlation lags outside every beacon's
+main lobe (``|τ − τ_peak,i| ≥ samples_per_chip``). Each such value, scaled to white-noise units
+``z = s_i[τ]·E_i / sqrt(E_i(τ))`` (``E_i(τ)`` the overlapping waveform energy), has the variance
+``σ_w²`` of the channel noise (REFERENCES §4: ``var(Â) = σ_w² / E``, ``E = L·M`` for a ±1 code); the
+3×3 covariance ``Σ_w`` of ``(z_s, z_r, z_t)`` is pooled over beacons and lags, and the covariance of
+``(s, r, t)`` at beacon i's peak is ``Σ = Σ_w · E_i(τ) / E_i²``. For LS codes the lags in the
+interference-free window hold noise only; for Kasami codes they also hold the cross-correlation
+sidelobes (MAI), which are then counted as noise — a conservative figure.
+
+Linearising ``p = (r, t) / s`` at the peak, ``J = [[−p_x, 1, 0], [−p_y, 0, 1]] / s`` and
+``cov(p_x, p_y) = J Σ Jᵀ``, i.e.
+
+    var(p_x) = (σ_r² − 2 p_x σ_rs + p_x² σ_s²) / s²
+    var(p_y) = (σ_t² − 2 p_y σ_ts + p_y² σ_s²) / s²
+    cov(p_x, p_y) = (σ_rt − p_y σ_rs − p_x σ_ts + p_x p_y σ_s²) / s².
+
+With iid quadrant noise σ_A the channels are sums/differences of four quadrants with orthogonal sign
+vectors, so σ_s² = σ_r² = σ_t² = 4σ_A² and all cross terms vanish: this is REFERENCES §4's
+``var(p_x) = 4σ_A²(1 + p_x²)/S²``, ``cov = 4σ_A² p_x p_y / S²``.
+
+Definitions
+-----------
+snr_db
+    ``20·log10(|s| / σ_s)``: the post-correlation amplitude SNR of the peak (the input SNR plus the
+    processing gain ``10·log10(E)``, ~40.6 dB for LS-1151 × M = 10).
+psr_db
+    ``20·log10(|s| / max |s_i[τ]|)`` over the computed lags outside the main lobe
+    (``|τ − τ_peak| ≥ samples_per_chip``).
+Both are capped at ±``DB_CAP`` (a noise-free frame has no sidelobes); neither is ever NaN.
+
+A beacon is ``detected`` when no channel is saturated, its dominant ``s`` peak is positive (a real
+beacon's sum-channel amplitude is positive; a negative dominant peak is interference or an
+inverted channel), ``snr_db`` and ``psr_db`` reach their thresholds and, when expected lags are
+known, the peak lies within ``expected ± search_halfwidth``. ``reason`` lists every failed check.
+An undetected beacon reports ``p_x = p_y = 0``, infinite ``sigma_p_x``/``sigma_p_y`` and zero
+covariance (its s, r, t stay as measured), so no consumer can mistake it for a ratio.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from lps.correlation.bank import CHANNELS, CorrelationResult
+from lps.errors import ConfigError
+
+__all__ = ["BeaconPeakData", "detect", "noise_covariance", "DB_CAP", "SNR_THRESHOLD_DB", "PSR_THRESHOLD_DB"]
+
+DB_CAP = 200.0
+SNR_THRESHOLD_DB = 12.0   # ~4σ: below 1e-3 false alarms per beacon over ~70 correlated noise lags
+PSR_THRESHOLD_DB = 6.0    # the peak at least twice the largest value outside its main lobe
+MIN_COVERAGE = 0.9        # noise lags must overlap the frame by >= 90 % of the waveform energy
+
+
+@dataclass
+class BeaconPeakData:
+    """Peak and quality record of one beacon in one frame (↔ ``lps.v1.BeaconPeak``)."""
+
+    beacon_id: str
+    lag_samples: int
+    s: float
+    r: float
+    t: float
+    p_x: float
+    p_y: float
+    psr_db: float
+    snr_db: float
+    saturated: bool
+    detected: bool
+    reason: str
+    sigma_p_x: float
+    sigma_p_y: float
+    cov_p_xy: float
+
+    @property
+    def cov_p(self) -> np.ndarray:
+        """2×2 covariance of (p_x, p_y)."""
+        return np.array([[self.sigma_p_x**2, self.cov_p_xy], [self.cov_p_xy, self.sigma_p_y**2]])
+
+    def to_proto(self, msg=None):
+        from lps.msg import pb
+
+        msg = msg or pb.BeaconPeak()
+        msg.beacon_id = str(self.beacon_id)
+        msg.lag_samples = int(self.lag_samples)
+        for name in ("s", "r", "t", "p_x", "p_y", "psr_db", "snr_db", "sigma_p_x", "sigma_p_y", "cov_p_xy"):
+            setattr(msg, name, float(getattr(self, name)))
+        msg.saturated = bool(self.saturated)
+        msg.detected = bool(self.detected)
+        msg.reason = str(self.reason)
+        return msg
+
+    @classmethod
+    def from_proto(cls, msg) -> "BeaconPeakData":
+        return cls(msg.beacon_id, int(msg.lag_samples), msg.s, msg.r, msg.t, msg.p_x, msg.p_y, msg.psr_db,
+                   msg.snr_db, bool(msg.saturated), bool(msg.detected), msg.reason, msg.sigma_p_x,
+                   msg.sigma_p_y, msg.cov_p_xy)
+
+
+def _db(num: float, den: float) -> float:
+    if den <= 0.0:
+        return DB_CAP if num > 0.0 else -DB_CAP
+    if num <= 0.0:
+        return -DB_CAP
+    return float(np.clip(20.0 * math.log10(num / den), -DB_CAP, DB_CAP))
+
+
+def _peak_index(result: CorrelationResult) -> np.ndarray:
+    return np.argmax(np.abs(result.s), axis=1)
+
+
+def noise_covariance(result: CorrelationResult, peak_index=None) -> tuple[np.ndarray, int]:
+    """Pooled 3×3 white-equivalent noise covariance ``Σ_w`` of (v_sum, v_LR, v_BT) and its lag count.
+
+    Uses every lag outside each beacon's main lobe (around ``peak_index``, default its dominant |s|
+    peak) with at least ``MIN_COVERAGE`` overlap; see the module docstring.
+    """
+    idx = _peak_index(result) if peak_index is None else np.asarray(peak_index)
+    lags, spc = result.lags, result.samples_per_chip
+    acc = np.zeros((3, 3))
+    count = 0
+    for k in range(result.n_beacons):
+        cov_k = result.coverage[k]
+        mask = (np.abs(lags - lags[idx[k]]) >= spc) & (cov_k >= MIN_COVERAGE)
+        if not mask.any():
+            continue
+        scale = result.energy[k] / np.sqrt(cov_k[mask] * result.energy[k])
+        z = result.corr[:, k, mask].astype(np.float64) * scale
+        acc += z @ z.T
+        count += int(mask.sum())
+    return (acc / count if count else acc), count
+
+
+def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_halfwidth: int | None = None,
+           saturated=None, snr_threshold_db: float = SNR_THRESHOLD_DB,
+           psr_threshold_db: float = PSR_THRESHOLD_DB, reject_saturated: bool = True) -> list[BeaconPeakData]:
+    """Peaks of ``s_i``, ratios (Eqs. 4.3–4.4) and quality records, one per beacon.
+
+    Parameters
+    ----------
+    result : CorrelationResult
+        Output of ``CorrelationBank.correlate``.
+    beacon_ids : sequence of str
+        One id per waveform row.
+    expected_lags : (K,) ints, optional
+        Default: the bank's (``result.expected_lags``). With them a peak outside
+        ``expected ± search_halfwidth`` is not detected.
+    search_halfwidth : int, optional
+        Default: the bank's, else ``2 · samples_per_chip``.
+    saturated : (3,) bool, optional
+        The frame's per-channel saturation flags (``RawFrameData.saturated`` / ``.saturation()``).
+    snr_threshold_db, psr_threshold_db : float
+        Detection thresholds on ``snr_db`` and ``psr_db`` (module docstring).
+    reject_saturated : bool
+        A clipped channel biases the ratios: by default such beacons are not detected.
+
+    Returns
+    -------
+    list[BeaconPeakData]
+        In waveform order.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from lps.correlation.bank import CorrelationBank
+    >>> rng = np.random.default_rng(2)
+    >>> w = rng.choice([-1.0, 1.0], size=(2, 255))
+    >>> v = 0.01 * rng.standard_normal((3, 300))
+    >>> v[:, 10:265] += [[1.0], [0.2], [-0.1]] * w[0]
+    >>> res = CorrelationBank(w, 300, expected_lags=[10, 20], search_halfwidth=8).correlate(v)
+    >>> a, b = detect(res, ["B1", "B2"])
+    >>> a.detected, a.lag_samples, round(a.p_x, 2), round(a.p_y, 2), b.detected
+    (True, 10, 0.2, -0.1, False)
+    """
+    K = result.n_beacons
+    ids = [str(b) for b in beacon_ids]
+    if len(ids) != K:
+        raise ConfigError("beacon_ids", f"expected {K} ids (one per waveform), got {len(ids)}")
+    if expected_lags is None:
+        expected_lags = result.expected_lags
+    if expected_lags is not None:
+        expected_lags = np.asarray(expected_lags)
+        if expected_lags.shape != (K,):
+            raise ConfigError("expected_lags", f"expected {K} lags, got shape {expected_lags.shape}")
+    if search_halfwidth is None:
+        search_halfwidth = result.search_halfwidth or 2 * result.samples_per_chip
+    sat = np.zeros(3, dtype=bool) if saturated is None else np.asarray(saturated, dtype=bool).reshape(-1)
+    if sat.shape != (3,):
+        raise ConfigError("saturated", f"expected 3 flags [v_sum, v_LR, v_BT], got {sat.shape}")
+    sat_names = [CHANNELS[c] for c in range(3) if sat[c]]
+
+    idx = _peak_index(result)
+    sigma_w, n_noise = noise_covariance(result, idx)
+    lags, spc = result.lags, result.samples_per_chip
+    out = []
+    for k in range(K):
+        j = int(idx[k])
+        lag = int(lags[j])
+        s, r, t = (float(result.corr[c, k, j]) for c in range(3))
+        cov3 = sigma_w * (result.coverage[k, j] / result.energy[k])
+        sigma_s = math.sqrt(max(cov3[0, 0], 0.0))
+        side = np.abs(lags - lag) >= spc
+        sidelobe = float(np.max(np.abs(result.s[k, side]))) if side.any() else 0.0
+        snr_db = _db(abs(s), sigma_s)
+        psr_db = _db(abs(s), sidelobe)
+
+        reasons = []
+        if sat_names and reject_saturated:
+            reasons.append(f"channel{'s' if len(sat_names) > 1 else ''} {', '.join(sat_names)} saturated")
+        if not s > 0.0:
+            reasons.append(f"dominant peak of s is not positive ({s:.3g} at lag {lag})")
+        if n_noise == 0:
+            reasons.append("no lags outside the main lobe to measure the noise floor")
+        elif snr_db < snr_threshold_db:
+            reasons.append(f"snr {snr_db:.1f} dB below {snr_threshold_db:g} dB threshold")
+        if side.any() and psr_db < psr_threshold_db:
+            reasons.append(f"psr {psr_db:.1f} dB below {psr_threshold_db:g} dB threshold")
+        if expected_lags is not None and abs(lag - int(expected_lags[k])) > search_halfwidth:
+            reasons.append(f"peak at lag {lag}, expected {int(expected_lags[k])} ± {search_halfwidth}")
+        detected = not reasons
+
+        if detected:
+            p_x, p_y = r / s, t / s
+            J = np.array([[-p_x, 1.0, 0.0], [-p_y, 0.0, 1.0]]) / s
+            C = J @ cov3 @ J.T
+            sx, sy, cxy = math.sqrt(max(C[0, 0], 0.0)), math.sqrt(max(C[1, 1], 0.0)), float(C[0, 1])
+        else:
+            p_x = p_y = 0.0
+            sx = sy = math.inf
+            cxy = 0.0
+        out.append(BeaconPeakData(ids[k], lag, s, r, t, p_x, p_y, psr_db, snr_db, bool(sat.any()), detected,
+                                  "; ".join(reasons), sx, sy, cxy))
+    return out
