@@ -71,3 +71,28 @@ US_PERIODS_PER_CHIP = 2
 US_ADC_BITS = 8
 FUSION_OUTLIER_DISTANCE_M = 0.35
 ROBOT_SPEED_M_S = 0.15
+
+# --- Ultrasonic LPS and IR/US fusion: derived and modelling constants (section 6.3) ------------
+# Added by the fusion module. Thesis figures are marked "thesis"; the rest are modelling choices,
+# documented where they are used (lps/fusion/ultrasonic.py, lps/fusion/kalman.py).
+US_CODE_BITS = 8                           # Kasami-255 = small set of degree 8 (16 codes)
+US_CHIP_S = US_PERIODS_PER_CHIP / US_CARRIER_HZ      # 48 us: one BPSK symbol = two carrier periods
+US_EMISSION_S = US_CODE_LENGTH * US_CHIP_S           # 12.24 ms (thesis: "12.24 ms")
+IR_EMISSION_S = 46.3e-3                    # thesis: length of the IR coded signal
+SPEED_OF_SOUND_0C_M_S = 331.3              # c = 331.3 * sqrt(1 + T / 273.15)
+US_DEFAULT_TEMPERATURE_C = 20.0
+US_DEFAULT_HUMIDITY_PCT = 50.0
+# ISO 9613-1 atmospheric absorption at 41.667 kHz, 20 degC, 50 % RH, 101.325 kPa (computed by
+# lps.fusion.ultrasonic.atmospheric_absorption_db_per_m; 1.32 dB/m at 40 kHz).
+US_ABSORPTION_DB_PER_M = 1.378
+US_RANGE_SIGMA_M = 0.01                    # default range sigma when a fix has no redundancy
+SCENARIO2_ROOM_SIZE_M = (4.0, 4.0, 3.4)    # thesis: 4 x 4 m room, IR beacons on the ceiling at 3.4 m
+SCENARIO2_IR_CELL_SIDE_M = 1.25            # thesis: IR beacons on a 1.25 m square at the room centre
+ROBOT_OUTER_SQUARE_M = 3.0                 # thesis: outer trajectory, a square of 3 m side
+ROBOT_INNER_AREA_M = 2.0                   # thesis: inner trajectory within 2 x 2 m
+FUSION_SIGMA2_M2 = 1e-2                    # thesis Eqs. 6.3-6.5: sigma^2 of Q, P0, R
+FUSION_FALLBACK_HISTORY = 4                # thesis: both outliers -> mean of the previous four solutions
+FUSION_CHI2_99_2DOF = 9.21                 # 99 % quantile of chi-square with 2 dof (Mahalanobis gate)
+FUSION_THESIS_P90_OUTER_M = 0.13           # thesis Fig. 6.26: KF error below 13 cm in 90 % (outer)
+FUSION_THESIS_P90_INNER_M = 0.07           # thesis Fig. 6.27: KF error below 7 cm in 90 % (inner)
+FUSION_THESIS_BOTH_OUTLIER_FRACTION = {"outer": 0.0637, "inner": 0.0082}
