@@ -1,1 +1,243 @@
-"""pose."""
+"""Receiver pose from image points (thesis §4.3): the public front door is :func:`solve`.
+
+Methods
+-------
+``aoa``    angle of arrival, level receiver (alpha = beta = 0), §4.3.1 generalised to any N >= 3.
+``epnp``   OpenCV EPnP (N >= 4), polished with OpenCV's LM (see :mod:`lps.pose.pnp`).
+``ippe``   OpenCV IPPE (N >= 4, coplanar beacons); both planar solutions are scored.
+``rpnp``   RPnP (Li, Xu, Xie 2012), written here (:mod:`lps.pose.rpnp`), N >= 3.
+``sqpnp``  OpenCV SQPnP, N >= 3.
+``ml``     maximum likelihood (Mahalanobis-weighted reprojection), with covariance (:mod:`lps.pose.ml`).
+
+Answers (:class:`PoseResult`): ``ok``; ``ambiguous`` (several distinct poses fit within
+``AMBIGUITY_RATIO`` = 1.5x of the best reprojection and there is no prior: the best is given, the rest
+in ``alternatives``; IPPE's planar two-fold ambiguity and the P3P roots with 3 points); ``no_fix``
+(too few points, degenerate geometry, a method that cannot handle the points, or a "solution" that
+reprojects worse than ``FIT_FAIL_RATIO`` = 10 % of the image-point spread: the reason says which);
+``invalid`` (wrong shapes, non-finite values). A method that needs more points than given answers
+``no_fix`` with the reason instead of switching method silently. Pose fields are never NaN.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lps.errors import ConfigError, LpsError
+from lps.pose._result import (AMBIGUITY_RATIO, PoseCandidate, PoseResult, candidate, choose, invalid,
+                              no_fix)
+from lps.pose.aoa import solve_aoa
+from lps.pose.crb import information_matrices, pose_crb
+from lps.pose.ml import check_constraints, ml_candidates, ml_covariance
+from lps.pose.pnp import MIN_POINTS, solve_epnp, solve_ippe, solve_sqpnp
+from lps.pose.rpnp import solve_rpnp
+
+__all__ = ["solve", "PoseResult", "PoseCandidate", "pose_crb", "METHODS", "AMBIGUITY_RATIO"]
+
+METHODS = ("aoa", "epnp", "ippe", "rpnp", "ml", "sqpnp")
+COPLANAR_REL_TOL = 1e-6
+# a pose whose reprojection RMS exceeds this fraction of the image-point spread is a failed solve
+FIT_FAIL_RATIO = 0.1  # smallest / largest singular value of the centred beacons for IPPE
+
+
+def _planarity(b: np.ndarray) -> float:
+    s = np.linalg.svd(b - b.mean(axis=0), compute_uv=False)
+    return float(s[2] / s[0]) if s[0] > 0 else 0.0
+
+
+def _degeneracy(b: np.ndarray, p: np.ndarray, h_ap_mm: float, idx: np.ndarray) -> str | None:
+    """Reason why the used points cannot give a pose, or None."""
+    n = len(b)
+    scale = max(1.0, float(np.max(np.abs(b))))
+    for i in range(n):
+        for j in range(i + 1, n):
+            if np.linalg.norm(b[i] - b[j]) <= 1e-9 * scale:
+                return f"beacons {idx[i]} and {idx[j]} are at the same position"
+            if np.linalg.norm(p[i] - p[j]) <= 1e-12 * max(1.0, float(np.max(np.abs(p)))):
+                return f"beacons {idx[i]} and {idx[j]} have the same image point"
+    s = np.linalg.svd(b - b.mean(axis=0), compute_uv=False)
+    if s[1] <= 1e-9 * s[0]:
+        return "the used beacons are collinear"
+    rays = np.column_stack([-p, np.full(n, h_ap_mm)])
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    sr = np.linalg.svd(rays, compute_uv=False)
+    if sr[2] <= 1e-9 * sr[0]:
+        return "the image points are collinear (the receiver lies in the beacons' plane)"
+    return None
+
+
+def _as_array(x, name, n_cols=None):
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} is not numeric: {exc}") from None
+    if n_cols is not None and (a.ndim != 2 or a.shape[1] != n_cols or a.shape[0] == 0):
+        raise ValueError(f"{name} must have shape (N, {n_cols}), got {a.shape}")
+    return a
+
+
+def _closed_form(method, b, p, f, n, planar, sigma_used, prior, constraints):
+    """Candidates (and a note) for one method, on the used points only."""
+    if method == "aoa":
+        t, R, note = solve_aoa(b, p, f)
+        return [candidate(b, p, t, R, f, "aoa")], note
+    if method == "rpnp":
+        return solve_rpnp(b, p, f), ""
+    if method == "sqpnp":
+        c = solve_sqpnp(b, p, f)
+        if n == 3:  # SQPnP returns one P3P root: add RPnP's so the ambiguity (or the prior) shows
+            c += solve_rpnp(b, p, f)
+        return c, ""
+    if method == "epnp":
+        return solve_epnp(b, p, f), ""
+    if method == "ippe":
+        return solve_ippe(b, p, f), ""
+    # ml: every closed form that applies is a start
+    cons = check_constraints(constraints)
+    starts: list[PoseCandidate] = []
+    for fn, ok in ((solve_ippe, planar and n >= 4), (solve_epnp, n >= 4), (solve_sqpnp, True),
+                   (solve_rpnp, True)):
+        if ok:
+            try:
+                starts += fn(b, p, f)[:4]
+            except LpsError:
+                pass
+    if cons.get("level") or n == 3:
+        try:
+            t, R, _ = solve_aoa(b, p, f)
+            starts.append(candidate(b, p, t, R, f, "aoa"))
+        except LpsError:
+            pass
+    from lps.pose._result import prior_pose
+
+    pp = prior_pose(prior)
+    if pp is not None:
+        starts.append(candidate(b, p, pp[0], pp[1], f, "prior"))
+    starts = sorted([s for s in starts if np.isfinite(s.residual_rms_mm)], key=lambda c: c.residual_rms_mm)
+    if not starts:
+        raise LpsError("ml: no closed-form solution to start from")
+    return ml_candidates(b, p, f, starts[:8], sigma_used, cons), ""
+
+
+def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=None, prior=None,
+          constraints=None) -> PoseResult:
+    """Pose of the receiver from the image points of known beacons (thesis §4.3).
+
+    Parameters
+    ----------
+    beacons_m : (N, 3) beacon positions (m, world frame).
+    image_points_mm : (N, 2) image points (mm); a NaN row means "not detected".
+    h_ap_mm : aperture height (mm).
+    method : one of ``METHODS`` (module doc).
+    sigma_mm : image noise: scalar, (N,) standard deviations or (N, 2, 2) covariances (mm²); rows of
+        undetected beacons are ignored. Weights ``ml`` and gives its covariance.
+    prior : a previous :class:`PoseResult` / candidate or ``(position_m, R)``: among candidates that fit
+        equally well (IPPE's two planar solutions, P3P roots), the one with the rotation closest to it wins.
+    constraints : ``ml`` only: ``{"level": True}`` (alpha = beta = 0) and/or ``{"z_m": height}``.
+
+    Returns
+    -------
+    PoseResult
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from lps.conventions import project, rotation_from_euler
+    >>> b = np.array([[1.33, 0.66, 3.4], [1.33, 1.33, 3.4], [0.66, 1.33, 3.4], [0.66, 0.66, 3.4]])
+    >>> R = rotation_from_euler(0.1, 0.05, 2.0)
+    >>> p = project(b, [0.5, 0.8, 0.0], R, 2.6)
+    >>> r = solve(b, p, 2.6, method="ml", sigma_mm=1e-3)
+    >>> r.status, np.round(r.position_m, 6).tolist()
+    ('ok', [0.5, 0.8, 0.0])
+    >>> p[1:3] = np.nan
+    >>> solve(b, p, 2.6).reason
+    'fewer than 3 beacons detected (2 of 4)'
+    """
+    if method not in METHODS:
+        raise ConfigError("method", f"unknown pose method {method!r}; choose one of {', '.join(METHODS)}")
+    try:
+        b_all = _as_array(beacons_m, "beacons_m", 3)
+        p_all = _as_array(image_points_mm, "image_points_mm", 2)
+    except ValueError as exc:
+        return invalid(str(exc), method=method)
+    N = b_all.shape[0]
+    if p_all.shape[0] != N:
+        return invalid(f"{N} beacons but {p_all.shape[0]} image points", N, method)
+    if not np.all(np.isfinite(b_all)):
+        return invalid("beacon positions must be finite", N, method)
+    try:
+        f = float(h_ap_mm)
+    except (TypeError, ValueError):
+        return invalid(f"h_ap_mm must be a number, got {h_ap_mm!r}", N, method)
+    if not (np.isfinite(f) and f > 0):
+        return invalid(f"h_ap_mm must be finite and > 0, got {h_ap_mm!r}", N, method)
+    nan = np.isnan(p_all)
+    if np.any(nan[:, 0] != nan[:, 1]):
+        return invalid(f"image point rows {np.flatnonzero(nan[:, 0] != nan[:, 1]).tolist()} have one NaN "
+                       "coordinate (a missing point is a row of two NaN)", N, method)
+    if np.any(np.isinf(p_all)):
+        return invalid("image points must be finite (NaN rows mark missing points)", N, method)
+    used = ~nan[:, 0]
+    idx = np.flatnonzero(used)
+    n = len(idx)
+    sigma_used = None
+    if sigma_mm is not None:
+        s = np.asarray(sigma_mm, dtype=float) if not isinstance(sigma_mm, (str, bytes)) else None
+        if s is None:
+            return invalid("sigma_mm must be numeric", N, method)
+        if s.shape in ((N,), (N, 2, 2)):
+            s = s[used]
+        try:
+            information_matrices(s, n)
+        except ConfigError as exc:
+            return invalid(str(exc), N, method)
+        sigma_used = s
+    try:
+        check_constraints(constraints)
+    except ConfigError as exc:
+        return invalid(str(exc), N, method)
+    if constraints and method != "ml":
+        return invalid("constraints are supported by method 'ml' only", N, method)
+    if n < 3:
+        return no_fix(f"fewer than 3 beacons detected ({n} of {N})", used, method)
+    b, p = b_all[used], p_all[used]
+    why = _degeneracy(b, p, f, idx)
+    if why:
+        return no_fix(why, used, method)
+    planar = _planarity(b) <= COPLANAR_REL_TOL
+    need = MIN_POINTS.get(method, 3)
+    if n < need:
+        return no_fix(f"{method} needs at least {need} points in OpenCV ({n} detected); "
+                      "use rpnp, sqpnp, aoa or ml", used, method)
+    if method == "ippe" and not planar:
+        return no_fix(f"ippe needs coplanar beacons (planarity {_planarity(b):.2g} > {COPLANAR_REL_TOL:g}); "
+                      "use epnp, rpnp, sqpnp or ml", used, method)
+    try:
+        cands, note = _closed_form(method, b, p, f, n, planar, sigma_used, prior, constraints)
+    except LpsError as exc:
+        return no_fix(str(exc), used, method)
+    best, others, status, reason = choose(cands, prior)
+    if best is None:
+        return no_fix(reason, used, method)
+    if n == 3 and status == "ok" and method not in ("aoa",) and not (
+            method == "ml" and (check_constraints(constraints).get("level"))) and prior is None:
+        # 3 points, 6 unknowns: each P3P root fits exactly, a single candidate may hide the others
+        if len([c for c in cands if np.isfinite(c.residual_rms_mm)]) <= 1:
+            status, reason = "ambiguous", "3 points: P3P has up to 4 solutions"
+    if not (np.all(np.isfinite(best.position_m)) and np.all(np.isfinite(best.R))
+            and np.isfinite(best.residual_rms_mm)):
+        return no_fix(f"{method} gave a non-finite pose", used, method)
+    spread = float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1))))
+    if best.residual_rms_mm > FIT_FAIL_RATIO * spread:
+        hint = " (AoA assumes a level receiver)" if method == "aoa" else ""
+        return no_fix(f"{method} failed: the best pose reprojects with RMS {best.residual_rms_mm:.3g} mm, "
+                      f"more than {FIT_FAIL_RATIO:g} of the image-point spread ({spread:.3g} mm){hint}",
+                      used, method)
+    cov = None
+    if method == "ml":
+        cov = ml_covariance(b, p, f, best, sigma_used, constraints)
+        if cov is not None and not np.all(np.isfinite(cov)):
+            cov = None
+    reason = "; ".join(x for x in (reason, note) if x)
+    return PoseResult(status=status, position_m=best.position_m, R=best.R, rotation_rad=best.rotation_rad,
+                      covariance=cov, reason=reason, used=used, residual_rms_mm=best.residual_rms_mm,
+                      method=method, alternatives=others)

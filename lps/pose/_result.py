@@ -1,0 +1,158 @@
+"""The answer of every pose solver: :class:`PoseResult` (and :class:`PoseCandidate` for alternatives)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lps.conventions import euler_from_rotation, project
+
+__all__ = ["PoseResult", "PoseCandidate", "STATUSES", "reprojection_rms_mm", "rotation_distance_rad",
+           "candidate", "no_fix", "invalid", "AMBIGUITY_RATIO"]
+
+STATUSES = ("ok", "no_fix", "ambiguous", "invalid")
+# a second solution whose reprojection RMS is within this factor of the best one is as plausible
+AMBIGUITY_RATIO = 1.5
+# floor (mm) under which two reprojection residuals are both "exact" (noise-free data)
+RESIDUAL_FLOOR_MM = 1e-9
+
+
+@dataclass(frozen=True)
+class PoseCandidate:
+    """One candidate pose with its reprojection residual (RMS over the used points, mm)."""
+
+    position_m: np.ndarray
+    R: np.ndarray
+    residual_rms_mm: float
+    method: str = ""
+
+    @property
+    def rotation_rad(self) -> np.ndarray:
+        return euler_from_rotation(self.R)
+
+
+@dataclass
+class PoseResult:
+    """Pose of the receiver (thesis §4.3): position of the aperture centre and receiver-to-world rotation.
+
+    Attributes
+    ----------
+    status : "ok" | "no_fix" | "ambiguous" | "invalid". For "ambiguous" the pose is the best-scoring
+        candidate and ``alternatives`` holds the others; for "no_fix"/"invalid" the pose fields are None.
+    position_m : (3,) metres, or None.
+    R : (3, 3) receiver-to-world rotation ``Rz(gamma) Ry(beta) Rx(alpha)``, or None.
+    rotation_rad : (alpha, beta, gamma) from :func:`lps.conventions.euler_from_rotation`, or None.
+    covariance : (6, 6) over (x, y, z, alpha, beta, gamma) [m, rad], or None when the method gives none.
+        Parameters held fixed by a constraint have zero rows and columns.
+    reason : why there is no fix / why it is ambiguous / notes ("" when there is nothing to say).
+    used : (N,) bool, the beacons that entered the solution.
+    residual_rms_mm : sqrt(mean_i |p_i - p_hat_i|^2) over the used points (mm), or None.
+    method : the solver that produced the pose.
+    alternatives : the other candidates (IPPE's second solution, other P3P roots...), best first.
+    """
+
+    status: str
+    position_m: np.ndarray | None = None
+    R: np.ndarray | None = None
+    rotation_rad: np.ndarray | None = None
+    covariance: np.ndarray | None = None
+    reason: str = ""
+    used: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    residual_rms_mm: float | None = None
+    method: str = ""
+    alternatives: list[PoseCandidate] = field(default_factory=list)
+
+    def __post_init__(self):
+        if self.status not in STATUSES:
+            raise ValueError(f"status must be one of {STATUSES}, got {self.status!r}")
+
+    @property
+    def has_pose(self) -> bool:
+        return self.status in ("ok", "ambiguous")
+
+    @property
+    def rotation_deg(self) -> np.ndarray | None:
+        return None if self.rotation_rad is None else np.degrees(self.rotation_rad)
+
+
+def reprojection_rms_mm(beacons_m, image_points_mm, position_m, R, h_ap_mm) -> float:
+    """RMS over points of the Euclidean reprojection error (mm); inf if a beacon is behind the receiver."""
+    p = project(beacons_m, position_m, R, h_ap_mm)
+    if not np.all(np.isfinite(p)):
+        return float("inf")
+    e = p - np.asarray(image_points_mm, dtype=float)
+    return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+
+
+def rotation_distance_rad(R1, R2) -> float:
+    """Geodesic angle between two rotations (rad)."""
+    c = (np.trace(np.asarray(R1).T @ np.asarray(R2)) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def candidate(beacons_m, image_points_mm, position_m, R, h_ap_mm, method="") -> PoseCandidate:
+    t = np.asarray(position_m, dtype=float).reshape(3)
+    Rm = np.asarray(R, dtype=float).reshape(3, 3)
+    return PoseCandidate(t, Rm, reprojection_rms_mm(beacons_m, image_points_mm, t, Rm, h_ap_mm), method)
+
+
+def no_fix(reason: str, used=None, method: str = "") -> PoseResult:
+    u = np.zeros(0, dtype=bool) if used is None else np.asarray(used, dtype=bool)
+    return PoseResult("no_fix", reason=reason, used=u, method=method)
+
+
+def invalid(reason: str, n: int = 0, method: str = "") -> PoseResult:
+    return PoseResult("invalid", reason=reason, used=np.zeros(n, dtype=bool), method=method)
+
+
+def same_pose(a: PoseCandidate, b: PoseCandidate, tol_m: float = 1e-6, tol_rad: float = 1e-6) -> bool:
+    return (np.linalg.norm(a.position_m - b.position_m) <= tol_m
+            and rotation_distance_rad(a.R, b.R) <= tol_rad)
+
+
+def prior_pose(prior):
+    """(position_m, R) of a prior given as a PoseResult / PoseCandidate or a (position, R) pair, or None."""
+    if prior is None:
+        return None
+    if isinstance(prior, (PoseResult, PoseCandidate)):
+        if prior.position_m is None or prior.R is None:
+            return None
+        return np.asarray(prior.position_m, float), np.asarray(prior.R, float)
+    t, R = prior
+    t = np.asarray(t, dtype=float).reshape(3)
+    R = np.asarray(R, dtype=float).reshape(3, 3)
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(R))):
+        return None
+    return t, R
+
+
+def choose(cands: list[PoseCandidate], prior=None, ambiguous_if_tied: bool = True):
+    """Pick among candidates: best reprojection; ties (within AMBIGUITY_RATIO) go to the prior's rotation.
+
+    Returns ``(best, others, status, reason)``; ``status`` is "ambiguous" when a distinct candidate ties
+    with the best and there is no prior to break the tie.
+    """
+    cands = [c for c in cands if np.isfinite(c.residual_rms_mm)]
+    cands.sort(key=lambda c: c.residual_rms_mm)
+    uniq: list[PoseCandidate] = []
+    for c in cands:
+        if not any(same_pose(c, u, 1e-6 * max(1.0, np.linalg.norm(u.position_m)), 1e-6) for u in uniq):
+            uniq.append(c)
+    if not uniq:
+        return None, [], "no_fix", "no candidate pose with every beacon in front of the receiver"
+    best = uniq[0]
+    limit = AMBIGUITY_RATIO * max(best.residual_rms_mm, RESIDUAL_FLOOR_MM)
+    tied = [c for c in uniq if c.residual_rms_mm <= limit]
+    pp = prior_pose(prior)
+    status, reason = "ok", ""
+    if len(tied) > 1:
+        if pp is not None:
+            best = min(tied, key=lambda c: rotation_distance_rad(c.R, pp[1]))
+            reason = f"{len(tied)} candidates fit equally well; chose the one closest to the prior"
+        elif ambiguous_if_tied:
+            status = "ambiguous"
+            reason = (f"{len(tied)} distinct poses reproject within {AMBIGUITY_RATIO}x of the best "
+                      f"({', '.join(f'{c.residual_rms_mm:.3g}' for c in tied)} mm); give a prior to choose")
+    others = [c for c in uniq if c is not best]
+    return best, others, status, reason

@@ -1,0 +1,155 @@
+"""Cramér-Rao bound of the receiver pose from image points (REFERENCES §4).
+
+The measurement model is the pin-hole projection of :mod:`lps.conventions`,
+``p_i = -h_ap * (X_i / Z_i, Y_i / Z_i)`` with ``(X, Y, Z)_i = R.T @ (b_i - t)`` (thesis §4.3.2), and
+Gaussian image noise with covariance ``Sigma_i`` (2 x 2, mm^2) per beacon. The Fisher information over
+the pose ``theta = (x, y, z, alpha, beta, gamma)`` [m, rad] is
+
+    J = sum_i G_i.T @ inv(Sigma_i) @ G_i,    G_i = d p_i / d theta  (2 x 6),
+
+and the bound is ``inv(J)``. The same Jacobian gives the covariance of the maximum-likelihood estimate
+(:mod:`lps.pose.ml`).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from lps.conventions import euler_from_rotation, rot_x, rot_y, rot_z
+from lps.errors import ConfigError, LpsError
+
+__all__ = ["pose_crb", "image_jacobian", "information_matrices", "fisher_information"]
+
+POSE_PARAMETERS = ("x_m", "y_m", "z_m", "alpha_rad", "beta_rad", "gamma_rad")
+
+
+def _drot(a: float, axis: str) -> np.ndarray:
+    """Derivative of the elementary rotation about ``axis`` with respect to its angle."""
+    c, s = np.cos(a), np.sin(a)
+    if axis == "x":
+        return np.array([[0.0, 0.0, 0.0], [0.0, -s, -c], [0.0, c, -s]])
+    if axis == "y":
+        return np.array([[-s, 0.0, c], [0.0, 0.0, 0.0], [-c, 0.0, -s]])
+    return np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]])
+
+
+def image_jacobian(beacons_m, position_m, R, h_ap_mm: float) -> np.ndarray:
+    """Jacobian ``d p_i / d (x, y, z, alpha, beta, gamma)`` of every image point, shape (N, 2, 6).
+
+    Rows are in mm, columns per metre (position) and per radian (Euler angles of
+    ``R = Rz(gamma) Ry(beta) Rx(alpha)``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> G = image_jacobian([[0.0, 0.0, 2.0]], [0, 0, 0], np.eye(3), 2.6)
+    >>> np.round(G[0, :, :3], 3).tolist()  # moving right moves the image of an overhead beacon right
+    [[1.3, 0.0, 0.0], [0.0, 1.3, 0.0]]
+    """
+    b = np.atleast_2d(np.asarray(beacons_m, dtype=float))
+    t = np.asarray(position_m, dtype=float)
+    a, be, g = euler_from_rotation(R)
+    Rx, Ry, Rz = rot_x(a), rot_y(be), rot_z(g)
+    Rm = Rz @ Ry @ Rx
+    dRs = (Rz @ Ry @ _drot(a, "x"), Rz @ _drot(be, "y") @ Rx, _drot(g, "z") @ Ry @ Rx)
+    d = b - t
+    q = d @ Rm  # rows R.T @ (b - t)
+    X, Y, Z = q[:, 0], q[:, 1], q[:, 2]
+    # d p / d q = -f / Z * [[1, 0, -X/Z], [0, 1, -Y/Z]]
+    dp_dq = np.zeros((b.shape[0], 2, 3))
+    dp_dq[:, 0, 0] = 1.0
+    dp_dq[:, 1, 1] = 1.0
+    dp_dq[:, 0, 2] = -X / Z
+    dp_dq[:, 1, 2] = -Y / Z
+    dp_dq *= (-h_ap_mm / Z)[:, None, None]
+    dq = np.zeros((b.shape[0], 3, 6))
+    dq[:, :, :3] = -Rm.T[None, :, :]
+    for k, dR in enumerate(dRs):
+        dq[:, :, 3 + k] = d @ dR  # rows dR.T @ (b - t)
+    return dp_dq @ dq
+
+
+def information_matrices(sigma_mm, n: int) -> np.ndarray:
+    """Inverse image-noise covariances (n, 2, 2) [1/mm^2] from a scalar sigma, one per point, or (n, 2, 2).
+
+    Raises :class:`lps.errors.ConfigError` (key ``sigma_mm``) for a wrong shape, a non-finite value or a
+    covariance that is not positive definite.
+    """
+    s = np.asarray(sigma_mm, dtype=float)
+    if not np.all(np.isfinite(s)):
+        raise ConfigError("sigma_mm", "must be finite")
+    if s.ndim == 0 or s.shape == (n,):
+        if np.any(s <= 0):
+            raise ConfigError("sigma_mm", "standard deviations must be > 0")
+        var = np.broadcast_to(s**2, (n,))
+        return np.eye(2)[None, :, :] / var[:, None, None]
+    if s.shape == (n, 2, 2):
+        if not np.allclose(s, np.swapaxes(s, 1, 2), rtol=1e-9, atol=0.0):
+            raise ConfigError("sigma_mm", "2x2 covariances must be symmetric")
+        if np.any(np.linalg.eigvalsh(s) <= 0):
+            raise ConfigError("sigma_mm", "2x2 covariances must be positive definite")
+        return np.linalg.inv(s)
+    raise ConfigError("sigma_mm", f"expected a scalar, ({n},) or ({n}, 2, 2); got shape {s.shape}")
+
+
+def fisher_information(beacons_m, position_m, R, h_ap_mm: float, sigma_mm) -> np.ndarray:
+    """Fisher information (6, 6) of (x, y, z, alpha, beta, gamma) [m, rad] for image noise ``sigma_mm``."""
+    G = image_jacobian(beacons_m, position_m, R, h_ap_mm)
+    W = information_matrices(sigma_mm, G.shape[0])
+    return np.einsum("nai,nab,nbj->ij", G, W, G)
+
+
+def invert_free(J: np.ndarray, fixed: Sequence[int] = ()) -> np.ndarray:
+    """Inverse of the information over the free parameters, embedded in (6, 6) with zeros where fixed.
+
+    Raises :class:`lps.errors.LpsError` when the free block is singular (an unobservable pose).
+    """
+    free = [k for k in range(J.shape[0]) if k not in set(fixed)]
+    Jf = J[np.ix_(free, free)]
+    # symmetric scaling keeps the condition test meaningful across m / rad units
+    d = np.sqrt(np.clip(np.diag(Jf), 0.0, None))
+    if np.any(d <= 0):
+        raise LpsError("pose is unobservable: a free parameter has zero Fisher information")
+    Jn = Jf / np.outer(d, d)
+    if np.linalg.cond(Jn) > 1e12:
+        raise LpsError("pose is unobservable: the Fisher information is singular")
+    Cf = np.linalg.inv(Jn) / np.outer(d, d)
+    C = np.zeros_like(J)
+    C[np.ix_(free, free)] = 0.5 * (Cf + Cf.T)
+    return C
+
+
+def pose_crb(beacons_m, position_m, R, h_ap_mm: float, sigma_mm, known_rotation: bool = False,
+             fixed: Sequence[int] = ()) -> np.ndarray:
+    """Cramér-Rao bound (6, 6) on (x, y, z, alpha, beta, gamma) [m, rad] from image points.
+
+    Parameters
+    ----------
+    beacons_m : (N, 3) beacon positions seen by the receiver.
+    position_m, R : the true pose (aperture centre; receiver-to-world rotation).
+    h_ap_mm : aperture height (focal length) in mm.
+    sigma_mm : image noise: a scalar, one standard deviation per point (N,), or (N, 2, 2) covariances (mm²).
+    known_rotation : if True, the rotation is known: the bound on the position is ``inv(J_tt)`` and the
+        rotation rows/columns are zero.
+    fixed : further parameter indices (0..5) treated as known (e.g. ``(3, 4)`` for a level receiver,
+        ``(2,)`` for a known height); their rows and columns are zero.
+
+    Examples
+    --------
+    The REFERENCES §4 case (16.0 mm; per axis 11.2, 11.0, 2.9 mm): four LEDs at the corners of a 1 m
+    square 2.5 m above a level receiver at (0.10, 0.35) m from the square's centre, sigma = 1 um,
+    f = 2.6 mm (the layout is not stated there; this one reproduces all three figures):
+
+    >>> import numpy as np
+    >>> b = [[0.5, 0.5, 2.5], [-0.5, 0.5, 2.5], [-0.5, -0.5, 2.5], [0.5, -0.5, 2.5]]
+    >>> C = pose_crb(b, [0.10, 0.35, 0.0], np.eye(3), 2.6, 1e-3)
+    >>> round(float(np.sqrt(np.trace(C[:3, :3]))) * 1e3, 1)  # mm RMS
+    16.0
+    """
+    fx = set(int(k) for k in fixed)
+    if known_rotation:
+        fx |= {3, 4, 5}
+    J = fisher_information(beacons_m, position_m, R, h_ap_mm, sigma_mm)
+    return invert_free(J, sorted(fx))

@@ -1,0 +1,152 @@
+"""Maximum-likelihood pose: Mahalanobis-weighted reprojection least squares (thesis §4.3.2, iterative PnP).
+
+Minimises ``sum_i r_i.T inv(Sigma_i) r_i`` with ``r_i = p_i - project(b_i; t, R)`` over the 6-DoF pose
+(``scipy.optimize.least_squares``, Levenberg-Marquardt; rotation as a rotation vector about the start,
+so there is no gimbal lock in the search). Started from every closed-form candidate (both IPPE solutions
+for coplanar beacons, EPnP, SQPnP, the RPnP roots, AoA for a level receiver, the prior): the refined
+candidates are scored like the closed-form ones (:func:`lps.pose._result.choose`), so the planar and P3P
+ambiguities stay explicit.
+
+Covariance: ``inv(G.T W G)`` with ``G`` the image Jacobian over (x, y, z, alpha, beta, gamma) at the
+estimate (:func:`lps.pose.crb.image_jacobian`), i.e. the CRB evaluated at the estimate. Without
+``sigma_mm`` the weights are 1 and the covariance is scaled by the residual variance
+``SSR / (2N - n_free)`` (None when there are no spare equations).
+
+Constraints (``constraints`` dict): ``{"level": True}`` fixes alpha = beta = 0 (4-DoF: x, y, z, gamma);
+``{"z_m": h}`` fixes the height. Fixed parameters have zero covariance rows and columns.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from lps.conventions import euler_from_rotation, rot_z
+from lps.errors import ConfigError, LpsError
+from lps.pose._result import PoseCandidate, candidate, same_pose
+from lps.pose.crb import fisher_information, information_matrices, invert_free
+
+__all__ = ["refine", "ml_candidates", "ml_covariance", "check_constraints"]
+
+
+def check_constraints(constraints) -> dict:
+    """Validated constraints: keys ``level`` (bool) and ``z_m`` (finite float)."""
+    if constraints is None:
+        return {}
+    if not isinstance(constraints, dict):
+        raise ConfigError("constraints", f"must be a dict, got {type(constraints).__name__}")
+    unknown = set(constraints) - {"level", "z_m"}
+    if unknown:
+        raise ConfigError("constraints", f"unknown keys {sorted(unknown)} (known: level, z_m)")
+    out = {}
+    if constraints.get("level"):
+        out["level"] = True
+    if constraints.get("z_m") is not None:
+        z = float(constraints["z_m"])
+        if not np.isfinite(z):
+            raise ConfigError("constraints.z_m", "must be finite")
+        out["z_m"] = z
+    return out
+
+
+def fixed_indices(constraints: dict) -> tuple[int, ...]:
+    fx = []
+    if "z_m" in constraints:
+        fx.append(2)
+    if constraints.get("level"):
+        fx += [3, 4]
+    return tuple(fx)
+
+
+def _rotvec_matrix(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula (cheap: called for every residual evaluation)."""
+    th = float(np.sqrt(w @ w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-8:
+        return np.eye(3) + K + 0.5 * K @ K
+    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
+
+
+def _whitener(W: np.ndarray) -> np.ndarray:
+    """L_i with L_i.T L_i = W_i, so that |L_i r_i|^2 = r_i.T W_i r_i."""
+    return np.swapaxes(np.linalg.cholesky(W), 1, 2)
+
+
+def refine(beacons_m, image_points_mm, h_ap_mm, start: PoseCandidate, W=None, constraints=None,
+           ) -> PoseCandidate:
+    """Levenberg-Marquardt refinement of one starting pose (see module doc). ``W``: (N, 2, 2) information."""
+    b = np.asarray(beacons_m, float)
+    p = np.asarray(image_points_mm, float)
+    n = len(b)
+    cons = check_constraints(constraints)
+    L = _whitener(np.broadcast_to(np.eye(2), (n, 2, 2)) if W is None else W)
+    t0 = np.asarray(start.position_m, float).copy()
+    R0 = np.asarray(start.R, float)
+    level = cons.get("level", False)
+    zfix = cons.get("z_m")
+    if zfix is not None:
+        t0[2] = zfix
+
+    def unpack(u):
+        k = 2 if zfix is not None else 3
+        t = np.array([u[0], u[1], zfix if zfix is not None else u[2]])
+        if level:
+            return t, rot_z(u[k])
+        return t, R0 @ _rotvec_matrix(u[k:k + 3])
+
+    u0 = list(t0[:2]) + ([] if zfix is not None else [t0[2]])
+    u0 += [euler_from_rotation(R0)[2]] if level else [0.0, 0.0, 0.0]
+    u0 = np.array(u0, float)
+
+    def resid(u):
+        t, R = unpack(u)
+        q = (b - t) @ R
+        Z = np.where(q[:, 2] > 1e-9, q[:, 2], 1e-9)  # beacons behind: huge residual, no NaN
+        e = p + h_ap_mm * q[:, :2] / Z[:, None]
+        return np.einsum("nab,nb->na", L, e).ravel()
+
+    method = "lm" if 2 * n >= len(u0) else "trf"
+    sol = least_squares(resid, u0, method=method, xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
+    t, R = unpack(sol.x)
+    return candidate(b, p, t, R, h_ap_mm, "ml")
+
+
+def ml_covariance(beacons_m, image_points_mm, h_ap_mm, cand: PoseCandidate, sigma_mm, constraints):
+    """Covariance (6, 6) of the ML estimate, or None when it cannot be given (see module doc)."""
+    fixed = fixed_indices(check_constraints(constraints))
+    n = len(beacons_m)
+    try:
+        if sigma_mm is not None:
+            return invert_free(fisher_information(beacons_m, cand.position_m, cand.R, h_ap_mm, sigma_mm), fixed)
+        dof = 2 * n - (6 - len(fixed))
+        if dof <= 0:
+            return None
+        s2 = n * cand.residual_rms_mm**2 / dof
+        C = invert_free(fisher_information(beacons_m, cand.position_m, cand.R, h_ap_mm, 1.0), fixed)
+        return C * s2
+    except LpsError:
+        return None
+
+
+START_RATIO = 100.0  # starts reprojecting this much worse than the best start are not refined
+
+
+def ml_candidates(beacons_m, image_points_mm, h_ap_mm, starts: list[PoseCandidate], sigma_mm=None,
+                  constraints=None, max_starts: int = 4) -> list[PoseCandidate]:
+    """Refine the distinct plausible starts (at most ``max_starts`` of them, best reprojection first, within
+    ``START_RATIO`` of the best; a prior is always refined). Returns the refined candidates."""
+    W = None if sigma_mm is None else information_matrices(sigma_mm, len(beacons_m))
+    starts = sorted(starts, key=lambda c: c.residual_rms_mm)
+    limit = START_RATIO * starts[0].residual_rms_mm + 1e-9 if starts else 0.0
+    distinct: list[PoseCandidate] = []
+    for s in starts:
+        if s.method == "prior" or (s.residual_rms_mm <= limit and len(distinct) < max_starts):
+            # starts this close fall into the same basin: refine one of them
+            if not any(same_pose(s, d, 1e-2, 1e-2) for d in distinct):
+                distinct.append(s)
+    out = []
+    for s in distinct:
+        c = refine(beacons_m, image_points_mm, h_ap_mm, s, W, constraints)
+        if np.isfinite(c.residual_rms_mm):
+            out.append(c)
+    return out
