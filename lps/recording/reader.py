@@ -48,7 +48,7 @@ class RecordReader:
     def records(self, topics: set[str] | None = None) -> Iterator[Record]:
         with open(self.path, "rb") as fh:
             reader = NonSeekingReader(fh)
-            it = reader.iter_messages()
+            it = reader.iter_messages(log_time_order=False)
             while True:
                 try:
                     schema, channel, message = next(it)

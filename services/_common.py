@@ -1,0 +1,25 @@
+"""What several service shells share: fetching the cell configuration and frame references."""
+
+from __future__ import annotations
+
+from lps.beacons.cell import CellConfig
+from lps.bus import keys
+from lps.errors import LpsError
+from lps.msg import pb
+
+
+def cell_id(service) -> str:
+    return str(service.deployment.table("cell").get("id", "cell0"))
+
+
+def fetch_cell(service, timeout_s: float = 20.0) -> CellConfig:
+    """Ask beacon control for the cell configuration (its queryable), waiting for it to come up."""
+    key = keys.cell_config(cell_id(service))
+    msg = service.request(key, pb.CellConfig, timeout_s=timeout_s)
+    if msg is None:
+        raise LpsError(f"no cell configuration from {key} within {timeout_s:.0f} s (is beacon_control running?)")
+    return CellConfig.from_proto(msg)
+
+
+def copy_frame(dst: pb.FrameRef, src: pb.FrameRef) -> None:
+    dst.receiver_id, dst.frame_seq, dst.acq_time_ns = src.receiver_id, src.frame_seq, src.acq_time_ns

@@ -1,0 +1,66 @@
+"""Beacon control: holds the cell configuration, publishes it, answers queries for it, and (on
+hardware) uploads codes, shifts and carrier to the beacon controllers over serial and arms them.
+
+Configuration: the ``[cell]`` table (see lps.beacons.cell.CellConfig.from_dict) and, for hardware,
+``[beacon_control] mode = "serial"`` with ``controllers = { B1 = "/dev/ttyACM0#0", ... }``.
+"""
+
+from __future__ import annotations
+
+from lps.beacons.cell import CellConfig
+from lps.bus import keys
+from lps.bus.service import Service, service_main
+from lps.config import reject_unknown, take
+from lps.errors import ConfigError
+from lps.msg import pb
+
+
+class BeaconControlService(Service):
+    """Publish and serve the cell configuration; drive beacon controllers on hardware."""
+
+    name = "beacon_control"
+    tick_period_s = 5.0   # republish the configuration (late joiners also query it)
+
+    @classmethod
+    def default_instance(cls, dep) -> str:
+        return str(dep.table("cell").get("id", "cell0"))
+
+    def setup(self) -> None:
+        self.cell = CellConfig.from_dict(self.deployment.table("cell"), source=str(self.deployment.path)).validate()
+        if self.cell.cell_id != self.instance:
+            raise ConfigError("cell.id", f"{self.cell.cell_id!r} differs from the service instance {self.instance!r}")
+        t = self.deployment.table("beacon_control")
+        reject_unknown(t, {"mode", "controllers", "timeout_s"}, "beacon_control")
+        self.mode = take(t, "mode", str, "sim", where="beacon_control")
+        if self.mode not in ("sim", "serial"):
+            raise ConfigError("beacon_control.mode", f"expected 'sim' or 'serial', got {self.mode!r}")
+        self.bank = None
+        if self.mode == "serial":
+            from lps.beacons.controller import ControllerBank
+
+            routes = take(t, "controllers", dict, {}, where="beacon_control", required=True)
+            self.bank = ControllerBank(routes, timeout_s=take(t, "timeout_s", float, 0.5, where="beacon_control"))
+            self.bank.configure_cell(self.cell.beacons, self.cell.codes, self.cell.carrier, arm=True)
+            self.event(f"configured and armed {len(self.cell.beacons)} beacons over serial")
+        self.msg = self.cell.to_proto()
+        self.pub = self.publisher(keys.cell_config(self.cell.cell_id), pb.CellConfig)
+        self.queryable(keys.cell_config(self.cell.cell_id), lambda _q: self.msg)
+        self.gauges["beacons"] = len(self.cell.beacons)
+
+    def tick(self, now_s: float) -> None:
+        self.publish(self.pub, self.msg)
+        if self.bank is not None:
+            for port, st in self.bank.status_all().items():
+                self.gauges[f"armed:{port}"] = float(bool(getattr(st, "armed", False)))
+
+    def teardown(self) -> None:
+        if self.bank is not None:
+            self.bank.close()
+
+
+def main(argv=None) -> int:
+    return service_main(BeaconControlService, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,107 @@
+"""Image points: correlation peaks → one image point per beacon, with its covariance (§4.2).
+
+The receiver's intrinsics come from ``[image_points] calibration = "FILE.toml"`` (what
+``lps calibrate`` writes; a ``[receivers.<rx>]`` section per receiver, or a single ``[intrinsics]``
+table), else ``[image_points.intrinsics]``, else the nominal receiver. They are served on the
+calibration queryable ``lps/v1/rx/<rx>/calibration``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from lps.bus import keys
+from lps.bus.service import Service, service_main
+from lps.config import reject_unknown, take
+from lps.errors import ConfigError
+from lps.image_points import estimate_image_points
+from lps.msg import pb
+from lps.qada.geometry import Intrinsics
+from services._common import copy_frame
+
+
+def load_calibration(path: Path, receiver_id: str) -> tuple[Intrinsics, str]:
+    """Intrinsics of ``receiver_id`` from a calibration TOML file."""
+    if not path.exists():
+        raise ConfigError("image_points.calibration", f"no such calibration file: {path}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("image_points.calibration", f"{path} is not valid TOML: {exc}") from exc
+    table = data.get("receivers", {}).get(receiver_id, data).get("intrinsics")
+    if not isinstance(table, dict):
+        raise ConfigError("image_points.calibration", f"{path} has no [receivers.{receiver_id}.intrinsics] "
+                          "or [intrinsics] table")
+    return Intrinsics.from_dict(table, source=str(path)), str(data.get("method", "file"))
+
+
+class ImagePointsService(Service):
+    """Turn correlation ratios into image points with the receiver's intrinsics."""
+
+    name = "image_points"
+
+    @classmethod
+    def default_instance(cls, dep) -> str:
+        return dep.receivers[0] if dep.receivers else "rx0"
+
+    def setup(self) -> None:
+        t = self.deployment.table("image_points")
+        reject_unknown(t, {"model", "calibration", "intrinsics"}, "image_points")
+        self.model = take(t, "model", str, "auto", where="image_points")
+        if self.model not in ("auto", "linear", "nonlinear"):
+            raise ConfigError("image_points.model", f"expected auto, linear or nonlinear, got {self.model!r}")
+        method = "nominal"
+        if "calibration" in t:
+            self.intr, method = load_calibration(self.deployment.resolve(take(t, "calibration", str, where="image_points")),
+                                                 self.instance)
+        elif "intrinsics" in t:
+            self.intr = Intrinsics.from_dict(take(t, "intrinsics", dict, where="image_points"),
+                                             source=str(self.deployment.path))
+            method = "config"
+        else:
+            self.intr = Intrinsics()
+        self.calibration = pb.Calibration(receiver_id=self.instance, method=method)
+        self.calibration.intrinsics.CopyFrom(self.intr.to_proto())
+        self.queryable(keys.calibration(self.instance), lambda _q: self.calibration)
+        self.subscribe(keys.peaks(self.instance), pb.CorrelationPeaks, self.on_peaks)
+        self.pub = self.publisher(keys.image_points(self.instance), pb.ImagePoints)
+
+    def on_peaks(self, msg: pb.CorrelationPeaks, _rec) -> None:
+        n = len(msg.peaks)
+        out = pb.ImagePoints(cell_version=msg.cell_version)
+        copy_frame(out.frame, msg.frame)
+        out.intrinsics.CopyFrom(self.calibration.intrinsics)
+        if n == 0:
+            out.model = self.model
+            self.publish(self.pub, out)
+            return
+        p = np.array([[pk.p_x, pk.p_y] for pk in msg.peaks], dtype=float)
+        cov_p = np.array([[[pk.sigma_p_x ** 2, pk.cov_p_xy], [pk.cov_p_xy, pk.sigma_p_y ** 2]] for pk in msg.peaks])
+        detected = np.array([pk.detected for pk in msg.peaks])
+        p_safe = np.where(detected[:, None], p, 0.0)
+        est = estimate_image_points(p_safe, self.intr, model=self.model, cov_p=cov_p)
+        out.model = est.model if hasattr(est, "model") else self.model
+        for i, pk in enumerate(msg.peaks):
+            ip = out.points.add(beacon_id=pk.beacon_id, p_x=pk.p_x, p_y=pk.p_y)
+            if not pk.detected:
+                ip.valid, ip.reason = False, f"not detected: {pk.reason}"
+                continue
+            if not est.valid[i]:
+                ip.valid, ip.reason = False, est.reasons[i]
+                continue
+            ip.valid = True
+            ip.x_mm, ip.y_mm = float(est.u_mm[i, 0]), float(est.u_mm[i, 1])
+            c = est.cov_mm2[i]
+            ip.cov_xx_mm2, ip.cov_xy_mm2, ip.cov_yy_mm2 = float(c[0, 0]), float(c[0, 1]), float(c[1, 1])
+        self.publish(self.pub, out)
+
+
+def main(argv=None) -> int:
+    return service_main(ImagePointsService, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

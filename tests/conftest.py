@@ -1,0 +1,59 @@
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def router():
+    """A zenoh router on a free loopback port; yields (session, endpoint). Subprocesses reach it
+    through LPS_ZENOH_CONNECT."""
+    from lps.bus.session import free_tcp_port, loopback_endpoint, open_router
+
+    endpoint = loopback_endpoint(free_tcp_port())
+    session = open_router(listen=[endpoint])
+    old = os.environ.get("LPS_ZENOH_CONNECT")
+    os.environ["LPS_ZENOH_CONNECT"] = endpoint
+    try:
+        yield session, endpoint
+    finally:
+        if old is None:
+            os.environ.pop("LPS_ZENOH_CONNECT", None)
+        else:
+            os.environ["LPS_ZENOH_CONNECT"] = old
+        session.close()
+
+
+def wait_alive(session, key: str, timeout_s: float = 20.0, proc=None) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            return False
+        if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def start_service(name: str, config: Path, instance: str, log_path: Path, env=None) -> subprocess.Popen:
+    e = dict(os.environ)
+    e.update(env or {})
+    return subprocess.Popen([sys.executable, "-m", "lps", "service", name, "--config", str(config),
+                             "--instance", instance], stdout=open(log_path, "wb"), stderr=subprocess.STDOUT,
+                            env=e, cwd=ROOT)
+
+
+def stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
