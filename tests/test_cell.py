@@ -2,10 +2,10 @@
 
 import copy
 import dataclasses
-import tomllib
 
 import numpy as np
 import pytest
+import tomllib
 
 from lps import constants as C
 from lps.beacons import Beacon, Carrier, CellConfig, SyncConfig, bpsk_waveform, default_cell

@@ -5,7 +5,13 @@ import pytest
 
 from lps.beacons import bpsk_waveform
 from lps.codes import kasami, ls_codes, ls_family
-from lps.correlation.analysis import aperiodic_correlations, measured_ifw, received_correlation, smr, smr_curve
+from lps.correlation.analysis import (
+    aperiodic_correlations,
+    measured_ifw,
+    received_correlation,
+    smr,
+    smr_curve,
+)
 from lps.errors import ConfigError
 
 
@@ -68,7 +74,8 @@ def test_kasami_vs_ls_smr_ordering():
     ls_ifw = [smr(ls, shifts_ls, code_index=i, window_samples=1270) for i in range(4)]
     # §3.2: Kasami has the higher SMR inside the IFW, LS the higher one over the whole correlation
     assert max(ls_ifw) < 0.01 < min(k_ifw)
-    assert max(k_whole) < 0.2 < 0.5 <= min(ls_whole) + 1e-9
+    assert max(k_whole) < 0.2
+    assert min(ls_whole) >= 0.5 - 1e-9
     # shorter Kasami codes are worse (Fig. 3.10)
     assert smr(kasami(8, 4), shifts_k) > smr(k, shifts_k)
 

@@ -11,5 +11,14 @@ Examples
 from lps.beacons.cell import LIGHTS, Beacon, Carrier, CellConfig, SyncConfig, default_cell
 from lps.beacons.emission import bpsk_waveform, carrier, cell_emission
 
-__all__ = ["LIGHTS", "Beacon", "Carrier", "SyncConfig", "CellConfig", "default_cell", "bpsk_waveform",
-           "carrier", "cell_emission"]
+__all__ = [
+    "LIGHTS",
+    "Beacon",
+    "Carrier",
+    "CellConfig",
+    "SyncConfig",
+    "bpsk_waveform",
+    "carrier",
+    "cell_emission",
+    "default_cell",
+]

@@ -45,8 +45,9 @@ Examples
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -55,7 +56,7 @@ from lps.codes import FAMILIES, code_family, family_ifw, family_size, ls_guard_z
 from lps.errors import ConfigError, DecodeError, LpsError
 from lps.msg import pb
 
-__all__ = ["LIGHTS", "Beacon", "Carrier", "SyncConfig", "CellConfig", "default_cell"]
+__all__ = ["LIGHTS", "Beacon", "Carrier", "CellConfig", "SyncConfig", "default_cell"]
 
 LIGHTS = ("ir", "visible")
 _SHAPES = ("square", "sine")
@@ -250,7 +251,7 @@ class CellConfig:
 
     # --- validation -----------------------------------------------------------------------------
 
-    def validate(self, receiver_positions_m=None, source: str | None = None) -> "CellConfig":
+    def validate(self, receiver_positions_m=None, source: str | None = None) -> CellConfig:
         """Check the configuration; raise ConfigError naming the first wrong field. Returns self.
 
         Parameters
@@ -379,7 +380,7 @@ class CellConfig:
     # --- TOML ----------------------------------------------------------------------------------
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any], source: str | None = None) -> "CellConfig":
+    def from_dict(cls, d: Mapping[str, Any], source: str | None = None) -> CellConfig:
         """Build and validate a cell from the ``[cell]`` table of a deployment TOML.
 
         ``d`` is the table itself (a whole document ``{"cell": {...}}`` is accepted too).
@@ -393,7 +394,7 @@ class CellConfig:
             raise
 
     @classmethod
-    def _from_dict(cls, d: Mapping[str, Any]) -> "CellConfig":
+    def _from_dict(cls, d: Mapping[str, Any]) -> CellConfig:
         if isinstance(d, Mapping) and set(d) == {"cell"} and isinstance(d["cell"], Mapping):
             d = d["cell"]
         if not isinstance(d, Mapping):
@@ -504,7 +505,7 @@ class CellConfig:
         return msg
 
     @classmethod
-    def from_proto(cls, msg: pb.CellConfig) -> "CellConfig":
+    def from_proto(cls, msg: pb.CellConfig) -> CellConfig:
         """Decode and validate an ``lps.v1.CellConfig``; raise DecodeError naming the wrong field.
 
         A message without codes gets the family's codes; an unset boresight means straight down.

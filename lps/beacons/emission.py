@@ -20,7 +20,7 @@ import numpy as np
 
 from lps.errors import ConfigError
 
-__all__ = ["SHAPES", "carrier", "bpsk_waveform", "cell_emission"]
+__all__ = ["SHAPES", "bpsk_waveform", "carrier", "cell_emission"]
 
 SHAPES = ("square", "sine")
 

@@ -22,19 +22,19 @@ from lps.errors import ConfigError
 
 __all__ = [
     "FAMILIES",
+    "code_family",
+    "family_ifw",
+    "family_lengths",
+    "family_size",
+    "golay_pair",
     "kasami",
     "kasami_bits",
     "kasami_family_size",
-    "m_sequence_bits",
     "ls_codes",
     "ls_family",
-    "ls_ifw",
     "ls_guard_zeros",
-    "golay_pair",
-    "code_family",
-    "family_size",
-    "family_lengths",
-    "family_ifw",
+    "ls_ifw",
+    "m_sequence_bits",
 ]
 
 FAMILIES = ("kasami", "ls")

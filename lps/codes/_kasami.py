@@ -9,13 +9,13 @@ published test vectors are in the 0/1 view; ``kasami_bits`` returns that view.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
 from lps.errors import ConfigError
 
-__all__ = ["PRIMITIVE_TAPS", "m_sequence_bits", "kasami_bits", "kasami", "kasami_family_size"]
+__all__ = ["PRIMITIVE_TAPS", "kasami", "kasami_bits", "kasami_family_size", "m_sequence_bits"]
 
 # Lower terms i of a primitive polynomial x^n + sum x^i: the LFSR recursion is
 # u[k + n] = XOR over i of u[k + i]. n = 8 and n = 10 are the thesis' 255- and 1023-chip codes.
@@ -39,7 +39,7 @@ def _check_n(n_bits: int) -> int:
     return n
 
 
-@lru_cache(maxsize=None)
+@cache
 def _m_sequence(n: int) -> np.ndarray:
     taps = PRIMITIVE_TAPS[n]
     period = 2**n - 1
@@ -71,7 +71,7 @@ def m_sequence_bits(n_bits: int) -> np.ndarray:
     return _m_sequence(_check_n(n_bits)).copy()
 
 
-@lru_cache(maxsize=None)
+@cache
 def _kasami_bits(n: int) -> np.ndarray:
     u = _m_sequence(n)
     period = u.size

@@ -17,14 +17,14 @@ N0 = 16, 64, 256 and W = N0/2 − 1: lengths 71, 287, 1151 and IFW ±7, ±31, ±
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import scipy.linalg
 
 from lps.errors import ConfigError
 
-__all__ = ["LS_TABLE", "golay_pair", "ls_family", "ls_codes", "ls_ifw", "ls_guard_zeros"]
+__all__ = ["LS_TABLE", "golay_pair", "ls_codes", "ls_family", "ls_guard_zeros", "ls_ifw"]
 
 # length -> (N0, P, W): the thesis' three LS families (4 codes each).
 LS_TABLE: dict[int, tuple[int, int, int]] = {
@@ -62,7 +62,7 @@ def golay_pair(base_length: int) -> tuple[np.ndarray, np.ndarray]:
     return a, b
 
 
-@lru_cache(maxsize=None)
+@cache
 def _ls_family(n0: int, p: int, w: int) -> np.ndarray:
     c, s = golay_pair(n0)
     mate = (s[::-1].copy(), -c[::-1])

@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         codes = code_family(family, length, count)
     except ConfigError as exc:  # name the command-line option, not the function argument
-        raise ConfigError(f"--{exc.key}", str(exc).split(": ", 1)[-1]) from None
+        raise ConfigError(f"--{exc.key}", str(exc)[len(exc.key) + 2:]) from None
     text = to_json(family, codes)
     if args.output:
         try:
