@@ -21,5 +21,3 @@ def fetch_cell(service, timeout_s: float = 20.0) -> CellConfig:
     return CellConfig.from_proto(msg)
 
 
-def copy_frame(dst: pb.FrameRef, src: pb.FrameRef) -> None:
-    dst.receiver_id, dst.frame_seq, dst.acq_time_ns = src.receiver_id, src.frame_seq, src.acq_time_ns

@@ -11,16 +11,13 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
-import numpy as np
-
 from lps.bus import keys
 from lps.bus.service import Service, service_main
 from lps.config import reject_unknown, take
 from lps.errors import ConfigError
-from lps.image_points import estimate_image_points
 from lps.msg import pb
 from lps.qada.geometry import Intrinsics
-from services._common import copy_frame
+from lps.pipeline import ImagePointStage
 
 
 def load_calibration(path: Path, receiver_id: str) -> tuple[Intrinsics, str]:
@@ -63,6 +60,7 @@ class ImagePointsService(Service):
             method = "config"
         else:
             self.intr = Intrinsics()
+        self.stage = ImagePointStage(self.intr, self.model, method)
         self.calibration = pb.Calibration(receiver_id=self.instance, method=method)
         self.calibration.intrinsics.CopyFrom(self.intr.to_proto())
         self.queryable(keys.calibration(self.instance), lambda _q: self.calibration)
@@ -70,33 +68,7 @@ class ImagePointsService(Service):
         self.pub = self.publisher(keys.image_points(self.instance), pb.ImagePoints)
 
     def on_peaks(self, msg: pb.CorrelationPeaks, _rec) -> None:
-        n = len(msg.peaks)
-        out = pb.ImagePoints(cell_version=msg.cell_version)
-        copy_frame(out.frame, msg.frame)
-        out.intrinsics.CopyFrom(self.calibration.intrinsics)
-        if n == 0:
-            out.model = self.model
-            self.publish(self.pub, out)
-            return
-        p = np.array([[pk.p_x, pk.p_y] for pk in msg.peaks], dtype=float)
-        cov_p = np.array([[[pk.sigma_p_x ** 2, pk.cov_p_xy], [pk.cov_p_xy, pk.sigma_p_y ** 2]] for pk in msg.peaks])
-        detected = np.array([pk.detected for pk in msg.peaks])
-        p_safe = np.where(detected[:, None], p, 0.0)
-        est = estimate_image_points(p_safe, self.intr, model=self.model, cov_p=cov_p)
-        out.model = est.model if hasattr(est, "model") else self.model
-        for i, pk in enumerate(msg.peaks):
-            ip = out.points.add(beacon_id=pk.beacon_id, p_x=pk.p_x, p_y=pk.p_y)
-            if not pk.detected:
-                ip.valid, ip.reason = False, f"not detected: {pk.reason}"
-                continue
-            if not est.valid[i]:
-                ip.valid, ip.reason = False, est.reasons[i]
-                continue
-            ip.valid = True
-            ip.x_mm, ip.y_mm = float(est.u_mm[i, 0]), float(est.u_mm[i, 1])
-            c = est.cov_mm2[i]
-            ip.cov_xx_mm2, ip.cov_xy_mm2, ip.cov_yy_mm2 = float(c[0, 0]), float(c[0, 1]), float(c[1, 1])
-        self.publish(self.pub, out)
+        self.publish(self.pub, self.stage.process(msg))
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,161 @@
+"""Message-level stages of the receiver chain: raw frame → peaks → image points → fixes.
+
+Each stage wraps a pure core (``lps.correlation``, ``lps.image_points``, ``lps.pose``) and turns
+one bus message into the next one. The services call them on live messages; ``lps reprocess``
+chains them over a recording; the evaluation runs them in Monte Carlo trials. One implementation,
+three uses — so a recording reprocessed offline gives the fixes the live services gave.
+Nothing here knows zenoh.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from lps.acquisition.frame import RawFrameData
+from lps.beacons.cell import CellConfig
+from lps.msg import pb
+
+_STATUS = {"ok": pb.FIX_OK, "no_fix": pb.FIX_NO_FIX, "ambiguous": pb.FIX_AMBIGUOUS, "invalid": pb.FIX_INVALID}
+
+
+def copy_frame(dst: pb.FrameRef, src: pb.FrameRef) -> None:
+    dst.receiver_id, dst.frame_seq, dst.acq_time_ns = src.receiver_id, src.frame_seq, src.acq_time_ns
+
+
+class CorrelationStage:
+    """RawFrame → CorrelationPeaks (thesis §4.1, Eqs. 4.3-4.4)."""
+
+    def __init__(self, cell: CellConfig, search_halfwidth: int | None = None, **detect_kwargs):
+        from lps.correlation import CorrelationBank
+
+        self.cell = cell
+        self.detect_kwargs = detect_kwargs
+        self.bank = CorrelationBank(cell.waveforms(), cell.frame_samples, expected_lags=cell.expected_lags(),
+                                    search_halfwidth=search_halfwidth)
+        self.last_ms = 0.0
+
+    def process(self, msg: pb.RawFrame):
+        """Return (CorrelationPeaks, CorrelationResult, list of BeaconPeakData)."""
+        from lps.correlation import detect
+
+        frame = RawFrameData.from_proto(msg)
+        t0 = time.perf_counter()
+        volts = frame.volts()
+        n = self.cell.frame_samples
+        if volts.shape[1] < n:  # a short frame still correlates (zero padded); its peaks say how good it is
+            volts = np.pad(volts, ((0, 0), (0, n - volts.shape[1])))
+        elif volts.shape[1] > n:
+            volts = volts[:, :n]
+        result = self.bank.correlate(volts)
+        peaks = detect(result, self.cell.beacon_ids(), expected_lags=self.cell.expected_lags(),
+                       saturated=frame.saturation(), **self.detect_kwargs)
+        self.last_ms = (time.perf_counter() - t0) * 1e3
+        out = pb.CorrelationPeaks(cell_version=self.cell.version)
+        copy_frame(out.frame, msg.frame)
+        for p in peaks:
+            out.peaks.append(p.to_proto())
+        return out, result, peaks
+
+
+class ImagePointStage:
+    """CorrelationPeaks → ImagePoints (thesis §4.2: Eq. 4.39 or the non-linear estimate of §4.2.1)."""
+
+    def __init__(self, intrinsics, model: str = "auto", calibration_method: str = "nominal"):
+        self.intr = intrinsics
+        self.model = model
+        self.intr_msg = intrinsics.to_proto()
+        self.calibration_method = calibration_method
+
+    def process(self, msg: pb.CorrelationPeaks) -> pb.ImagePoints:
+        from lps.image_points import estimate_image_points
+
+        out = pb.ImagePoints(cell_version=msg.cell_version, model=self.model)
+        copy_frame(out.frame, msg.frame)
+        out.intrinsics.CopyFrom(self.intr_msg)
+        if not msg.peaks:
+            return out
+        p = np.array([[pk.p_x, pk.p_y] for pk in msg.peaks], dtype=float)
+        cov_p = np.array([[[pk.sigma_p_x ** 2, pk.cov_p_xy], [pk.cov_p_xy, pk.sigma_p_y ** 2]] for pk in msg.peaks])
+        detected = np.array([pk.detected for pk in msg.peaks]) & np.all(np.isfinite(p), axis=1)
+        est = estimate_image_points(np.where(detected[:, None], p, 0.0), self.intr, model=self.model,
+                                    cov_p=np.where(np.isfinite(cov_p), cov_p, 0.0))
+        out.model = getattr(est, "model", self.model)
+        for i, pk in enumerate(msg.peaks):
+            ip = out.points.add(beacon_id=pk.beacon_id, p_x=pk.p_x, p_y=pk.p_y)
+            if not detected[i]:
+                ip.valid, ip.reason = False, f"not detected: {pk.reason or 'non-finite ratio'}"
+            elif not est.valid[i]:
+                ip.valid, ip.reason = False, est.reasons[i]
+            else:
+                ip.valid = True
+                ip.x_mm, ip.y_mm = float(est.u_mm[i, 0]), float(est.u_mm[i, 1])
+                c = est.cov_mm2[i]
+                ip.cov_xx_mm2, ip.cov_xy_mm2, ip.cov_yy_mm2 = float(c[0, 0]), float(c[0, 1]), float(c[1, 1])
+        return out
+
+
+@dataclass
+class MethodFix:
+    method: str
+    fix: pb.Fix
+    result: object          # lps.pose.PoseResult
+
+
+def fix_to_proto(result, method: str, msg: pb.Fix | None = None) -> pb.Fix:
+    msg = msg or pb.Fix()
+    msg.method = method
+    msg.status = _STATUS[result.status]
+    msg.reason = result.reason or ""
+    if result.position_m is not None:
+        msg.position_m.x, msg.position_m.y, msg.position_m.z = map(float, result.position_m)
+        msg.rotation_rad.x, msg.rotation_rad.y, msg.rotation_rad.z = map(float, result.rotation_rad)
+        if result.covariance is not None:
+            msg.covariance.extend(float(v) for v in np.asarray(result.covariance).ravel())
+        msg.residual_rms_mm = float(result.residual_rms_mm or 0.0)
+    return msg
+
+
+class PoseStage:
+    """ImagePoints → one Fix per method (thesis §4.3). A method's last good fix is its prior."""
+
+    def __init__(self, cell: CellConfig, methods=("ippe", "ml"), h_ap_mm: float | None = None):
+        self.cell = cell
+        self.methods = list(methods)
+        self.h_ap_override = h_ap_mm
+        self.priors: dict[str, object] = {}
+
+    def set_cell(self, cell: CellConfig) -> None:
+        self.cell = cell
+        self.priors.clear()
+
+    def process(self, msg: pb.ImagePoints) -> list[MethodFix]:
+        from lps.pose import solve
+
+        ids = self.cell.beacon_ids()
+        index = {b: i for i, b in enumerate(ids)}
+        pts = np.full((len(ids), 2), np.nan)
+        cov = np.tile(np.eye(2) * 1e-6, (len(ids), 1, 1))
+        for ip in msg.points:
+            i = index.get(ip.beacon_id)
+            if i is None or not ip.valid:
+                continue
+            pts[i] = (ip.x_mm, ip.y_mm)
+            c = np.array([[ip.cov_xx_mm2, ip.cov_xy_mm2], [ip.cov_xy_mm2, ip.cov_yy_mm2]])
+            if np.all(np.isfinite(c)) and c[0, 0] > 0 and np.linalg.det(c) > 0:
+                cov[i] = c
+        h_ap = self.h_ap_override or msg.intrinsics.h_ap_mm or 2.6
+        beacons = self.cell.beacon_positions_m()
+        out = []
+        for m in self.methods:
+            result = solve(beacons, pts, h_ap, method=m, sigma_mm=cov, prior=self.priors.get(m))
+            fix = fix_to_proto(result, m)
+            copy_frame(fix.frame, msg.frame)
+            if result.used is not None:
+                fix.beacons_used.extend(b for b, u in zip(ids, result.used) if u)
+            if result.status in ("ok", "ambiguous"):
+                self.priors[m] = result
+            out.append(MethodFix(m, fix, result))
+        return out
