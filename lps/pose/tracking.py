@@ -1,0 +1,212 @@
+"""Tightly coupled pose tracker: an extended Kalman filter (filterpy) whose measurements are the image points.
+
+State (12): position (3, m), velocity (3, m/s), Euler angles (alpha, beta, gamma; rad) and their rates
+(rad/s); constant-velocity model driven by white acceleration noise. The measurement of beacon i is its
+image point ``h_i(x) = project(b_i; t, R(alpha, beta, gamma))`` (lps.conventions), with Jacobian from
+:func:`lps.pose.crb.image_jacobian`, so one or two beacons still correct the state (a loosely coupled
+filter would need a full fix).
+
+Per-point gating: a beacon whose innovation ``nu_i`` has ``nu_i.T inv(S_i) nu_i`` above the chi-square(2)
+99 % quantile (9.21) is rejected for that update (a reflection or a wrong correlation peak) and counted in
+``PoseTracker.rejections``. The filter is initialised from a closed-form + ML fix (:func:`lps.pose.solve`,
+method ``ml``), and re-initialised (with the current pose as the prior) after ``max_rejected_updates``
+consecutive updates in which every beacon was rejected.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from scipy.stats import chi2
+
+from lps.conventions import project, rotation_from_euler, wrap_angle
+from lps.errors import LpsError
+from lps.pose._result import PoseResult, no_fix, reprojection_rms_mm
+from lps.pose.crb import image_jacobian, information_matrices
+
+__all__ = ["PoseTracker", "GATE_CHI2_2DOF_99"]
+
+GATE_CHI2_2DOF_99 = float(chi2.ppf(0.99, 2))  # 9.21
+_POSE = [0, 1, 2, 6, 7, 8]  # state indices of (x, y, z, alpha, beta, gamma)
+
+
+class PoseTracker:
+    """EKF over (position, velocity, angles, angular rates) updated directly from image points.
+
+    Parameters
+    ----------
+    h_ap_mm : aperture height (mm).
+    accel_std_m_s2 : white-noise acceleration (process noise) per axis.
+    ang_accel_std_rad_s2 : white-noise angular acceleration per angle.
+    init_velocity_std_m_s, init_rate_std_rad_s : initial uncertainty of the rates (the fix gives none).
+    max_rejected_updates : consecutive all-rejected updates before re-initialising from a fresh fix.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from lps.conventions import project
+    >>> b = np.array([[1.33, 0.66, 3.4], [1.33, 1.33, 3.4], [0.66, 1.33, 3.4], [0.66, 0.66, 3.4]])
+    >>> trk = PoseTracker(2.6)
+    >>> for k in range(5):
+    ...     r = trk.update(0.1 * k, b, project(b, [0.5 + 0.01 * k, 0.8, 0.0], np.eye(3), 2.6), 1e-3)
+    >>> r.status, np.round(r.position_m, 2).tolist()  # the constant-velocity filter lags a little
+    ('ok', [0.54, 0.8, 0.0])
+    """
+
+    def __init__(self, h_ap_mm: float, accel_std_m_s2: float = 0.5, ang_accel_std_rad_s2: float = 0.5,
+                 init_velocity_std_m_s: float = 0.5, init_rate_std_rad_s: float = 0.5,
+                 max_rejected_updates: int = 3):
+        self.h_ap_mm = float(h_ap_mm)
+        self.accel_var = float(accel_std_m_s2) ** 2
+        self.ang_accel_var = float(ang_accel_std_rad_s2) ** 2
+        self.init_velocity_var = float(init_velocity_std_m_s) ** 2
+        self.init_rate_var = float(init_rate_std_rad_s) ** 2
+        self.max_rejected_updates = int(max_rejected_updates)
+        self.ekf: ExtendedKalmanFilter | None = None
+        self.t_s: float | None = None
+        self.rejections = 0           # beacons rejected by the gate, in total
+        self.last_rejected: list[int] = []
+        self._all_rejected_run = 0
+
+    @property
+    def initialised(self) -> bool:
+        return self.ekf is not None
+
+    # -- model --------------------------------------------------------------------------------
+    def _F_Q(self, dt: float):
+        F = np.eye(12)
+        Q = np.zeros((12, 12))
+        q = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+        for k in range(3):
+            for base, var in ((0, self.accel_var), (6, self.ang_accel_var)):
+                i, j = base + k, base + 3 + k
+                F[i, j] = dt
+                Q[np.ix_([i, j], [i, j])] = q * var
+        return F, Q
+
+    def _pose(self, x):
+        x = np.asarray(x).ravel()
+        return x[0:3], rotation_from_euler(*x[6:9])
+
+    def _initialise(self, t_s, beacons_m, image_points_mm, sigma_mm, prior=None) -> PoseResult:
+        from lps.pose import solve  # the front door imports this module's package
+
+        fix = solve(beacons_m, image_points_mm, self.h_ap_mm, method="ml", sigma_mm=sigma_mm, prior=prior)
+        if not fix.has_pose:
+            self.ekf = None
+            return fix
+        ekf = ExtendedKalmanFilter(dim_x=12, dim_z=2)
+        x = np.zeros(12)
+        x[0:3] = fix.position_m
+        x[6:9] = fix.rotation_rad
+        ekf.x = x.reshape(12, 1)
+        P = np.diag([0.1**2] * 3 + [self.init_velocity_var] * 3 + [0.1**2] * 3 + [self.init_rate_var] * 3)
+        if fix.covariance is not None:
+            P[np.ix_(_POSE, _POSE)] = fix.covariance + np.diag([1e-12] * 6)
+        ekf.P = P
+        self.ekf, self.t_s = ekf, float(t_s)
+        self._all_rejected_run = 0
+        self.last_rejected = []
+        return PoseResult(status=fix.status, position_m=fix.position_m, R=fix.R, rotation_rad=fix.rotation_rad,
+                          covariance=P[np.ix_(_POSE, _POSE)].copy(),
+                          reason=("initialised from an ml fix" + (f"; {fix.reason}" if fix.reason else "")),
+                          used=fix.used, residual_rms_mm=fix.residual_rms_mm, method="ekf",
+                          alternatives=fix.alternatives)
+
+    # -- public --------------------------------------------------------------------------------
+    def update(self, t_s: float, beacons_m, image_points_mm, sigma_mm) -> PoseResult:
+        """Predict to ``t_s`` and update with the detected beacons' image points (NaN rows: missing).
+
+        ``sigma_mm``: scalar, (N,) or (N, 2, 2) image-point noise. Returns the filtered pose; its
+        ``used`` mask marks the beacons that passed the gate, ``reason`` names the rejected ones.
+        """
+        b = np.asarray(beacons_m, float)
+        p = np.asarray(image_points_mm, float)
+        if b.ndim != 2 or b.shape[1] != 3 or p.shape != (b.shape[0], 2):
+            return PoseResult("invalid", reason=f"beacons {b.shape} and image points {p.shape} do not match",
+                              method="ekf")
+        n_all = len(b)
+        det = ~np.any(np.isnan(p), axis=1)
+        s = np.asarray(sigma_mm, float)
+        if s.shape in ((n_all,), (n_all, 2, 2)):
+            s = s[det]
+        try:
+            W = information_matrices(s, int(det.sum()))
+        except LpsError as exc:
+            return PoseResult("invalid", reason=str(exc), method="ekf")
+        Rm = np.linalg.inv(W)  # per-point measurement covariances (mm^2)
+        if not self.initialised:
+            return self._initialise(t_s, b, p, sigma_mm)
+        dt = float(t_s) - self.t_s
+        if dt < 0:
+            return PoseResult("invalid", reason=f"time went backwards ({t_s} < {self.t_s})", method="ekf")
+        ekf = self.ekf
+        ekf.F, ekf.Q = self._F_Q(dt)
+        ekf.predict()
+        ekf.x[6:9, 0] = wrap_angle(ekf.x[6:9, 0])
+        self.t_s = float(t_s)
+
+        idx = np.flatnonzero(det)
+        t_pred, R_pred = self._pose(ekf.x)
+        z_pred = project(b[idx], t_pred, R_pred, self.h_ap_mm)
+        accepted, rejected = [], []
+        if len(idx):
+            G = image_jacobian(b[idx], t_pred, R_pred, self.h_ap_mm)
+            for k, i in enumerate(idx):
+                if not np.all(np.isfinite(z_pred[k])):
+                    rejected.append(int(i))
+                    continue
+                H = np.zeros((2, 12))
+                H[:, _POSE] = G[k]
+                S = H @ ekf.P @ H.T + Rm[k]
+                nu = p[i] - z_pred[k]
+                if float(nu @ np.linalg.solve(S, nu)) <= GATE_CHI2_2DOF_99:
+                    accepted.append(k)
+                else:
+                    rejected.append(int(i))
+        self.rejections += len(rejected)
+        self.last_rejected = rejected
+        used = np.zeros(n_all, dtype=bool)
+        if accepted:
+            self._all_rejected_run = 0
+            acc = np.array(accepted)
+            bi = b[idx[acc]]
+            z = p[idx[acc]].reshape(-1, 1)
+            Rz = np.zeros((2 * len(acc), 2 * len(acc)))
+            for m, k in enumerate(acc):
+                Rz[2 * m:2 * m + 2, 2 * m:2 * m + 2] = Rm[k]
+
+            def hx(x):
+                t, R = self._pose(x)
+                return project(bi, t, R, self.h_ap_mm).reshape(-1, 1)
+
+            def Hj(x):
+                t, R = self._pose(x)
+                H = np.zeros((2 * len(acc), 12))
+                H[:, _POSE] = image_jacobian(bi, t, R, self.h_ap_mm).reshape(-1, 6)
+                return H
+
+            ekf.update(z, Hj, hx, R=Rz)
+            ekf.x[6:9, 0] = wrap_angle(ekf.x[6:9, 0])
+            used[idx[acc]] = True
+        elif len(idx):
+            self._all_rejected_run += 1
+            if self._all_rejected_run >= self.max_rejected_updates:
+                prior = self._pose(ekf.x)
+                res = self._initialise(t_s, b, p, sigma_mm, prior=prior)
+                res.reason = f"re-initialised after {self.max_rejected_updates} all-rejected updates; {res.reason}"
+                return res
+        x = ekf.x.ravel()
+        if not np.all(np.isfinite(x)) or not np.all(np.isfinite(ekf.P)):
+            self.ekf = None
+            return no_fix("the filter diverged (non-finite state); it will re-initialise", used, "ekf")
+        t, R = self._pose(x)
+        notes = []
+        if rejected:
+            notes.append(f"rejected beacons {rejected} (innovation beyond the chi2(2) 99% gate)")
+        if not accepted:
+            notes.append("prediction only (no beacon accepted)")
+        resid = (reprojection_rms_mm(b[used], p[used], t, R, self.h_ap_mm) if used.any() else None)
+        return PoseResult(status="ok", position_m=t.copy(), R=R, rotation_rad=x[6:9].copy(),
+                          covariance=ekf.P[np.ix_(_POSE, _POSE)].copy(), reason="; ".join(notes), used=used,
+                          residual_rms_mm=resid, method="ekf")
