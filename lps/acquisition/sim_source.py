@@ -1,0 +1,318 @@
+"""Simulated acquisition source: raw frames and ground truth from the optical world (thesis §3.1, §3.3).
+
+A :class:`SimulatedReceiver` is a receiver on a trajectory in a cell. Frame k is acquired at
+``t_k = k · sync.period_s`` after the start (0.5 s, §3.1), or, with ``sync.back_to_back``, at
+``k · repetition_samples / f_s`` — the k-th repetition of the continuous emission. Its samples are:
+
+1. :meth:`lps.world.simulator.OpticalWorld.render` at the trajectory's pose at ``t_k`` (motion during
+   the 46 ms frame is ignored: 7 mm at the robot's 0.15 m/s), over ``cell.frame_samples`` samples from
+   the sync (or from the repetition), preceded by ``n_preroll`` samples (default 500, 2 ms) that settle
+   the band-pass and are dropped;
+2. :class:`lps.acquisition.frontend.FrontEnd`: channels, band-pass, gains, 12-bit ADC, AGC.
+
+Reproducibility: the noise of frame k of receiver r comes from
+``numpy.random.default_rng([seed, crc32(r), k])``, so a frame is the same whatever order frames are asked
+in. The AGC is the one piece of state: the gains of frame k depend on frames 0..k−1. The source stores
+the potentiometer steps before every frame it has produced; asking for a frame beyond the last one first
+runs the frames in between (their outputs are discarded), asking for an earlier one reuses its stored
+steps. With fixed gains there is no state at all.
+
+TOML (one receiver; :meth:`SimulatedReceiver.from_config`, :func:`receivers_from_config`)::
+
+    [receivers.rx0]
+    position_m = [1.0, 1.0, 0.0]
+    rotation_deg = [0.0, 0.0, 30.0]        # alpha, beta, gamma (or rotation_rad)
+    # or: trajectory = { kind = "circle", centre_m = [1, 1, 0], radius_m = 0.3, period_s = 20 }
+    snr_db = 10.0                          # or "absolute": amplifier + shot noise (lps.world.simulator)
+    seed = 1
+    multipath = true
+    patch_size_m = 0.25                    # also: reflect_floor, reflect_ceiling, led_cone,
+    transimpedance_v_per_a = 5e4           #       noise_density_v_per_sqrt_hz, n_preroll, start_time_ns
+    [receivers.rx0.intrinsics]             # the true receiver (lps.qada.geometry.Intrinsics fields)
+    h_ap_mm = 2.6
+    side_mm = 2.75
+    [receivers.rx0.ambient]                # lps.world.channel.Ambient: W/m² (or *_lux at 100 lm/W)
+    dc_lux = 300
+    flicker_depth = 0.2
+    [receivers.rx0.room]                   # lps.world.room.Room
+    size_m = [4.0, 4.0, 3.4]
+    [receivers.rx0.frontend]               # lps.acquisition.frontend.FrontEndOptions
+    fixed_gains = [30.0, 150.0, 150.0]
+
+Unknown keys raise :class:`lps.errors.ConfigError` naming the key.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lps.acquisition.frame import RawFrameData
+from lps.acquisition.frontend import AcquiredFrame, FrontEnd, FrontEndOptions
+from lps.conventions import euler_from_rotation
+from lps.errors import ConfigError
+from lps.msg import pb
+from lps.qada.geometry import Intrinsics
+from lps.world.channel import Ambient
+from lps.world.room import Room
+from lps.world.simulator import OpticalWorld, Rendered, WorldOptions
+from lps.world.trajectory import StaticPose, Trajectory, as_trajectory, trajectory_from_dict
+
+__all__ = ["Truth", "TruthData", "SimulatedReceiver", "receivers_from_config", "truth_to_proto", "frame_rng"]
+
+DEFAULT_PREROLL = 500
+
+
+@dataclass
+class Truth:
+    """Ground truth of one simulated frame."""
+
+    receiver_id: str
+    frame_seq: int
+    acq_time_ns: int
+    position_m: np.ndarray            # (3,)
+    R: np.ndarray                     # (3, 3) receiver -> world
+    rotation_rad: np.ndarray          # (3,) alpha, beta, gamma
+    beacon_ids: list
+    image_points_mm: np.ndarray       # (K, 2) ideal pin-hole image points, 0 where not in front
+    visible: np.ndarray               # (K,) the beacon's direct light reaches the photodiode
+    snr_db: float                     # achieved SNR (module lps.world.simulator definition)
+    saturated: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=bool))
+
+
+TruthData = Truth   # the name docs/architecture.md uses
+
+
+def truth_to_proto(truth: Truth, msg: pb.GroundTruth | None = None) -> pb.GroundTruth:
+    """Fill an ``lps.v1.GroundTruth`` (the header is left to the publisher)."""
+    msg = msg if msg is not None else pb.GroundTruth()
+    msg.frame.receiver_id = truth.receiver_id
+    msg.frame.frame_seq = int(truth.frame_seq)
+    msg.frame.acq_time_ns = int(truth.acq_time_ns)
+    msg.position_m.x, msg.position_m.y, msg.position_m.z = (float(v) for v in truth.position_m)
+    msg.rotation_rad.x, msg.rotation_rad.y, msg.rotation_rad.z = (float(v) for v in truth.rotation_rad)
+    del msg.image_points[:]
+    for bid, u, vis in zip(truth.beacon_ids, truth.image_points_mm, truth.visible):
+        ip = msg.image_points.add()
+        ip.beacon_id = bid
+        ip.x_mm, ip.y_mm = float(u[0]), float(u[1])
+        ip.valid = bool(vis)
+        if not vis:
+            ip.reason = "not visible"
+    msg.snr_db = float(truth.snr_db)
+    return msg
+
+
+def frame_rng(seed: int, receiver_id: str, k: int) -> np.random.Generator:
+    """The noise generator of frame k of a receiver: ``default_rng([seed, crc32(receiver_id), k])``."""
+    return np.random.default_rng([int(seed) & 0xFFFFFFFFFFFFFFFF, zlib.crc32(receiver_id.encode()), int(k)])
+
+
+class SimulatedReceiver:
+    """A simulated QADA receiver producing ``(RawFrameData, Truth)`` per frame.
+
+    Parameters
+    ----------
+    cell : lps.beacons.cell.CellConfig
+    receiver_id : str
+    trajectory : Trajectory
+        e.g. :class:`lps.world.trajectory.StaticPose`, or anything with ``position_m(t)`` and ``R(t)``
+        (such as :class:`lps.world.robot.LineFollowingRobot`).
+    intrinsics_true : Intrinsics, optional
+    world : WorldOptions or dict, optional
+    frontend : FrontEndOptions or dict, optional
+    seed : int
+    start_time_ns : int
+        Acquisition time of frame 0.
+    n_preroll : int
+        Samples before each frame that settle the band-pass (dropped).
+
+    Examples
+    --------
+    >>> from lps.beacons import default_cell
+    >>> from lps.world.trajectory import StaticPose
+    >>> rx = SimulatedReceiver(default_cell(), "rx0", StaticPose([1.0, 1.0, 0.0]), world={"multipath": False})
+    >>> raw, truth = rx.frame(0)
+    >>> raw.samples.shape, truth.visible.tolist()
+    ((3, 11560), [True, True, True, True])
+    """
+
+    def __init__(self, cell, receiver_id: str, trajectory: Trajectory, intrinsics_true: Intrinsics | None = None,
+                 world: WorldOptions | dict | None = None, frontend: FrontEndOptions | dict | None = None,
+                 seed: int = 0, start_time_ns: int = 0, n_preroll: int = DEFAULT_PREROLL):
+        if not isinstance(receiver_id, str) or not receiver_id:
+            raise ConfigError("receiver_id", f"must be a non-empty string, got {receiver_id!r}")
+        trajectory = as_trajectory(trajectory)
+        if isinstance(world, dict) or world is None:
+            world = WorldOptions.from_dict(world)
+        if isinstance(frontend, dict) or frontend is None:
+            frontend = FrontEndOptions.from_dict(frontend)
+        if float(frontend.sample_rate_hz) != float(cell.carrier.sample_rate_hz):
+            raise ConfigError("frontend.sample_rate_hz", f"{frontend.sample_rate_hz} differs from the cell's "
+                                                         f"{cell.carrier.sample_rate_hz}")
+        if int(n_preroll) < 0:
+            raise ConfigError("n_preroll", f"must be >= 0, got {n_preroll}")
+        self.cell = cell
+        self.receiver_id = receiver_id
+        self.trajectory = trajectory
+        self.intrinsics = intrinsics_true or Intrinsics()
+        self.world_options = world
+        self.world = OpticalWorld.from_options(cell, self.intrinsics, world)
+        self.frontend = FrontEnd(frontend)
+        self.seed = int(seed)
+        self.start_time_ns = int(start_time_ns)
+        self.n_preroll = int(n_preroll)
+        self.fixed_gains = frontend.fixed_gains is not None
+        self._steps_before: list[np.ndarray] = [self.frontend.steps.copy()]   # steps before frame k
+        self.last_render: Rendered | None = None
+
+    # --- timing -------------------------------------------------------------------------------
+    @property
+    def frame_period_s(self) -> float:
+        """Time between frames: the sync period, or one emission repetition back to back."""
+        if self.cell.sync.back_to_back:
+            return self.cell.repetition_samples / float(self.cell.carrier.sample_rate_hz)
+        return float(self.cell.sync.period_s)
+
+    def frame_time_s(self, k: int) -> float:
+        """Seconds since the start of frame k's acquisition."""
+        return int(k) * self.frame_period_s
+
+    def _start_sample(self, k: int) -> int:
+        return int(k) * int(self.cell.repetition_samples) if self.cell.sync.back_to_back else 0
+
+    # --- frames -------------------------------------------------------------------------------
+    def _acquire(self, k: int) -> tuple[AcquiredFrame, Rendered, np.ndarray, np.ndarray]:
+        t = self.frame_time_s(k)
+        pose = self.trajectory.pose(t)
+        rendered = self.world.render(pose.position_m, pose.R, self.cell.frame_samples,
+                                     start_sample=self._start_sample(k), n_preroll=self.n_preroll, t0_s=t,
+                                     rng=frame_rng(self.seed, self.receiver_id, k))
+        if not self.fixed_gains:
+            self.frontend.steps = self._steps_before[k].copy()
+        acq = self.frontend.acquire(rendered.quadrant_volts, n_preroll=self.n_preroll)
+        if not self.fixed_gains and len(self._steps_before) == k + 1:
+            self._steps_before.append(self.frontend.steps.copy())
+        return acq, rendered, pose.position_m, pose.R
+
+    def frame(self, k: int) -> tuple[RawFrameData, Truth]:
+        """Frame k (0-based) and its ground truth; reproducible in any order (module docstring)."""
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+            raise ConfigError("frame_seq", f"must be an integer >= 0, got {k!r}")
+        k = int(k)
+        if not self.fixed_gains:
+            while len(self._steps_before) <= k:          # run the AGC up to frame k
+                self._acquire(len(self._steps_before) - 1)
+        acq, rendered, position, R = self._acquire(k)
+        self.last_render = rendered
+        t_ns = self.start_time_ns + int(round(self.frame_time_s(k) * 1e9))
+        raw = acq.to_raw_frame(self.receiver_id, k, t_ns, sample_rate_hz=float(self.cell.carrier.sample_rate_hz),
+                               sync=not self.cell.sync.back_to_back, source_kind="sim",
+                               cell_version=int(self.cell.version))
+        sig = rendered.signals
+        truth = Truth(receiver_id=self.receiver_id, frame_seq=k, acq_time_ns=t_ns,
+                      position_m=np.array(position, dtype=float), R=np.array(R, dtype=float),
+                      rotation_rad=euler_from_rotation(R), beacon_ids=self.cell.beacon_ids(),
+                      image_points_mm=np.array(sig.image_points_mm), visible=np.array(sig.visible),
+                      snr_db=float(rendered.snr_db), saturated=acq.saturated.copy())
+        return raw, truth
+
+    def frames(self, start: int = 0, count: int | None = None):
+        """Iterate ``(raw, truth)`` from frame ``start`` (forever when ``count`` is None)."""
+        k = int(start)
+        while count is None or k < start + count:
+            yield self.frame(k)
+            k += 1
+
+    __iter__ = frames
+
+    # --- configuration --------------------------------------------------------------------------
+    _KEYS = ("position_m", "rotation_deg", "rotation_rad", "trajectory", "snr_db", "seed", "multipath",
+             "patch_size_m", "reflect_floor", "reflect_ceiling", "led_cone", "transimpedance_v_per_a",
+             "noise_density_v_per_sqrt_hz", "intrinsics", "ambient", "room", "frontend", "n_preroll",
+             "start_time_ns")
+
+    @classmethod
+    def from_config(cls, receiver_table: dict, cell, receiver_id: str = "rx0", source: str | None = None,
+                    room: Room | dict | None = None) -> "SimulatedReceiver":
+        """A receiver from its ``[receivers.<id>]`` table (module docstring).
+
+        ``room`` is the scenario's room, used when the receiver's table has none.
+        """
+        where = f"receivers.{receiver_id}"
+        if not isinstance(receiver_table, dict):
+            raise ConfigError(where, f"must be a table, got {type(receiver_table).__name__}", source)
+        d = dict(receiver_table)
+        for key in d:
+            if key not in cls._KEYS:
+                raise ConfigError(f"{where}.{key}", f"unknown key; expected one of {', '.join(cls._KEYS)}", source)
+        # pose
+        if "trajectory" in d:
+            for key in ("position_m", "rotation_deg", "rotation_rad"):
+                if key in d:
+                    raise ConfigError(f"{where}.{key}", "give either a trajectory or a fixed pose, not both", source)
+            trajectory = trajectory_from_dict(d["trajectory"], f"{where}.trajectory", source)
+        else:
+            if "position_m" not in d:
+                raise ConfigError(f"{where}.position_m", "missing: give position_m (and rotation_deg) or a "
+                                                        "trajectory table", source)
+            static = {"kind": "static", "position_m": d["position_m"]}
+            for key in ("rotation_deg", "rotation_rad"):
+                if key in d:
+                    static[key] = d[key]
+            trajectory = trajectory_from_dict(static, where, source)
+        # world
+        world: dict = {}
+        snr = d.get("snr_db", 10.0)
+        if isinstance(snr, str):
+            if snr.strip().lower() not in ("absolute", "none"):
+                raise ConfigError(f"{where}.snr_db", f"must be a number (dB) or \"absolute\", got {snr!r}", source)
+            snr = None
+        elif isinstance(snr, bool) or not isinstance(snr, (int, float)) or not np.isfinite(snr):
+            raise ConfigError(f"{where}.snr_db", f"must be a number (dB) or \"absolute\", got {snr!r}", source)
+        world["snr_db"] = None if snr is None else float(snr)
+        for key in ("multipath", "patch_size_m", "reflect_floor", "reflect_ceiling", "led_cone",
+                    "transimpedance_v_per_a", "noise_density_v_per_sqrt_hz"):
+            if key in d:
+                world[key] = d[key]
+        room_table = d.get("room", room)
+        if room_table is not None:
+            world["room"] = room_table if isinstance(room_table, Room) else Room.from_dict(room_table,
+                                                                                            f"{where}.room", source)
+        if "ambient" in d:
+            world["ambient"] = Ambient.from_dict(d["ambient"], f"{where}.ambient", source)
+        try:
+            world_options = WorldOptions.from_dict(world, where, source)
+        except TypeError as e:
+            raise ConfigError(where, str(e), source) from None
+        intr = Intrinsics()
+        if "intrinsics" in d:
+            intr = Intrinsics.from_dict(d["intrinsics"], source, where=f"{where}.intrinsics")
+        fe = FrontEndOptions.from_dict(d.get("frontend"), f"{where}.frontend", source)
+        seed = d.get("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ConfigError(f"{where}.seed", f"must be an integer >= 0, got {seed!r}", source)
+        n_pre = d.get("n_preroll", DEFAULT_PREROLL)
+        if isinstance(n_pre, bool) or not isinstance(n_pre, int) or n_pre < 0:
+            raise ConfigError(f"{where}.n_preroll", f"must be an integer >= 0, got {n_pre!r}", source)
+        t0 = d.get("start_time_ns", 0)
+        if isinstance(t0, bool) or not isinstance(t0, int):
+            raise ConfigError(f"{where}.start_time_ns", f"must be an integer, got {t0!r}", source)
+        return cls(cell, receiver_id, trajectory, intr, world_options, fe, seed=seed, start_time_ns=t0,
+                   n_preroll=n_pre)
+
+
+def receivers_from_config(receivers: dict, cell, source: str | None = None,
+                          room: Room | dict | None = None) -> dict[str, SimulatedReceiver]:
+    """Every receiver of a ``[receivers]`` table: ``{id: SimulatedReceiver}``."""
+    if not isinstance(receivers, dict):
+        raise ConfigError("receivers", f"must be a table of receiver tables, got {type(receivers).__name__}", source)
+    return {rid: SimulatedReceiver.from_config(table, cell, rid, source, room=room)
+            for rid, table in receivers.items()}
+
+
+def static_receiver(cell, receiver_id: str, position_m, rotation_rad=(0.0, 0.0, 0.0), **kwargs) -> SimulatedReceiver:
+    """Shorthand for a receiver at a fixed pose."""
+    return SimulatedReceiver(cell, receiver_id, StaticPose(position_m, rotation_rad), **kwargs)

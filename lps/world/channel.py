@@ -1,0 +1,245 @@
+"""Optical channel: Lambertian line of sight, first reflections, ambient light (REFERENCES §3, thesis §3.1, §6.1).
+
+Line of sight (DC gain, REFERENCES §3)
+    ``H = (m + 1)·A / (2π d²) · cos^m(φ) · T_s(ψ) · g(ψ) · cos(ψ)``, with the Lambertian order
+    ``m = −ln 2 / ln(cos(Φ½))`` from the half-power semi-angle ``Φ½ = beam_angle / 2`` (120° → m = 1,
+    150° → m = 0.514), φ the irradiance angle at the LED (from its boresight), ψ the incidence angle at the
+    receiver (from its boresight Z_r), d the distance and A the collecting area — for the QADA the aperture
+    area ``A = l²``. There is no optical filter or concentrator (``T_s = g = 1``); the receiver's field of
+    view is the QADA geometry itself (the spot must land on the photodiode, :mod:`lps.qada.geometry`), so
+    here H is only zeroed behind the receiver (ψ ≥ 90°). The LED emits into its front hemisphere
+    (``led_cone="hemisphere"``, φ < 90°, the Lambertian fall-off doing the rest); ``led_cone="beam"``
+    instead cuts at the half beam angle, the hard cone the thesis uses for its coverage maps (Fig. 4.6).
+First reflection (REFERENCES §3)
+    From a Lambertian surface element dA of reflectance ρ:
+    ``dH = (m + 1)·A·ρ·dA / (2π² D1² D2²) · cos^m(φ) · cos(α) · cos(β) · cos(ψ)``,
+    D1 LED → element, D2 element → receiver, α incidence angle at the element, β irradiance angle from it.
+    The element is a point (patch centre, :meth:`lps.world.room.Room.patches`); it needs to face both
+    the LED and the receiver (cos α, cos β > 0) and to be lit (the LED cone). No occlusion (empty room).
+    Path delays (a few ns) are ignored at 250 kHz sampling.
+Ambient light (thesis §6.1: "assumed to be equal on the entire receiver surface")
+    Irradiances in W/m² in the detector's band at the aperture: a steady artificial level ``dc_w_m2``,
+    its mains flicker at ``2·mains_hz`` (100 Hz for 50 Hz mains) and harmonics with a peak modulation
+    ``flicker_depth`` of the DC level, and sunlight ``sun_w_m2`` (steady). The photocurrent is
+    ``R_λ · E · l²`` split equally over the four quadrants, so it cancels in v_LR and v_BT, and the
+    band-pass removes its DC and (by > 40 dB) the flicker. Its steady parts add shot noise
+    ``σ_i² = 2·q·I·B`` in the absolute noise model. ``*_lux`` keys convert with a luminous efficacy of
+    ``LUMINOUS_EFFICACY_LM_PER_W`` = 100 lm/W (daylight ≈ 93–105, white LEDs ≈ 80–100; a rough figure:
+    the photodiode's band is not the eye's).
+
+Examples
+--------
+>>> round(float(lambertian_order(120.0)), 6)
+1.0
+>>> H, cphi, cpsi = los_gain([[0, 0, 2.0]], [[0, 0, -1.0]], [1.0], [0, 0, 0], [0, 0, 1.0], 1e-4)
+>>> bool(np.isclose(H[0], 2 * 1e-4 / (2 * np.pi * 4)))
+True
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lps.errors import ConfigError
+
+__all__ = [
+    "ELEMENTARY_CHARGE_C",
+    "LUMINOUS_EFFICACY_LM_PER_W",
+    "LED_CONES",
+    "lambertian_order",
+    "los_gain",
+    "first_reflection_gain",
+    "Ambient",
+    "shot_noise_sigma_a",
+]
+
+ELEMENTARY_CHARGE_C = 1.602176634e-19
+LUMINOUS_EFFICACY_LM_PER_W = 100.0
+LED_CONES = ("hemisphere", "beam")
+
+
+def lambertian_order(beam_angle_deg) -> np.ndarray:
+    """Lambertian order ``m = −ln 2 / ln(cos(beam / 2))`` of a full beam angle (degrees, 0 < beam < 180)."""
+    beam = np.asarray(beam_angle_deg, dtype=float)
+    if np.any(~np.isfinite(beam)) or np.any(beam <= 0) or np.any(beam >= 180):
+        raise ConfigError("beam_angle_deg", f"must be in (0, 180) degrees, got {beam_angle_deg}")
+    return -np.log(2.0) / np.log(np.cos(np.radians(beam) / 2.0))
+
+
+def _unit(v) -> np.ndarray:
+    v = np.atleast_2d(np.asarray(v, dtype=float))
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _cone_cos(m, beam_angle_deg, led_cone: str) -> np.ndarray:
+    """cos of the LED's emission cut-off angle per LED."""
+    if led_cone == "hemisphere":
+        return np.zeros(np.shape(m))
+    if led_cone == "beam":
+        return np.cos(np.radians(np.asarray(beam_angle_deg, dtype=float)) / 2.0)
+    raise ConfigError("led_cone", f"must be one of {', '.join(LED_CONES)}, got {led_cone!r}")
+
+
+def los_gain(led_m, led_axis, m, rx_m, rx_axis, area_m2: float, beam_angle_deg=None,
+             led_cone: str = "hemisphere"):
+    """Line-of-sight DC gains (REFERENCES §3) of K LEDs to one receiver.
+
+    Parameters
+    ----------
+    led_m, led_axis : (K, 3)
+        LED positions (m) and boresights (world).
+    m : (K,)
+        Lambertian orders.
+    rx_m, rx_axis : (3,)
+        Receiver position and boresight Z_r (world).
+    area_m2 : float
+        Collecting area (the QADA aperture, l²).
+    beam_angle_deg : (K,), optional
+        Needed for ``led_cone="beam"``.
+
+    Returns
+    -------
+    H, cos_phi, cos_psi : (K,) each
+        Gains (zero outside the LED cone or behind the receiver), and the two cosines.
+    """
+    led = np.atleast_2d(np.asarray(led_m, dtype=float))
+    d_vec = np.asarray(rx_m, dtype=float)[None, :] - led              # LED -> receiver
+    d2 = np.einsum("ij,ij->i", d_vec, d_vec)
+    d = np.sqrt(d2)
+    cos_phi = np.einsum("ij,ij->i", d_vec, _unit(led_axis)) / d
+    cos_psi = -(d_vec @ _unit(rx_axis)[0]) / d
+    m = np.broadcast_to(np.asarray(m, dtype=float), cos_phi.shape)
+    cut = _cone_cos(m, beam_angle_deg if beam_angle_deg is not None else np.full(m.shape, 179.0), led_cone)
+    ok = (cos_phi > cut) & (cos_psi > 0)
+    H = np.zeros_like(cos_phi)
+    H[ok] = (m[ok] + 1.0) * area_m2 / (2.0 * np.pi * d2[ok]) * cos_phi[ok] ** m[ok] * cos_psi[ok]
+    return H, cos_phi, cos_psi
+
+
+def first_reflection_gain(led_m, led_axis, m, centres_m, normals, areas_m2, reflectance, rx_m, rx_axis,
+                          area_m2: float, beam_angle_deg=None, led_cone: str = "hemisphere") -> np.ndarray:
+    """First-reflection DC gains dH (K, P) of K LEDs via P Lambertian patches to one receiver (REFERENCES §3).
+
+    Examples
+    --------
+    A patch facing straight down-lit and up-looking: compare with the closed form.
+
+    >>> g = first_reflection_gain([[0, 0, 2.0]], [[0, 0, -1.0]], [1.0], [[0, 0, 0.0]], [[0, 0, 1.0]],
+    ...                           [0.01], [0.5], [0, 0, 1.0], [0, 0, -1.0], 1e-4)
+    >>> bool(np.isclose(g[0, 0], 2 * 1e-4 * 0.5 * 0.01 / (2 * np.pi**2 * 4 * 1)))
+    True
+    """
+    led = np.atleast_2d(np.asarray(led_m, dtype=float))                # (K, 3)
+    c = np.atleast_2d(np.asarray(centres_m, dtype=float))               # (P, 3)
+    n = np.atleast_2d(np.asarray(normals, dtype=float))
+    rx = np.asarray(rx_m, dtype=float)
+    m = np.asarray(m, dtype=float).reshape(-1)
+    # patch -> receiver leg (independent of the LED)
+    v2 = rx[None, :] - c
+    d2sq = np.einsum("ij,ij->i", v2, v2)
+    d2 = np.sqrt(d2sq)
+    cos_beta = np.einsum("ij,ij->i", v2, n) / d2
+    cos_psi = -(v2 @ _unit(rx_axis)[0]) / d2
+    seen = (cos_beta > 0) & (cos_psi > 0)
+    out = np.zeros((led.shape[0], c.shape[0]))
+    if not np.any(seen):
+        return out
+    cs, ns, d2s = c[seen], n[seen], d2sq[seen]
+    # LED -> patch leg
+    v1 = cs[None, :, :] - led[:, None, :]                              # (K, S, 3)
+    d1sq = np.einsum("kij,kij->ki", v1, v1)
+    d1 = np.sqrt(d1sq)
+    cos_phi = np.einsum("kij,kj->ki", v1, _unit(led_axis)) / d1
+    cos_alpha = -np.einsum("kij,ij->ki", v1, ns) / d1
+    cut = _cone_cos(m, beam_angle_deg if beam_angle_deg is not None else np.full(m.shape, 179.0), led_cone)
+    lit = (cos_phi > np.asarray(cut).reshape(-1, 1)) & (cos_alpha > 0)
+    g = np.where(lit, np.clip(cos_phi, 0.0, None) ** m[:, None] * cos_alpha, 0.0)
+    weight = (np.asarray(areas_m2, dtype=float)[seen] * np.asarray(reflectance, dtype=float)[seen]
+              * cos_beta[seen] * cos_psi[seen] / d2s)
+    out[:, seen] = (m[:, None] + 1.0) * area_m2 / (2.0 * np.pi**2) * g / d1sq * weight[None, :]
+    return out
+
+
+def shot_noise_sigma_a(current_a, bandwidth_hz: float) -> np.ndarray:
+    """Shot-noise standard deviation ``sqrt(2 q I B)`` (A) of a DC photocurrent I over bandwidth B."""
+    return np.sqrt(2.0 * ELEMENTARY_CHARGE_C * np.clip(np.asarray(current_a, dtype=float), 0.0, None)
+                   * bandwidth_hz)
+
+
+_AMBIENT_KEYS = ("dc_w_m2", "dc_lux", "flicker_depth", "flicker_harmonics", "mains_hz", "flicker_phase_rad",
+                 "sun_w_m2", "sun_lux")
+
+
+@dataclass(frozen=True)
+class Ambient:
+    """Ambient light at the receiver aperture (module docstring): irradiances in W/m².
+
+    Examples
+    --------
+    >>> a = Ambient.from_dict({"dc_lux": 300, "flicker_depth": 0.1})
+    >>> a.dc_w_m2
+    3.0
+    >>> a.photocurrent_a(np.array([0.0]), 1e-5, 0.65).round(12).tolist()
+    [2.21325e-05]
+    """
+
+    dc_w_m2: float = 0.0
+    flicker_depth: float = 0.0
+    flicker_harmonics: tuple = (1.0, 0.25, 0.1)
+    mains_hz: float = 50.0
+    flicker_phase_rad: float = 0.0
+    sun_w_m2: float = 0.0
+
+    def __post_init__(self):
+        for key in ("dc_w_m2", "sun_w_m2", "flicker_depth"):
+            v = float(getattr(self, key))
+            if not (np.isfinite(v) and v >= 0):
+                raise ConfigError(f"ambient.{key}", f"must be a finite value >= 0, got {v}")
+            object.__setattr__(self, key, v)
+        if not (np.isfinite(self.mains_hz) and self.mains_hz > 0):
+            raise ConfigError("ambient.mains_hz", f"must be > 0, got {self.mains_hz}")
+        h = tuple(float(x) for x in self.flicker_harmonics)
+        if not all(np.isfinite(h)):
+            raise ConfigError("ambient.flicker_harmonics", f"must be finite, got {self.flicker_harmonics}")
+        object.__setattr__(self, "flicker_harmonics", h)
+
+    @classmethod
+    def from_dict(cls, d: dict | None, prefix: str = "ambient", source: str | None = None) -> "Ambient":
+        d = dict(d or {})
+        for key in d:
+            if key not in _AMBIENT_KEYS:
+                raise ConfigError(f"{prefix}.{key}", f"unknown key; expected one of {', '.join(_AMBIENT_KEYS)}",
+                                  source)
+        for lux, wm2 in (("dc_lux", "dc_w_m2"), ("sun_lux", "sun_w_m2")):
+            if lux in d:
+                if wm2 in d:
+                    raise ConfigError(f"{prefix}.{lux}", f"give {lux} or {wm2}, not both", source)
+                d[wm2] = float(d.pop(lux)) / LUMINOUS_EFFICACY_LM_PER_W
+        try:
+            return cls(**d)
+        except ConfigError as e:
+            raise ConfigError(f"{prefix}.{e.key.split('.', 1)[-1]}", str(e).split(": ", 1)[-1], source) from None
+        except (TypeError, ValueError) as e:
+            raise ConfigError(prefix, str(e), source) from None
+
+    @property
+    def steady_w_m2(self) -> float:
+        return self.dc_w_m2 + self.sun_w_m2
+
+    def irradiance_w_m2(self, t_s: np.ndarray) -> np.ndarray:
+        """Total ambient irradiance (n,) at times ``t_s``: DC + flicker + sun."""
+        t = np.asarray(t_s, dtype=float)
+        e = np.full(t.shape, self.steady_w_m2)
+        if self.flicker_depth > 0 and self.dc_w_m2 > 0:
+            f0 = 2.0 * self.mains_hz
+            for j, h in enumerate(self.flicker_harmonics, start=1):
+                if h:
+                    e += self.dc_w_m2 * self.flicker_depth * h * np.cos(2 * np.pi * j * f0 * t
+                                                                       + j * self.flicker_phase_rad)
+        return e
+
+    def photocurrent_a(self, t_s: np.ndarray, area_m2: float, responsivity_a_per_w: float) -> np.ndarray:
+        """Total ambient photocurrent (n,) through an aperture of ``area_m2`` (each quadrant gets a quarter)."""
+        return responsivity_a_per_w * area_m2 * self.irradiance_w_m2(t_s)

@@ -1,0 +1,357 @@
+"""The optical world: what the four QADA quadrants put out for a receiver pose (thesis §3.1, §4.2, §3.3).
+
+Model, per beacon i and receiver pose (t, R) (receiver → world, :mod:`lps.conventions`)
+---------------------------------------------------------------------------------------
+1. **Geometry** (one geometry for simulator and estimator: :mod:`lps.qada.geometry`). The ideal image
+   point ``u_i = project(b_i, t, R, h_ap)``; the spot centre ``s_i = spot_centre_from_image_point(u_i,
+   intr)`` (Eq. 4.39 inverted, with the *true* intrinsics); the lit areas
+   ``A_k = quadrant_areas(s_i, l, r, δ)``. The receiver's field of view is this geometry: a spot off the
+   photodiode lights nothing.
+2. **Power**. LOS DC gain ``H_i`` (:func:`lps.world.channel.los_gain`, REFERENCES §3) with the Lambertian
+   order from the beam angle, the aperture area ``l²`` as collecting area, zero behind the receiver or
+   outside the LED's cone. Quadrant photocurrent ``i_k = R_λ · P_i · H_i · A_k / l²`` (the spot carries the
+   power through the aperture uniformly over its area l²), ``R_λ`` = 0.65 A/W (IR) or 0.40 A/W (visible);
+   quadrant voltage ``v_k = G_TIA · i_k`` (transimpedance, configurable; the thesis does not give the
+   board's value: the default 50 kΩ puts the default scene — 1.5 W IR beacons 3.4 m above — at a v_sum
+   of a few tens of mV, so the front end's AGC settles around gain 40 on v_sum and 100 on v_LR, v_BT,
+   inside the range of its potentiometer).
+   ``power_w`` is taken as the amplitude of the LED's modulated optical power: beacon i contributes
+   ``v_k,i · w_i[n]`` with ``w_i`` its unit emission (:func:`lps.beacons.emission.cell_emission`). The
+   LED's mean power (taken equal to ``power_w``) is a DC level the band-pass removes; it only enters the
+   absolute noise model through its shot noise.
+3. **First reflections** (``reflections=True``). The room's walls (optionally floor and ceiling,
+   :meth:`lps.world.room.Room.patches`) are cut into patches of side ``patch_size_m`` (default 0.25 m:
+   896 wall patches in the default 4 × 4 × 3.4 m room). Each patch is a Lambertian point reflector with
+   the dH of REFERENCES §3 (:func:`lps.world.channel.first_reflection_gain`); its light enters through the
+   aperture from the patch's direction, so it makes its own spot at ``project(patch)`` with its own areas,
+   added to beacon i's four amplitudes (same code, same delay: path differences are a few ns).
+   Because that spot sits elsewhere on the quadrants, the combined ratios move from the beacon's towards
+   the reflection's — the multipath bias (REFERENCES §3). Cost: one ``quadrant_areas`` call over the
+   patches that face the receiver and whose spot can touch the photodiode (~600 at 0.25 m, ~10 ms on one
+   core; cost ∝ 1/patch²). Discretisation error (against 0.05 m patches): at 0.25 m the reflected power
+   is within 0.5 % (1 m from a wall) and 1 % (0.3 m from it), the ratios within 1e-4 and 4e-3; keep
+   patches below the receiver's distance to the nearest wall. Occlusion is not modelled (empty room).
+4. **Ambient light** (:class:`lps.world.channel.Ambient`): DC, 100 Hz flicker and harmonics, sunlight;
+   equal on all quadrants (thesis §6.1), so it cancels in v_LR, v_BT and the band-pass removes it from
+   v_sum.
+5. **Noise**, white Gaussian, iid on the four quadrant signals (before the band-pass).
+   With ``snr_db`` set (thesis §3.3 uses 10 dB): ``SNR = 10·log10(P_sum / σ_sum²)`` where ``P_sum`` is
+   the mean square of the noise-free beacon part of ``v_sum`` over the frame (pre-roll excluded) and
+   ``σ_sum² = 4 σ_q²`` the noise variance of ``v_sum``; so ``σ_q = sqrt(P_sum / (4·10^(SNR/10)))``. The
+   SNR stands for every noise source together (ambient shot noise is not added on top). With
+   ``snr_db=None`` (absolute): ``σ_q² = e_n²·B + G_TIA²·2q·I_q·B`` with the amplifier density
+   e_n = 15 nV/√Hz (§3.1.2), B = f_s/2, and I_q the DC photocurrent per quadrant (ambient steady light
+   / 4 plus the beacons' mean currents). When no beacon reaches the photodiode, the SNR mode falls back
+   to the absolute noise (there is no signal to refer to).
+
+Examples
+--------
+>>> import numpy as np
+>>> from lps.beacons import default_cell
+>>> world = OpticalWorld(default_cell(), reflections=False, snr_db=None)
+>>> sig = world.beacon_signals([1.0, 1.0, 0.0], np.eye(3))
+>>> sig.visible.tolist()
+[True, True, True, True]
+>>> world.quadrant_signals([1.0, 1.0, 0.0], np.eye(3), 1000).shape
+(4, 1000)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from lps import constants as C
+from lps.beacons.emission import cell_emission
+from lps.conventions import project
+from lps.errors import ConfigError
+from lps.qada.geometry import Intrinsics, quadrant_areas, spot_centre_from_image_point
+from lps.world.channel import (LED_CONES, Ambient, first_reflection_gain, lambertian_order, los_gain,
+                               shot_noise_sigma_a)
+from lps.world.room import Room
+
+__all__ = ["BeaconSignals", "Rendered", "WorldOptions", "OpticalWorld", "responsivity_a_per_w"]
+
+
+def responsivity_a_per_w(light: str) -> float:
+    """QADA responsivity for a beacon's light (§3.1.2): 0.65 A/W infrared, 0.40 A/W visible."""
+    if light == "ir":
+        return C.RESPONSIVITY_IR_A_PER_W
+    if light == "visible":
+        return C.RESPONSIVITY_VISIBLE_A_PER_W
+    raise ConfigError("light", f"must be 'ir' or 'visible', got {light!r}")
+
+
+@dataclass(frozen=True)
+class BeaconSignals:
+    """Per-beacon quadrant amplitudes (V at the transimpedance outputs) and truth for one pose."""
+
+    los_v: np.ndarray            # (K, 4) line-of-sight amplitudes, quadrants 1..4
+    reflected_v: np.ndarray      # (K, 4) first-reflection amplitudes (zeros without reflections)
+    image_points_mm: np.ndarray  # (K, 2) ideal image points; 0 where the beacon is behind the receiver
+    in_front: np.ndarray         # (K,) beacon in front of the aperture (Z_r > 0)
+    visible: np.ndarray          # (K,) its direct light reaches the photodiode
+    los_gain: np.ndarray         # (K,) H_i
+    spot_centres_mm: np.ndarray  # (K, 2) spot centres (0 where not in front)
+    dc_current_a: float = 0.0    # beacons' mean photocurrent per quadrant (shot noise)
+
+    @property
+    def total_v(self) -> np.ndarray:
+        return self.los_v + self.reflected_v
+
+
+@dataclass
+class Rendered:
+    """One rendered acquisition window: quadrant voltages and what produced them."""
+
+    quadrant_volts: np.ndarray   # (4, n_preroll + n)
+    signals: BeaconSignals
+    sigma_q_v: float             # noise standard deviation per quadrant
+    snr_db: float                # achieved SNR by the module's definition (inf without noise)
+    signal_power_v2: float       # P_sum
+    n_preroll: int
+
+
+_OPTION_KEYS = ("room", "ambient", "multipath", "patch_size_m", "reflect_floor", "reflect_ceiling", "snr_db",
+                "transimpedance_v_per_a", "noise_density_v_per_sqrt_hz", "led_cone")
+
+
+@dataclass(frozen=True)
+class WorldOptions:
+    """Everything about the world except the cell and the receiver (module docstring)."""
+
+    room: Room = field(default_factory=Room)
+    ambient: Ambient = field(default_factory=Ambient)
+    multipath: bool = True
+    patch_size_m: float = 0.25
+    reflect_floor: bool = False
+    reflect_ceiling: bool = False
+    snr_db: float | None = C.SIMULATION_SNR_DB
+    transimpedance_v_per_a: float = 5e4
+    noise_density_v_per_sqrt_hz: float = C.NOISE_DENSITY_V_PER_SQRT_HZ
+    led_cone: str = "hemisphere"
+
+    @classmethod
+    def from_dict(cls, d: dict | None, prefix: str = "world", source: str | None = None) -> "WorldOptions":
+        """From a TOML table with the field names (``room`` and ``ambient`` sub-tables)."""
+        d = dict(d or {})
+        for key in d:
+            if key not in _OPTION_KEYS:
+                raise ConfigError(f"{prefix}.{key}", f"unknown key; expected one of {', '.join(_OPTION_KEYS)}",
+                                  source)
+        kw = dict(d)
+        if "room" in kw and not isinstance(kw["room"], Room):
+            kw["room"] = Room.from_dict(kw["room"], f"{prefix}.room", source)
+        if "ambient" in kw and not isinstance(kw["ambient"], Ambient):
+            kw["ambient"] = Ambient.from_dict(kw["ambient"], f"{prefix}.ambient", source)
+        opts = cls(**kw)
+        opts.validate(prefix, source)
+        return opts
+
+    def validate(self, prefix: str = "world", source: str | None = None) -> None:
+        def bad(key, msg):
+            raise ConfigError(f"{prefix}.{key}", msg, source)
+
+        if not isinstance(self.multipath, bool):
+            bad("multipath", f"must be true or false, got {self.multipath!r}")
+        if not (np.isfinite(self.patch_size_m) and self.patch_size_m > 0):
+            bad("patch_size_m", f"must be > 0, got {self.patch_size_m}")
+        if self.snr_db is not None and not np.isfinite(self.snr_db):
+            bad("snr_db", f"must be finite (or absent for absolute noise), got {self.snr_db}")
+        if not (np.isfinite(self.transimpedance_v_per_a) and self.transimpedance_v_per_a > 0):
+            bad("transimpedance_v_per_a", f"must be > 0, got {self.transimpedance_v_per_a}")
+        if not (np.isfinite(self.noise_density_v_per_sqrt_hz) and self.noise_density_v_per_sqrt_hz >= 0):
+            bad("noise_density_v_per_sqrt_hz", f"must be >= 0, got {self.noise_density_v_per_sqrt_hz}")
+        if self.led_cone not in LED_CONES:
+            bad("led_cone", f"must be one of {', '.join(LED_CONES)}, got {self.led_cone!r}")
+
+    def replace(self, **kw) -> "WorldOptions":
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d.update(kw)
+        return WorldOptions(**d)
+
+
+class OpticalWorld:
+    """The optical channel from a cell's beacons to one QADA receiver (module docstring).
+
+    Parameters
+    ----------
+    cell : lps.beacons.cell.CellConfig
+    intrinsics : Intrinsics, optional
+        The *true* receiver (default ``Intrinsics()``).
+    room : Room, optional
+    ambient : Ambient, optional
+    reflections : bool
+        First reflections on (``False`` gives line of sight only).
+    snr_db : float or None
+        SNR of the module's definition, or None for the absolute noise model.
+    rng : numpy.random.Generator, optional
+        Default noise source of :meth:`render` (callers may pass one per call).
+    **options
+        Other :class:`WorldOptions` fields (``patch_size_m``, ``transimpedance_v_per_a``, ...).
+    """
+
+    def __init__(self, cell, intrinsics: Intrinsics | None = None, room: Room | None = None,
+                 ambient: Ambient | None = None, reflections: bool = True, snr_db: float | None = C.SIMULATION_SNR_DB,
+                 rng: np.random.Generator | None = None, **options):
+        base = WorldOptions(**options) if options else WorldOptions()
+        self.options = base.replace(room=room or base.room, ambient=ambient or base.ambient,
+                                    multipath=bool(reflections), snr_db=snr_db)
+        self.options.validate()
+        self.cell = cell
+        self.intrinsics = intrinsics or Intrinsics()
+        self.rng = rng if rng is not None else np.random.default_rng()
+        b = cell.beacons
+        self.beacon_m = cell.beacon_positions_m()
+        self.beacon_axis = np.array([bb.boresight for bb in b], dtype=float).reshape(-1, 3)
+        self.beam_deg = np.array([bb.beam_angle_deg for bb in b], dtype=float)
+        self.m = lambertian_order(self.beam_deg)
+        self.power_w = np.array([bb.power_w for bb in b], dtype=float)
+        self.resp = np.array([responsivity_a_per_w(bb.light) for bb in b], dtype=float)
+        self.sample_rate_hz = float(cell.carrier.sample_rate_hz)
+        self.area_m2 = (self.intrinsics.side_mm * 1e-3) ** 2
+        o = self.options
+        self.patches = (o.room.patches(o.patch_size_m, floor=o.reflect_floor, ceiling=o.reflect_ceiling)
+                        if o.multipath else None)
+        self._emission_cache: dict[tuple[int, int], np.ndarray] = {}
+        self._pose_cache: tuple[bytes, BeaconSignals] | None = None
+
+    @classmethod
+    def from_options(cls, cell, intrinsics: Intrinsics | None, options: WorldOptions,
+                     rng: np.random.Generator | None = None) -> "OpticalWorld":
+        kw = {f.name: getattr(options, f.name) for f in fields(options)}
+        room, ambient, multipath, snr = kw.pop("room"), kw.pop("ambient"), kw.pop("multipath"), kw.pop("snr_db")
+        return cls(cell, intrinsics, room, ambient, multipath, snr, rng, **kw)
+
+    # --- per pose -----------------------------------------------------------------------------
+    def _areas_fraction(self, u_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Spot centres (N, 2) and quadrant fractions A_k / l² (N, 4) of image points (N, 2)."""
+        intr = self.intrinsics
+        s = spot_centre_from_image_point(u_mm, intr)
+        frac = np.zeros((s.shape[0], 4))
+        # only spots that can touch the disc: the spot reaches l/sqrt(2) from its centre
+        near = np.hypot(s[:, 0], s[:, 1]) < intr.radius_mm + intr.side_mm * 0.7072
+        if np.any(near):
+            frac[near] = quadrant_areas(s[near], intr.side_mm, intr.radius_mm, intr.delta_rad) / intr.side_mm**2
+        return s, frac
+
+    def beacon_signals(self, position_m, R) -> BeaconSignals:
+        """Quadrant amplitudes of every beacon (LOS and first reflections) and the truth at a pose."""
+        t = np.asarray(position_m, dtype=float).reshape(3)
+        R = np.asarray(R, dtype=float).reshape(3, 3)
+        key = t.tobytes() + R.tobytes()
+        if self._pose_cache is not None and self._pose_cache[0] == key:   # static receivers: compute once
+            return self._pose_cache[1]
+        sig = self._beacon_signals(t, R)
+        self._pose_cache = (key, sig)
+        return sig
+
+    def _beacon_signals(self, t: np.ndarray, R: np.ndarray) -> BeaconSignals:
+        o, intr = self.options, self.intrinsics
+        K = self.beacon_m.shape[0]
+        u = project(self.beacon_m, t, R, intr.h_ap_mm)
+        in_front = np.all(np.isfinite(u), axis=1)
+        u0 = np.where(in_front[:, None], u, 0.0)
+        s = np.zeros((K, 2))
+        frac = np.zeros((K, 4))
+        if np.any(in_front):
+            s[in_front], frac[in_front] = self._areas_fraction(u[in_front])
+        H, _, _ = los_gain(self.beacon_m, self.beacon_axis, self.m, t, R[:, 2], self.area_m2, self.beam_deg,
+                           o.led_cone)
+        scale = self.resp * self.power_w * o.transimpedance_v_per_a           # V per unit gain
+        los = (scale * H)[:, None] * frac
+        refl = np.zeros((K, 4))
+        if self.patches is not None and len(self.patches):
+            p = self.patches
+            up = project(p.centres_m, t, R, intr.h_ap_mm)
+            ok = np.all(np.isfinite(up), axis=1)
+            if np.any(ok):
+                _, pf = self._areas_fraction(up[ok])
+                lit = pf.sum(axis=1) > 0
+                if np.any(lit):
+                    idx = np.flatnonzero(ok)[lit]
+                    dH = first_reflection_gain(self.beacon_m, self.beacon_axis, self.m, p.centres_m[idx],
+                                               p.normals[idx], p.areas_m2[idx], p.reflectance[idx], t, R[:, 2],
+                                               self.area_m2, self.beam_deg, o.led_cone)
+                    refl = scale[:, None] * (dH @ pf[lit])
+        visible = in_front & (H > 0) & (frac.sum(axis=1) > 0)
+        dc = float((self.resp * self.power_w * H * frac.sum(axis=1)).sum() / 4.0)
+        for a in (los, refl, u0, in_front, visible, H, s):
+            a.setflags(write=False)        # shared through the pose cache
+        return BeaconSignals(los_v=los, reflected_v=refl, image_points_mm=u0, in_front=in_front, visible=visible,
+                             los_gain=H, spot_centres_mm=s, dc_current_a=dc)
+
+    def truth(self, position_m, R) -> tuple[np.ndarray, np.ndarray]:
+        """Ideal image points (K, 2) mm (0 where behind) and the ``visible`` mask (K,)."""
+        sig = self.beacon_signals(position_m, R)
+        return sig.image_points_mm, sig.visible
+
+    # --- signals ------------------------------------------------------------------------------
+    def emission(self, n_samples: int, start_sample: int = 0) -> np.ndarray:
+        """(K, n) unit emissions for samples ``start_sample ...`` counted from the sync (negative: dark)."""
+        key = (int(start_sample), int(n_samples))
+        e = self._emission_cache.get(key)
+        if e is None:
+            s0, n = key
+            K = self.beacon_m.shape[0]
+            if s0 >= 0:
+                e = cell_emission(self.cell, n, s0)
+            else:
+                dark = min(-s0, n)
+                e = np.concatenate([np.zeros((K, dark)), cell_emission(self.cell, n - dark, 0)], axis=1)
+            if len(self._emission_cache) >= 4:
+                self._emission_cache.pop(next(iter(self._emission_cache)))
+            self._emission_cache[key] = e
+        return e
+
+    def noise_sigma_absolute_v(self, signals: BeaconSignals) -> float:
+        """Per-quadrant noise σ (V) of the absolute model: amplifier density + shot noise."""
+        o = self.options
+        bw = self.sample_rate_hz / 2.0
+        amb = o.ambient.steady_w_m2 * self.area_m2 * float(np.mean(self.resp)) / 4.0
+        shot = shot_noise_sigma_a(amb + signals.dc_current_a, bw) * o.transimpedance_v_per_a
+        return float(np.sqrt(o.noise_density_v_per_sqrt_hz**2 * bw + shot**2))
+
+    def render(self, position_m, R, n_samples: int, *, start_sample: int = 0, n_preroll: int = 0,
+               t0_s: float = 0.0, rng: np.random.Generator | None = None, noise: bool = True) -> Rendered:
+        """Quadrant voltages (4, n_preroll + n_samples) for a static pose over one window.
+
+        Sample ``n_preroll`` is ``start_sample`` samples after the sync and happens at time ``t0_s``;
+        the ``n_preroll`` samples before it (what the receiver saw before, for settling the front end's
+        band-pass) contain ambient light, noise and, in back-to-back operation, earlier emission.
+        """
+        n, pre = int(n_samples), int(n_preroll)
+        if n < 1 or pre < 0:
+            raise ConfigError("n_samples", f"need n_samples >= 1 and n_preroll >= 0, got {n}, {pre}")
+        sig = self.beacon_signals(position_m, R)
+        o = self.options
+        E = self.emission(pre + n, int(start_sample) - pre)
+        v = sig.total_v.T @ E                                                  # (4, pre + n)
+        p_sum = float(np.mean(v[:, pre:].sum(axis=0) ** 2))
+        amb = o.ambient
+        if amb.steady_w_m2 > 0 or (amb.flicker_depth > 0 and amb.dc_w_m2 > 0):
+            tt = float(t0_s) + (np.arange(pre + n) - pre) / self.sample_rate_hz
+            i_amb = amb.photocurrent_a(tt, self.area_m2, float(np.mean(self.resp)))
+            v += (o.transimpedance_v_per_a / 4.0) * i_amb[None, :]
+        if not noise:
+            sigma = 0.0
+        elif o.snr_db is not None and p_sum > 0:
+            sigma = float(np.sqrt(p_sum / (4.0 * 10.0 ** (o.snr_db / 10.0))))
+        else:
+            sigma = self.noise_sigma_absolute_v(sig)
+        if sigma > 0:
+            gen = rng if rng is not None else self.rng
+            v += sigma * gen.standard_normal(v.shape)
+        if p_sum <= 0:
+            snr = float("-inf")
+        elif sigma <= 0:
+            snr = float("inf")
+        else:
+            snr = float(10.0 * np.log10(p_sum / (4.0 * sigma**2)))
+        return Rendered(quadrant_volts=v, signals=sig, sigma_q_v=sigma, snr_db=snr, signal_power_v2=p_sum,
+                        n_preroll=pre)
+
+    def quadrant_signals(self, position_m, R, n_samples: int, **kwargs) -> np.ndarray:
+        """(4, n_preroll + n) volts at the transimpedance outputs (see :meth:`render`)."""
+        return self.render(position_m, R, n_samples, **kwargs).quadrant_volts
