@@ -35,7 +35,9 @@ class AcquisitionService(Service):
         self.raw_pub = self.publisher(keys.raw(self.instance), pb.RawFrame)
         self.k = 0
         if self.source_kind == "sim":
-            from lps.acquisition.sim_source import SimulatedReceiver
+            from lps.acquisition.sim_source import SimulatedReceiver, truth_to_proto
+
+            self._truth_to_proto = truth_to_proto
 
             receivers = self.deployment.table("receivers")
             if self.instance not in receivers:
@@ -55,17 +57,18 @@ class AcquisitionService(Service):
             raise ConfigError("acquisition.source", f"expected 'sim' or 'serial', got {self.source_kind!r}")
         # Nothing is lost at start-up: the chain's subscribers start first; wait until one matches.
         self.raw_pub.wait_for_subscribers(take(t, "start_wait_s", float, 10.0, where="acquisition"))
-        self.t0_ns = time.time_ns()
+        if self.source_kind == "sim":
+            self.sim.start_time_ns = time.time_ns()  # frame k is acquired at start + k * period
 
     def tick(self, now_s: float) -> None:
         if self.max_frames is not None and self.k >= self.max_frames:
             return
         if self.source_kind == "sim":
-            frame, truth = self.sim.frame(self.k, t0_ns=self.t0_ns)
+            frame, truth = self.sim.frame(self.k)
             self.k += 1
             frame.cell_version = self.cell.version
             self.publish(self.raw_pub, frame.to_proto())
-            self.publish(self.truth_pub, self.sim.truth_to_proto(truth, frame))
+            self.publish(self.truth_pub, self._truth_to_proto(truth))
             self.gauges.update({f"gain_{i}": float(g) for i, g in enumerate(frame.gains)})
         else:
             for frame in self.serial.poll(timeout=0.005):

@@ -34,6 +34,8 @@ from lps.errors import DecodeError, LpsError
 from lps.msg import pb
 
 VIEW_MODES = ("none", "save", "web", "spawn")
+SOURCES = ("acquisition", "ultrasonic")   # publish on their own: start last, stop first
+SINKS = ("recorder", "viewer")            # record / show everything: stop last
 
 
 @dataclass
@@ -182,6 +184,8 @@ class Launcher:
         return False
 
     def start_all(self, endpoint: str) -> None:
+        """Start every service. All but the sources start at once; the sources (which publish
+        without being asked) start once every other service is alive, so nothing is lost."""
         env = self._env(endpoint)
         log_dir = self.record_dir / "logs" if self.record_dir else None
         if log_dir:
@@ -191,15 +195,19 @@ class Launcher:
                 continue
             cmd = [sys.executable, "-m", "lps", "service", service, "--config", str(self.dep.path),
                    "--instance", instance]
-            child = Child(service, instance, cmd, env,
-                          log_dir / f"{service}-{instance}.log" if log_dir else None)
-            self.children.append(child)
-            child.start()
-            if not self._wait_alive(child, self.args.start_timeout):
-                code = child.proc.poll()
-                raise LpsError(f"service {child.label} did not come up within {self.args.start_timeout:.0f} s"
-                               + (f" (exited with code {code}; see {child.log_path})" if code is not None else ""))
-            self._say(f"{child.label} up (pid {child.proc.pid})")
+            self.children.append(Child(service, instance, cmd, env,
+                                       log_dir / f"{service}-{instance}.log" if log_dir else None))
+        waves = [[c for c in self.children if c.service not in SOURCES],
+                 [c for c in self.children if c.service in SOURCES]]
+        for wave in waves:
+            for child in wave:
+                child.start()
+            for child in wave:
+                if not self._wait_alive(child, self.args.start_timeout):
+                    code = child.proc.poll()
+                    raise LpsError(f"service {child.label} did not come up within {self.args.start_timeout:.0f} s"
+                                   + (f" (exited with code {code}; see {child.log_path})" if code is not None else ""))
+                self._say(f"{child.label} up (pid {child.proc.pid})")
 
     # ---- supervision ---------------------------------------------------------------------------
     def supervise_once(self) -> None:
@@ -223,18 +231,27 @@ class Launcher:
         return " | ".join(parts)
 
     def stop_all(self) -> None:
+        """Stop the sources first, then the chain, then the recorder and viewer, so that what was
+        produced drains into the recording."""
         self.stop_requested.set()
-        for child in reversed(self.children):  # sources first, so the chain drains into the recorder
-            if child.alive():
-                child.proc.send_signal(signal.SIGTERM)
+        waves = [[c for c in self.children if c.service in SOURCES],
+                 [c for c in self.children if c.service not in SOURCES and c.service not in SINKS],
+                 [c for c in self.children if c.service in SINKS]]
+        for wave in waves:
+            for child in wave:
+                if child.alive():
+                    child.proc.send_signal(signal.SIGTERM)
+            for child in wave:
+                if child.proc is None:
+                    continue
                 try:
                     child.proc.wait(timeout=self.args.grace)
                 except subprocess.TimeoutExpired:
                     self._say(f"{child.label} ignored SIGTERM for {self.args.grace} s; killing it")
                     child.proc.kill()
                     child.proc.wait()
-            if child.log_fh:
-                child.log_fh.close()
+                if child.log_fh:
+                    child.log_fh.close()
 
     def summary(self) -> dict:
         out = {"deployment": self.dep.name, "services": [c.label for c in self.children],
