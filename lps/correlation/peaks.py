@@ -118,33 +118,36 @@ def _db(num: float, den: float) -> float:
         return DB_CAP if num > 0.0 else -DB_CAP
     if num <= 0.0:
         return -DB_CAP
-    return float(np.clip(20.0 * math.log10(num / den), -DB_CAP, DB_CAP))
+    return min(max(20.0 * math.log10(num / den), -DB_CAP), DB_CAP)
 
 
 def _peak_index(result: CorrelationResult) -> np.ndarray:
     return np.argmax(np.abs(result.s), axis=1)
 
 
-def noise_covariance(result: CorrelationResult, peak_index=None) -> tuple[np.ndarray, int]:
+def _outside_main_lobe(result: CorrelationResult, peak_index) -> np.ndarray:
+    """(K, n_lags) bool: lags at least ``samples_per_chip`` away from each beacon's peak."""
+    peak_lags = result.lags[np.asarray(peak_index)]
+    return np.abs(result.lags[None, :] - peak_lags[:, None]) >= result.samples_per_chip
+
+
+def noise_covariance(result: CorrelationResult, peak_index=None, side=None) -> tuple[np.ndarray, int]:
     """Pooled 3×3 white-equivalent noise covariance ``Σ_w`` of (v_sum, v_LR, v_BT) and its lag count.
 
     Uses every lag outside each beacon's main lobe (around ``peak_index``, default its dominant |s|
     peak) with at least ``MIN_COVERAGE`` overlap; see the module docstring.
     """
-    idx = _peak_index(result) if peak_index is None else np.asarray(peak_index)
-    lags, spc = result.lags, result.samples_per_chip
-    acc = np.zeros((3, 3))
-    count = 0
-    for k in range(result.n_beacons):
-        cov_k = result.coverage[k]
-        mask = (np.abs(lags - lags[idx[k]]) >= spc) & (cov_k >= MIN_COVERAGE)
-        if not mask.any():
-            continue
-        scale = result.energy[k] / np.sqrt(cov_k[mask] * result.energy[k])
-        z = result.corr[:, k, mask].astype(np.float64) * scale
-        acc += z @ z.T
-        count += int(mask.sum())
-    return (acc / count if count else acc), count
+    if side is None:
+        side = _outside_main_lobe(result, _peak_index(result) if peak_index is None else peak_index)
+    mask = side & (result.coverage >= MIN_COVERAGE)
+    count = int(mask.sum())
+    if count == 0:
+        return np.zeros((3, 3)), 0
+    # z = s·E / sqrt(E·coverage) = s·sqrt(E / coverage): white-noise units (module docstring)
+    scale = np.zeros(mask.shape)
+    np.sqrt(result.energy[:, None] / result.coverage, out=scale, where=mask)
+    z = (result.corr * scale[None].astype(result.corr.dtype)).reshape(3, -1).astype(np.float64)
+    return (z @ z.T) / count, count
 
 
 def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_halfwidth: int | None = None,
@@ -206,19 +209,22 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
     sat_names = [CHANNELS[c] for c in range(3) if sat[c]]
 
     idx = _peak_index(result)
-    sigma_w, n_noise = noise_covariance(result, idx)
-    lags, spc = result.lags, result.samples_per_chip
+    side = _outside_main_lobe(result, idx)
+    sigma_w, n_noise = noise_covariance(result, side=side)
+    has_side = side.any(axis=1)
+    sidelobes = np.max(np.abs(result.s) * side, axis=1)
+    cols = np.arange(K)
+    at_peak = result.corr[:, cols, idx].astype(np.float64)            # (3, K): s, r, t at each peak
+    var_scale = result.coverage[cols, idx] / result.energy
+    peak_lags = result.lags[idx]
     out = []
     for k in range(K):
-        j = int(idx[k])
-        lag = int(lags[j])
-        s, r, t = (float(result.corr[c, k, j]) for c in range(3))
-        cov3 = sigma_w * (result.coverage[k, j] / result.energy[k])
+        lag = int(peak_lags[k])
+        s, r, t = float(at_peak[0, k]), float(at_peak[1, k]), float(at_peak[2, k])
+        cov3 = sigma_w * var_scale[k]
         sigma_s = math.sqrt(max(cov3[0, 0], 0.0))
-        side = np.abs(lags - lag) >= spc
-        sidelobe = float(np.max(np.abs(result.s[k, side]))) if side.any() else 0.0
         snr_db = _db(abs(s), sigma_s)
-        psr_db = _db(abs(s), sidelobe)
+        psr_db = _db(abs(s), float(sidelobes[k]))
 
         reasons = []
         if sat_names and reject_saturated:
@@ -229,7 +235,7 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
             reasons.append("no lags outside the main lobe to measure the noise floor")
         elif snr_db < snr_threshold_db:
             reasons.append(f"snr {snr_db:.1f} dB below {snr_threshold_db:g} dB threshold")
-        if side.any() and psr_db < psr_threshold_db:
+        if has_side[k] and psr_db < psr_threshold_db:
             reasons.append(f"psr {psr_db:.1f} dB below {psr_threshold_db:g} dB threshold")
         if expected_lags is not None and abs(lag - int(expected_lags[k])) > search_halfwidth:
             reasons.append(f"peak at lag {lag}, expected {int(expected_lags[k])} ± {search_halfwidth}")
@@ -237,9 +243,12 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
 
         if detected:
             p_x, p_y = r / s, t / s
-            J = np.array([[-p_x, 1.0, 0.0], [-p_y, 0.0, 1.0]]) / s
-            C = J @ cov3 @ J.T
-            sx, sy, cxy = math.sqrt(max(C[0, 0], 0.0)), math.sqrt(max(C[1, 1], 0.0)), float(C[0, 1])
+            (ss, sr, st), (_, rr, rt), (_, _, tt) = cov3.tolist()      # J Σ Jᵀ, written out
+            s2 = s * s
+            vx = (rr - 2.0 * p_x * sr + p_x * p_x * ss) / s2
+            vy = (tt - 2.0 * p_y * st + p_y * p_y * ss) / s2
+            cxy = (rt - p_y * sr - p_x * st + p_x * p_y * ss) / s2
+            sx, sy = math.sqrt(max(vx, 0.0)), math.sqrt(max(vy, 0.0))
         else:
             p_x = p_y = 0.0
             sx = sy = math.inf
