@@ -24,7 +24,7 @@ from scipy.optimize import least_squares
 from lps.conventions import euler_from_rotation, rot_z
 from lps.errors import ConfigError, LpsError
 from lps.pose._result import PoseCandidate, candidate, same_pose
-from lps.pose.crb import fisher_information, information_matrices, invert_free
+from lps.pose.crb import _drot, fisher_information, information_matrices, invert_free
 
 __all__ = ["refine", "ml_candidates", "ml_covariance", "check_constraints"]
 
@@ -67,6 +67,14 @@ def _rotvec_matrix(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
 
 
+def _right_jacobian(w: np.ndarray) -> np.ndarray:
+    th = float(np.sqrt(w @ w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-6:
+        return np.eye(3) - 0.5 * K + K @ K / 6.0
+    return np.eye(3) - ((1.0 - np.cos(th)) / th**2) * K + ((th - np.sin(th)) / th**3) * (K @ K)
+
+
 def _whitener(W: np.ndarray) -> np.ndarray:
     """L_i with L_i.T L_i = W_i, so that |L_i r_i|^2 = r_i.T W_i r_i."""
     return np.swapaxes(np.linalg.cholesky(W), 1, 2)
@@ -105,8 +113,31 @@ def refine(beacons_m, image_points_mm, h_ap_mm, start: PoseCandidate, W=None, co
         e = p + h_ap_mm * q[:, :2] / Z[:, None]
         return np.einsum("nab,nb->na", L, e).ravel()
 
+    def jac(u):
+        t, R = unpack(u)
+        d = b - t
+        q = d @ R
+        Z = np.where(q[:, 2] > 1e-9, q[:, 2], 1e-9)
+        de_dq = np.zeros((n, 2, 3))  # e = p + f q_xy / q_z
+        de_dq[:, 0, 0] = de_dq[:, 1, 1] = h_ap_mm / Z
+        de_dq[:, :, 2] = -h_ap_mm * q[:, :2] / (Z * Z)[:, None]
+        cols = [-R.T[None, :, :]]  # d q / d t
+        k = 2 if zfix is not None else 3
+        if zfix is not None:
+            cols = [-R.T[None, :, :2]]
+        if level:
+            cols.append((d @ _drot(u[k], "z"))[:, :, None])  # rows dRz.T (b - t)
+        else:
+            # R = R0 Exp(w): dq = [q]x Jr(w) dw with Jr the right Jacobian of SO(3)
+            qx = np.zeros((n, 3, 3))
+            qx[:, 0, 1], qx[:, 0, 2], qx[:, 1, 2] = -q[:, 2], q[:, 1], -q[:, 0]
+            qx -= np.swapaxes(qx, 1, 2)
+            cols.append(qx @ _right_jacobian(u[k:k + 3]))
+        dq = np.concatenate([np.broadcast_to(c, (n, 3, c.shape[2])) for c in cols], axis=2)
+        return np.einsum("nab,nbc,ncj->naj", L, de_dq, dq).reshape(2 * n, -1)
+
     method = "lm" if 2 * n >= len(u0) else "trf"
-    sol = least_squares(resid, u0, method=method, xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
+    sol = least_squares(resid, u0, jac=jac, method=method, xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
     t, R = unpack(sol.x)
     return candidate(b, p, t, R, h_ap_mm, "ml")
 

@@ -1,0 +1,173 @@
+"""Statistical efficiency of the pose solvers against the Cramér-Rao bound (writes docs/pose_efficiency.md).
+
+For each layout, ``trials`` noisy copies of the ideal image points (iid Gaussian, sigma per coordinate)
+are solved by every method; the table gives the position RMSE divided by the CRB's RMS position bound
+``sqrt(trace(CRB_xyz))`` (:func:`lps.pose.crb.pose_crb`). A ratio of 1 is an efficient estimator.
+
+Run: ``.venv/bin/python -m lps.pose.efficiency [--trials 500] [--seed 1] [--output docs/pose_efficiency.md]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from lps.constants import TABLE_3_1_BEACONS_M
+from lps.conventions import project, rotation_from_euler
+from lps.pose import solve
+from lps.pose.crb import pose_crb
+from lps.pose.pnp import solve_epnp
+
+H_AP_MM = 2.6
+METHODS_TABLE = ("aoa", "epnp_raw", "epnp", "ippe", "rpnp", "sqpnp", "ml")
+
+
+@dataclass(frozen=True)
+class Layout:
+    name: str
+    beacons_m: np.ndarray
+    position_m: np.ndarray
+    angles_rad: tuple[float, float, float]
+    sigma_mm: float
+    note: str
+
+    @property
+    def R(self):
+        return rotation_from_euler(*self.angles_rad)
+
+    @property
+    def level(self) -> bool:
+        return self.angles_rad[0] == 0.0 and self.angles_rad[1] == 0.0
+
+
+def layouts() -> list[Layout]:
+    sq = np.array([[0.5, 0.5, 2.5], [-0.5, 0.5, 2.5], [-0.5, -0.5, 2.5], [0.5, -0.5, 2.5]])
+    t31 = np.array(TABLE_3_1_BEACONS_M)
+    rng = np.random.default_rng(7)
+    six = np.column_stack([rng.uniform(-1.2, 1.2, 6), rng.uniform(-1.2, 1.2, 6), rng.uniform(2.3, 3.0, 6)])
+    ang = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    eight = np.column_stack([1.2 * np.cos(ang), 0.9 * np.sin(ang), np.full(8, 3.0)])
+    return [
+        Layout("ref16", sq, np.array([0.10, 0.35, 0.0]), (0.0, 0.0, 0.3), 1e-3,
+               "REFERENCES §4: 1 m square 2.5 m above, level receiver, sigma 1 um (CRB 16.0 mm)"),
+        Layout("table3.1", t31, np.array([0.30, 0.20, 0.0]), (0.0, 0.0, np.radians(120.0)), 1e-3,
+               "thesis Table 3.1 LEDs (3.4 m), level receiver, gamma 120 deg, sigma 1 um"),
+        Layout("six-nonplanar", six, np.array([0.2, -0.1, 0.3]), (np.radians(10), np.radians(-5), 0.8), 1e-3,
+               "6 beacons at 2.3-3.0 m, receiver tilted (10, -5) deg, sigma 1 um"),
+        Layout("eight-planar-tilted", eight, np.array([-0.3, 0.4, 0.0]), (np.radians(-15), np.radians(8), 2.0),
+               2e-3, "8 beacons on an ellipse at 3 m, receiver tilted (-15, 8) deg, sigma 2 um"),
+    ]
+
+
+def _estimate(method, L, p):
+    if method == "epnp_raw":
+        c = solve_epnp(L.beacons_m, p, H_AP_MM, refine=False)[0]
+        return c.position_m
+    r = solve(L.beacons_m, p, H_AP_MM, method=method, sigma_mm=L.sigma_mm)
+    return r.position_m if r.has_pose else None
+
+
+def applicable(method, L) -> str | None:
+    planar = np.linalg.svd(L.beacons_m - L.beacons_m.mean(0), compute_uv=False)[2] < 1e-9
+    if method == "aoa" and not L.level:
+        return "n/a (tilted)"
+    if method == "ippe" and not planar:
+        return "n/a (non-coplanar)"
+    return None
+
+
+def run(trials: int = 500, seed: int = 1, methods=METHODS_TABLE, layout_list=None) -> list[dict]:
+    """Per layout: CRB figures and, per method, RMSE / CRB ratio and the failure count."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for L in layout_list or layouts():
+        p0 = project(L.beacons_m, L.position_m, L.R, H_AP_MM)
+        crb = pose_crb(L.beacons_m, L.position_m, L.R, H_AP_MM, L.sigma_mm)
+        crb_level = pose_crb(L.beacons_m, L.position_m, L.R, H_AP_MM, L.sigma_mm, fixed=(3, 4))
+        bound = float(np.sqrt(np.trace(crb[:3, :3])))
+        bound_level = float(np.sqrt(np.trace(crb_level[:3, :3])))
+        noise = rng.normal(0.0, L.sigma_mm, (trials,) + p0.shape)
+        row = {"layout": L, "crb_mm": bound * 1e3, "crb_level_mm": bound_level * 1e3, "methods": {}}
+        for m in methods:
+            na = applicable(m, L)
+            if na:
+                row["methods"][m] = {"na": na}
+                continue
+            err, fails = [], 0
+            t0 = time.perf_counter()
+            for k in range(trials):
+                t = _estimate(m, L, p0 + noise[k])
+                if t is None:
+                    fails += 1
+                else:
+                    err.append(t - L.position_m)
+            e = np.array(err)
+            rmse = float(np.sqrt(np.mean(np.sum(e * e, axis=1)))) if len(e) else float("nan")
+            row["methods"][m] = {"rmse_mm": rmse * 1e3, "ratio": rmse / bound, "ratio_level": rmse / bound_level,
+                                 "fails": fails, "ms": (time.perf_counter() - t0) / trials * 1e3}
+        rows.append(row)
+    return rows
+
+
+def markdown(rows, trials, seed) -> str:
+    out = ["# Pose solvers against the Cramér-Rao bound", "",
+           "Generated by `.venv/bin/python -m lps.pose.efficiency "
+           f"--trials {trials} --seed {seed}` (lps/pose/efficiency.py); do not edit by hand.", "",
+           "Each cell: position RMSE / sqrt(trace CRB_xyz) over the trials (1.00 = efficient), with the RMSE "
+           "in mm. Image noise iid Gaussian per coordinate, f = h_ap = 2.6 mm. The CRB is the 6-DoF bound "
+           "(lps.pose.crb.pose_crb); for AoA, which knows the receiver is level, the ratio to the 4-DoF "
+           "level bound (alpha = beta = 0 known) is given in brackets. `epnp_raw` is OpenCV's EPnP alone, "
+           "`epnp` is EPnP + OpenCV LM polish (what `solve(method='epnp')` does). Failures (no pose) are "
+           "counted in `fail` and left out of the RMSE.", "",
+           "| layout | CRB 6-DoF (mm) | CRB level (mm) | " + " | ".join(METHODS_TABLE) + " |",
+           "|---|---|---|" + "---|" * len(METHODS_TABLE)]
+    for r in rows:
+        cells = []
+        for m in METHODS_TABLE:
+            d = r["methods"].get(m)
+            if d is None:
+                cells.append("")
+            elif "na" in d:
+                cells.append(d["na"])
+            else:
+                s = f"{d['ratio']:.3f} ({d['rmse_mm']:.2f} mm)"
+                if m == "aoa":
+                    s += f" [{d['ratio_level']:.3f}]"
+                if d["fails"]:
+                    s += f", fail {d['fails']}"
+                cells.append(s)
+        out.append(f"| {r['layout'].name} | {r['crb_mm']:.2f} | {r['crb_level_mm']:.2f} | " + " | ".join(cells) + " |")
+    out += ["", "Layouts:", ""]
+    for r in rows:
+        L = r["layout"]
+        out.append(f"- **{L.name}**: {L.note}; receiver at {np.round(L.position_m, 3).tolist()} m, angles "
+                   f"{np.round(np.degrees(L.angles_rad), 1).tolist()} deg; beacons "
+                   f"{np.round(L.beacons_m, 3).tolist()}.")
+    out += ["", f"{trials} trials per layout, seed {seed}. Mean solve time per trial (ms, this machine, shared): "
+            + "; ".join(f"{m} {np.mean([r['methods'][m]['ms'] for r in rows if 'ms' in r['methods'].get(m, {})]):.1f}"
+                        for m in METHODS_TABLE), ""]
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m lps.pose.efficiency", description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--output", default="docs/pose_efficiency.md", help="'-' for stdout")
+    a = ap.parse_args(argv)
+    text = markdown(run(a.trials, a.seed), a.trials, a.seed)
+    if a.output == "-":
+        sys.stdout.write(text)
+    else:
+        with open(a.output, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        print(f"wrote {a.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
