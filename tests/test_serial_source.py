@@ -23,6 +23,7 @@ def board(tmp_path):
 
     def make(**kw):
         kw.setdefault("rate_hz", 40.0)
+        kw.setdefault("backlog_frames", 64)     # a loaded test machine may stall the reader for a while
         b = BoardEmulator(GEN, link_path=str(tmp_path / "board"), seed=3, **kw)
         boards.append(b)
         return b
@@ -63,9 +64,13 @@ def _matches_generator(f):
 
 
 def test_frames_arrive_through_pyserial(board, receiver):
-    b = board().start()
+    b = board()
+    b.pause()                       # frames sent before the port is opened are flushed by pyserial's open
+    b.start()
     assert os.path.realpath(b.port) == b.device_path and b.device_path.startswith("/dev/")
     rx = receiver(b.port)
+    assert rx.poll(timeout_s=0.1) is None and rx.connected
+    b.resume()
     frames = _take(rx, 8)
     seqs = [f.frame_seq for f in frames]
     assert seqs == list(range(seqs[0], seqs[0] + 8))          # nothing lost on a clean line
@@ -139,8 +144,11 @@ def test_missing_port_is_retried_quietly(tmp_path, receiver):
 def test_sequence_number_is_unwrapped(board, receiver):
     b = board()
     b.seq = 2**32 - 2
+    b.pause()
     b.start()
     rx = receiver(b.port)
+    assert rx.poll(timeout_s=0.1) is None and rx.connected
+    b.resume()
     seqs = [f.frame_seq for f in _take(rx, 4)]
     assert seqs == [2**32 - 2, 2**32 - 1, 2**32, 2**32 + 1]
 
@@ -179,3 +187,18 @@ def test_emulate_command_serves_a_port(tmp_path, receiver, capsys):
     assert not t.is_alive()
     out = capsys.readouterr().out.split()
     assert out and out[0].startswith("/dev/")
+
+
+def test_waiting_does_not_spin(board, receiver, tmp_path):
+    # a busy loop would burn about the whole wait in CPU time; blocking reads and waits burn almost none
+    rx = receiver(str(tmp_path / "absent"), reconnect_s=0.05)
+    cpu = time.process_time()
+    assert rx.poll(timeout_s=0.6) is None
+    assert time.process_time() - cpu < 0.3
+    b = board()
+    b.pause()
+    b.start()
+    rx = receiver(b.port)
+    cpu = time.process_time()
+    assert rx.poll(timeout_s=0.6) is None and rx.connected
+    assert time.process_time() - cpu < 0.3

@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import os
 import select
+import signal
 import sys
 import threading
 import time
@@ -311,14 +312,17 @@ def main(argv: list[str] | None = None) -> int:
         dev = BeaconControllerEmulator(n_channels=args.channels, link_path=args.link,
                                        corrupt_rate=args.corrupt, seed=args.seed)
         what = f"beacon controller emulator, {args.channels} outputs"
+    done = threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda *_: done.set())   # a supervisor's stop: clean up the link too
     dev.start()
     try:
         print(dev.device_path, flush=True)
         link = f" (link {args.link})" if args.link else ""
         print(f"{what} on {dev.device_path}{link}; Ctrl-C to stop", file=sys.stderr, flush=True)
         end = None if args.duration is None else time.monotonic() + args.duration
-        while end is None or time.monotonic() < end:
-            time.sleep(0.2 if end is None else max(0.0, min(0.2, end - time.monotonic())))
+        while not done.is_set() and (end is None or time.monotonic() < end):
+            done.wait(0.2 if end is None else max(0.0, min(0.2, end - time.monotonic())))
     except KeyboardInterrupt:
         pass
     finally:

@@ -3,8 +3,8 @@
 It keeps the state a controller keeps (per-output code, code index and shift; the common carrier;
 armed or not; error counters), NAKs damaged or invalid requests, refuses configuration changes while
 armed, and counts emissions when ``sync_pulse()`` is called while armed. Faults for tests:
-``corrupt_next(n)`` damages the next ``n`` requests on the line (a byte flipped as they arrive), and
-``corrupt_rate`` does so at random. A partial request followed by ``inter_byte_timeout_s`` of silence is
+``corrupt_next(n)`` damages the next ``n`` requests on the line (a byte flipped as they arrive),
+``corrupt_rate`` does so at random, and ``hang()`` makes the firmware stop answering. A partial request followed by ``inter_byte_timeout_s`` of silence is
 dropped, as UART firmware does.
 
 ``lps emulate --device beacon-controller [--link PATH]`` runs one until Ctrl-C.
@@ -54,6 +54,7 @@ class BeaconControllerEmulator:
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._corrupt_next = 0
+        self._silent = False
         # controller state
         self.outputs = [_Output() for _ in range(n_channels)]
         self.carrier: tuple[int, int, int, str] | None = None   # (f_c, f_s, N_c, shape)
@@ -99,6 +100,10 @@ class BeaconControllerEmulator:
         with self._lock:
             self._corrupt_next += n
 
+    def hang(self, silent: bool = True) -> None:
+        """Firmware stops answering (requests are read and ignored) until ``hang(False)``."""
+        self._silent = silent
+
     def sync_pulse(self) -> bool:
         """A sync pulse reaches the controller; True if it starts an emission (armed)."""
         with self._lock:
@@ -134,6 +139,8 @@ class BeaconControllerEmulator:
                 continue
             except OSError:                       # EIO while no one holds the slave open
                 self._stop.wait(0.01)
+                continue
+            if self._silent:
                 continue
             with self._lock:
                 if data and (self._corrupt_next > 0 or (self.corrupt_rate and self._rng.random() < self.corrupt_rate)):
