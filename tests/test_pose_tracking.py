@@ -1,0 +1,70 @@
+"""PoseTracker: tightly coupled EKF on image points with chi-square gating."""
+
+import numpy as np
+
+from lps.conventions import project, rotation_from_euler
+from lps.pose.tracking import GATE_CHI2_2DOF_99, PoseTracker
+
+B = np.array([[1.33, 0.66, 3.4], [1.33, 1.33, 3.4], [0.66, 1.33, 3.4], [0.66, 0.66, 3.4],
+              [1.0, 1.0, 3.2]])
+
+
+def truth(ts):
+    t = np.array([0.3 + 0.1 * ts, 0.5 + 0.05 * ts, 0.0])
+    return t, rotation_from_euler(0.02, -0.01, 0.5 + 0.1 * ts)
+
+
+def test_gate_value():
+    assert abs(GATE_CHI2_2DOF_99 - 9.2103) < 1e-3
+
+
+def test_tracks_and_rejects_outliers():
+    rng = np.random.default_rng(0)
+    sigma = 2e-3
+    trk = PoseTracker(2.6, accel_std_m_s2=0.05, ang_accel_std_rad_s2=0.05)
+    errs, rejected_outlier = [], 0
+    for k in range(60):
+        ts = 0.1 * k
+        t, R = truth(ts)
+        p = project(B, t, R, 2.6) + rng.normal(0, sigma, (len(B), 2))
+        if k % 10 == 5:
+            p[2] += 0.2  # a reflection: 0.2 mm off, 100 sigma
+        if k % 7 == 3:
+            p[4] = np.nan  # not detected
+        r = trk.update(ts, B, p, sigma)
+        assert r.status == "ok", r.reason
+        if k % 10 == 5 and k > 0:
+            rejected_outlier += (2 in trk.last_rejected) and not r.used[2]
+        if k >= 20:
+            errs.append(np.linalg.norm(r.position_m - t))
+    assert rejected_outlier == 6
+    assert trk.rejections >= 6
+    assert trk.rejections <= 6 + 10  # few false rejections of good points (1 % each)
+    assert np.sqrt(np.mean(np.square(errs))) < 0.05
+    assert r.covariance.shape == (6, 6) and np.all(np.isfinite(r.covariance))
+
+
+def test_updates_with_two_beacons_and_reinitialises():
+    sigma = 1e-3
+    trk = PoseTracker(2.6)
+    t, R = truth(0.0)
+    assert not trk.initialised
+    r = trk.update(0.0, B, project(B, t, R, 2.6), sigma)
+    assert r.status == "ok" and trk.initialised
+    p = project(B, t, R, 2.6)
+    p[2:] = np.nan
+    r = trk.update(0.1, B, p, sigma)  # tightly coupled: two beacons still update
+    assert r.status == "ok" and r.used.sum() == 2
+    # the receiver jumps: every point fails the gate; after 3 such updates the tracker re-initialises
+    t2 = t + [0.6, -0.3, 0.0]
+    for k in range(3):
+        r = trk.update(0.2 + 0.1 * k, B, project(B, t2, R, 2.6), sigma)
+    assert "re-initialised" in r.reason
+    assert np.linalg.norm(r.position_m - t2) < 1e-3
+
+
+def test_first_update_without_fix_is_no_fix():
+    trk = PoseTracker(2.6)
+    p = np.full((len(B), 2), np.nan)
+    r = trk.update(0.0, B, p, 1e-3)
+    assert r.status == "no_fix" and not trk.initialised
