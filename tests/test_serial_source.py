@@ -50,11 +50,9 @@ def _take(rx, n, timeout_s=5.0):
     out = []
     end = time.monotonic() + timeout_s
     while len(out) < n and time.monotonic() < end:
-        f = rx.poll(timeout_s=0.5)
-        if f is not None:
-            out.append(f)
-    assert len(out) == n, f"got {len(out)} of {n} frames; stats {rx.stats()}"
-    return out
+        out.extend(rx.poll(timeout_s=0.5))
+    assert len(out) >= n, f"got {len(out)} of {n} frames; stats {rx.stats}"
+    return out[:n]
 
 
 def _matches_generator(f):
@@ -69,7 +67,7 @@ def test_frames_arrive_through_pyserial(board, receiver):
     b.start()
     assert os.path.realpath(b.port) == b.device_path and b.device_path.startswith("/dev/")
     rx = receiver(b.port)
-    assert rx.poll(timeout_s=0.1) is None and rx.connected
+    assert rx.next_frame(timeout_s=0.1) is None and rx.connected
     b.resume()
     frames = _take(rx, 8)
     seqs = [f.frame_seq for f in frames]
@@ -78,7 +76,7 @@ def test_frames_arrive_through_pyserial(board, receiver):
         assert f.source_kind == "serial" and f.receiver_id == "rx7" and f.samples.shape == (3, N)
         _matches_generator(f)
     assert frames[1].acq_time_ns > frames[0].acq_time_ns     # board clock advances
-    st = rx.stats()
+    st = rx.stats
     assert st["connected"] and st["connects"] == 1 and st["crc_errors"] == 0
 
 
@@ -90,7 +88,7 @@ def test_corruption_on_the_line_is_counted_and_never_yielded(board, receiver):
     assert not got & b.corrupted_seqs
     for f in frames:
         _matches_generator(f)
-    st = rx.stats()
+    st = rx.stats
     assert b.frames_corrupted > 0
     assert st["crc_errors"] + st["header_errors"] > 0 and st["resyncs"] > 0 and st["bytes_discarded"] > 0
     # frames keep coming after damaged ones
@@ -105,17 +103,17 @@ def test_unplug_and_replug_reconnects_and_frames_resume(board, receiver):
     b.unplug()
     assert not os.path.lexists(b.port)                        # the port is gone, as when a cable is pulled
     end = time.monotonic() + 3.0
-    while rx.stats()["disconnects"] == 0 and time.monotonic() < end:
-        rx.poll(timeout_s=0.1)                                # frames already in flight may still come
-    assert rx.stats()["disconnects"] == 1 and not rx.connected
-    assert rx.poll(timeout_s=0.3) is None                     # waits, does not fail, while unplugged
-    assert rx.stats()["open_failures"] >= 1
+    while rx.stats["disconnects"] == 0 and time.monotonic() < end:
+        rx.next_frame(timeout_s=0.1)                                # frames already in flight may still come
+    assert rx.stats["disconnects"] == 1 and not rx.connected
+    assert rx.next_frame(timeout_s=0.3) is None                     # waits, does not fail, while unplugged
+    assert rx.stats["open_failures"] >= 1
     b.replug()
     after = _take(rx, 3)
     assert after[0].frame_seq > before[-1].frame_seq
     for f in after:
         _matches_generator(f)
-    st = rx.stats()
+    st = rx.stats
     assert st["reconnects"] == 1 and st["connected"]
     assert events[0] == "connected" and "disconnected" in events and events[-1] == "connected"
     assert events.count("open_failed") == 1                  # one event per outage, not per attempt
@@ -127,9 +125,9 @@ def test_paused_board_times_out_then_resumes(board, receiver):
     _take(rx, 2)
     b.pause()
     time.sleep(0.1)
-    while rx.poll(timeout_s=0.05) is not None:                 # drain what was in flight
+    while rx.next_frame(timeout_s=0.05) is not None:                 # drain what was in flight
         pass
-    assert rx.poll(timeout_s=0.2) is None and rx.connected
+    assert rx.next_frame(timeout_s=0.2) is None and rx.connected
     b.resume()
     _take(rx, 2)
 
@@ -137,8 +135,8 @@ def test_paused_board_times_out_then_resumes(board, receiver):
 def test_missing_port_is_retried_quietly(tmp_path, receiver):
     events = []
     rx = receiver(str(tmp_path / "nothing"), on_event=lambda kind, detail: events.append(kind))
-    assert rx.poll(timeout_s=0.3) is None
-    assert rx.stats()["open_failures"] >= 2 and events == ["open_failed"]
+    assert rx.next_frame(timeout_s=0.3) is None
+    assert rx.stats["open_failures"] >= 2 and events == ["open_failed"]
 
 
 def test_sequence_number_is_unwrapped(board, receiver):
@@ -147,7 +145,7 @@ def test_sequence_number_is_unwrapped(board, receiver):
     b.pause()
     b.start()
     rx = receiver(b.port)
-    assert rx.poll(timeout_s=0.1) is None and rx.connected
+    assert rx.next_frame(timeout_s=0.1) is None and rx.connected
     b.resume()
     seqs = [f.frame_seq for f in _take(rx, 4)]
     assert seqs == [2**32 - 2, 2**32 - 1, 2**32, 2**32 + 1]
@@ -193,12 +191,26 @@ def test_waiting_does_not_spin(board, receiver, tmp_path):
     # a busy loop would burn about the whole wait in CPU time; blocking reads and waits burn almost none
     rx = receiver(str(tmp_path / "absent"), reconnect_s=0.05)
     cpu = time.process_time()
-    assert rx.poll(timeout_s=0.6) is None
+    assert rx.next_frame(timeout_s=0.6) is None
     assert time.process_time() - cpu < 0.3
     b = board()
     b.pause()
     b.start()
     rx = receiver(b.port)
     cpu = time.process_time()
-    assert rx.poll(timeout_s=0.6) is None and rx.connected
+    assert rx.next_frame(timeout_s=0.6) is None and rx.connected
     assert time.process_time() - cpu < 0.3
+
+
+def test_service_style_polling(board, receiver):
+    # services/acquisition.py ticks at 100 Hz: poll(timeout=0.005) -> list, stats -> numbers for gauges
+    b = board().start()
+    rx = receiver(b.port)
+    got = []
+    end = time.monotonic() + 5.0
+    while len(got) < 5 and time.monotonic() < end:
+        batch = rx.poll(timeout=0.005)
+        assert isinstance(batch, list)
+        got.extend(batch)
+    assert len(got) >= 5 and all(f.source_kind == "serial" for f in got)
+    assert all(isinstance(float(v), float) for v in rx.stats.values()) and rx.stats["connected"] == 1

@@ -9,7 +9,8 @@ Reads block with a short timeout, so the loop never spins.
 Example (with the pseudo-terminal emulator standing in for the board)::
 
     with BoardEmulator(rate_hz=2).start() as board, SerialReceiver(board.port, "rx0") as rx:
-        frame = rx.poll(timeout_s=2.0)      # RawFrameData(source_kind="serial") or None
+        frame = rx.next_frame(timeout_s=2.0)   # RawFrameData(source_kind="serial") or None
+        frames = rx.poll(timeout_s=0.0)        # whatever else has arrived (a list, maybe empty)
 """
 
 from __future__ import annotations
@@ -54,8 +55,9 @@ class SerialReceiver:
 
     Notes
     -----
-    ``frame_seq`` is unwrapped across the wire's u32 wrap. ``stats()`` holds the decoder counters plus
-    ``connects``, ``disconnects``, ``reconnects``, ``open_failures`` and ``connected``.
+    ``frame_seq`` is unwrapped across the wire's u32 wrap. ``stats`` (a property) holds the decoder
+    counters plus ``connects``, ``disconnects``, ``reconnects``, ``open_failures`` and ``connected``;
+    ``last_error`` the text of the last link error.
     """
 
     def __init__(self, port_url: str, receiver_id: str, baudrate: int = 921_600, reconnect_s: float = 0.5,
@@ -102,11 +104,13 @@ class SerialReceiver:
     def connected(self) -> bool:
         return self._ser is not None
 
-    def stats(self) -> dict:
-        out: dict = dict(self.decoder.stats())
+    @property
+    def stats(self) -> dict[str, int]:
+        """Numbers only (service gauges): decoder counters, link counters, ``connected`` 0/1."""
+        out = dict(self.decoder.stats())
         out.update(connects=self.connects, disconnects=self.disconnects,
                    reconnects=max(0, self.connects - 1), open_failures=self.open_failures,
-                   connected=self.connected, last_error=self.last_error)
+                   connected=int(self.connected))
         return out
 
     def _event(self, kind: str, detail: str) -> None:
@@ -159,36 +163,61 @@ class SerialReceiver:
             changes["acq_time_ns"] = time.time_ns()
         return replace(frame, **changes) if changes else frame
 
-    def poll(self, timeout_s: float | None = None) -> RawFrameData | None:
-        """Next frame, or None if none arrived within ``timeout_s`` (None: wait until one does or close())."""
+    def _set_read_timeout(self, wait_s: float) -> None:
+        # pyserial reconfigures the port when its timeout changes: only touch it when it really differs
+        wait_s = max(0.001, min(self.read_timeout_s, wait_s))
+        if abs((self._ser.timeout or 0.0) - wait_s) > 5e-4:
+            self._ser.timeout = wait_s
+
+    def _fill(self, timeout_s: float | None) -> None:
+        """Read until at least one frame is ready, ``timeout_s`` passes (None: forever) or close()."""
         deadline = None if timeout_s is None else time.monotonic() + max(0.0, timeout_s)
-        while not self._ready:
-            if self._closed.is_set():
-                return None
+        first = True
+        while not self._ready and not self._closed.is_set():
             now = time.monotonic()
-            if deadline is not None and now >= deadline:
-                return None
+            if deadline is not None and now >= deadline and not first:
+                return
+            first = False
+            remaining = self.read_timeout_s if deadline is None else max(0.0, deadline - now)
             if self._ser is None:
                 if now >= self._next_open and self._try_open():
+                    first = True                  # read at least once on the fresh port
                     continue
-                wait = self._next_open - now
-                if deadline is not None:
-                    wait = min(wait, deadline - now)
-                self._closed.wait(max(wait, 0.001))
+                self._closed.wait(max(0.0, min(self._next_open - now, remaining)))
                 continue
             try:
-                data = self._ser.read(max(1, self._ser.in_waiting))
+                waiting = self._ser.in_waiting
+                if not waiting:
+                    self._set_read_timeout(remaining)
+                data = self._ser.read(max(1, waiting))
             except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
                 # TypeError/AttributeError: pyserial's fd vanished under a concurrent close()
                 self._drop_link(None if self._closed.is_set() else f"read failed: {exc}")
                 continue
             if data:
                 self._ready.extend(self._unwrap(f) for f in self.decoder.feed(data))
-        return self._ready.popleft()
+
+    def poll(self, timeout_s: float | None = 0.0, *, timeout: float | None = None) -> list[RawFrameData]:
+        """Every frame decoded so far, waiting up to ``timeout_s`` for the first (None: until one comes).
+
+        Returns an empty list when nothing arrived in time (or after ``close()``). ``timeout`` is an
+        alias of ``timeout_s``.
+        """
+        if timeout is not None:
+            timeout_s = timeout
+        self._fill(timeout_s)
+        out = list(self._ready)
+        self._ready.clear()
+        return out
+
+    def next_frame(self, timeout_s: float | None = None) -> RawFrameData | None:
+        """The next frame, or None if none arrived within ``timeout_s`` (None: until one does or close())."""
+        self._fill(timeout_s)
+        return self._ready.popleft() if self._ready else None
 
     def __iter__(self) -> Iterator[RawFrameData]:
         """Frames until ``close()``; waits through disconnects."""
         while not self._closed.is_set():
-            frame = self.poll(timeout_s=0.5)
+            frame = self.next_frame(timeout_s=0.5)
             if frame is not None:
                 yield frame
