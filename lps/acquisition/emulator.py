@@ -15,7 +15,8 @@ callable ``generator(seq) -> RawFrameData`` (the simulator's front end can be pl
 Like a USB CDC device nobody reads, frames that do not fit the pty's buffer are dropped whole
 (``frames_dropped``), never half-written.
 
-``lps emulate --rate HZ [--corrupt P] [--link PATH]`` runs one until Ctrl-C.
+``lps emulate --rate HZ [--corrupt P] [--link PATH] [--config deploy.toml --receiver rx0]`` runs one
+until Ctrl-C (with ``--config``, the frames are the simulator's, see ``simulated_frames``).
 """
 
 from __future__ import annotations
@@ -69,6 +70,26 @@ class SineFrames:
         return RawFrameData(self.receiver_id, seq, 0, codes.astype(np.int16), self.gains.copy(),
                             sample_rate_hz=self.sample_rate_hz, adc_offset=self.adc_offset,
                             adc_full_scale=float(C.ADC_FULL_SCALE), source_kind="emulator")
+
+
+def simulated_frames(config_path: str | None, receiver_id: str = "rx0") -> FrameGenerator:
+    """A generator fed by the simulator: frame ``seq`` of receiver ``receiver_id`` of a deployment TOML.
+
+    The board then sends exactly what ``lps.acquisition.sim_source.SimulatedReceiver`` would publish
+    (optical world, front end, AGC), so the serial path can be run against the simulated cell.
+    """
+    from lps.acquisition.sim_source import SimulatedReceiver
+    from lps.beacons.cell import CellConfig
+    from lps.config import load_deployment
+
+    dep = load_deployment(config_path)
+    cell = CellConfig.from_dict(dep.table("cell"), source=str(dep.path))
+    receivers = dep.table("receivers")
+    if receiver_id not in receivers:
+        raise ConfigError(f"receivers.{receiver_id}", f"no such receiver in {dep.path} "
+                                                      f"(have: {', '.join(receivers) or 'none'})")
+    sim = SimulatedReceiver.from_config(receivers[receiver_id], cell, receiver_id=receiver_id, source=str(dep.path))
+    return lambda seq: sim.frame(seq)[0]
 
 
 class PtyDevice:
@@ -296,7 +317,9 @@ def main(argv: list[str] | None = None) -> int:
         "lps.acquisition.board_protocol) or a beacon controller (lps.beacons.controller_protocol)."))
     ap.add_argument("--device", choices=("board", "beacon-controller"), default="board")
     ap.add_argument("--rate", type=float, default=1.0 / C.SYNC_PERIOD_S, help="frames per second (board)")
-    ap.add_argument("--samples", type=int, default=11_510, help="samples per channel and frame (board)")
+    ap.add_argument("--samples", type=int, default=11_510, help="samples per channel and frame (board, sine)")
+    ap.add_argument("--config", help="deployment TOML: send the simulator's frames of --receiver instead of sines")
+    ap.add_argument("--receiver", default="rx0", help="simulated receiver of --config (default rx0)")
     ap.add_argument("--corrupt", type=float, default=0.0, help="probability per frame of a corruption")
     ap.add_argument("--link", help="also make a symlink at PATH pointing at the device")
     ap.add_argument("--channels", type=int, default=4, help="beacon outputs of the controller")
@@ -304,9 +327,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
     args = ap.parse_args(argv)
     if args.device == "board":
-        dev = BoardEmulator(SineFrames(args.samples), rate_hz=args.rate, corrupt_rate=args.corrupt,
-                            link_path=args.link, seed=args.seed)
-        what = f"board emulator, {args.rate:g} frames/s of {args.samples} samples"
+        if args.config:
+            gen = simulated_frames(args.config, args.receiver)
+            what = f"board emulator, {args.rate:g} frames/s simulated for {args.receiver} of {args.config}"
+        else:
+            gen = SineFrames(args.samples)
+            what = f"board emulator, {args.rate:g} frames/s of {args.samples}-sample sines"
+        dev = BoardEmulator(gen, rate_hz=args.rate, corrupt_rate=args.corrupt, link_path=args.link, seed=args.seed)
     else:
         from lps.beacons.controller_emulator import BeaconControllerEmulator
         dev = BeaconControllerEmulator(n_channels=args.channels, link_path=args.link,
