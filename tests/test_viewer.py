@@ -12,22 +12,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import rerun as rr
+from mcap.writer import Writer
+from rerun.chunk import RrdReader
 
-rr = pytest.importorskip("rerun")
-from mcap.writer import Writer  # noqa: E402
-from rerun.chunk import RrdReader  # noqa: E402
-
-from lps.conventions import rotation_from_euler  # noqa: E402
-from lps.errors import RecordingError  # noqa: E402
-from lps.msg import file_descriptor_set, pb  # noqa: E402
-from lps.viewer.blueprint import default_blueprint  # noqa: E402
-from lps.viewer.logger import (  # noqa: E402
+from lps.conventions import rotation_from_euler
+from lps.errors import RecordingError
+from lps.msg import file_descriptor_set, pb
+from lps.viewer.blueprint import default_blueprint
+from lps.viewer.logger import (
     ViewerLogger,
     beam_cone_strips,
     covariance_ellipse_points,
     covariance_ellipsoid,
 )
-from lps.viewer.mcap_source import McapSource  # noqa: E402
+from lps.viewer.mcap_source import McapSource
 
 ROOT = Path(__file__).resolve().parents[1]
 T0 = 1_700_000_000_000_000_000
@@ -177,7 +176,7 @@ EXPECTED = {
     "world/rx/rx1/fix/aoa", "world/rx/rx1/fix/aoa/body", "world/rx/rx1/fix/aoa/covariance",
     "world/rx/rx1/trajectory/aoa", "world/rx/rx1/truth", "world/rx/rx1/trajectory/truth",
     "world/fusion/robot/fused", "world/fusion/robot/fused/covariance", "world/fusion/robot/us",
-    "world/fusion/robot/us/covariance",
+    "world/fusion/robot/us/covariance", "world/fusion/robot/trajectory",
     "sensor/rx1/photodiode", "sensor/rx1/quadrants", "sensor/rx1/aperture", "sensor/rx1/image_points",
     "sensor/rx1/image_points/uncertainty", "sensor/rx1/truth",
     "correlation/rx1/b0/s", "correlation/rx1/b0/r", "correlation/rx1/b0/t", "correlation/rx1/b0/peak",
@@ -285,27 +284,45 @@ def test_traces_are_decimated(logged):
     assert rrd.rows("metrics/snr_db/rx1/b0") == N_FRAMES
 
 
+def test_trajectories_are_decimated_and_bounded(logged, tmp_path):
+    _, rrd = logged
+    # Re-logged at most at 2 Hz: at frames 1 and 6 (frame 5 has no aoa fix).
+    assert [len(s[0]) for s in rrd.column("world/rx/rx1/trajectory/aoa", "strips")] == [2, 6]
+    assert [len(s[0]) for s in rrd.column("world/rx/rx1/trajectory/truth", "strips")] == [2, 7]
+    path = tmp_path / "bounded.rrd"
+    _log_all(path, [m for m in make_messages() if m[0].endswith("/truth")], trajectory_len=3,
+             trajectory_rate_hz=0.0)
+    strips = Rrd(path).column("world/rx/rx1/trajectory/truth", "strips")
+    assert [len(s[0]) for s in strips] == [2] + [3] * (N_FRAMES - 2)
+    np.testing.assert_allclose(strips[-1][0], [truth_pose(k)[0] for k in range(N_FRAMES - 3, N_FRAMES)], atol=1e-6)
+
+
 def test_covariance_ellipsoid_in_receiver_frame(logged):
     _, rrd = logged
     half = rrd.column("world/rx/rx1/fix/aoa/covariance", "half_sizes")[0][0]
     assert sorted(np.round(half, 9)) == pytest.approx([0.01, 0.02, 0.03])
     pose = rrd.column("world/rx/rx1/fix/aoa", "mat3x3")
-    pos, rot = truth_pose(0)
+    _, rot = truth_pose(0)
     R = rotation_from_euler(*(rot + [0.0, 0.0, math.radians(2.0)]))
-    M = np.array(pose[0][0]).reshape(3, 3)
-    assert np.allclose(M, R) or np.allclose(M.T, R)  # rerun stores mat3x3 column-major
+    M = np.array(pose[0][0]).reshape(3, 3).T  # rerun stores mat3x3 column-major
+    assert not np.allclose(R, R.T)
+    np.testing.assert_allclose(M, R, atol=1e-6)
+
+
+def _texts(rrd, entity: str) -> list[str]:
+    return [t for row in rrd.column(entity, "text") for t in row]
 
 
 def test_text_log(logged):
     _, rrd = logged
-    beacons = " | ".join(sum(rrd.column("log/rx1/beacons", "text"), []))
+    beacons = " | ".join(_texts(rrd, "log/rx1/beacons"))
     assert "b3 not detected (below threshold)" in beacons and "b3 detected again" in beacons
     assert rrd.rows("log/rx1/beacons") == 2
-    fix = " | ".join(sum(rrd.column("log/rx1/fix", "text"), []))
+    fix = " | ".join(_texts(rrd, "log/rx1/fix"))
     assert "FIX_NO_FIX (too few beacons)" in fix and "FIX_OK" in fix
-    status = " | ".join(sum(rrd.column("log/status", "text"), []))
+    status = " | ".join(_texts(rrd, "log/status"))
     assert "errors 0 -> 2" in status and "core=2" in status and rrd.rows("log/status") == 1
-    assert "AGC saturated" in sum(rrd.column("log/events", "text"), [])[0]
+    assert "AGC saturated" in _texts(rrd, "log/events")[0]
 
 
 def test_image_points_and_truth(logged):
@@ -366,14 +383,14 @@ def run_view(*args, env=None):
     env.pop("WAYLAND_DISPLAY", None)
     env["RERUN"] = "on"
     return subprocess.run([sys.executable, "-m", "lps", "view", *map(str, args)], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=120, check=False)
 
 
 def test_mcap_source_decodes_with_the_files_schemas(mcap_file):
     src = McapSource(mcap_file)
     items = list(src)
     assert len(items) == len(make_messages()) and src.summary.complete and not src.summary.undecodable
-    topic, t, msg = next(i for i in items if i[0] == "lps/v1/rx/rx1/fix/aoa")
+    _, _, msg = next(i for i in items if i[0] == "lps/v1/rx/rx1/fix/aoa")
     assert msg.DESCRIPTOR.full_name == "lps.v1.Fix" and not isinstance(msg, pb.Fix)  # a dynamic class
     assert msg.frame.receiver_id == "rx1"
 

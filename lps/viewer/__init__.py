@@ -21,15 +21,25 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Self
 from urllib.parse import quote
 
 from lps.errors import LpsError
 
-__all__ = ["ViewerLogger", "default_blueprint", "McapSource", "serve_web", "WebViewer", "rerun_executable",
-           "spawn_viewer", "free_port"]
+__all__ = [
+    "McapSource",
+    "ViewerLogger",
+    "WebViewer",
+    "default_blueprint",
+    "free_port",
+    "rerun_executable",
+    "serve_web",
+    "spawn_viewer",
+]
 
 _WILDCARD = {"0.0.0.0", "::", ""}
 
@@ -129,7 +139,7 @@ class WebViewer:
             p.kill()
             p.wait(timeout_s)
 
-    def __enter__(self) -> WebViewer:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -171,20 +181,19 @@ def serve_web(recording, bind: str = "127.0.0.1", web_port: int = 9090, grpc_por
         raise LpsError(f"the rerun gRPC server did not start on {bind}:{grpc_port}")
     grpc_url = f"rerun+http://{host}:{grpc_port}/proxy"
     env = dict(os.environ, RERUN_APP_ONLY="true")  # a helper process: no analytics opt-in prompt
-    proc = subprocess.Popen(
-        [rerun_executable(), "--serve-web", "--bind", bind, "--web-viewer-port", str(web_port), grpc_url],
-        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
-    if not _wait_listening(_probe_host(bind), web_port, timeout_s, proc):
-        err = ""
-        if proc.poll() is not None:
-            err = (proc.stderr.read() or b"").decode(errors="replace").strip().splitlines()[-1:] or [""]
-            err = f": {err[0]}"
-        else:
-            proc.kill()
-            proc.wait()
-        raise LpsError(f"the rerun web viewer did not start on {bind}:{web_port}{err}")
-    # stderr is no longer read: let it go to our stderr's place instead of filling a pipe.
-    proc.stderr.close()
+    # The child's log goes to a temporary file (a pipe nobody reads would fill up or break).
+    with tempfile.TemporaryFile() as log:  # the child keeps its own descriptor after we close ours
+        proc = subprocess.Popen(
+            [rerun_executable(), "--serve-web", "--bind", bind or "0.0.0.0", "--web-viewer-port", str(web_port), grpc_url],
+            stdin=subprocess.DEVNULL, stdout=log, stderr=log, env=env)
+        if not _wait_listening(_probe_host(bind), web_port, timeout_s, proc):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            log.seek(0)
+            lines = log.read().decode(errors="replace").strip().splitlines()
+            raise LpsError(f"the rerun web viewer did not start on {bind}:{web_port}"
+                           + (f": {lines[-1]}" if lines else ""))
     web_url = f"http://{host}:{web_port}/?url={quote(grpc_url, safe='')}"
     return WebViewer(grpc_url, web_url, bind, grpc_port, web_port, proc)
 

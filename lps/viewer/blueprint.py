@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 import rerun.blueprint as rrb
 
-__all__ = ["default_blueprint", "METRIC_PLOTS"]
+__all__ = ["METRIC_PLOTS", "default_blueprint"]
 
 # metrics/<kind> folder -> plot title
 METRIC_PLOTS = {

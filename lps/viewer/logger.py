@@ -48,10 +48,10 @@ from lps.errors import DecodeError
 
 __all__ = [
     "ViewerLogger",
-    "covariance_ellipsoid",
-    "covariance_ellipse_points",
     "beam_cone_strips",
     "circle_points",
+    "covariance_ellipse_points",
+    "covariance_ellipsoid",
 ]
 
 CHANNELS = ("v_sum", "v_LR", "v_BT")
@@ -234,6 +234,8 @@ class ViewerLogger:
         z = 0, 0.5 m margin) is drawn once a cell configuration arrives.
     trajectory_len : int
         Number of recent fixes kept in each trajectory line.
+    trajectory_rate_hz : float
+        Largest rate at which each trajectory line is re-logged (0: at every fix).
     join_buffer : int
         Number of frames kept to join fixes with ground truth on (receiver_id, frame_seq).
     n_sigma : float
@@ -256,13 +258,14 @@ class ViewerLogger:
 
     def __init__(self, recording: rr.RecordingStream, trace_rate_hz: float = 2.0, *,
                  room_m=None, trajectory_len: int = 500, join_buffer: int = 64, n_sigma: float = 1.0,
-                 cone_slant_m: float = 0.5, rate_window_s: float = 5.0):
+                 cone_slant_m: float = 0.5, rate_window_s: float = 5.0, trajectory_rate_hz: float = 2.0):
         if not trace_rate_hz > 0:
             raise ValueError(f"trace_rate_hz must be > 0, got {trace_rate_hz}")
         self.rec = recording
         self.trace_period_ns = int(1e9 / trace_rate_hz)
         self.room_m = None if room_m is None else (np.asarray(room_m[0], float), np.asarray(room_m[1], float))
         self.trajectory_len = int(trajectory_len)
+        self.trajectory_period_ns = int(1e9 / trajectory_rate_hz) if trajectory_rate_hz > 0 else 0
         self.join_buffer = int(join_buffer)
         self.n_sigma = float(n_sigma)
         self.cone_slant_m = float(cone_slant_m)
@@ -272,6 +275,7 @@ class ViewerLogger:
         self._rx: dict[str, _RxState] = {}
         self._beacon_rows: dict[str, int] = {}  # beacon id -> colour index, from the cell config
         self._trajectories: dict[tuple[str, str], deque] = {}
+        self._trajectory_logged: dict[tuple[str, str], int] = {}
         self._fix_times: dict[tuple[str, str], deque] = {}
         self._fix_status: dict[tuple[str, str], int] = {}
         self._bodies_seen: set[str] = set()
@@ -400,11 +404,15 @@ class ViewerLogger:
         self.rec.log(f"{path}/body", rr.Boxes3D(half_sizes=[half_sizes], centers=[(0.0, 0.0, -half_sizes[2])],
                                                 colors=[color], labels=[label], show_labels=False))
 
-    def _append_trajectory(self, rx: str, name: str, position: np.ndarray, color) -> None:
+    def _append_trajectory(self, rx: str, name: str, position: np.ndarray, color, now_ns: int,
+                           path: str | None = None) -> None:
         traj = self._trajectories.setdefault((rx, name), deque(maxlen=self.trajectory_len))
         traj.append(position)
-        if len(traj) >= 2:
-            self.rec.log(f"world/rx/{_part(rx)}/trajectory/{_part(name)}",
+        # The whole strip is re-logged each time: decimate, or the recording grows as len x rate.
+        last = self._trajectory_logged.get((rx, name))
+        if len(traj) >= 2 and (last is None or not 0 <= now_ns - last < self.trajectory_period_ns):
+            self._trajectory_logged[(rx, name)] = now_ns
+            self.rec.log(path or f"world/rx/{_part(rx)}/trajectory/{_part(name)}",
                          rr.LineStrips3D([np.array(traj)], colors=[color], radii=rr.Radius.ui_points(1.0)))
 
     def _on_fix(self, key: str, msg, t: int) -> None:
@@ -439,7 +447,7 @@ class ViewerLogger:
                 self.rec.log(f"{base}/covariance", rr.Ellipsoids3D(
                     centers=[centre], half_sizes=[half], quaternions=[rr.Quaternion(xyzw=q)],
                     colors=[color + (90,)], line_radii=rr.Radius.ui_points(0.5)))
-            self._append_trajectory(rx, method, position, color)
+            self._append_trajectory(rx, method, position, color, self._frame_time_ns(msg.frame, t))
             if msg.residual_rms_mm and math.isfinite(msg.residual_rms_mm):
                 self.rec.log(f"metrics/residual_rms_mm/{_part(rx)}/{_part(method)}",
                              rr.Scalars(msg.residual_rms_mm))
@@ -494,7 +502,7 @@ class ViewerLogger:
         R = rotation_from_euler(*_vec3(msg.rotation_rad))
         path = f"world/rx/{_part(rx)}/truth"
         self._log_pose(path, position, R, _TRUTH_COLOR, f"{rx} truth", half_sizes=(0.03, 0.03, 0.008))
-        self._append_trajectory(rx, "truth", position, _TRUTH_COLOR)
+        self._append_trajectory(rx, "truth", position, _TRUTH_COLOR, self._frame_time_ns(msg.frame, t))
         pts = [(p.beacon_id, p.x_mm, p.y_mm) for p in msg.image_points
                if math.isfinite(p.x_mm) and math.isfinite(p.y_mm) and (p.valid or not p.reason)]
         self.rec.log(f"sensor/{_part(rx)}/truth", rr.Points2D(
@@ -526,11 +534,9 @@ class ViewerLogger:
                 self.rec.log(f"{base}/covariance", rr.Ellipsoids3D(
                     centers=[position], half_sizes=[half], quaternions=[rr.Quaternion(xyzw=q)],
                     colors=[color + (90,)], line_radii=rr.Radius.ui_points(0.5)))
-            traj = self._trajectories.setdefault(("fusion", target), deque(maxlen=self.trajectory_len))
-            traj.append(position)
-            if len(traj) >= 2:
-                self.rec.log(f"world/fusion/{_part(target)}/trajectory",
-                             rr.LineStrips3D([np.array(traj)], colors=[color], radii=rr.Radius.ui_points(1.0)))
+            # "fusion:" cannot be a receiver id (no ":" in ids), so the trajectories never clash.
+            self._append_trajectory("fusion:", target, position, color, self._frame_time_ns(msg.frame, t),
+                                    path=f"world/fusion/{_part(target)}/trajectory")
         if msg.inputs_rejected:
             self.rec.log(f"log/fusion/{_part(target)}", rr.TextLog(
                 f"{target}: rejected {', '.join(msg.inputs_rejected)}" + (f" ({msg.reason})" if msg.reason else ""),

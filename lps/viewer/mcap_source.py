@@ -18,7 +18,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from lps.errors import RecordingError
 
-__all__ = ["McapSource", "McapReadSummary", "MCAP_MAGIC", "iter_mcap"]
+__all__ = ["MCAP_MAGIC", "McapReadSummary", "McapSource", "iter_mcap"]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -106,7 +106,7 @@ class McapSource:
                 except StopIteration:
                     s.complete = True
                     break
-                except Exception as exc:
+                except Exception as exc:  # noqa: BLE001
                     # EndOfFile, InvalidMagic, CRCValidationError, struct.error, a broken zstd/lz4
                     # chunk: the reader cannot go on, everything before this record was delivered.
                     s.error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
@@ -119,9 +119,7 @@ class McapSource:
                     item = self._decode(record, channels, schemas, decoders, factory)
                     if item is not None:
                         yield item
-                elif isinstance(record, DataEnd):
-                    s.data_complete = True
-                elif isinstance(record, Footer):
+                elif isinstance(record, (DataEnd, Footer)):
                     s.data_complete = True
         if not s.complete and self.strict:
             raise RecordingError(s.describe())
@@ -138,7 +136,7 @@ class McapSource:
         if channel.id not in decoders:
             try:
                 decoders[channel.id] = factory.decoder_for(channel.message_encoding, schemas.get(channel.schema_id))
-            except Exception:  # a broken FileDescriptorSet: skip the channel, keep the others
+            except Exception:  # noqa: BLE001 -- a broken FileDescriptorSet: skip the channel, keep the others
                 decoders[channel.id] = None
         decoder = decoders[channel.id]
         if decoder is None:
@@ -146,7 +144,7 @@ class McapSource:
             return None
         try:
             msg = decoder(record.data)
-        except Exception:
+        except Exception:  # noqa: BLE001 -- any parse failure is a bad payload
             s.undecodable[topic] = s.undecodable.get(topic, 0) + 1
             return None
         s.messages += 1

@@ -98,15 +98,18 @@ def main(argv: list[str] | None = None) -> int:
         logger = ViewerLogger(rec, trace_rate_hz=args.trace_rate_hz, room_m=args.room)
         bad: dict[str, int] = {}
         first_bad = None
-        for topic, log_time_ns, msg in source:
-            try:
-                logger.handle(topic, msg, log_time_ns)
-            except DecodeError as exc:
-                bad[topic] = bad.get(topic, 0) + 1
-                first_bad = first_bad or f"{topic}: {exc}"
-        if len(logger.receivers) > 1:  # one sensor / correlation tab per receiver
-            rec.send_blueprint(default_blueprint(logger.receivers))
-        rec.flush()
+        try:
+            for topic, log_time_ns, msg in source:
+                try:
+                    logger.handle(topic, msg, log_time_ns)
+                except DecodeError as exc:
+                    bad[topic] = bad.get(topic, 0) + 1
+                    first_bad = first_bad or f"{topic}: {exc}"
+            if len(logger.receivers) > 1:  # one sensor / correlation tab per receiver
+                rec.send_blueprint(default_blueprint(logger.receivers))
+            rec.flush()
+        except RuntimeError as exc:  # rerun reports a lost viewer connection this way
+            raise LpsError(f"lost the rerun viewer: {exc}") from None
 
         summary = source.summary
         shown = sum(logger.counts.values())
