@@ -17,16 +17,16 @@ import pytest
 pytest.importorskip("lps.acquisition.sim_source")
 pytest.importorskip("lps.image_points")
 
-from lps import constants as C  # noqa: E402
-from lps.acquisition.frontend import FrontEnd  # noqa: E402
-from lps.acquisition.sim_source import SimulatedReceiver  # noqa: E402
-from lps.beacons.cell import Beacon, CellConfig, default_cell  # noqa: E402
-from lps.conventions import rotation_from_euler  # noqa: E402
-from lps.correlation import CorrelationBank, detect  # noqa: E402
-from lps.image_points import estimate_image_points  # noqa: E402
-from lps.qada.geometry import Intrinsics  # noqa: E402
-from lps.world.simulator import OpticalWorld  # noqa: E402
-from lps.world.trajectory import StaticPose  # noqa: E402
+from lps import constants as C
+from lps.acquisition.frontend import FrontEnd
+from lps.acquisition.sim_source import SimulatedReceiver
+from lps.beacons.cell import Beacon, CellConfig, default_cell
+from lps.conventions import rotation_from_euler
+from lps.correlation import CorrelationBank, detect
+from lps.image_points import estimate_image_points
+from lps.qada.geometry import Intrinsics
+from lps.world.simulator import OpticalWorld
+from lps.world.trajectory import StaticPose
 
 INTR = Intrinsics(side_mm=C.LINEAR_APERTURE_SIDE_MM)
 PREROLL = 500

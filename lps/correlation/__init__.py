@@ -9,5 +9,5 @@ finds each beacon's ``s`` peak, reads ``r`` and ``t`` at the same lag and return
 from lps.correlation.bank import CHANNELS, CorrelationBank, CorrelationResult, factor_waveforms
 from lps.correlation.peaks import BeaconPeakData, detect, noise_covariance
 
-__all__ = ["CHANNELS", "CorrelationBank", "CorrelationResult", "factor_waveforms", "BeaconPeakData", "detect",
+__all__ = ["CHANNELS", "BeaconPeakData", "CorrelationBank", "CorrelationResult", "detect", "factor_waveforms",
            "noise_covariance"]

@@ -51,7 +51,7 @@ from numpy.lib.stride_tricks import as_strided
 
 from lps.errors import ConfigError, DecodeError
 
-__all__ = ["CorrelationBank", "CorrelationResult", "factor_waveforms", "CHANNELS", "METHODS"]
+__all__ = ["CHANNELS", "METHODS", "CorrelationBank", "CorrelationResult", "factor_waveforms"]
 
 CHANNELS = ("v_sum", "v_LR", "v_BT")
 METHODS = ("auto", "direct", "fft")

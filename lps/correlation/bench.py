@@ -30,17 +30,17 @@ if "numpy" not in sys.modules:  # only effective before numpy loads its BLAS
     for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
-import contextlib  # noqa: E402
-import json  # noqa: E402
-import time  # noqa: E402
+import argparse
+import contextlib
+import json
+import time
 
-import numpy as np  # noqa: E402
-import scipy.signal  # noqa: E402
+import numpy as np
+import scipy.signal
 
-from lps.correlation.bank import CorrelationBank  # noqa: E402
-from lps.correlation.peaks import detect  # noqa: E402
-from lps.errors import ConfigError  # noqa: E402
+from lps.correlation.bank import CorrelationBank
+from lps.correlation.peaks import detect
+from lps.errors import ConfigError, LpsError
 
 __all__ = ["main", "run"]
 
@@ -123,21 +123,24 @@ def _frames(cell, n_frames: int, seed: int):
 
 
 def _image_points_fn(intr):
-    """Linear image-point estimator p (N, 2) -> u (N, 2) mm, and its name."""
+    """Linear image-point estimator (p (N, 2), cov (N, 2, 2)) -> estimate, and its name."""
     try:
-        import lps.image_points as ip
-
-        for name in ("estimate_image_points", "linear_image_points"):
-            fn = getattr(ip, name, None)
-            if fn is not None:
-                return (lambda p, cov: fn(p, intr, model="linear", cov_p=cov)) if name == "estimate_image_points" \
-                    else (lambda p, cov: fn(p, intr, cov_p=cov)), f"lps.image_points.{name}"
+        from lps.image_points import estimate_image_points
     except ImportError:
-        pass
+        estimate_image_points = None
+    if estimate_image_points is not None:
+        def run_linear(p, cov):
+            return estimate_image_points(p, intr, model="linear", cov_p=cov)
+
+        return run_linear, "lps.image_points.estimate_image_points(model='linear')"
     from lps.qada.geometry import image_point_from_spot_centre, linear_gain_mm
 
     g = linear_gain_mm(intr.side_mm, 0.0)
-    return (lambda p, cov: image_point_from_spot_centre(-g * p, intr)), "lps.qada.geometry (Eq. 4.39)"
+
+    def run_eq_4_39(p, cov):
+        return image_point_from_spot_centre(-g * p, intr)
+
+    return run_eq_4_39, "lps.qada.geometry (Eq. 4.39)"
 
 
 def _median_ms(times) -> float:
@@ -186,7 +189,7 @@ def run(n_frames: int = 50, seed: int = 0) -> dict:
                              [pk.cov_p_xy, pk.sigma_p_y**2 if pk.detected else 0.0]] for pk in peaks])
             try:
                 u = image_points(p, cov)
-            except Exception as exc:  # a neighbour's module in flux must not kill the benchmark
+            except (LpsError, ValueError) as exc:  # report, don't kill the benchmark
                 ip_errors.append(f"{type(exc).__name__}: {exc}")
                 u = None
             t3 = time.perf_counter()
@@ -244,11 +247,11 @@ def run(n_frames: int = 50, seed: int = 0) -> dict:
 
 
 def _text(r: dict) -> str:
-    lines = [f"lps bench: {r['n_beacons']} beacons, {r['waveform_samples']}-sample waveforms, "
-             f"{r['n_samples']}-sample frames ({r['frame_source']}), median of {r['n_frames']} frames, "
-             f"threads pinned: {r['threads']}",
-             f"  correlation path: {r['method']} over {r['lags_searched']} lags {r['lag_range']} "
-             f"(direct {r['correlation_direct_ms']:.3f} ms, fft {r['correlation_fft_ms']:.3f} ms)"]
+    lines = [(f"lps bench: {r['n_beacons']} beacons, {r['waveform_samples']}-sample waveforms, "
+              f"{r['n_samples']}-sample frames ({r['frame_source']}), median of {r['n_frames']} frames, "
+              f"threads pinned: {r['threads']}"),
+             (f"  correlation path: {r['method']} over {r['lags_searched']} lags {r['lag_range']} "
+              f"(direct {r['correlation_direct_ms']:.3f} ms, fft {r['correlation_fft_ms']:.3f} ms)")]
     for name, ms in r["stages"].items():
         lines.append(f"  {name:<13} {ms:8.3f} ms")
     lines.append(f"  per frame     {r['per_frame_ms']:8.3f} ms  (correlation + peaks + image points)")

@@ -60,7 +60,7 @@ import numpy as np
 from lps.correlation.bank import CHANNELS, CorrelationResult
 from lps.errors import ConfigError
 
-__all__ = ["BeaconPeakData", "detect", "noise_covariance", "DB_CAP", "SNR_THRESHOLD_DB", "PSR_THRESHOLD_DB"]
+__all__ = ["DB_CAP", "PSR_THRESHOLD_DB", "SNR_THRESHOLD_DB", "BeaconPeakData", "detect", "noise_covariance"]
 
 DB_CAP = 200.0
 SNR_THRESHOLD_DB = 12.0   # ~4σ: below 1e-3 false alarms per beacon over ~70 correlated noise lags
@@ -107,7 +107,7 @@ class BeaconPeakData:
         return msg
 
     @classmethod
-    def from_proto(cls, msg) -> "BeaconPeakData":
+    def from_proto(cls, msg) -> BeaconPeakData:
         return cls(msg.beacon_id, int(msg.lag_samples), msg.s, msg.r, msg.t, msg.p_x, msg.p_y, msg.psr_db,
                    msg.snr_db, bool(msg.saturated), bool(msg.detected), msg.reason, msg.sigma_p_x,
                    msg.sigma_p_y, msg.cov_p_xy)
