@@ -59,7 +59,7 @@ from scipy import signal
 from lps import constants as C
 from lps.errors import ConfigError
 
-__all__ = ["AcquiredFrame", "FrontEndOptions", "FrontEnd", "combine_quadrants", "bandpass_sos"]
+__all__ = ["AcquiredFrame", "FrontEnd", "FrontEndOptions", "bandpass_sos", "combine_quadrants"]
 
 
 def combine_quadrants(quadrant_volts: np.ndarray) -> np.ndarray:
@@ -135,7 +135,7 @@ class FrontEndOptions:
     agc_down_factor: float = 0.85
 
     @classmethod
-    def from_dict(cls, d: dict | None, prefix: str = "frontend", source: str | None = None) -> "FrontEndOptions":
+    def from_dict(cls, d: dict | None, prefix: str = "frontend", source: str | None = None) -> FrontEndOptions:
         """Options from a TOML table; unknown keys raise ConfigError naming the key."""
         d = dict(d or {})
         for key in d:

@@ -25,7 +25,7 @@ TOML (one receiver; :meth:`SimulatedReceiver.from_config`, :func:`receivers_from
     # or: trajectory = { kind = "circle", centre_m = [1, 1, 0], radius_m = 0.3, period_s = 20 }
     snr_db = 10.0                          # or "absolute": amplifier + shot noise (lps.world.simulator)
     seed = 1
-    multipath = true
+    multipath = true                       # first reflections; noise = false renders noise-free frames
     patch_size_m = 0.25                    # also: reflect_floor, reflect_ceiling, led_cone,
     transimpedance_v_per_a = 5e4           #       noise_density_v_per_sqrt_hz, n_preroll, start_time_ns
     [receivers.rx0.intrinsics]             # the true receiver (lps.qada.geometry.Intrinsics fields)
@@ -60,7 +60,7 @@ from lps.world.room import Room
 from lps.world.simulator import OpticalWorld, Rendered, WorldOptions
 from lps.world.trajectory import StaticPose, Trajectory, as_trajectory, trajectory_from_dict
 
-__all__ = ["Truth", "TruthData", "SimulatedReceiver", "receivers_from_config", "truth_to_proto", "frame_rng"]
+__all__ = ["SimulatedReceiver", "Truth", "TruthData", "frame_rng", "receivers_from_config", "truth_to_proto"]
 
 DEFAULT_PREROLL = 500
 
@@ -207,7 +207,7 @@ class SimulatedReceiver:
                 self._acquire(len(self._steps_before) - 1)
         acq, rendered, position, R = self._acquire(k)
         self.last_render = rendered
-        t_ns = self.start_time_ns + int(round(self.frame_time_s(k) * 1e9))
+        t_ns = self.start_time_ns + round(self.frame_time_s(k) * 1e9)
         raw = acq.to_raw_frame(self.receiver_id, k, t_ns, sample_rate_hz=float(self.cell.carrier.sample_rate_hz),
                                sync=not self.cell.sync.back_to_back, source_kind="sim",
                                cell_version=int(self.cell.version))
@@ -229,14 +229,14 @@ class SimulatedReceiver:
     __iter__ = frames
 
     # --- configuration --------------------------------------------------------------------------
-    _KEYS = ("position_m", "rotation_deg", "rotation_rad", "trajectory", "snr_db", "seed", "multipath",
+    _KEYS = ("position_m", "rotation_deg", "rotation_rad", "trajectory", "snr_db", "seed", "multipath", "noise",
              "patch_size_m", "reflect_floor", "reflect_ceiling", "led_cone", "transimpedance_v_per_a",
              "noise_density_v_per_sqrt_hz", "intrinsics", "ambient", "room", "frontend", "n_preroll",
              "start_time_ns")
 
     @classmethod
     def from_config(cls, receiver_table: dict, cell, receiver_id: str = "rx0", source: str | None = None,
-                    room: Room | dict | None = None) -> "SimulatedReceiver":
+                    room: Room | dict | None = None) -> SimulatedReceiver:
         """A receiver from its ``[receivers.<id>]`` table (module docstring).
 
         ``room`` is the scenario's room, used when the receiver's table has none.
@@ -273,7 +273,7 @@ class SimulatedReceiver:
         elif isinstance(snr, bool) or not isinstance(snr, (int, float)) or not np.isfinite(snr):
             raise ConfigError(f"{where}.snr_db", f"must be a number (dB) or \"absolute\", got {snr!r}", source)
         world["snr_db"] = None if snr is None else float(snr)
-        for key in ("multipath", "patch_size_m", "reflect_floor", "reflect_ceiling", "led_cone",
+        for key in ("multipath", "noise", "patch_size_m", "reflect_floor", "reflect_ceiling", "led_cone",
                     "transimpedance_v_per_a", "noise_density_v_per_sqrt_hz"):
             if key in d:
                 world[key] = d[key]

@@ -8,11 +8,37 @@ Modules: :mod:`lps.world.room`, :mod:`lps.world.channel`, :mod:`lps.world.trajec
 from lps.world.channel import Ambient, first_reflection_gain, lambertian_order, los_gain
 from lps.world.room import Patches, Room
 from lps.world.simulator import BeaconSignals, OpticalWorld, Rendered, WorldOptions
-from lps.world.trajectory import (CircleTrajectory, Pose, StaticPose, Trajectory, WaypointTrajectory,
-                                  as_trajectory, drone_path, trajectory_from_dict)
+from lps.world.trajectory import (
+    CircleTrajectory,
+    Pose,
+    StaticPose,
+    Trajectory,
+    WaypointTrajectory,
+    as_trajectory,
+    drone_path,
+    trajectory_from_dict,
+)
 
 Receiver = StaticPose   # docs/architecture.md: "Receiver pose / Trajectory"
 
-__all__ = ["Ambient", "first_reflection_gain", "lambertian_order", "los_gain", "Patches", "Room",
-           "BeaconSignals", "OpticalWorld", "Rendered", "WorldOptions", "CircleTrajectory", "Pose", "StaticPose",
-           "Trajectory", "WaypointTrajectory", "as_trajectory", "drone_path", "trajectory_from_dict", "Receiver"]
+__all__ = [
+    "Ambient",
+    "BeaconSignals",
+    "CircleTrajectory",
+    "OpticalWorld",
+    "Patches",
+    "Pose",
+    "Receiver",
+    "Rendered",
+    "Room",
+    "StaticPose",
+    "Trajectory",
+    "WaypointTrajectory",
+    "WorldOptions",
+    "as_trajectory",
+    "drone_path",
+    "first_reflection_gain",
+    "lambertian_order",
+    "los_gain",
+    "trajectory_from_dict",
+]

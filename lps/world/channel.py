@@ -46,12 +46,12 @@ from lps.errors import ConfigError
 
 __all__ = [
     "ELEMENTARY_CHARGE_C",
-    "LUMINOUS_EFFICACY_LM_PER_W",
     "LED_CONES",
+    "LUMINOUS_EFFICACY_LM_PER_W",
+    "Ambient",
+    "first_reflection_gain",
     "lambertian_order",
     "los_gain",
-    "first_reflection_gain",
-    "Ambient",
     "shot_noise_sigma_a",
 ]
 
@@ -206,7 +206,7 @@ class Ambient:
         object.__setattr__(self, "flicker_harmonics", h)
 
     @classmethod
-    def from_dict(cls, d: dict | None, prefix: str = "ambient", source: str | None = None) -> "Ambient":
+    def from_dict(cls, d: dict | None, prefix: str = "ambient", source: str | None = None) -> Ambient:
         d = dict(d or {})
         for key in d:
             if key not in _AMBIENT_KEYS:

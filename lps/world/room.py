@@ -22,7 +22,7 @@ import numpy as np
 
 from lps.errors import ConfigError
 
-__all__ = ["Room", "Patches", "SURFACES"]
+__all__ = ["SURFACES", "Patches", "Room"]
 
 # name -> (axis normal to the surface, which side: 0 = low face, 1 = high face)
 SURFACES = {
@@ -75,7 +75,7 @@ class Room:
         object.__setattr__(self, "origin_m", origin)
 
     @classmethod
-    def from_dict(cls, d: dict | None, prefix: str = "room", source: str | None = None) -> "Room":
+    def from_dict(cls, d: dict | None, prefix: str = "room", source: str | None = None) -> Room:
         d = dict(d or {})
         for key in d:
             if key not in _KEYS:

@@ -67,11 +67,17 @@ from lps.beacons.emission import cell_emission
 from lps.conventions import project
 from lps.errors import ConfigError
 from lps.qada.geometry import Intrinsics, quadrant_areas, spot_centre_from_image_point
-from lps.world.channel import (LED_CONES, Ambient, first_reflection_gain, lambertian_order, los_gain,
-                               shot_noise_sigma_a)
+from lps.world.channel import (
+    LED_CONES,
+    Ambient,
+    first_reflection_gain,
+    lambertian_order,
+    los_gain,
+    shot_noise_sigma_a,
+)
 from lps.world.room import Room
 
-__all__ = ["BeaconSignals", "Rendered", "WorldOptions", "OpticalWorld", "responsivity_a_per_w"]
+__all__ = ["BeaconSignals", "OpticalWorld", "Rendered", "WorldOptions", "responsivity_a_per_w"]
 
 
 def responsivity_a_per_w(light: str) -> float:
@@ -113,7 +119,7 @@ class Rendered:
     n_preroll: int
 
 
-_OPTION_KEYS = ("room", "ambient", "multipath", "patch_size_m", "reflect_floor", "reflect_ceiling", "snr_db",
+_OPTION_KEYS = ("room", "ambient", "multipath", "noise", "patch_size_m", "reflect_floor", "reflect_ceiling", "snr_db",
                 "transimpedance_v_per_a", "noise_density_v_per_sqrt_hz", "led_cone")
 
 
@@ -124,6 +130,7 @@ class WorldOptions:
     room: Room = field(default_factory=Room)
     ambient: Ambient = field(default_factory=Ambient)
     multipath: bool = True
+    noise: bool = True
     patch_size_m: float = 0.25
     reflect_floor: bool = False
     reflect_ceiling: bool = False
@@ -133,7 +140,7 @@ class WorldOptions:
     led_cone: str = "hemisphere"
 
     @classmethod
-    def from_dict(cls, d: dict | None, prefix: str = "world", source: str | None = None) -> "WorldOptions":
+    def from_dict(cls, d: dict | None, prefix: str = "world", source: str | None = None) -> WorldOptions:
         """From a TOML table with the field names (``room`` and ``ambient`` sub-tables)."""
         d = dict(d or {})
         for key in d:
@@ -153,8 +160,9 @@ class WorldOptions:
         def bad(key, msg):
             raise ConfigError(f"{prefix}.{key}", msg, source)
 
-        if not isinstance(self.multipath, bool):
-            bad("multipath", f"must be true or false, got {self.multipath!r}")
+        for key in ("multipath", "noise", "reflect_floor", "reflect_ceiling"):
+            if not isinstance(getattr(self, key), (bool, np.bool_)):
+                bad(key, f"must be true or false, got {getattr(self, key)!r}")
         if not (np.isfinite(self.patch_size_m) and self.patch_size_m > 0):
             bad("patch_size_m", f"must be > 0, got {self.patch_size_m}")
         if self.snr_db is not None and not np.isfinite(self.snr_db):
@@ -166,7 +174,7 @@ class WorldOptions:
         if self.led_cone not in LED_CONES:
             bad("led_cone", f"must be one of {', '.join(LED_CONES)}, got {self.led_cone!r}")
 
-    def replace(self, **kw) -> "WorldOptions":
+    def replace(self, **kw) -> WorldOptions:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         d.update(kw)
         return WorldOptions(**d)
@@ -219,7 +227,7 @@ class OpticalWorld:
 
     @classmethod
     def from_options(cls, cell, intrinsics: Intrinsics | None, options: WorldOptions,
-                     rng: np.random.Generator | None = None) -> "OpticalWorld":
+                     rng: np.random.Generator | None = None) -> OpticalWorld:
         kw = {f.name: getattr(options, f.name) for f in fields(options)}
         room, ambient, multipath, snr = kw.pop("room"), kw.pop("ambient"), kw.pop("multipath"), kw.pop("snr_db")
         return cls(cell, intrinsics, room, ambient, multipath, snr, rng, **kw)
@@ -234,6 +242,7 @@ class OpticalWorld:
         near = np.hypot(s[:, 0], s[:, 1]) < intr.radius_mm + intr.side_mm * 0.7072
         if np.any(near):
             frac[near] = quadrant_areas(s[near], intr.side_mm, intr.radius_mm, intr.delta_rad) / intr.side_mm**2
+        frac[frac < 1e-12] = 0.0      # rounding residue of an unlit quadrant (~1e-17 mm²) is no light
         return s, frac
 
     def beacon_signals(self, position_m, R) -> BeaconSignals:
@@ -314,12 +323,13 @@ class OpticalWorld:
         return float(np.sqrt(o.noise_density_v_per_sqrt_hz**2 * bw + shot**2))
 
     def render(self, position_m, R, n_samples: int, *, start_sample: int = 0, n_preroll: int = 0,
-               t0_s: float = 0.0, rng: np.random.Generator | None = None, noise: bool = True) -> Rendered:
+               t0_s: float = 0.0, rng: np.random.Generator | None = None, noise: bool | None = None) -> Rendered:
         """Quadrant voltages (4, n_preroll + n_samples) for a static pose over one window.
 
         Sample ``n_preroll`` is ``start_sample`` samples after the sync and happens at time ``t0_s``;
         the ``n_preroll`` samples before it (what the receiver saw before, for settling the front end's
         band-pass) contain ambient light, noise and, in back-to-back operation, earlier emission.
+        ``noise=False`` (default: ``options.noise``) renders the noise-free signals.
         """
         n, pre = int(n_samples), int(n_preroll)
         if n < 1 or pre < 0:
@@ -334,7 +344,7 @@ class OpticalWorld:
             tt = float(t0_s) + (np.arange(pre + n) - pre) / self.sample_rate_hz
             i_amb = amb.photocurrent_a(tt, self.area_m2, float(np.mean(self.resp)))
             v += (o.transimpedance_v_per_a / 4.0) * i_amb[None, :]
-        if not noise:
+        if not (o.noise if noise is None else noise):
             sigma = 0.0
         elif o.snr_db is not None and p_sum > 0:
             sigma = float(np.sqrt(p_sum / (4.0 * 10.0 ** (o.snr_db / 10.0))))

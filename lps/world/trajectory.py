@@ -9,7 +9,8 @@ Rotations follow :mod:`lps.conventions`: ``R = Rz(γ) Ry(β) Rx(α)``, angles ``
   (like a robot) or fixed.
 * :func:`drone_path` — a drone-like 6-DoF path: a horizontal figure-of-eight (Lissajous 1:2) with a slow
   altitude oscillation, yaw along the velocity, and roll/pitch tilts that follow the acceleration
-  as a multirotor's do (small-angle: pitch ∝ forward, roll ∝ lateral acceleration, capped).
+  as a multirotor's do (pitch ``atan(a_fwd/g)``, roll ``−atan(a_lat/g)``) plus a hovering wobble
+  (``wobble_deg`` sinusoids at 7 and 5 cycles per loop), capped at ``max_tilt_deg``.
 * :func:`trajectory_from_dict` — the ``trajectory = {kind = ...}`` TOML table.
 
 Examples
@@ -32,8 +33,16 @@ from scipy.spatial.transform import Rotation, Slerp
 from lps.conventions import euler_from_rotation, rotation_from_euler, wrap_angle
 from lps.errors import ConfigError
 
-__all__ = ["Pose", "Trajectory", "as_trajectory", "StaticPose", "WaypointTrajectory", "CircleTrajectory", "drone_path",
-           "trajectory_from_dict"]
+__all__ = [
+    "CircleTrajectory",
+    "Pose",
+    "StaticPose",
+    "Trajectory",
+    "WaypointTrajectory",
+    "as_trajectory",
+    "drone_path",
+    "trajectory_from_dict",
+]
 
 
 @dataclass(frozen=True)
@@ -189,12 +198,13 @@ class CircleTrajectory(Trajectory):
 
 
 def drone_path(centre_m=(1.0, 1.0, 1.0), extent_m=(0.5, 0.3), altitude_swing_m: float = 0.2,
-               period_s: float = 30.0, max_tilt_deg: float = 10.0, n_waypoints: int = 240,
-               gravity_m_s2: float = 9.81) -> WaypointTrajectory:
+               period_s: float = 30.0, max_tilt_deg: float = 10.0, wobble_deg: float = 3.0,
+               n_waypoints: int = 240, gravity_m_s2: float = 9.81) -> WaypointTrajectory:
     """A drone-like 6-DoF loop (module docstring) as a looping :class:`WaypointTrajectory`.
 
     Position ``c + (a_x sin ωt, a_y sin 2ωt, h sin ωt·cos ωt)``; yaw along the horizontal velocity;
-    pitch ``β = atan(a_fwd / g)`` and roll ``α = −atan(a_lat / g)`` (body frame), clipped to ``max_tilt_deg``.
+    pitch ``β = atan(a_fwd / g)`` and roll ``α = −atan(a_lat / g)`` (body frame) plus the wobble, clipped to
+    ``max_tilt_deg``.
 
     Examples
     --------
@@ -216,8 +226,9 @@ def drone_path(centre_m=(1.0, 1.0, 1.0), extent_m=(0.5, 0.3), altitude_swing_m: 
     fwd = acc[:, 0] * np.cos(yaw) + acc[:, 1] * np.sin(yaw)
     lat = -acc[:, 0] * np.sin(yaw) + acc[:, 1] * np.cos(yaw)
     cap = np.radians(max_tilt_deg)
-    pitch = np.clip(np.arctan2(fwd, gravity_m_s2), -cap, cap)
-    roll = np.clip(-np.arctan2(lat, gravity_m_s2), -cap, cap)
+    wob = np.radians(wobble_deg)
+    pitch = np.clip(np.arctan2(fwd, gravity_m_s2) + wob * np.cos(5 * w * t), -cap, cap)
+    roll = np.clip(-np.arctan2(lat, gravity_m_s2) + wob * np.sin(7 * w * t), -cap, cap)
     rot = np.stack([roll, pitch, np.unwrap(yaw)], axis=1)
     rot[-1] = rot[0]
     pos[-1] = pos[0]
@@ -228,7 +239,8 @@ _KINDS = {
     "static": ("position_m", "rotation_deg", "rotation_rad"),
     "circle": ("centre_m", "radius_m", "period_s", "phase_deg", "heading", "gamma_offset_deg", "clockwise"),
     "waypoints": ("times_s", "positions_m", "rotations_deg", "rotations_rad", "loop"),
-    "drone": ("centre_m", "extent_m", "altitude_swing_m", "period_s", "max_tilt_deg", "n_waypoints"),
+    "drone": ("centre_m", "extent_m", "altitude_swing_m", "period_s", "max_tilt_deg", "wobble_deg",
+              "n_waypoints"),
 }
 
 
