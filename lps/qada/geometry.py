@@ -57,20 +57,20 @@ from lps.errors import ConfigError, LpsError
 
 __all__ = [
     "Intrinsics",
-    "mixing_matrix",
-    "spot_centre_from_image_point",
-    "image_point_from_spot_centre",
-    "linear_gain_mm",
-    "spot_corners",
-    "lights_all_quadrants",
-    "spot_inside_disc",
-    "in_linear_region",
-    "quadrant_areas",
-    "ratios_from_areas",
-    "ratios",
-    "sign_sqrt",
     "RatioTables",
+    "image_point_from_spot_centre",
+    "in_linear_region",
+    "lights_all_quadrants",
+    "linear_gain_mm",
+    "mixing_matrix",
+    "quadrant_areas",
     "ratio_tables",
+    "ratios",
+    "ratios_from_areas",
+    "sign_sqrt",
+    "spot_centre_from_image_point",
+    "spot_corners",
+    "spot_inside_disc",
 ]
 
 
@@ -136,7 +136,7 @@ class Intrinsics:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d, source: str | None = None, *, where: str = "intrinsics") -> "Intrinsics":
+    def from_dict(cls, d, source: str | None = None, *, where: str = "intrinsics") -> Intrinsics:
         """Build from a TOML/JSON table; unknown keys and bad values raise ``ConfigError``.
 
         ``where`` is the dotted path of the table, used in the error's key.
@@ -167,7 +167,7 @@ class Intrinsics:
         return msg
 
     @classmethod
-    def from_proto(cls, msg) -> "Intrinsics":
+    def from_proto(cls, msg) -> Intrinsics:
         """From ``lps.v1.Intrinsics``; invalid values (e.g. an unset message) raise ``ConfigError``."""
         return cls(**{f.name: float(getattr(msg, f.name)) for f in fields(cls)})
 
@@ -472,7 +472,7 @@ class RatioTables:
         if self.grid_mm is None:
             self.half_width_mm = w
             return
-        n = int(math.ceil(w / self.grid_mm - 1e-9))
+        n = math.ceil(w / self.grid_mm - 1e-9)
         self.half_width_mm = n * self.grid_mm
         self.axis_mm = np.arange(-n, n + 1) * self.grid_mm
         # Point symmetry p(-s) = -p(s) holds for any delta: compute the rows y >= 0 only; with
