@@ -404,6 +404,13 @@ def test_lps_view_save(mcap_file, tmp_path):
     assert not missing, f"entities without data: {missing}\n{res.stderr}"
     assert rrd.blueprints
     np.testing.assert_allclose(np.concatenate(rrd.column("metrics/error_position_m/rx1/aoa", "scalars")), 0.01)
+    # rerun's own checker: every archetype and component in the file is well formed.
+    from lps.viewer import rerun_executable
+
+    env = dict(os.environ, RERUN_APP_ONLY="true")
+    check = subprocess.run([rerun_executable(), "rrd", "verify", str(out)], capture_output=True, text=True,
+                           timeout=120, check=False, env=env)
+    assert check.returncode == 0, check.stdout + check.stderr
 
 
 def view_in_process(capsys, monkeypatch, *args):
