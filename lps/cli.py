@@ -8,8 +8,8 @@ exit 2, never a traceback.
 from __future__ import annotations
 
 import importlib
-import importlib.util
 import sys
+from pathlib import Path
 
 from lps.errors import LpsError
 
@@ -30,14 +30,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+_ROOT = Path(__file__).resolve().parents[1]
+
+
 def _available() -> dict[str, tuple[str, str]]:
+    """Commands whose module file exists (checked on disk: importing the packages would cost
+    seconds of numpy/scipy imports on every ``lps`` call, even ``--help``)."""
     out = {}
     for name, (mod, text) in COMMANDS.items():
-        try:
-            if importlib.util.find_spec(mod) is not None:
-                out[name] = (mod, text)
-        except ModuleNotFoundError:
-            pass
+        if (_ROOT / (mod.replace(".", "/") + ".py")).exists():
+            out[name] = (mod, text)
     return out
 
 
