@@ -160,3 +160,18 @@ def test_partial_frame_is_held_then_dropped_on_reset():
     dec.reset()
     assert dec.buffered == 0 and dec.bytes_discarded == len(wire) - 10
     assert dec.feed(wire[-10:]) == [] and [g.frame_seq for g in dec.feed(wire)] == [0]
+
+
+def test_random_bytes_full_of_false_sync_words_yield_nothing():
+    rng = np.random.default_rng(11)
+    noise = bytearray(rng.integers(0, 256, size=300_000, dtype=np.uint8).tobytes())
+    for pos in range(0, len(noise) - 100, 97):                        # ~3000 false sync words
+        noise[pos:pos + 4] = bp.SYNC
+    dec = bp.FrameDecoder()
+    out = [g for i in range(0, len(noise), 4096) for g in dec.feed(bytes(noise[i:i + 4096]))]
+    assert out == [] and dec.frames == 0
+    assert dec.header_errors >= 3000 and dec.crc_errors == 0
+    assert dec.bytes_discarded + dec.buffered == len(noise)
+    # and the stream is still usable afterwards
+    dec.reset()
+    assert [g.frame_seq for g in dec.feed(bp.encode_frame(_frame(9)))] == [9]

@@ -214,3 +214,20 @@ def test_service_style_polling(board, receiver):
         got.extend(batch)
     assert len(got) >= 5 and all(f.source_kind == "serial" for f in got)
     assert all(isinstance(float(v), float) for v in rx.stats.values()) and rx.stats["connected"] == 1
+
+
+def test_unread_board_drops_whole_frames_and_recovers(board, receiver):
+    gen = SineFrames(n_samples=2000)                                  # 12 kB frames: the pty buffer fills fast
+    b = BoardEmulator(gen, rate_hz=100.0, backlog_frames=1, seed=1)
+    try:
+        b.start()
+        end = time.monotonic() + 5.0
+        while b.frames_dropped == 0 and time.monotonic() < end:
+            time.sleep(0.02)
+        assert b.frames_dropped > 0                                   # nobody reads: frames are dropped
+        rx = receiver(b.port)
+        frames = _take(rx, 5)
+        for f in frames:
+            np.testing.assert_array_equal(f.samples, gen(f.frame_seq).samples)
+    finally:
+        b.stop()
