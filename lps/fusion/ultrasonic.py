@@ -36,7 +36,7 @@ Signal model (modelling choices, documented here because the thesis does not giv
   the speed of sound at ``assumed_temperature_c`` (default: the true temperature).
 
 Receiver: each code's template is the emission seen through the nominal transducer response; the
-cross-correlation (FFT) is turned into an envelope (Hilbert), the strongest peak in the admissible
+cross-correlation, computed in the frequency domain as an analytic signal, gives the envelope, the strongest peak in the admissible
 lag window is found, an earlier peak of at least ``first_path_ratio`` of it (and above the
 detection threshold) up to ``first_path_window_m`` of path earlier is preferred (the direct path
 arrives first; off by default, ``first_path_ratio = 1``: in this channel model a reflection is
@@ -296,10 +296,12 @@ class UltrasonicSystem:
         self.n_fft = scipy.fft.next_fast_len(self.n_samples + 64, real=True)
         self._freq_hz = scipy.fft.rfftfreq(self.n_fft, 1.0 / self.sample_rate_hz)
         self._spectra = self._emission_spectra(transducer_bandwidth_hz)
-        self._pre = 32  # template samples kept before t = 0 (the zero-phase response is non-causal)
-        n_tpl = int(np.ceil(self.emission_s * self.sample_rate_hz)) + 2 * self._pre
-        tpl = scipy.fft.irfft(self._spectra, self.n_fft, axis=1)
-        self.templates = np.concatenate([tpl[:, -self._pre:], tpl[:, : n_tpl - self._pre]], axis=1)
+        # Matched filters: the conjugate emission spectra. Multiplying by them and keeping the
+        # positive frequencies (doubled) gives the analytic cross-correlation, whose magnitude is
+        # the envelope, in one inverse FFT; lag l of the circular result is a delay of l / f_s.
+        self._mf = np.conj(self._spectra)
+        self._template_energy = np.sum(scipy.fft.irfft(self._spectra, self.n_fft, axis=1) ** 2, axis=1)
+        self._min_samples = int(np.ceil((self.max_direct_tof_s + self.emission_s) * self.sample_rate_hz))
 
     # --- forward model ------------------------------------------------------------------------
     def _emission_spectra(self, bandwidth_hz) -> np.ndarray:
@@ -334,7 +336,8 @@ class UltrasonicSystem:
         return np.where(cos_t > 0, np.abs(d), 0.0)
 
     def paths(self, position_m) -> list[tuple[int, float, float]]:
-        """Propagation paths ``(beacon index, delay_s, amplitude)``: direct first, then image paths.
+        """Propagation paths ``(beacon index, delay_s, amplitude)``, beacon by beacon: the line of sight
+        first (always present, amplitude 0 if the receiver is behind the beacon), then the images.
 
         Images are taken of the receiver (equivalent to image sources, and the emission direction is
         then simply toward the image).
@@ -357,7 +360,7 @@ class UltrasonicSystem:
                 v = target - b
                 d = float(np.linalg.norm(v))
                 gain = coef * float(self._directivity(i, (v / d)[None, :])[0]) * np.exp(-alpha_np_per_m * d) / d
-                if gain > 0:
+                if gain > 0 or coef == 1.0 and target is p:  # keep the line of sight first, even if 0
                     out.append((i, d / self.c_m_s, gain))
         return out
 
@@ -379,14 +382,17 @@ class UltrasonicSystem:
         rng = self.rng(k)
         jitter = self.sync_jitter_s * rng.standard_normal() if self.sync_jitter_s > 0 else 0.0
         blocked = rng.random(self.beacons_m.shape[0]) < self.blockage_probability
-        spec = np.zeros(self._freq_hz.size, dtype=complex)
-        seen = set()
-        for i, delay, gain in self.paths(position_m):
-            if i not in seen:  # the first path of each beacon is its line of sight
-                seen.add(i)
-                if blocked[i]:
-                    gain *= self.blockage_gain
-            spec += gain * self._spectra[i] * np.exp(-2j * np.pi * self._freq_hz * (delay + jitter))
+        paths = self.paths(position_m)
+        idx = np.array([i for i, _, _ in paths], dtype=int)
+        delay = np.array([d for _, d, _ in paths]) + jitter
+        gain = np.array([g for _, _, g in paths])
+        first = np.r_[True, idx[1:] != idx[:-1]]  # the first path of each beacon is its line of sight
+        gain = np.where(first & blocked[idx], gain * self.blockage_gain, gain)
+        # Channel transfer function per beacon: sum of delayed, scaled copies (exact fractional delays).
+        phasors = gain[:, None] * np.exp(-2j * np.pi * delay[:, None] * self._freq_hz[None, :])
+        channel = np.zeros_like(self._spectra)
+        np.add.at(channel, idx, phasors)
+        spec = np.sum(channel * self._spectra, axis=0)
         x = scipy.fft.irfft(spec, self.n_fft)[: self.n_samples]
         if noise and self.noise_sigma > 0:
             x = x + self.noise_sigma * rng.standard_normal(x.size)
@@ -407,25 +413,24 @@ class UltrasonicSystem:
     def detect(self, samples) -> ToFDetection:
         """Matched filtering of an acquisition: ToF per beacon with sub-sample interpolation."""
         s = np.asarray(samples)
-        if s.ndim != 1 or s.size < self.templates.shape[1]:
-            raise ConfigError("samples", f"expected a 1-D acquisition of >= {self.templates.shape[1]} samples, got {s.shape}")
+        if s.ndim != 1 or s.size < self._min_samples:
+            raise ConfigError("samples", f"expected a 1-D acquisition of >= {self._min_samples} samples, got {s.shape}")
         half = 2 ** (self.adc_bits - 1)
         x = (s.astype(float) - half) * self.full_scale / (half - 1)
+        x = x[: self.n_fft]
         n_b = self.beacons_m.shape[0]
         tof = np.full(n_b, np.nan)
         quality = np.zeros(n_b)
         amp = np.zeros(n_b)
         fs = self.sample_rate_hz
-        n_tpl = self.templates.shape[1]
-        lag_lo = 0
-        lag_hi = int(np.ceil(self.max_direct_tof_s * fs)) + 2
+        X = scipy.fft.rfft(x, self.n_fft)
+        Z = np.zeros((n_b, self.n_fft), dtype=complex)
+        Z[:, : X.size] = X[None, :] * self._mf
+        Z[:, 1:(self.n_fft + 1) // 2] *= 2.0  # one-sided spectrum: analytic signal
+        envs = np.abs(scipy.fft.ifft(Z, axis=1))
+        lo, hi = 1, int(np.ceil(self.max_direct_tof_s * fs)) + 2
         for i in range(n_b):
-            tpl = self.templates[i]
-            c = scipy.signal.correlate(x, tpl, mode="full", method="fft")
-            env = np.abs(scipy.signal.hilbert(c))
-            # full-mode index k is lag k - (n_tpl - 1); a delay tau peaks at lag tau fs - pre.
-            k0 = n_tpl - 1 - self._pre
-            lo, hi = k0 + lag_lo, min(k0 + lag_hi, env.size - 2)
+            env = envs[i]
             win = env[lo:hi]
             j = int(np.argmax(win))
             peak = float(win[j])
@@ -447,13 +452,13 @@ class UltrasonicSystem:
                     j = j0 + int(cand[0])
                     peak = float(win[j])
             kk = lo + j
-            y0, y1, y2 = env[kk - 1], env[kk], env[kk + 1]
+            y0, y1, y2 = env[kk - 1], env[kk], env[kk + 1]  # lo >= 1 and hi < n_fft keep these inside
             den = y0 - 2.0 * y1 + y2
             frac = 0.5 * (y0 - y2) / den if den < 0 else 0.0
             frac = float(np.clip(frac, -0.5, 0.5))
-            tof[i] = (kk + frac - k0) / fs
+            tof[i] = (kk + frac) / fs
             quality[i] = peak / rms
-            amp[i] = peak / float(np.dot(tpl, tpl))
+            amp[i] = peak / float(self._template_energy[i])
         return ToFDetection(tof_s=tof, detected=np.isfinite(tof), quality=quality, peak_amplitude=amp)
 
     def times_of_flight(self, samples) -> tuple[np.ndarray, np.ndarray]:
