@@ -241,3 +241,12 @@ def test_bad_input_raises():
         CorrelationBank(w, n, method="magic")
     with pytest.raises(ConfigError, match="beacon_ids"):
         detect(bank.correlate(np.zeros((3, n))), ["A"])
+
+
+def test_result_unpacks_as_s_r_t():
+    w = _bpsk(_ls())
+    n = w.shape[1] + 30
+    res = CorrelationBank(w, n, expected_lags=[0, 8, 16]).correlate(np.ones((3, n)))
+    s, r, t = res
+    assert s is res.s or np.shares_memory(s, res.corr)
+    assert r.shape == t.shape == (3, res.lags.size)

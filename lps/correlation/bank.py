@@ -111,6 +111,10 @@ class CorrelationResult:
     def n_beacons(self) -> int:
         return int(self.corr.shape[1])
 
+    def __iter__(self):
+        """``s, r, t = bank.correlate(volts)`` (the architecture's tuple form)."""
+        return iter((self.s, self.r, self.t))
+
     def to_traces_proto(self, beacon_ids, msg=None):
         """``lps.v1.CorrelationTraces`` (float32 [K, n_lags] per channel) for viewers."""
         from lps.msg import pb

@@ -24,13 +24,21 @@ sidelobes (MAI), which are then counted as noise — a conservative figure.
 Linearising ``p = (r, t) / s`` at the peak, ``J = [[−p_x, 1, 0], [−p_y, 0, 1]] / s`` and
 ``cov(p_x, p_y) = J Σ Jᵀ``, i.e.
 
-    var(p_x) = (σ_r² − 2 p_x σ_rs + p_x² σ_s²) / s²
-    var(p_y) = (σ_t² − 2 p_y σ_ts + p_y² σ_s²) / s²
-    cov(p_x, p_y) = (σ_rt − p_y σ_rs − p_x σ_ts + p_x p_y σ_s²) / s².
+    var(p_x) = (σ_r² − 2 p_x σ_rs + p_x² σ_s²) / s²  = var(r − p_x·s) / s²
+    var(p_y) = (σ_t² − 2 p_y σ_ts + p_y² σ_s²) / s²  = var(t − p_y·s) / s²
+    cov(p_x, p_y) = (σ_rt − p_y σ_rs − p_x σ_ts + p_x p_y σ_s²) / s²  = cov(r − p_x·s, t − p_y·s) / s².
 
 With iid quadrant noise σ_A the channels are sums/differences of four quadrants with orthogonal sign
 vectors, so σ_s² = σ_r² = σ_t² = 4σ_A² and all cross terms vanish: this is REFERENCES §4's
 ``var(p_x) = 4σ_A²(1 + p_x²)/S²``, ``cov = 4σ_A² p_x p_y / S²``.
+
+The numerators are measured directly: beacon i's signal has the ratios (p_x, p_y) at *every* lag
+(same delay and same front-end filter on all channels), so the residuals ``r_i − p_x·s_i`` and
+``t_i − p_y·s_i`` at beacon i's noise lags hold no signal at all — not even the band-pass tail of its
+main lobe, which leaks past one chip and would inflate a plain noise estimate by ~5–10 % at 40 dB.
+Their mean squares and mean product (scaled by the lag's coverage) are the three numerators. With
+fewer than ``MIN_RESIDUAL_LAGS`` such lags the pooled ``Σ`` above is used. ``σ_s`` (for the SNR)
+comes from the pooled ``Σ``.
 
 Definitions
 -----------
@@ -66,6 +74,7 @@ DB_CAP = 200.0
 SNR_THRESHOLD_DB = 12.0   # ~4σ: below 1e-3 false alarms per beacon over ~70 correlated noise lags
 PSR_THRESHOLD_DB = 6.0    # the peak at least twice the largest value outside its main lobe
 MIN_COVERAGE = 0.9        # noise lags must overlap the frame by >= 90 % of the waveform energy
+MIN_RESIDUAL_LAGS = 8     # fewer ratio-residual lags than this: use the pooled covariance instead
 
 
 @dataclass
@@ -129,6 +138,16 @@ def _outside_main_lobe(result: CorrelationResult, peak_index) -> np.ndarray:
     """(K, n_lags) bool: lags at least ``samples_per_chip`` away from each beacon's peak."""
     peak_lags = result.lags[np.asarray(peak_index)]
     return np.abs(result.lags[None, :] - peak_lags[:, None]) >= result.samples_per_chip
+
+
+def _ratio_residuals(result: CorrelationResult, k: int, mask: np.ndarray, p_x: float, p_y: float):
+    """Signal-free residuals ``r − p_x·s`` and ``t − p_y·s`` of beacon k at its noise lags, scaled to the
+    peak's variance (coverage 1)."""
+    scale = 1.0 / np.sqrt(result.coverage[k, mask])
+    s_k = result.s[k, mask].astype(np.float64)
+    e_r = (result.r[k, mask] - p_x * s_k) * scale
+    e_t = (result.t[k, mask] - p_y * s_k) * scale
+    return e_r, e_t
 
 
 def noise_covariance(result: CorrelationResult, peak_index=None, side=None) -> tuple[np.ndarray, int]:
@@ -213,6 +232,8 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
     sigma_w, n_noise = noise_covariance(result, side=side)
     has_side = side.any(axis=1)
     sidelobes = np.max(np.abs(result.s) * side, axis=1)
+    noise_lags = side & (result.coverage >= MIN_COVERAGE)
+    n_res = noise_lags.sum(axis=1)
     cols = np.arange(K)
     at_peak = result.corr[:, cols, idx].astype(np.float64)            # (3, K): s, r, t at each peak
     var_scale = result.coverage[cols, idx] / result.energy
@@ -243,11 +264,18 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
 
         if detected:
             p_x, p_y = r / s, t / s
-            (ss, sr, st), (_, rr, rt), (_, _, tt) = cov3.tolist()      # J Σ Jᵀ, written out
+            res = _ratio_residuals(result, k, noise_lags[k], p_x, p_y) if n_res[k] >= MIN_RESIDUAL_LAGS else None
             s2 = s * s
-            vx = (rr - 2.0 * p_x * sr + p_x * p_x * ss) / s2
-            vy = (tt - 2.0 * p_y * st + p_y * p_y * ss) / s2
-            cxy = (rt - p_y * sr - p_x * st + p_x * p_y * ss) / s2
+            if res is not None:     # measured numerators of J Σ Jᵀ: free of the signal (docstring)
+                e_r, e_t = res
+                vx = float(e_r @ e_r) / e_r.size / s2
+                vy = float(e_t @ e_t) / e_t.size / s2
+                cxy = float(e_r @ e_t) / e_r.size / s2
+            else:                   # J Σ Jᵀ with the pooled Σ, written out
+                (ss, sr, st), (_, rr, rt), (_, _, tt) = cov3.tolist()
+                vx = (rr - 2.0 * p_x * sr + p_x * p_x * ss) / s2
+                vy = (tt - 2.0 * p_y * st + p_y * p_y * ss) / s2
+                cxy = (rt - p_y * sr - p_x * st + p_x * p_y * ss) / s2
             sx, sy = math.sqrt(max(vx, 0.0)), math.sqrt(max(vy, 0.0))
         else:
             p_x = p_y = 0.0
