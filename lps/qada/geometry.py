@@ -296,29 +296,25 @@ def _clip(P: np.ndarray, axis: int, sign: float) -> np.ndarray:
 
 def _disc_area(P: np.ndarray, radius: float) -> np.ndarray:
     """Area of closed chains P (..., V, 2) ∩ disc(0, radius): sum of signed (O, edge) ∩ disc areas."""
-    A = P
-    B = np.roll(P, -1, axis=-2)
-    d = B - A
-    qa = np.einsum("...i,...i->...", d, d)
-    qb = np.einsum("...i,...i->...", A, d)
-    qc = np.einsum("...i,...i->...", A, A) - radius * radius
-    disc = qb * qb - qa * qc
+    ax, ay = P[..., 0], P[..., 1]
+    dx = np.roll(ax, -1, axis=-1) - ax
+    dy = np.roll(ay, -1, axis=-1) - ay
+    r2 = radius * radius
+    qa = dx * dx + dy * dy
+    qb = ax * dx + ay * dy
+    disc = qb * qb - qa * (ax * ax + ay * ay - r2)
     hits = (qa > 0.0) & (disc > 0.0)
-    safe_a = np.where(hits, qa, 1.0)
-    root = np.sqrt(np.where(hits, disc, 0.0))
-    # segment-circle crossings; with no crossing both are 1, so the edge is one sector A -> B
-    t1 = np.clip(np.where(hits, (-qb - root) / safe_a, 1.0), 0.0, 1.0)
-    t2 = np.clip(np.where(hits, (-qb + root) / safe_a, 1.0), 0.0, 1.0)
-    P1 = A + t1[..., None] * d
-    P2 = A + t2[..., None] * d
-
-    def cross(x, y):
-        return x[..., 0] * y[..., 1] - x[..., 1] * y[..., 0]
-
-    def angle(x, y):
-        return np.arctan2(cross(x, y), np.einsum("...i,...i->...", x, y))
-
-    f = 0.5 * radius * radius * (angle(A, P1) + angle(P2, B)) + 0.5 * cross(P1, P2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        root = np.sqrt(disc)
+        # segment-circle crossings; with none both are 1, so the edge is one sector A -> B
+        t1 = np.clip(np.where(hits, (-qb - root) / qa, 1.0), 0.0, 1.0)
+        t2 = np.clip(np.where(hits, (-qb + root) / qa, 1.0), 0.0, 1.0)
+    p1x, p1y = ax + t1 * dx, ay + t1 * dy
+    p2x, p2y = ax + t2 * dx, ay + t2 * dy
+    bx, by = ax + dx, ay + dy
+    sectors = (np.arctan2(ax * p1y - ay * p1x, ax * p1x + ay * p1y)
+               + np.arctan2(p2x * by - p2y * bx, p2x * bx + p2y * by))
+    f = 0.5 * r2 * sectors + 0.5 * (p1x * p2y - p1y * p2x)
     return f.sum(axis=-1)
 
 
@@ -335,7 +331,7 @@ def _disc_parts(s: np.ndarray, side_mm: float, radius_mm: float, delta_rad: floa
 
 
 def quadrant_areas(spot_centre_mm, side_mm: float, radius_mm: float = QADA_RADIUS_MM,
-                   delta_rad: float = 0.0, *, chunk: int = 20_000) -> np.ndarray:
+                   delta_rad: float = 0.0, *, chunk: int = 2_000) -> np.ndarray:
     """Exact lit areas A1..A4 (mm^2) of spot ∩ photodiode disc ∩ quadrant k, shape (N, 4).
 
     The spot is the square of side ``side_mm`` centred at ``spot_centre_mm`` (N, 2) and rotated by
@@ -366,7 +362,7 @@ def _check_spot(side_mm: float, radius_mm: float) -> None:
 
 
 def _ratios_and_sum(s: np.ndarray, side_mm: float, radius_mm: float, delta_rad: float,
-                    chunk: int = 40_000) -> tuple[np.ndarray, np.ndarray]:
+                    chunk: int = 2_500) -> tuple[np.ndarray, np.ndarray]:
     """(N, 2) ratios (0 where dark) and (N,) lit area, from the three areas they need (Eqs. 4.1-4.2)."""
     p = np.zeros((s.shape[0], 2))
     S_all = np.empty(s.shape[0])
