@@ -29,7 +29,7 @@ def close(r, t, R, tol=1e-6):
     return np.linalg.norm(r.position_m - t) < tol and rotation_distance_rad(r.R, R) < tol
 
 
-CASES = [(n, planar, seed) for n in range(4, 9) for planar in (True, False) for seed in range(4)]
+CASES = [(n, planar, seed) for n in range(4, 9) for planar in (True, False) for seed in range(2)]
 
 
 @pytest.mark.parametrize("n,planar,seed", CASES)

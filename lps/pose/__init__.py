@@ -23,20 +23,20 @@ from __future__ import annotations
 import numpy as np
 
 from lps.errors import ConfigError, LpsError
-from lps.pose._result import (AMBIGUITY_RATIO, PoseCandidate, PoseResult, candidate, choose, invalid,
-                              no_fix)
+from lps.pose._result import (AMBIGUITY_RATIO, PoseCandidate, PoseResult, candidate, choose, invalid, no_fix,
+                              prior_pose)
 from lps.pose.aoa import solve_aoa
 from lps.pose.crb import information_matrices, pose_crb
 from lps.pose.ml import check_constraints, ml_candidates, ml_covariance
 from lps.pose.pnp import MIN_POINTS, solve_epnp, solve_ippe, solve_sqpnp
 from lps.pose.rpnp import solve_rpnp
 
-__all__ = ["solve", "PoseResult", "PoseCandidate", "pose_crb", "METHODS", "AMBIGUITY_RATIO"]
+__all__ = ["AMBIGUITY_RATIO", "METHODS", "PoseCandidate", "PoseResult", "pose_crb", "solve"]
 
 METHODS = ("aoa", "epnp", "ippe", "rpnp", "ml", "sqpnp")
-COPLANAR_REL_TOL = 1e-6
+COPLANAR_REL_TOL = 1e-6  # smallest / largest singular value of the centred beacons for IPPE
 # a pose whose reprojection RMS exceeds this fraction of the image-point spread is a failed solve
-FIT_FAIL_RATIO = 0.1  # smallest / largest singular value of the centred beacons for IPPE
+FIT_FAIL_RATIO = 0.1
 
 
 def _planarity(b: np.ndarray) -> float:
@@ -107,8 +107,6 @@ def _closed_form(method, b, p, f, n, planar, sigma_used, prior, constraints):
             starts.append(candidate(b, p, t, R, f, "aoa"))
         except LpsError:
             pass
-    from lps.pose._result import prior_pose
-
     pp = prior_pose(prior)
     if pp is not None:
         starts.append(candidate(b, p, pp[0], pp[1], f, "prior"))

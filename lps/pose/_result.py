@@ -8,8 +8,17 @@ import numpy as np
 
 from lps.conventions import euler_from_rotation, project
 
-__all__ = ["PoseResult", "PoseCandidate", "STATUSES", "reprojection_rms_mm", "rotation_distance_rad",
-           "candidate", "no_fix", "invalid", "AMBIGUITY_RATIO"]
+__all__ = [
+    "AMBIGUITY_RATIO",
+    "STATUSES",
+    "PoseCandidate",
+    "PoseResult",
+    "candidate",
+    "invalid",
+    "no_fix",
+    "reprojection_rms_mm",
+    "rotation_distance_rad",
+]
 
 STATUSES = ("ok", "no_fix", "ambiguous", "invalid")
 # a second solution whose reprojection RMS is within this factor of the best one is as plausible

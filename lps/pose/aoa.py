@@ -31,7 +31,7 @@ import numpy as np
 from lps.conventions import rot_z
 from lps.errors import LpsError
 
-__all__ = ["solve_aoa", "aoa_linear"]
+__all__ = ["aoa_linear", "solve_aoa"]
 
 
 def _gamma(image_points_mm, beacons_m, scale):

@@ -13,14 +13,14 @@ and the bound is ``inv(J)``. The same Jacobian gives the covariance of the maxim
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
 from lps.conventions import euler_from_rotation, rot_x, rot_y, rot_z
 from lps.errors import ConfigError, LpsError
 
-__all__ = ["pose_crb", "image_jacobian", "information_matrices", "fisher_information"]
+__all__ = ["fisher_information", "image_jacobian", "information_matrices", "pose_crb"]
 
 POSE_PARAMETERS = ("x_m", "y_m", "z_m", "alpha_rad", "beta_rad", "gamma_rad")
 

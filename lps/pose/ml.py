@@ -26,7 +26,7 @@ from lps.errors import ConfigError, LpsError
 from lps.pose._result import PoseCandidate, candidate, same_pose
 from lps.pose.crb import _drot, fisher_information, information_matrices, invert_free
 
-__all__ = ["refine", "ml_candidates", "ml_covariance", "check_constraints"]
+__all__ = ["check_constraints", "ml_candidates", "ml_covariance", "refine"]
 
 
 def check_constraints(constraints) -> dict:

@@ -31,7 +31,7 @@ import numpy as np
 from lps.errors import LpsError
 from lps.pose._result import PoseCandidate, candidate
 
-__all__ = ["solve_ippe", "solve_epnp", "solve_sqpnp", "MIN_POINTS"]
+__all__ = ["MIN_POINTS", "solve_epnp", "solve_ippe", "solve_sqpnp"]
 
 MIN_POINTS = {"epnp": 4, "ippe": 4, "sqpnp": 3}
 

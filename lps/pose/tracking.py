@@ -24,7 +24,7 @@ from lps.errors import LpsError
 from lps.pose._result import PoseResult, no_fix, reprojection_rms_mm
 from lps.pose.crb import image_jacobian, information_matrices
 
-__all__ = ["PoseTracker", "GATE_CHI2_2DOF_99"]
+__all__ = ["GATE_CHI2_2DOF_99", "PoseTracker"]
 
 GATE_CHI2_2DOF_99 = float(chi2.ppf(0.99, 2))  # 9.21
 _POSE = [0, 1, 2, 6, 7, 8]  # state indices of (x, y, z, alpha, beta, gamma)
