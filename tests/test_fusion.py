@@ -149,8 +149,11 @@ def test_robot_experiment_fusion_beats_single_systems(path):
     p90 = r.p90_m()
     better, worse = sorted([p90["ir"], p90["us"]])
     # Availability: the fused filter answers whenever either system does (thesis: "increases the
-    # availability").
-    assert r.fix_rate["kf"] > max(r.fix_rate["ir"], r.fix_rate["us"])
+    # availability"); strictly more than either unless one system never drops out.
+    assert r.fix_rate["kf"] >= max(r.fix_rate["ir"], r.fix_rate["us"])
+    assert r.fix_rate["kf"] > min(r.fix_rate["ir"], r.fix_rate["us"])
+    if max(r.fix_rate["ir"], r.fix_rate["us"]) < 1.0:
+        assert r.fix_rate["kf"] > max(r.fix_rate["ir"], r.fix_rate["us"])
     # Accuracy: with our models the fused p90 is within 25 % of the better system's (the thesis
     # reports it at or below it) and far below the worse one's; the thesis' bounds hold.
     assert p90["kf"] <= 1.25 * better
