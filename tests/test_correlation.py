@@ -61,9 +61,14 @@ def _reference(v, w, lags):
 
 @pytest.mark.parametrize("method", ["direct", "fft"])
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_bank_matches_scipy_correlate_windowed(method, dtype):
+@pytest.mark.parametrize("pulse", ["square", "sine"])
+def test_bank_matches_scipy_correlate_windowed(method, dtype, pulse):
     rng = np.random.default_rng(1)
-    w = _bpsk(_codes())
+    codes = _codes()
+    if pulse == "square":
+        w = _bpsk(codes)
+    else:   # a sine carrier period: no constant runs, the multiply-add pulse filter
+        w = (codes[:, :, None] * np.sin(2 * np.pi * (np.arange(M) + 0.5) / M)).reshape(codes.shape[0], -1)
     n = w.shape[1] + 40
     v = rng.standard_normal((3, n))
     bank = CorrelationBank(w, n, expected_lags=[0, 4, 8], search_halfwidth=12, dtype=dtype, method=method)

@@ -164,6 +164,22 @@ def factor_waveforms(waveforms: np.ndarray, max_chip_len: int | None = None, rto
     return out
 
 
+def _pulse_runs(pulse: np.ndarray):
+    """``[(start, width, value)]`` of the pulse's constant non-zero runs, scaled so that the values
+    are ±1 where possible; None when box sums would not be cheaper than multiply-adds."""
+    runs, start = [], 0
+    P = pulse.size
+    while start < P:
+        end = start + 1
+        while end < P and pulse[end] == pulse[start]:
+            end += 1
+        if pulse[start] != 0:
+            runs.append((start, end - start, float(pulse[start])))
+        start = end
+    cost = sum(w - 1 for w in {w for _, w, _ in runs}) + len(runs)
+    return runs if runs and cost < 2 * P - 1 else None
+
+
 def _as_lags(values, key: str, k: int) -> np.ndarray:
     a = np.asarray(values)
     if a.shape != (k,) or not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
@@ -274,8 +290,15 @@ class CorrelationBank:
 
         self._P = min(factors, key=direct_cost)
         chips, pulse = factors[self._P]
+        peak = float(np.max(np.abs(pulse)))                 # pulse values ±1 for a square carrier
+        chips, pulse = chips * peak, pulse / peak
         self._chips_T = np.ascontiguousarray((chips / energy[:, None]).T, dtype=self.dtype)  # (L, K), 1/E folded in
         self._pulse = pulse.astype(self.dtype)
+        self._runs = _pulse_runs(self._pulse)
+        n_chips = Lw // self._P
+        self._n_phase_blocks = -(-m // self._P)                       # A = ceil(m / P) lags per residue
+        self._n_blocks = self._n_phase_blocks + n_chips - 1           # y holds n_blocks · P samples
+        self._direct_seg_len = self._n_blocks * self._P + self._P - 1
         # FFT path: conjugate code spectra at one fast size.
         self._nfft = scipy.fft.next_fast_len(self._seg_len, real=True)
         cost_fft = (3 + 3 * K) * self._nfft * np.log2(self._nfft)
@@ -292,9 +315,9 @@ class CorrelationBank:
             spec = scipy.fft.rfft(self._waveforms / self.energy[:, None], self._nfft, axis=-1)
             self._wspec = np.conj(spec).astype(ctype)
 
-    def _segment(self, volts: np.ndarray) -> np.ndarray:
-        """Frame samples lo … lo + seg_len − 1 of every channel, zero outside the frame."""
-        lo, n, L = self._lo, self.n_samples, self._seg_len
+    def _segment(self, volts: np.ndarray, length: int | None = None) -> np.ndarray:
+        """Frame samples lo … lo + length − 1 of every channel (default seg_len), zero outside the frame."""
+        lo, n, L = self._lo, self.n_samples, length or self._seg_len
         if lo >= 0 and lo + L <= n:
             return np.ascontiguousarray(volts[:, lo:lo + L], dtype=self.dtype)
         seg = np.zeros((3, L), dtype=self.dtype)
@@ -322,7 +345,7 @@ class CorrelationBank:
         v = self._check(volts)
         method = method or self.method
         if method == "direct":
-            corr = self._direct(self._segment(v))
+            corr = self._direct(self._segment(v, self._direct_seg_len))
         elif method == "fft":
             self._build_fft()
             corr = self._fft(self._segment(v))
@@ -331,19 +354,48 @@ class CorrelationBank:
         return CorrelationResult(self.lags, corr, self.energy, self.coverage, self.samples_per_chip,
                                  self.expected_lags, self.search_halfwidth, method)
 
+    def _pulse_filter(self, seg: np.ndarray, ny: int) -> np.ndarray:
+        """``y[q] = Σ_p pulse[p]·seg[q + p]`` for q < ny: box sums over the pulse's constant runs
+        (a square carrier period is two runs: 5 additions instead of 10 multiply-adds), else axpys."""
+        P, pulse = self._P, self._pulse
+        if self._runs is None:
+            y = pulse[0] * seg[:, 0:ny]
+            for p in range(1, P):
+                y += pulse[p] * seg[:, p:p + ny]
+            return y
+        boxes = {}
+        for width in sorted({w for _, w, _ in self._runs}):
+            n_box = ny + P - width
+            b = seg[:, 0:n_box].copy()
+            for i in range(1, width):
+                b += seg[:, i:i + n_box]
+            boxes[width] = b
+        y = None
+        for start, width, value in self._runs:
+            part = boxes[width][:, start:start + ny]
+            if y is None:
+                y = part * value if value != 1.0 else part.copy()
+            elif value == 1.0:
+                y += part
+            elif value == -1.0:
+                y -= part
+            else:
+                y += value * part
+        return y
+
     def _direct(self, seg: np.ndarray) -> np.ndarray:
         P, m = self._P, self.lags.size
         L = self.waveform_samples // P
-        ny = m + (L - 1) * P
-        pulse = self._pulse
-        y = pulse[0] * seg[:, 0:ny]
-        for p in range(1, P):               # pulse (carrier period) filter: P axpys, cheap
-            y += pulse[p] * seg[:, p:p + ny]
-        st = y.strides
-        # Y[c, j, i] = y[c, j + i·P]: chip-rate samples of the filtered channel for lag lo + j.
-        Y = np.ascontiguousarray(as_strided(y, shape=(3, m, L), strides=(st[0], st[1], st[1] * P)))
-        out = Y @ self._chips_T             # (3, m, K)
-        return np.ascontiguousarray(out.transpose(0, 2, 1))
+        A, nb = self._n_phase_blocks, self._n_blocks
+        y = self._pulse_filter(seg, nb * P)                     # (3, nb·P)
+        # Polyphase: yp[c, r, b] = y[c, b·P + r]; the chip-rate samples for lag a·P + r are the
+        # contiguous run yp[c, r, a : a + L], so the Hankel matrix below is a fast row copy.
+        yp = np.ascontiguousarray(y.reshape(3, nb, P).transpose(0, 2, 1))
+        it = yp.itemsize
+        H = as_strided(yp, shape=(3, A, P, L), strides=(P * nb * it, it, nb * it, it))
+        Y = np.ascontiguousarray(H).reshape(3, A * P, L)       # Y[c, j, i] = y[c, j + i·P]
+        out = Y @ self._chips_T                                  # (3, A·P, K)
+        return np.ascontiguousarray(out[:, :m, :].transpose(0, 2, 1))
 
     def _fft(self, seg: np.ndarray) -> np.ndarray:
         m, nf = self.lags.size, self._nfft

@@ -140,14 +140,22 @@ def _outside_main_lobe(result: CorrelationResult, peak_index) -> np.ndarray:
     return np.abs(result.lags[None, :] - peak_lags[:, None]) >= result.samples_per_chip
 
 
-def _ratio_residuals(result: CorrelationResult, k: int, mask: np.ndarray, p_x: float, p_y: float):
-    """Signal-free residuals ``r − p_x·s`` and ``t − p_y·s`` of beacon k at its noise lags, scaled to the
-    peak's variance (coverage 1)."""
-    scale = 1.0 / np.sqrt(result.coverage[k, mask])
-    s_k = result.s[k, mask].astype(np.float64)
-    e_r = (result.r[k, mask] - p_x * s_k) * scale
-    e_t = (result.t[k, mask] - p_y * s_k) * scale
-    return e_r, e_t
+def _ratio_residual_moments(result: CorrelationResult, idx: np.ndarray, mask: np.ndarray):
+    """Per beacon: mean of e_r², e_t², e_r·e_t over its noise lags, with ``e_r = r − p_x·s`` and
+    ``e_t = t − p_y·s`` (p from the peak), each lag scaled to the peak's variance (coverage 1)."""
+    K = result.n_beacons
+    cols = np.arange(K)
+    s, r, t = (result.corr[c].astype(np.float64) for c in range(3))
+    s_pk = s[cols, idx]
+    safe = np.where(s_pk > 0.0, s_pk, 1.0)
+    p_x, p_y = r[cols, idx] / safe, t[cols, idx] / safe
+    w = np.zeros(mask.shape)
+    np.divide(1.0, result.coverage, out=w, where=mask)           # 1 / coverage on the noise lags, else 0
+    e_r = r - p_x[:, None] * s
+    e_t = t - p_y[:, None] * s
+    n = np.maximum(mask.sum(axis=1), 1)
+    return (np.sum(w * e_r * e_r, axis=1) / n, np.sum(w * e_t * e_t, axis=1) / n,
+            np.sum(w * e_r * e_t, axis=1) / n)
 
 
 def noise_covariance(result: CorrelationResult, peak_index=None, side=None) -> tuple[np.ndarray, int]:
@@ -234,6 +242,7 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
     sidelobes = np.max(np.abs(result.s) * side, axis=1)
     noise_lags = side & (result.coverage >= MIN_COVERAGE)
     n_res = noise_lags.sum(axis=1)
+    m_rr, m_tt, m_rt = _ratio_residual_moments(result, idx, noise_lags)
     cols = np.arange(K)
     at_peak = result.corr[:, cols, idx].astype(np.float64)            # (3, K): s, r, t at each peak
     var_scale = result.coverage[cols, idx] / result.energy
@@ -264,13 +273,9 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
 
         if detected:
             p_x, p_y = r / s, t / s
-            res = _ratio_residuals(result, k, noise_lags[k], p_x, p_y) if n_res[k] >= MIN_RESIDUAL_LAGS else None
             s2 = s * s
-            if res is not None:     # measured numerators of J Σ Jᵀ: free of the signal (docstring)
-                e_r, e_t = res
-                vx = float(e_r @ e_r) / e_r.size / s2
-                vy = float(e_t @ e_t) / e_t.size / s2
-                cxy = float(e_r @ e_t) / e_r.size / s2
+            if n_res[k] >= MIN_RESIDUAL_LAGS:   # measured numerators of J Σ Jᵀ: free of the signal
+                vx, vy, cxy = float(m_rr[k]) / s2, float(m_tt[k]) / s2, float(m_rt[k]) / s2
             else:                   # J Σ Jᵀ with the pooled Σ, written out
                 (ss, sr, st), (_, rr, rt), (_, _, tt) = cov3.tolist()
                 vx = (rr - 2.0 * p_x * sr + p_x * p_x * ss) / s2
