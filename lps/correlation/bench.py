@@ -15,7 +15,9 @@ here from the cell's emission. Stages, each the median over ``--frames`` frames:
 ``per_frame_ms`` is the median of the per-frame sum correlation + peaks + image points.
 ``baseline_ms`` is the plain approach measured in the same run: ``scipy.signal.correlate(channel,
 waveform, mode="full")`` (method "auto") of each of the 3 channels with each of the 4 waveforms;
-``speedup = baseline_ms / per_frame_ms``. Everything runs on one thread: OMP/OpenBLAS/MKL thread
+``speedup = baseline_ms / per_frame_ms``. The pipeline, the two correlation paths and the baseline
+each run in their own pass over the same frames (a pass never starts with caches the previous
+stage flushed). Everything runs on one thread: OMP/OpenBLAS/MKL thread
 counts are set to 1 before numpy is imported when that is still possible, else at run time with
 threadpoolctl (if installed) or by calling the loaded OpenBLAS/MKL's ``set_num_threads`` through
 ctypes (restored afterwards); scipy.fft uses ``workers=1``. The JSON's ``threads`` says which.
@@ -207,10 +209,14 @@ def run(n_frames: int = 50, seed: int = 0) -> dict:
                     t = time.perf_counter()
                     solve(beacons_m, uu, intr.h_ap_mm, method="ippe")
                     st["pose"].append(time.perf_counter() - t)
-            for meth in ("direct", "fft"):
+        # Each comparison in its own pass over the frames, so no stage runs with caches another
+        # one has just flushed (the baseline's transforms are megabytes).
+        for meth in ("direct", "fft"):
+            for volts, _ in frames:
                 t = time.perf_counter()
                 bank.correlate(volts, meth)
                 st[f"correlation_{meth}"].append(time.perf_counter() - t)
+        for volts, _ in frames:
             t = time.perf_counter()
             for c in range(3):
                 for k in range(waveforms.shape[0]):
