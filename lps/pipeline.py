@@ -118,12 +118,33 @@ def fix_to_proto(result, method: str, msg: pb.Fix | None = None) -> pb.Fix:
     return msg
 
 
+# Constrained variants of the pose methods, by name: the thesis' robot case is a level receiver
+# (alpha = beta = 0), for which the 6-DoF solution from four coplanar beacons is ill-conditioned.
+METHOD_VARIANTS = {
+    "ml-level": ("ml", {"level": True}),
+}
+
+
+def method_spec(name: str) -> tuple[str, dict | None]:
+    """(solver method, constraints) of a method name such as ``ippe`` or ``ml-level``."""
+    from lps.pose import METHODS
+
+    if name in METHOD_VARIANTS:
+        return METHOD_VARIANTS[name]
+    if name in METHODS:
+        return name, None
+    from lps.errors import ConfigError
+
+    raise ConfigError("pose.methods", f"unknown method {name!r} (known: {', '.join((*METHODS, *METHOD_VARIANTS))})")
+
+
 class PoseStage:
     """ImagePoints → one Fix per method (thesis §4.3). A method's last good fix is its prior."""
 
     def __init__(self, cell: CellConfig, methods=("ippe", "ml"), h_ap_mm: float | None = None):
         self.cell = cell
         self.methods = list(methods)
+        self.specs = {m: method_spec(m) for m in self.methods}
         self.h_ap_override = h_ap_mm
         self.priors: dict[str, object] = {}
 
@@ -150,7 +171,9 @@ class PoseStage:
         beacons = self.cell.beacon_positions_m()
         out = []
         for m in self.methods:
-            result = solve(beacons, pts, h_ap, method=m, sigma_mm=cov, prior=self.priors.get(m))
+            solver, constraints = self.specs[m]
+            result = solve(beacons, pts, h_ap, method=solver, sigma_mm=cov, prior=self.priors.get(m),
+                           constraints=constraints)
             fix = fix_to_proto(result, m)
             copy_frame(fix.frame, msg.frame)
             if result.used is not None:

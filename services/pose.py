@@ -17,8 +17,7 @@ from lps.bus.service import Service, service_main
 from lps.config import reject_unknown, take
 from lps.errors import ConfigError
 from lps.msg import pb
-from lps.pipeline import PoseStage
-from lps.pose import METHODS
+from lps.pipeline import PoseStage, method_spec
 from services._common import cell_id, fetch_cell
 
 
@@ -44,10 +43,11 @@ class PoseService(Service):
     def setup(self) -> None:
         t = self.deployment.table("pose")
         reject_unknown(t, {"methods", "primary", "h_ap_mm"}, "pose")
-        methods = take(t, "methods", list, ["ippe", "ml"], where="pose")
+        methods = take(t, "methods", list, ["aoa", "ml-level", "ml"], where="pose")
         for i, m in enumerate(methods):
-            if m not in METHODS:
-                raise ConfigError(f"pose.methods[{i}]", f"unknown method {m!r} (known: {', '.join(METHODS)})")
+            if not isinstance(m, str):
+                raise ConfigError(f"pose.methods[{i}]", f"expected a method name, got {m!r}")
+            method_spec(m)
         self.stage = PoseStage(fetch_cell(self), methods, take(t, "h_ap_mm", float, None, where="pose"))
         self.subscribe(keys.image_points(self.instance), pb.ImagePoints, self.on_image_points)
         self.subscribe(keys.cell_config(cell_id(self)), pb.CellConfig, self.on_cell)
