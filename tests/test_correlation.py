@@ -255,3 +255,16 @@ def test_result_unpacks_as_s_r_t():
     s, r, t = res
     assert s is res.s or np.shares_memory(s, res.corr)
     assert r.shape == t.shape == (3, res.lags.size)
+
+
+def test_full_range_detection_without_expected_lags():
+    w = _bpsk(_ls(2))
+    n = w.shape[1] + 40
+    rng = np.random.default_rng(5)
+    v = _frame(w, [13, 21], [1.0, 0.0], [0.2, 0.0], [0.1, 0.0], n, noise=0.05, rng=rng)
+    bank = CorrelationBank(w, n)                      # no sync: every lag of the full correlation
+    a, b = detect(bank.correlate(v), ["A", "B"])
+    assert a.lag_samples == 13 and a.detected
+    assert a.p_x == pytest.approx(0.2, abs=5 * a.sigma_p_x) and a.p_y == pytest.approx(0.1, abs=5 * a.sigma_p_y)
+    assert 0 < a.sigma_p_x < 0.05
+    assert not b.detected                             # B is dark: only A's cross-correlation in its row

@@ -72,7 +72,8 @@ __all__ = ["DB_CAP", "PSR_THRESHOLD_DB", "SNR_THRESHOLD_DB", "BeaconPeakData", "
 
 DB_CAP = 200.0
 SNR_THRESHOLD_DB = 12.0   # ~4σ: below 1e-3 false alarms per beacon over ~70 correlated noise lags
-PSR_THRESHOLD_DB = 6.0    # the peak at least twice the largest value outside its main lobe
+PSR_THRESHOLD_DB = 3.0    # peak >= 1.41x anything outside its main lobe: LS codes have SMR 0.5 (6 dB) over
+                          # the whole sequence (Fig. 3.11), which a full-range search sees
 MIN_COVERAGE = 0.9        # noise lags must overlap the frame by >= 90 % of the waveform energy
 MIN_RESIDUAL_LAGS = 8     # fewer ratio-residual lags than this: use the pooled covariance instead
 
