@@ -268,3 +268,13 @@ def test_full_range_detection_without_expected_lags():
     assert a.p_x == pytest.approx(0.2, abs=5 * a.sigma_p_x) and a.p_y == pytest.approx(0.1, abs=5 * a.sigma_p_y)
     assert 0 < a.sigma_p_x < 0.05
     assert not b.detected                             # B is dark: only A's cross-correlation in its row
+
+
+def test_threshold_aliases_of_the_service_config():
+    w = _bpsk(_ls())
+    n = w.shape[1] + 30
+    v = _frame(w, [0, 8, 16], [1.0, 1.0, 1.0], [0.1] * 3, [0.1] * 3, n, noise=0.05, rng=np.random.default_rng(6))
+    res = CorrelationBank(w, n, expected_lags=[0, 8, 16]).correlate(v)
+    assert all(p.detected for p in detect(res, ["A", "B", "C"], min_snr_db=12.0, min_psr_db=3.0))
+    strict = detect(res, ["A", "B", "C"], min_snr_db=200.0)
+    assert not any(p.detected for p in strict) and "below 200 dB threshold" in strict[0].reason

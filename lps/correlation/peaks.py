@@ -180,7 +180,8 @@ def noise_covariance(result: CorrelationResult, peak_index=None, side=None) -> t
 
 def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_halfwidth: int | None = None,
            saturated=None, snr_threshold_db: float = SNR_THRESHOLD_DB,
-           psr_threshold_db: float = PSR_THRESHOLD_DB, reject_saturated: bool = True) -> list[BeaconPeakData]:
+           psr_threshold_db: float = PSR_THRESHOLD_DB, reject_saturated: bool = True,
+           min_snr_db: float | None = None, min_psr_db: float | None = None) -> list[BeaconPeakData]:
     """Peaks of ``s_i``, ratios (Eqs. 4.3–4.4) and quality records, one per beacon.
 
     Parameters
@@ -200,6 +201,8 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
         Detection thresholds on ``snr_db`` and ``psr_db`` (module docstring).
     reject_saturated : bool
         A clipped channel biases the ratios: by default such beacons are not detected.
+    min_snr_db, min_psr_db : float, optional
+        Aliases of ``snr_threshold_db`` / ``psr_threshold_db`` (the ``[correlation]`` TOML keys).
 
     Returns
     -------
@@ -219,6 +222,10 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
     >>> a.detected, a.lag_samples, round(a.p_x, 2), round(a.p_y, 2), b.detected
     (True, 10, 0.2, -0.1, False)
     """
+    if min_snr_db is not None:
+        snr_threshold_db = float(min_snr_db)
+    if min_psr_db is not None:
+        psr_threshold_db = float(min_psr_db)
     K = result.n_beacons
     ids = [str(b) for b in beacon_ids]
     if len(ids) != K:
