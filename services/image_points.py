@@ -8,6 +8,7 @@ calibration queryable ``lps/v1/rx/<rx>/calibration``.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
 
@@ -67,7 +68,10 @@ class ImagePointsService(Service):
         self.subscribe(keys.peaks(self.instance), pb.CorrelationPeaks, self.on_peaks)
         self.pub = self.publisher(keys.image_points(self.instance), pb.ImagePoints)
 
-    def on_peaks(self, msg: pb.CorrelationPeaks, _rec) -> None:
+    def on_peaks(self, msg: pb.CorrelationPeaks, rec) -> None:
+        bad = [pk.beacon_id for pk in msg.peaks if pk.detected and not (math.isfinite(pk.p_x) and math.isfinite(pk.p_y))]
+        if bad:  # still published: those beacons come out invalid, the others are used
+            self.count_error("invalid", f"{rec.key}: detected beacons with non-finite ratios: {', '.join(bad)}")
         self.publish(self.pub, self.stage.process(msg))
 
 

@@ -12,8 +12,7 @@ import os
 from lps.bus import keys
 from lps.bus.service import Service, service_main
 from lps.config import REPO_ROOT, reject_unknown, take
-from lps.errors import DecodeError
-from lps.msg import type_from_encoding
+from lps.msg import message_class, type_from_encoding
 from lps.recording.writer import McapRecorder
 
 
@@ -57,7 +56,17 @@ class RecorderService(Service):
                 log_ns = int(ts.get_time().timestamp() * 1e9)
             except Exception:
                 log_ns = None
-        if not self.recorder.write(key, name, sample.payload.to_bytes(), log_ns):
+        payload = sample.payload.to_bytes()
+        cls = message_class(name)
+        if cls is None:
+            self.count_error("decode", f"{key}: unknown message type {name}; not recorded")
+            return
+        try:  # a payload that does not parse as its declared type would poison the file for every reader
+            cls.FromString(payload)
+        except Exception as exc:
+            self.count_error("decode", f"{key}: {len(payload)} bytes do not decode as {name} ({exc}); not recorded")
+            return
+        if not self.recorder.write(key, name, payload, log_ns):
             self.count_error("decode", f"{key}: unknown message type {name}; not recorded")
             return
         self.published += 1
