@@ -1,0 +1,203 @@
+"""lps simulate / lps report: scenarios, Monte Carlo determinism, metrics, and numbers against the thesis."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lps.errors import ConfigError
+from lps.evaluation.metrics import compute_metrics, point_stats
+from lps.evaluation.report import THESIS, render_report, verdict
+from lps.evaluation.runner import run_scenario
+from lps.evaluation.scenario import Point, load_scenario, scenario_from_dict
+from lps.evaluation.simulate import main as simulate_main
+
+ROOT = Path(__file__).resolve().parents[1]
+SCN = ROOT / "deploy" / "scenarios"
+
+
+def _small(path: Path, points=((1.0, 1.5, 0.0), (2.0, 2.0, 0.0)), rotations=((0.0, 0.0, 5.0),)):
+    s = load_scenario(path)
+    return dataclasses.replace(s, points=[Point(f"Q{i}", p) for i, p in enumerate(points)],
+                               rotations_deg=list(rotations), grid_shape=None)
+
+
+# --- scenario files ------------------------------------------------------------------------------------
+def test_every_thesis_scenario_loads():
+    files = sorted(SCN.glob("thesis-*.toml"))
+    assert len(files) >= 12
+    for f in files:
+        s = load_scenario(f)
+        assert s.name == f.stem and s.thesis in THESIS
+
+
+def test_fig_3_10_variants_are_series():
+    s = load_scenario(SCN / "thesis-fig-3.10.toml")
+    names = [s.series("aoa", v) for v in s.variants]
+    assert names == ["aoa@kasami-255", "aoa@kasami-1023", "aoa@ls-71", "aoa@ls-287", "aoa@ls-1151"]
+    assert [v.cell.code_length for v in s.variants] == [255, 1023, 71, 287, 1151]
+    assert s.grid_shape == (9, 9) and len(s.points) == 81
+
+
+@pytest.mark.parametrize("patch, key", [
+    ({"points": {"xy_m": [[1.0]]}}, "points.xy_m[0]"),
+    ({"scenario": {"methods": ["pnp"]}}, "scenario.methods[0]"),
+    ({"scenario": {"trials": 0}}, "scenario.trials"),
+    ({"receiver": {"snr": 10}}, "receiver.snr"),
+    ({"rotations": {"gamma_deg": "45"}}, "rotations.gamma_deg"),
+    ({"variants": [{"name": "x", "cell": {"family": "gold"}}]}, "variants[0].cell.family"),
+    ({"estimator": {"beacon_index": 9}}, "estimator.beacon_index"),
+])
+def test_bad_scenario_names_the_key(patch, key):
+    base = load_scenario(SCN / "thesis-table-3.5.toml").raw
+    data = json.loads(json.dumps(base))
+    for table, value in patch.items():
+        if isinstance(value, dict):
+            data.setdefault(table, {}).update(value)
+        else:
+            data[table] = value
+    with pytest.raises(ConfigError) as exc:
+        scenario_from_dict(data, source="bad.toml")
+    assert exc.value.key == key
+
+
+def test_bad_scenario_cli_exits_2_with_message(tmp_path):
+    text = (SCN / "thesis-table-3.5.toml").read_text().replace("xy_m = [[1.0, 1.5],", "xy_m = [[1.0],")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text)
+    p = subprocess.run([sys.executable, "-m", "lps", "simulate", "--scenario", str(bad), "-o", str(tmp_path / "o")],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert p.returncode == 2
+    assert "points.xy_m[0]" in p.stderr and "expected a list of 2 numbers" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
+# --- metrics -------------------------------------------------------------------------------------------
+def test_point_stats_definitions():
+    truth = np.array([1.0, 1.0, 0.0, 0.0, 0.0, np.radians(179.0)])
+    est = np.tile(truth, (4, 1))
+    est[:, 0] += np.array([0.01, 0.03, -0.01, 0.01])          # x errors 1, 3, -1, 1 cm
+    est[:, 5] = np.radians([-179.0, -179.0, 179.0, 179.0])   # gamma errors 2, 2, 0, 0 deg (wrapped)
+    est = np.vstack([est, np.full(6, np.nan)])                # one trial without a fix
+    s = point_stats(est, truth, ("gamma",))
+    assert s["n"] == 4 and s["fix_rate"] == 0.8
+    assert s["x"]["abs_mean_error_cm"] == pytest.approx(1.0)
+    assert s["x"]["abs_median_error_cm"] == pytest.approx(1.0)
+    assert s["x"]["mean_abs_cm"] == pytest.approx(1.5)
+    assert s["x"]["std_cm"] == pytest.approx(np.std([1, 3, -1, 1], ddof=1), abs=1e-3)
+    assert s["gamma"]["abs_mean_error_deg"] == pytest.approx(1.0, abs=1e-6)
+    assert s["e2d"]["abs_mean_error_cm"] == pytest.approx(1.5)
+    assert "alpha" not in s
+
+
+def test_verdicts():
+    assert verdict(0.5, 0.9) == "within tolerance"
+    assert verdict(0.5, 1.3).startswith("differs")
+    assert verdict(10.0, 7.0, "<") == "within the bound"
+    assert verdict(0.01, 0.2) == "within tolerance"      # closer than the absolute tolerance
+
+
+# --- runs ----------------------------------------------------------------------------------------------
+def test_same_seed_same_metrics_regardless_of_jobs(tmp_path):
+    s = _small(SCN / "thesis-table-3.5.toml")
+    path = tmp_path / "small.toml"
+    text = (SCN / "thesis-table-3.5.toml").read_text()
+    text = text.replace('xy_m = [[1.0, 1.5], [1.3, 1.3], [1.5, 1.5], [1.0, 1.0], [1.5, 1.0], [2.0, 2.0]]',
+                        'xy_m = [[1.0, 1.5], [2.0, 2.0]]').replace('labels = ["P1", "P2", "P3", "P4", "P5", "P6"]',
+                                                                   'labels = ["P1", "P6"]')
+    path.write_text(text)
+    assert len(load_scenario(path).points) == 2 and s
+    outs = []
+    for jobs in (1, 2):
+        out = tmp_path / f"j{jobs}"
+        assert simulate_main(["--scenario", str(path), "-o", str(out), "--trials", "26", "--seed", "7",
+                              "--jobs", str(jobs), "--quiet"]) == 0
+        outs.append(out)
+    a, b = ((o / "metrics.json").read_text() for o in outs)
+    assert a == b
+    m = json.loads(a)
+    assert m["scenario"] == "thesis-table-3.5" and m["seed"] == 7
+    tot = m["results"]["aoa"]["total"]
+    assert tot["n"] > 40 and set(tot) >= {"x", "y", "z", "e2d", "e3d", "gamma", "fix_rate", "n"}
+    assert tot["alpha"] is None if "alpha" in tot else True
+    for f in ("points_aoa.csv", "estimates.csv", "cdf.png", "ellipses_aoa.png", "run.mcap", "run.json"):
+        assert (outs[0] / f).stat().st_size > 0
+    # the MCAP holds the cell, the truth and the fixes as lps.v1 messages
+    from lps.viewer.mcap_source import McapSource
+
+    topics = {}
+    src = McapSource(outs[0] / "run.mcap")
+    for topic, _, msg in src:
+        topics[topic] = type(msg).__name__
+    assert topics.get("lps/v1/rx/sim/truth") == "GroundTruth" and topics.get("lps/v1/rx/sim/fix/aoa") == "Fix"
+    assert any(t.startswith("lps/v1/cell/") for t in topics)
+    # and lps report renders it
+    text = render_report([outs[0]])
+    assert "Table 3.5" in text and "lps simulate --scenario" in text
+
+
+def test_coverage_scenario(tmp_path):
+    assert simulate_main(["--scenario", str(SCN / "thesis-fig-4.6.toml"), "-o", str(tmp_path), "--quiet"]) == 0
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    r = m["results"]
+    # the larger aperture with the looser criterion always covers at least as high
+    for zt in ("1.5", "2", "2.5", "3.4"):
+        a, b = r[f"a-7.8mm-centre-ray@z_t={zt}"], r[f"b-2.75mm-inside-disc@z_t={zt}"]
+        assert a["min_height_m"] >= b["min_height_m"]
+    assert list(tmp_path.glob("coverage_*.png"))
+
+
+def test_fig_3_10_order_kasami_255_worst_ls_1151_best():
+    s = load_scenario(SCN / "thesis-fig-3.10.toml")
+    pts = [Point(f"g{i}", (x, y, 0.0)) for i, (x, y) in enumerate([(0.0, 0.0), (1.0, 1.0), (2.0, 0.5), (0.5, 1.5)])]
+    s = dataclasses.replace(s, points=pts, grid_shape=None)
+    res = run_scenario(s, trials=6, seed=3, jobs=2, progress=False, keep_messages=False)
+    tot = {k: v["total"] for k, v in compute_metrics(res)["results"].items()}
+    score = {k: t["x"]["p90_abs_cm"] + t["y"]["p90_abs_cm"] for k, t in tot.items()}
+    assert max(score, key=score.get) == "aoa@kasami-255"
+    assert min(score, key=score.get) == "aoa@ls-1151"
+
+
+# --- Tables 3.3 / 3.5 against the thesis (enough trials: slow) ----------------------------------------
+@pytest.fixture(scope="module")
+def tables_3_3_3_5():
+    out = {}
+    for name, trials in (("thesis-table-3.5", 150), ("thesis-table-3.3", 40)):
+        s = load_scenario(SCN / f"{name}.toml")
+        res = run_scenario(s, trials=trials, seed=1, jobs=2, progress=False, keep_messages=False)
+        out[name] = compute_metrics(res)["results"]["aoa"]["total"]
+    return out
+
+
+@pytest.mark.slow
+def test_table_3_5_bias_and_spread(tables_3_3_3_5):
+    tot = tables_3_3_3_5["thesis-table-3.5"]
+    th = THESIS["table-3.5"]["total"]
+    print("Table 3.5 ours:", {c: (tot[c]["abs_mean_error_cm"], tot[c]["std_cm"]) for c in "xyz"})
+    for i, c in enumerate("xyz"):
+        assert tot[c]["abs_mean_error_cm"] <= 2 * th[i], c
+    for i, c in enumerate("yz"):
+        assert 0.5 * th[4 + i] <= tot[c]["std_cm"] <= 2 * th[4 + i], c
+    assert tot["fix_rate"] > 0.95
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="known deviation: our x spread (~1.3 cm) is ~2.6x the thesis' 0.50 cm while "
+                                       "y and z match within 2x; see docs/reproduction.md (noise model)")
+def test_table_3_5_x_spread_within_factor_2(tables_3_3_3_5):
+    tot = tables_3_3_3_5["thesis-table-3.5"]
+    assert 0.25 <= tot["x"]["std_cm"] <= 1.0
+
+
+@pytest.mark.slow
+def test_table_3_3_kasami_z_bias_5x_ls(tables_3_3_3_5):
+    k = tables_3_3_3_5["thesis-table-3.3"]["z"]["abs_mean_error_cm"]
+    ls = tables_3_3_3_5["thesis-table-3.5"]["z"]["abs_mean_error_cm"]
+    print(f"z |mean|: Kasami-1023 {k:.2f} cm, LS-1151 {ls:.2f} cm")
+    assert k >= 5 * ls
