@@ -72,7 +72,7 @@ def test_bad_scenario_cli_exits_2_with_message(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(text)
     p = subprocess.run([sys.executable, "-m", "lps", "simulate", "--scenario", str(bad), "-o", str(tmp_path / "o")],
-                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+                       check=False, capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert p.returncode == 2
     assert "points.xy_m[0]" in p.stderr and "expected a list of 2 numbers" in p.stderr
     assert "Traceback" not in p.stderr

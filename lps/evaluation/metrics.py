@@ -31,7 +31,7 @@ import math
 
 import numpy as np
 
-__all__ = ["COORDS", "ANGLES", "angles_estimated", "compute_metrics", "errors", "point_stats", "total_stats"]
+__all__ = ["ANGLES", "COORDS", "angles_estimated", "compute_metrics", "errors", "point_stats", "total_stats"]
 
 COORDS = ("x", "y", "z", "e2d", "e3d")
 ANGLES = ("alpha", "beta", "gamma")

@@ -10,9 +10,9 @@ from __future__ import annotations
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Ellipse  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Ellipse
 
 __all__ = ["CHI2_95_2DOF", "cdf_png", "ellipse_params", "ellipses_png", "error_map_png"]
 

@@ -103,11 +103,12 @@ THESIS: dict[str, dict] = {
         ("ippe", "alpha", "p90_abs_deg", 1.5, "<", 1585), ("ippe", "beta", "p90_abs_deg", 1.5, "<", 1585),
         ("ippe", "gamma", "p90_abs_deg", 0.2, "<", 1585)]),
     "fig-4.6": dict(title="Fig. 4.6 (coverage, beam 150 deg)", line=1201, claims=[
-        ("a-7.8mm-centre-ray@z_t=2.5", "min_height_m", None, 2.0, "=", 1201),
-        ("b-2.75mm-inside-disc@z_t=2.5", "min_height_m", None, 0.5, "=", 1201)],
+        ("a-7.8mm-centre-ray@z_t=3.4", "min_height_m", None, 2.0, "=", 1201),
+        ("b-2.75mm-inside-disc@z_t=3.4", "min_height_m", None, 0.5, "=", 1201)],
         note="'For all the test area, the receiver can be placed at heights from the floor up to 2 m (first "
-             "case) and up to 0.5 m (second case)' (line 1201); the caption's beacon planes are z = 1.5, 2, "
-             "2.5 m. We compare the minimum over the 2 x 2 m area for the 2.5 m plane."),
+             "case) and up to 0.5 m (second case)' (line 1201), for the Table 4.1 beacons (3.4 m); the caption's "
+             "planes z = 1.5, 2, 2.5 m are read as receiver planes of the plot. We compare the minimum over the "
+             "2 x 2 m area of the maximum height, beacons at 3.4 m; the other beacon heights are listed."),
 }
 
 # Why ours differs, found by investigation (see docs/reproduction.md for the measurements).
@@ -123,9 +124,14 @@ WHY: dict[str, str] = {
     "z2m": (
         "At z_t = 2 m we use the 7.8 mm aperture (non-linear image points, section 4.2.1): its ratios grow as "
         "x^1.5 near the centre (Fig. 4.8), so points imaging beacons near the photodiode centre are "
-        "noisier than in the thesis; the thesis' aperture for chapter 3 is not stated."),
-    "fig": "Our grid is coarser than the thesis' 10 cm and has fewer trials (20-minute budget); the noise model "
-           "differs as explained for the tables.",
+        "noisier than in the thesis; the thesis' aperture for chapter 3 is not stated. The fix rate is low because "
+        "lps.pose rejects a pose whose reprojection RMS exceeds 10 % of the image-point spread "
+        "(FIT_FAIL_RATIO): with the noisy non-linear image points at 2 m, most AoA fits fail that gate, and "
+        "the statistics are over the accepted fixes only (the thesis keeps every estimate)."),
+    "fig": ("Our grid is coarser than the thesis' 10 cm and has fewer trials (20-minute budget); the noise model "
+            "differs as explained for the tables. Shift variants: our SNR is referred to the mean power of v_sum, "
+            "so shifts that stop the emissions overlapping (Kasami M*L) lower the per-sample power and with it "
+            "the noise - part of their advantage is that definition, not less MAI."),
     "pnp": ("With four coplanar beacons 3.4 m away the 6-DoF pose is weakly determined: the Cramér-Rao bound "
             "(lps.pose.crb) of our image noise (~9 um per point at SNR 10 dB) gives decimetre x/y and degree "
             "alpha/beta errors, mostly the alpha-x / beta-y trade-off; IPPE's two planar solutions also flip "
@@ -170,7 +176,7 @@ def _why_key(thesis_key: str, run: dict) -> str:
         return "coverage"
     if thesis_key in ("fig-4.26", "fig-4.31"):
         return "pnp"
-    if thesis_key in ("table-3.2", "table-3.4"):
+    if thesis_key in ("table-3.2", "table-3.4", "fig-4.20", "fig-4.22"):
         return "z2m"
     return "table" if thesis_key.startswith("table") else "fig"
 

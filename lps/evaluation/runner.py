@@ -38,7 +38,7 @@ import numpy as np
 
 from lps.evaluation.scenario import Scenario
 
-__all__ = ["AGC_HEADROOM", "RunResult", "STATUS_CODES", "run_scenario", "trial_tasks"]
+__all__ = ["AGC_HEADROOM", "STATUS_CODES", "RunResult", "run_scenario", "trial_tasks"]
 
 STATUS_CODES = {"ok": 0, "no_fix": 1, "ambiguous": 2, "invalid": 3}
 AGC_HEADROOM = 0.85      # settled peak as a fraction of the ADC half range (inside the AGC's top range)

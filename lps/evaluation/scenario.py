@@ -68,12 +68,12 @@ from __future__ import annotations
 import copy
 import itertools
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomllib
 
 from lps.beacons.cell import CellConfig
 from lps.errors import ConfigError

@@ -126,7 +126,7 @@ def write_outputs(result, out_dir: Path, metrics: dict, mcap: bool = True) -> li
                 series = scn.series(method, var)
                 for r, rot in enumerate(scn.rotations_deg):
                     maps = {}
-                    for c in ["x", "y", "z"] + [a for a in angles_estimated(method) if a != "alpha" or True]:
+                    for c in ["x", "y", "z"] + list(angles_estimated(method)):
                         grid = np.full(len(scn.points), np.nan)
                         for p in range(len(scn.points)):
                             sel = ok[v, p, r, :, m]
@@ -257,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{scn.name}: {wall:.1f} s, results in {out}")
     for series, res in metrics["results"].items():
         t = res.get("total", res)
-        if "x" in t and t["x"]:
+        if t.get("x"):
             print(f"  {series:>18}: fix rate {t['fix_rate']:.3f}; |mean| x {t['x']['abs_mean_error_cm']:.2f} "
                   f"y {t['y']['abs_mean_error_cm']:.2f} z {t['z']['abs_mean_error_cm']:.2f} cm; std x "
                   f"{t['x']['std_cm']:.2f} y {t['y']['std_cm']:.2f} z {t['z']['std_cm']:.2f} cm; p90 x "
