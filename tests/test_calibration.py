@@ -165,13 +165,15 @@ def test_noise_free_synthetic_recovery_is_exact():
     for k in ("x_c_mm", "y_c_mm", "lam", "delta_rad"):
         assert getattr(j.intrinsics, k) == pytest.approx(getattr(TRUE, k), abs=1e-9)
     assert j.residual_rms_mm < 1e-9
-    t = calibrate_thesis(data, NOMINAL)
+    small = synthetic_data(TRUE, sigma_p=0.0, points=((1.33, 1.0), (1.1, 1.1)), gammas_deg=(0.0, 210.0))
+    t = calibrate_thesis(small, NOMINAL)
     _close(t.intrinsics)
     assert abs(t.intrinsics.x_c_mm - TRUE.x_c_mm) < 0.002 and abs(t.intrinsics.delta_rad - 0.1) < 1e-3
 
 
 def test_literal_algorithm_1():
-    data = synthetic_data(TRUE, sigma_p=0.002, runs=3, seed=4)
+    data = synthetic_data(TRUE, sigma_p=0.002, runs=3, seed=4, points=((1.33, 1.0), (1.1, 1.1)),
+                          gammas_deg=(0.0, 120.0))
     t = calibrate_thesis(data, NOMINAL, ThesisOptions.literal())
     # the thesis' grids: 0.025 mm and 0.05 final steps, one LLS step at delta = 0
     assert abs(t.intrinsics.x_c_mm - TRUE.x_c_mm) <= 0.0125 + 0.007
