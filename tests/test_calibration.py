@@ -9,11 +9,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lps.calibration import (SingularDesign, ThesisOptions, calibrate_joint, calibrate_thesis,
-                             load_calibration_data, read_ground_truth_csv)
+from lps.calibration import (
+    SingularDesign,
+    ThesisOptions,
+    calibrate_joint,
+    calibrate_thesis,
+    load_calibration_data,
+    read_ground_truth_csv,
+)
 from lps.calibration.cli import main as calibrate_main
 from lps.calibration.model import frame_positions, positioning_errors
-from lps.calibration.simulate import load_calibration_scenario, run_experiment, simulate_scenario, synthetic_data
+from lps.calibration.simulate import (
+    load_calibration_scenario,
+    run_experiment,
+    simulate_scenario,
+    synthetic_data,
+)
 from lps.calibration.thesis import _jac_delta, branch_and_bound, phase1_aperture_height
 from lps.errors import ConfigError, LpsError, RecordingError
 from lps.qada.geometry import Intrinsics

@@ -16,6 +16,16 @@ from .joint import CalibrationResult, SingularDesign, calibrate_joint
 from .model import DEFAULT_FREE, PARAMS, positioning_errors
 from .thesis import ThesisOptions, calibrate_thesis
 
-__all__ = ["CalibrationData", "CalibrationResult", "DEFAULT_FREE", "PARAMS", "SingularDesign", "ThesisOptions",
-           "calibrate_joint", "calibrate_thesis", "load_calibration_data", "positioning_errors",
-           "read_ground_truth_csv"]
+__all__ = [
+           "DEFAULT_FREE",
+           "PARAMS",
+           "CalibrationData",
+           "CalibrationResult",
+           "SingularDesign",
+           "ThesisOptions",
+           "calibrate_joint",
+           "calibrate_thesis",
+           "load_calibration_data",
+           "positioning_errors",
+           "read_ground_truth_csv",
+]

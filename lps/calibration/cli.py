@@ -22,8 +22,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tomllib
 from pathlib import Path
+
+import tomllib
 
 from lps.errors import ConfigError
 from lps.qada.geometry import Intrinsics

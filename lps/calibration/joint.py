@@ -33,7 +33,7 @@ from lps.qada.geometry import Intrinsics
 
 from .model import DEFAULT_FREE, PARAMS, ideal_directions, image_model, measured_image_points, with_params
 
-__all__ = ["CalibrationResult", "ResidualModel", "calibrate_joint", "identifiability", "SingularDesign"]
+__all__ = ["CalibrationResult", "ResidualModel", "SingularDesign", "calibrate_joint", "identifiability"]
 
 _BOUNDS = {"x_c_mm": (-2.0, 2.0), "y_c_mm": (-2.0, 2.0), "lam": (0.2, 5.0), "delta_rad": (-0.7, 0.7),
            "side_mm": (0.2, 15.0), "h_ap_mm": (0.2, 30.0)}

@@ -36,14 +36,14 @@ from lps.image_points.linear import linear_image_points
 from lps.qada.geometry import Intrinsics
 
 __all__ = [
-    "PARAMS",
     "DEFAULT_FREE",
-    "with_params",
+    "PARAMS",
+    "frame_positions",
+    "ideal_directions",
     "image_model",
     "measured_image_points",
-    "ideal_directions",
-    "frame_positions",
     "positioning_errors",
+    "with_params",
 ]
 
 #: Intrinsic parameters a calibration may estimate (``lps.qada.geometry.Intrinsics`` fields).

@@ -30,18 +30,24 @@ import csv
 import itertools
 import math
 import sys
-import tomllib
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import tomllib
 
 from lps.errors import ConfigError, LpsError
 from lps.qada.geometry import Intrinsics
 
-__all__ = ["CalibrationScenario", "load_calibration_scenario", "simulate_scenario", "run_experiment",
-           "synthetic_data", "main"]
+__all__ = [
+    "CalibrationScenario",
+    "load_calibration_scenario",
+    "main",
+    "run_experiment",
+    "simulate_scenario",
+    "synthetic_data",
+]
 
 DEFAULT_FRONTEND = {"agc_ranges": [[3000, 20], [3500, 10], [4000, 0]]}
 WARMUP_FRAMES = 12

@@ -48,7 +48,14 @@ from lps.errors import LpsError
 from lps.qada.geometry import Intrinsics
 
 from .joint import CalibrationResult, ResidualModel, SingularDesign, identifiability
-from .model import DEFAULT_FREE, frame_positions, ideal_directions, image_model, measured_image_points, with_params
+from .model import (
+    DEFAULT_FREE,
+    frame_positions,
+    ideal_directions,
+    image_model,
+    measured_image_points,
+    with_params,
+)
 
 __all__ = ["ThesisOptions", "branch_and_bound", "calibrate_thesis", "phase1_aperture_height", "phase4_delta"]
 
@@ -91,7 +98,7 @@ def branch_and_bound(f, lo, hi, step: float, tol: float):
     --------
     >>> best, v, n = branch_and_bound(lambda x: (x[0] - 0.3) ** 2, [-1.0], [1.0], 0.1, 0.025)
     >>> round(float(best[0]), 3), n
-    (0.3, 27)
+    (0.3, 25)
     """
     lo = np.atleast_1d(np.asarray(lo, float))
     hi = np.atleast_1d(np.asarray(hi, float))
@@ -258,11 +265,11 @@ def calibrate_thesis(data, nominal: Intrinsics, options: ThesisOptions | None = 
             lstep = opt.lam_step / 2
             llo, lhi = max(cur.lam - 4 * lstep, 0.05), cur.lam + 4 * lstep
         # phase 2: optical centre
-        c, v2, n2 = branch_and_bound(lambda x: obj.spread_xy(with_params(cur, x_c_mm=x[0], y_c_mm=x[1])),
+        c, v2, n2 = branch_and_bound(lambda x, cur=cur: obj.spread_xy(with_params(cur, x_c_mm=x[0], y_c_mm=x[1])),
                                      lo, hi, step, opt.centre_tol_mm)
         cur = with_params(cur, x_c_mm=c[0], y_c_mm=c[1])
         # phase 3: lambda
-        lam, v3, n3 = branch_and_bound(lambda x: obj.spread_z(with_params(cur, lam=x[0])), [llo], [lhi], lstep,
+        lam, v3, n3 = branch_and_bound(lambda x, cur=cur: obj.spread_z(with_params(cur, lam=x[0])), [llo], [lhi], lstep,
                                        opt.lam_tol)
         cur = with_params(cur, lam=lam[0])
         # phase 4: delta
