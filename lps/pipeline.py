@@ -123,6 +123,8 @@ def fix_to_proto(result, method: str, msg: pb.Fix | None = None) -> pb.Fix:
 METHOD_VARIANTS = {
     "ml-level": ("ml", {"level": True}),
 }
+# Tracking: an EKF over the pose updated directly from the image points (lps.pose.tracking).
+TRACKERS = ("track",)
 
 
 def method_spec(name: str) -> tuple[str, dict | None]:
@@ -131,11 +133,13 @@ def method_spec(name: str) -> tuple[str, dict | None]:
 
     if name in METHOD_VARIANTS:
         return METHOD_VARIANTS[name]
+    if name in TRACKERS:
+        return name, None
     if name in METHODS:
         return name, None
     from lps.errors import ConfigError
 
-    raise ConfigError("pose.methods", f"unknown method {name!r} (known: {', '.join((*METHODS, *METHOD_VARIANTS))})")
+    raise ConfigError("pose.methods", f"unknown method {name!r} (known: {', '.join((*METHODS, *METHOD_VARIANTS, *TRACKERS))})")
 
 
 class PoseStage:
@@ -147,10 +151,12 @@ class PoseStage:
         self.specs = {m: method_spec(m) for m in self.methods}
         self.h_ap_override = h_ap_mm
         self.priors: dict[str, object] = {}
+        self.trackers: dict[str, object] = {}
 
     def set_cell(self, cell: CellConfig) -> None:
         self.cell = cell
         self.priors.clear()
+        self.trackers.clear()
 
     def process(self, msg: pb.ImagePoints) -> list[MethodFix]:
         from lps.pose import solve
@@ -172,8 +178,14 @@ class PoseStage:
         out = []
         for m in self.methods:
             solver, constraints = self.specs[m]
-            result = solve(beacons, pts, h_ap, method=solver, sigma_mm=cov, prior=self.priors.get(m),
-                           constraints=constraints)
+            if solver in TRACKERS:
+                from lps.pose.tracking import PoseTracker
+
+                trk = self.trackers.setdefault(m, PoseTracker(h_ap))
+                result = trk.update(msg.frame.acq_time_ns * 1e-9, beacons, pts, cov)
+            else:
+                result = solve(beacons, pts, h_ap, method=solver, sigma_mm=cov, prior=self.priors.get(m),
+                               constraints=constraints)
             fix = fix_to_proto(result, m)
             copy_frame(fix.frame, msg.frame)
             if result.used is not None:

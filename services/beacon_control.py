@@ -26,7 +26,11 @@ class BeaconControlService(Service):
         return str(dep.table("cell").get("id", "cell0"))
 
     def setup(self) -> None:
-        self.cell = CellConfig.from_dict(self.deployment.table("cell"), source=str(self.deployment.path)).validate()
+        # Beacons must be above every receiver whose position the deployment states.
+        fixed = [r["position_m"] for r in self.deployment.table("receivers").values()
+                 if isinstance(r, dict) and isinstance(r.get("position_m"), list)]
+        self.cell = CellConfig.from_dict(self.deployment.table("cell"), source=str(self.deployment.path)).validate(
+            receiver_positions_m=fixed or None, source=str(self.deployment.path))
         if self.cell.cell_id != self.instance:
             raise ConfigError("cell.id", f"{self.cell.cell_id!r} differs from the service instance {self.instance!r}")
         t = self.deployment.table("beacon_control")
