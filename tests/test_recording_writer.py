@@ -1,5 +1,6 @@
 """McapRecorder: schemas, rotation by size and by age."""
 
+import os
 import time
 
 from lps.msg import pb
@@ -8,7 +9,7 @@ from lps.recording.writer import McapRecorder
 
 
 def _fix(i):
-    return pb.Fix(method="ml", reason="x" * 500, residual_rms_mm=float(i)).SerializeToString()
+    return pb.Fix(method="ml", reason=os.urandom(300).hex(), residual_rms_mm=float(i)).SerializeToString()
 
 
 def test_rotation_by_size_keeps_every_message(tmp_path):
