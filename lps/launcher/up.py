@@ -106,6 +106,13 @@ class Tally:
             else:
                 self.no_fix[msg.method] += 1
 
+    def on_fused(self, msg: pb.FusedFix) -> None:
+        """A fused fix counts as method ``fused`` (scored against its receiver's truth like a Fix)."""
+        fix = pb.Fix(method="fused", status=msg.status)
+        fix.frame.CopyFrom(msg.frame)
+        fix.position_m.CopyFrom(msg.position_m)
+        self.on_fix(fix)
+
     def _score(self, method: str, pos: np.ndarray, truth: np.ndarray) -> None:
         e = float(np.linalg.norm(pos - truth))
         self.errors_3d[method].append(e)
@@ -157,6 +164,7 @@ class Launcher:
         self.event_pub = TypedPublisher(self.session, keys.events("launcher", "main"), pb.Event, "launcher/main")
         self.session.declare_subscriber("lps/v1/rx/*/truth", self._on_truth)
         self.session.declare_subscriber("lps/v1/rx/*/fix/*", self._on_fix)
+        self.session.declare_subscriber(keys.fused("*"), self._on_fused)
         return endpoint
 
     def _on_truth(self, sample) -> None:
@@ -168,6 +176,12 @@ class Launcher:
     def _on_fix(self, sample) -> None:
         try:
             self.tally.on_fix(decode_sample(sample, pb.Fix).msg)
+        except DecodeError:
+            pass
+
+    def _on_fused(self, sample) -> None:
+        try:
+            self.tally.on_fused(decode_sample(sample, pb.FusedFix).msg)
         except DecodeError:
             pass
 

@@ -11,7 +11,8 @@ Rotations follow :mod:`lps.conventions`: ``R = Rz(γ) Ry(β) Rx(α)``, angles ``
   altitude oscillation, yaw along the velocity, and roll/pitch tilts that follow the acceleration
   as a multirotor's do (pitch ``atan(a_fwd/g)``, roll ``−atan(a_lat/g)``) plus a hovering wobble
   (``wobble_deg`` sinusoids at 7 and 5 cycles per loop), capped at ``max_tilt_deg``.
-* :func:`trajectory_from_dict` — the ``trajectory = {kind = ...}`` TOML table.
+* :func:`trajectory_from_dict` — the ``trajectory = {kind = ...}`` TOML table; ``kind = "robot"`` is the
+  line-following robot of thesis §6.3 (:func:`lps.world.robot.thesis_robot`, ``path = "outer"|"inner"``).
 
 Examples
 --------
@@ -241,11 +242,12 @@ _KINDS = {
     "waypoints": ("times_s", "positions_m", "rotations_deg", "rotations_rad", "loop"),
     "drone": ("centre_m", "extent_m", "altitude_swing_m", "period_s", "max_tilt_deg", "wobble_deg",
               "n_waypoints"),
+    "robot": ("path", "height_m", "speed_m_s", "room_size_m"),
 }
 
 
 def trajectory_from_dict(d: dict, prefix: str = "trajectory", source: str | None = None) -> Trajectory:
-    """A trajectory from a TOML table ``{kind = "static"|"circle"|"waypoints"|"drone", ...}``.
+    """A trajectory from a TOML table ``{kind = "static"|"circle"|"waypoints"|"drone"|"robot", ...}``.
 
     Angles in TOML are degrees (``*_deg``) unless the key says ``_rad``. Unknown keys raise ConfigError.
 
@@ -254,6 +256,9 @@ def trajectory_from_dict(d: dict, prefix: str = "trajectory", source: str | None
     >>> tr = trajectory_from_dict({"kind": "circle", "centre_m": [1, 1, 0], "radius_m": 0.3, "period_s": 20})
     >>> type(tr).__name__
     'CircleTrajectory'
+    >>> robot = trajectory_from_dict({"kind": "robot", "path": "inner", "height_m": 0.0})
+    >>> robot.position_m(0.0).tolist()   # thesis_robot: the 2 m square centred in the 4 x 4 m room
+    [1.0, 1.0, 0.0]
     """
     if not isinstance(d, dict):
         raise ConfigError(prefix, f"must be a table, got {type(d).__name__}", source)
@@ -290,6 +295,13 @@ def trajectory_from_dict(d: dict, prefix: str = "trajectory", source: str | None
             elif "rotations_rad" in d:
                 rot = d["rotations_rad"]
             return WaypointTrajectory(d["times_s"], d["positions_m"], rot, loop=bool(d.get("loop", False)))
+        if kind == "robot":
+            from lps.world.robot import thesis_robot  # robot imports conventions only: no cycle
+
+            kw = {k: float(d[k]) for k in ("height_m", "speed_m_s") if k in d}
+            if "room_size_m" in d:
+                kw["room_size_m"] = tuple(float(v) for v in _vec3(d["room_size_m"], "room_size_m"))
+            return as_trajectory(thesis_robot(d.get("path", "outer"), **kw))
         kw = dict(d)
         return drone_path(**kw)
     except ConfigError as e:
