@@ -43,7 +43,8 @@ class AcquisitionService(Service):
             if self.instance not in receivers:
                 raise ConfigError(f"receivers.{self.instance}", "no such simulated receiver in the deployment")
             self.sim = SimulatedReceiver.from_config(receivers[self.instance], self.cell, receiver_id=self.instance,
-                                                     source=str(self.deployment.path))
+                                                     source=str(self.deployment.path),
+                                                     targets=self.deployment.table("targets"))
             self.truth_pub = self.publisher(keys.truth(self.instance), pb.GroundTruth)
             self.tick_period_s = self.sim.frame_period_s
         elif self.source_kind == "serial":

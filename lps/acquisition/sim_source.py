@@ -39,6 +39,13 @@ TOML (one receiver; :meth:`SimulatedReceiver.from_config`, :func:`receivers_from
     [receivers.rx0.frontend]               # lps.acquisition.frontend.FrontEndOptions
     fixed_gains = [30.0, 150.0, 150.0]
 
+Moving beacons (the centralized LPS of thesis ch. 5: LEDs on a target, fixed receivers). ``targets = ["T1"]``
+in a receiver table makes the cell beacons listed by the top-level ``[targets.T1]`` table (body-frame
+positions, a trajectory: :mod:`lps.centralized.world`) follow that target; ``from_config`` then needs the
+``targets`` table. In code: ``beacon_motion=motion`` with ``motion(t_s) -> (positions (K, 3), boresights
+(K, 3))`` in the world; each frame is rendered with the beacons where they are at its time (the optical
+world is rebuilt only when they moved).
+
 Unknown keys raise :class:`lps.errors.ConfigError` naming the key.
 """
 
@@ -128,6 +135,9 @@ class SimulatedReceiver:
         Acquisition time of frame 0.
     n_preroll : int
         Samples before each frame that settle the band-pass (dropped).
+    beacon_motion : callable, optional
+        ``motion(t_s) -> (positions_m (K, 3), boresights (K, 3))`` of the cell's beacons in the world at time
+        ``t_s`` (module docstring); None: the beacons are where the cell puts them.
 
     Examples
     --------
@@ -141,7 +151,7 @@ class SimulatedReceiver:
 
     def __init__(self, cell, receiver_id: str, trajectory: Trajectory, intrinsics_true: Intrinsics | None = None,
                  world: WorldOptions | dict | None = None, frontend: FrontEndOptions | dict | None = None,
-                 seed: int = 0, start_time_ns: int = 0, n_preroll: int = DEFAULT_PREROLL):
+                 seed: int = 0, start_time_ns: int = 0, n_preroll: int = DEFAULT_PREROLL, beacon_motion=None):
         if not isinstance(receiver_id, str) or not receiver_id:
             raise ConfigError("receiver_id", f"must be a non-empty string, got {receiver_id!r}")
         trajectory = as_trajectory(trajectory)
@@ -159,7 +169,13 @@ class SimulatedReceiver:
         self.trajectory = trajectory
         self.intrinsics = intrinsics_true or Intrinsics()
         self.world_options = world
+        if beacon_motion is not None and not callable(beacon_motion):
+            raise ConfigError("beacon_motion", f"must be callable (t_s -> positions, boresights), got {beacon_motion!r}")
+        self.beacon_motion = beacon_motion
+        self._moved_key: bytes | None = None
         self.world = OpticalWorld.from_options(cell, self.intrinsics, world)
+        if beacon_motion is not None:
+            self._world_at(0.0)
         self.frontend = FrontEnd(frontend)
         self.seed = int(seed)
         self.start_time_ns = int(start_time_ns)
@@ -184,10 +200,29 @@ class SimulatedReceiver:
         return int(k) * int(self.cell.repetition_samples) if self.cell.sync.back_to_back else 0
 
     # --- frames -------------------------------------------------------------------------------
+    def _world_at(self, t_s: float) -> OpticalWorld:
+        """The optical world with the beacons where ``beacon_motion`` puts them at ``t_s``."""
+        if self.beacon_motion is None:
+            return self.world
+        pos, axes = self.beacon_motion(float(t_s))
+        pos = np.asarray(pos, dtype=float).reshape(-1, 3)
+        axes = np.asarray(axes, dtype=float).reshape(-1, 3)
+        if pos.shape[0] != len(self.cell.beacons) or axes.shape != pos.shape:
+            raise ConfigError("beacon_motion", f"returned {pos.shape[0]} positions for {len(self.cell.beacons)} beacons")
+        key = pos.tobytes() + axes.tobytes()
+        if key != self._moved_key:
+            import dataclasses
+
+            beacons = [dataclasses.replace(b, position_m=p, boresight=a) for b, p, a in zip(self.cell.beacons, pos, axes)]
+            moved = dataclasses.replace(self.cell, beacons=beacons, codes=self.cell.codes)
+            self.world = OpticalWorld.from_options(moved, self.intrinsics, self.world_options)
+            self._moved_key = key
+        return self.world
+
     def _acquire(self, k: int) -> tuple[AcquiredFrame, Rendered, np.ndarray, np.ndarray]:
         t = self.frame_time_s(k)
         pose = self.trajectory.pose(t)
-        rendered = self.world.render(pose.position_m, pose.R, self.cell.frame_samples,
+        rendered = self._world_at(t).render(pose.position_m, pose.R, self.cell.frame_samples,
                                      start_sample=self._start_sample(k), n_preroll=self.n_preroll, t0_s=t,
                                      rng=frame_rng(self.seed, self.receiver_id, k))
         if not self.fixed_gains:
@@ -232,14 +267,15 @@ class SimulatedReceiver:
     _KEYS = ("position_m", "rotation_deg", "rotation_rad", "trajectory", "snr_db", "seed", "multipath", "noise",
              "patch_size_m", "reflect_floor", "reflect_ceiling", "led_cone", "transimpedance_v_per_a",
              "noise_density_v_per_sqrt_hz", "intrinsics", "ambient", "room", "frontend", "n_preroll",
-             "start_time_ns")
+             "start_time_ns", "targets")
 
     @classmethod
     def from_config(cls, receiver_table: dict, cell, receiver_id: str = "rx0", source: str | None = None,
-                    room: Room | dict | None = None) -> SimulatedReceiver:
+                    room: Room | dict | None = None, targets: dict | None = None) -> SimulatedReceiver:
         """A receiver from its ``[receivers.<id>]`` table (module docstring).
 
-        ``room`` is the scenario's room, used when the receiver's table has none.
+        ``room`` is the scenario's room, used when the receiver's table has none. ``targets`` is the top-level
+        ``[targets]`` table, needed when the receiver's table lists ``targets`` (moving beacons).
         """
         where = f"receivers.{receiver_id}"
         if not isinstance(receiver_table, dict):
@@ -300,16 +336,30 @@ class SimulatedReceiver:
         t0 = d.get("start_time_ns", 0)
         if isinstance(t0, bool) or not isinstance(t0, int):
             raise ConfigError(f"{where}.start_time_ns", f"must be an integer, got {t0!r}", source)
+        motion = None
+        if "targets" in d:
+            wanted = d["targets"]
+            if not isinstance(wanted, list) or not all(isinstance(x, str) for x in wanted):
+                raise ConfigError(f"{where}.targets", f"must be a list of target ids, got {wanted!r}", source)
+            if wanted:
+                from lps.centralized.world import beacon_motion, targets_from_config
+
+                table = targets if targets is not None else {}
+                missing = [x for x in wanted if x not in table]
+                if missing:
+                    raise ConfigError(f"{where}.targets", f"no [targets.{missing[0]}] table", source)
+                tg = targets_from_config({x: table[x] for x in wanted}, cell, source)
+                motion = beacon_motion(cell, tg)
         return cls(cell, receiver_id, trajectory, intr, world_options, fe, seed=seed, start_time_ns=t0,
-                   n_preroll=n_pre)
+                   n_preroll=n_pre, beacon_motion=motion)
 
 
 def receivers_from_config(receivers: dict, cell, source: str | None = None,
-                          room: Room | dict | None = None) -> dict[str, SimulatedReceiver]:
+                          room: Room | dict | None = None, targets: dict | None = None) -> dict[str, SimulatedReceiver]:
     """Every receiver of a ``[receivers]`` table: ``{id: SimulatedReceiver}``."""
     if not isinstance(receivers, dict):
         raise ConfigError("receivers", f"must be a table of receiver tables, got {type(receivers).__name__}", source)
-    return {rid: SimulatedReceiver.from_config(table, cell, rid, source, room=room)
+    return {rid: SimulatedReceiver.from_config(table, cell, rid, source, room=room, targets=targets)
             for rid, table in receivers.items()}
 
 

@@ -81,3 +81,16 @@ def alive(service: str, instance: str) -> str:
 
 
 ALIVE_ALL = f"{ROOT}/alive/**"
+
+
+# --- Centralized LPS (thesis ch. 5): targets carrying LEDs, located by fixed receivers ---------------------
+# Published by services/centralized.py; ``<target>`` is a ``[targets.<target>]`` id.
+
+def target_fix(target: str, method: str | None = None) -> str:
+    """``lps/v1/target/<target>/fix`` (the primary method) or ``.../fix/<method>`` (``lps.v1.Fix`` with target_id)."""
+    return f"{ROOT}/target/{target}/fix" + (f"/{method}" if method else "")
+
+
+def target_pose(target: str, method: str) -> str:
+    """foxglove.PoseInFrame twin of :func:`target_fix`, for viewers."""
+    return f"{ROOT}/target/{target}/pose/{method}"

@@ -1,0 +1,305 @@
+"""Monte Carlo of the centralized LPS (thesis §5.2.2, Figs. 5.6, 5.8, 5.9) from ``kind = "centralized"`` scenarios.
+
+A trial: the target (its LED layout, level, at height ``target.z_m``) is put at a grid point; every fixed receiver
+of a deployment acquires one frame through the receiver chain the services run (``fidelity = "signal"``:
+:class:`lps.acquisition.sim_source.SimulatedReceiver` → :class:`lps.pipeline.CorrelationStage` →
+:class:`lps.pipeline.ImagePointStage`), or gets ideal image points plus iid Gaussian noise of ``sigma_mm``
+(``fidelity = "geometry"``, fast). The image points of all receivers are fused per method (:func:`lps.centralized.
+solve_target`) and the error of LED ``led_index`` (the thesis' "LED i = 1") is recorded.
+
+Front-end gains are fixed per (point, receiver) where the AGC settles (:func:`lps.evaluation.runner.settled_gains`),
+as in the receiver Monte Carlo. Noise of trial k at (deployment d, point p, receiver j) is frame k of a receiver
+seeded ``SeedSequence([seed, d, p, j])``.
+
+Scenario TOML::
+
+    [scenario]
+    name = "thesis-fig-5.8"
+    kind = "centralized"
+    trials = 20
+    seed = 1
+    methods = ["lse", "nlse", "ekf"]
+    fidelity = "signal"            # or "geometry" with sigma_mm = 0.001
+    led_index = 0
+    [cell]                         # lps.beacons.cell: the target's LEDs, positions in the body frame
+    [target]
+    z_m = 0.0
+    rotation_deg = [0, 0, 0]
+    [grid]
+    x_m = [0.0, 4.0]
+    y_m = [0.0, 4.0]
+    step_m = 0.1
+    [receiver]                     # common to every fixed receiver
+    snr_db = 30.0
+    multipath = false
+    rotation_deg = [180, 0, 0]     # looking down from the ceiling
+    [receiver.intrinsics]
+    h_ap_mm = 2.2
+    [deployments.d-20cm]           # one or more; positions of the receivers' aperture centres
+    positions_m = [[1.9, 2.0, 3.4], [2.1, 2.0, 3.4]]
+
+``metrics.json``: ``{"scenario", "seed", "results": {SERIES: {"total": STATS, "points": [...]}}}`` with the
+statistics of :mod:`lps.evaluation.metrics`; SERIES is the method, or ``<deployment>/<method>`` when the scenario
+has several deployments.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lps.beacons.cell import CellConfig
+from lps.centralized import METHODS, RatioEKF, solve_target
+from lps.centralized.lse import FixedReceiver, observations_from_image_points
+from lps.centralized.nlse import layout_distances
+from lps.centralized.world import CentralizedWorld, Target, cell_with_leds_at, ideal_observations
+from lps.conventions import rotation_from_euler, wrap_angle
+from lps.errors import ConfigError
+from lps.qada.geometry import Intrinsics
+
+__all__ = ["CentralizedScenario", "load_scenario", "run_scenario", "run_tracking"]
+
+_SCN_KEYS = {"name", "description", "kind", "trials", "seed", "methods", "thesis", "fidelity", "sigma_mm",
+             "led_index", "max_sigma_m"}
+_TOP = {"scenario", "cell", "target", "grid", "receiver", "deployments"}
+
+
+@dataclass
+class CentralizedScenario:
+    name: str
+    description: str
+    trials: int
+    seed: int
+    methods: list
+    fidelity: str
+    sigma_mm: float
+    led_index: int
+    max_sigma_m: float
+    cell: CellConfig
+    target_z_m: float
+    target_R: np.ndarray
+    grid_x: tuple
+    grid_y: tuple
+    step_m: float
+    receiver: dict           # snr_db, multipath, intrinsics (Intrinsics), rotation_rad
+    deployments: dict        # name -> list[FixedReceiver]
+    thesis: str = ""
+
+    def points(self, step_m: float | None = None) -> np.ndarray:
+        s = float(step_m or self.step_m)
+        xs = np.arange(self.grid_x[0], self.grid_x[1] + 1e-9, s)
+        ys = np.arange(self.grid_y[0], self.grid_y[1] + 1e-9, s)
+        X, Y = np.meshgrid(xs, ys, indexing="xy")
+        return np.stack([X.ravel(), Y.ravel(), np.full(X.size, self.target_z_m)], axis=1)
+
+    @property
+    def layout_m(self) -> np.ndarray:
+        return self.cell.beacon_positions_m()
+
+
+def load_scenario(path) -> CentralizedScenario:
+    """Read and check a ``kind = "centralized"`` scenario (module docstring)."""
+    path = Path(path)
+    src = str(path)
+    if not path.exists():
+        raise ConfigError("scenario", f"no such file: {path}")
+    try:
+        d = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("(file)", f"not valid TOML: {exc}", src) from exc
+    for k in d:
+        if k not in _TOP:
+            raise ConfigError(k, f"unknown table (known: {', '.join(sorted(_TOP))})", src)
+    sc = d.get("scenario", {})
+    for k in sc:
+        if k not in _SCN_KEYS:
+            raise ConfigError(f"scenario.{k}", f"unknown key (allowed: {', '.join(sorted(_SCN_KEYS))})", src)
+    if sc.get("kind") != "centralized":
+        raise ConfigError("scenario.kind", f"must be \"centralized\", got {sc.get('kind')!r}", src)
+    methods = list(sc.get("methods", list(METHODS)))
+    for i, m in enumerate(methods):
+        if m not in METHODS:
+            raise ConfigError(f"scenario.methods[{i}]", f"unknown method {m!r} (known: {', '.join(METHODS)})", src)
+    fidelity = sc.get("fidelity", "signal")
+    if fidelity not in ("signal", "geometry"):
+        raise ConfigError("scenario.fidelity", f"must be \"signal\" or \"geometry\", got {fidelity!r}", src)
+    cell = CellConfig._from_dict(d.get("cell", {}))       # one LED is allowed here (Fig. 5.6): no 3-beacon rule
+    tg = d.get("target", {})
+    rot = np.radians(np.asarray(tg.get("rotation_deg", [0.0, 0.0, 0.0]), dtype=float))
+    g = d.get("grid", {})
+    rc = dict(d.get("receiver", {}))
+    intr = Intrinsics.from_dict(rc.pop("intrinsics", {}), src, where="receiver.intrinsics")
+    rrot = np.radians(np.asarray(rc.pop("rotation_deg", [180.0, 0.0, 0.0]), dtype=float))
+    receiver = {"snr_db": float(rc.pop("snr_db", 10.0)), "multipath": bool(rc.pop("multipath", False)),
+                "intrinsics": intr}
+    if rc:
+        raise ConfigError(f"receiver.{sorted(rc)[0]}", "unknown key (allowed: snr_db, multipath, rotation_deg, "
+                                                      "intrinsics)", src)
+    deps = {}
+    for name, dd in d.get("deployments", {}).items():
+        pos = np.asarray(dd.get("positions_m", []), dtype=float)
+        if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] < 1:
+            raise ConfigError(f"deployments.{name}.positions_m", "need a list of [x, y, z] positions", src)
+        R = rotation_from_euler(*np.radians(np.asarray(dd.get("rotation_deg", np.degrees(rrot)), dtype=float)))
+        deps[name] = [FixedReceiver(f"q{j + 1}", p, R, intr) for j, p in enumerate(pos)]
+    if not deps:
+        raise ConfigError("deployments", "at least one [deployments.<name>] table is needed", src)
+    led_index = int(sc.get("led_index", 0))
+    if not 0 <= led_index < len(cell.beacons):
+        raise ConfigError("scenario.led_index", f"must index one of the {len(cell.beacons)} LEDs", src)
+    return CentralizedScenario(
+        name=str(sc.get("name", path.stem)), description=str(sc.get("description", "")),
+        trials=int(sc.get("trials", 20)), seed=int(sc.get("seed", 0)), methods=methods, fidelity=fidelity,
+        sigma_mm=float(sc.get("sigma_mm", 1e-3)), led_index=led_index, max_sigma_m=float(sc.get("max_sigma_m", 0.1)),
+        cell=cell, target_z_m=float(tg.get("z_m", 0.0)), target_R=rotation_from_euler(*rot),
+        grid_x=tuple(g.get("x_m", (0.0, 4.0))), grid_y=tuple(g.get("y_m", (0.0, 4.0))),
+        step_m=float(g.get("step_m", 0.1)), receiver=receiver, deployments=deps, thesis=str(sc.get("thesis", "")))
+
+
+def _seed(*parts) -> int:
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+class _Chain:
+    """Correlation and image-point stages for a cell and the receivers' intrinsics (built once)."""
+
+    def __init__(self, cell, receivers):
+        from lps.pipeline import CorrelationStage, ImagePointStage
+
+        self.corr = CorrelationStage(cell)
+        self.ips = {rx.id: ImagePointStage(rx.intrinsics) for rx in receivers}
+
+    def image_points(self, rid: str, raw):
+        peaks, _, _ = self.corr.process(raw.to_proto())
+        return self.ips[rid].process(peaks)
+
+
+def _signal_sims(scn: CentralizedScenario, receivers, leds_m, d: int, p: int, seed: int):
+    from lps.acquisition.sim_source import SimulatedReceiver
+    from lps.evaluation.runner import settled_gains
+    from lps.world.trajectory import StaticPose
+
+    cell = cell_with_leds_at(scn.cell, leds_m, scn.cell_boresights_world)
+    world = {"snr_db": scn.receiver["snr_db"], "multipath": scn.receiver["multipath"]}
+    sims = {}
+    for j, rx in enumerate(receivers):
+        from lps.conventions import euler_from_rotation
+
+        s = _seed(seed, d, p, j)
+        traj = StaticPose(rx.position_m, euler_from_rotation(rx.R))
+        sim = SimulatedReceiver(cell, rx.id, traj, rx.intrinsics, world=world, seed=s)
+        gains = settled_gains(sim, s)
+        sims[rx.id] = SimulatedReceiver(cell, rx.id, traj, rx.intrinsics, world=world,
+                                        frontend={"fixed_gains": list(gains)}, seed=s)
+    return sims
+
+
+def run_scenario(path, out_dir=None, trials: int | None = None, seed: int = 0, step_m: float | None = None,
+                 progress: bool = False) -> dict:
+    """Run a centralized scenario; write ``out_dir/metrics.json`` (module docstring) and return the metrics.
+
+    ``trials`` overrides the scenario's trials per point, ``step_m`` its grid spacing (smaller runs).
+    """
+    from lps.evaluation.metrics import errors, point_stats, total_stats
+
+    scn = load_scenario(path) if not isinstance(path, CentralizedScenario) else path
+    trials = int(trials or scn.trials)
+    layout = scn.layout_m
+    scn.cell_boresights_world = np.array([b.boresight for b in scn.cell.beacons]) @ scn.target_R.T
+    points = scn.points(step_m)
+    t0 = time.perf_counter()
+    results = {}
+    for d, (dname, receivers) in enumerate(scn.deployments.items()):
+        chain = _Chain(scn.cell, receivers) if scn.fidelity == "signal" else None
+        est = {m: np.full((len(points), trials, 6), np.nan) for m in scn.methods}
+        truth = np.zeros((len(points), 6))
+        for p, pt in enumerate(points):
+            leds = layout @ scn.target_R.T + pt
+            truth[p, :3] = leds[scn.led_index]
+            sims = _signal_sims(scn, receivers, leds, d, p, seed) if chain is not None else None
+            rng = np.random.default_rng([seed, d, p, 99])
+            for k in range(trials):
+                if sims is not None:
+                    msgs = {rid: chain.image_points(rid, sim.frame(k)[0]) for rid, sim in sims.items()}
+                    obs = observations_from_image_points(msgs, [rx.id for rx in receivers], scn.cell.beacon_ids())
+                else:
+                    obs = ideal_observations(leds, receivers, scn.cell.beacon_ids(), scn.sigma_mm, rng)
+                for m in scn.methods:
+                    f = solve_target(m, obs, receivers, layout, max_sigma_m=scn.max_sigma_m)
+                    if f.led_ok[scn.led_index]:
+                        est[m][p, k, :3] = f.led_positions_m[scn.led_index]
+                        est[m][p, k, 3:] = 0.0
+            if progress and (p + 1) % max(1, len(points) // 10) == 0:
+                print(f"{scn.name} {dname}: {p + 1}/{len(points)} points, {time.perf_counter() - t0:.0f} s", flush=True)
+        for m in scn.methods:
+            rows, pooled = [], {c: [] for c in ("x", "y", "z", "e2d", "e3d")}
+            for p, pt in enumerate(points):
+                e = est[m][p]
+                st = point_stats(e, truth[p], (), trials)
+                good = np.all(np.isfinite(e), axis=1)
+                errs = errors(e[good], truth[p])
+                for c in pooled:
+                    pooled[c].append(errs[c])
+                rows.append({"label": f"({pt[0]:.2f}, {pt[1]:.2f})", "truth": [float(v) for v in truth[p, :3]],
+                             **st, "_trials": trials})
+            pooled = {c: np.concatenate(v) for c, v in pooled.items()}
+            total = total_stats(rows, pooled, ())
+            for r in rows:
+                r.pop("_trials")
+            series = m if len(scn.deployments) == 1 else f"{dname}/{m}"
+            results[series] = {"total": total, "points": rows}
+    metrics = {"scenario": scn.name, "seed": int(seed), "kind": "centralized", "thesis": scn.thesis,
+               "trials": trials, "points": int(len(points)), "fidelity": scn.fidelity,
+               "snr_db": scn.receiver["snr_db"], "wall_time_s": round(time.perf_counter() - t0, 1),
+               "results": results}
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
+    return metrics
+
+
+def run_tracking(cell, target: Target, receivers, n_frames: int, methods=METHODS, world: dict | None = None,
+                 seed: int = 0, frontend: dict | None = None) -> dict:
+    """Track a moving target through the full chain; per method the pose errors over the frames.
+
+    Returns ``{method: {"position_err_m": (n, 3), "angle_err_deg": (n, 3), "fix_rate": f}}``; the EKF tracks
+    (:class:`lps.centralized.ekf.RatioEKF`), LSE and NLSE solve each frame alone.
+    """
+    cw = CentralizedWorld(cell, [target], receivers, world=world, frontend=frontend, seed=seed)
+    chain = _Chain(cell, receivers)
+    ids = target.beacon_ids
+    layout = target.layout_m
+    tracker = RatioEKF(receivers, layout_distances(layout))
+    out = {m: {"position_err_m": [], "angle_err_deg": [], "n_ok": 0} for m in methods}
+    for k in range(n_frames):
+        frames = cw.frame(k)
+        msgs = {rid: chain.image_points(rid, raw) for rid, (raw, _) in frames.items()}
+        obs = observations_from_image_points(msgs, [rx.id for rx in receivers], ids)
+        t = cw.sims[receivers[0].id].frame_time_s(k)
+        pose = target.pose(t)
+        for m in methods:
+            f = solve_target(m, obs, receivers, layout, tracker=tracker if m == "ekf" else None, t_s=t)
+            if f.status == "ok" and f.pose is not None and f.pose.dof == 6:
+                out[m]["n_ok"] += 1
+                out[m]["position_err_m"].append(f.pose.position_m - pose.position_m)
+                dR = f.pose.R @ pose.R.T
+                from lps.conventions import euler_from_rotation
+
+                out[m]["angle_err_deg"].append(np.degrees(wrap_angle(euler_from_rotation(f.pose.R)
+                                                                     - euler_from_rotation(pose.R))))
+                out[m].setdefault("rotation_err_deg", []).append(
+                    math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(dR) - 1) / 2)))))
+    for m in methods:
+        o = out[m]
+        o["position_err_m"] = np.array(o["position_err_m"]).reshape(-1, 3)
+        o["angle_err_deg"] = np.array(o["angle_err_deg"]).reshape(-1, 3)
+        o["rotation_err_deg"] = np.array(o.get("rotation_err_deg", []))
+        o["fix_rate"] = o.pop("n_ok") / n_frames
+    return out
