@@ -119,8 +119,11 @@ WHY: dict[str, str] = {
         "lps.world.simulator) the ratio noise enters p_x, p_y and |p| alike; the thesis' near-zero x/y spread "
         "at the centre point (0.01 cm) with a 3.5 cm z spread is only possible if its noise moved the image "
         "points radially, i.e. mostly through v_sum (noise on the difference channels scaled to their own, "
-        "smaller power). Its SNR definition is not given; we did not tune ours to it. The biases (|mean|) "
-        "come from MAI (Kasami) and from the AoA z estimate; Monte Carlo scatter of |mean| is std/sqrt(n)."),
+        "smaller power). Its SNR definition is not given; we did not tune ours to it. The biases (abs mean) "
+        "come from MAI (Kasami) and from the AoA z estimate; Monte Carlo scatter of abs mean is std/sqrt(n). "
+        "Kasami MAI biases depend on which codes of the family go to which beacon and on the shifts: ours are "
+        "the first four codes of lps.codes.kasami, the thesis does not say which it used, so per-point "
+        "Kasami biases are not expected to match, only their size."),
     "z2m": (
         "At z_t = 2 m we use the 7.8 mm aperture (non-linear image points, section 4.2.1): its ratios grow as "
         "x^1.5 near the centre (Fig. 4.8), so points imaging beacons near the photodiode centre are "
@@ -131,11 +134,16 @@ WHY: dict[str, str] = {
     "fig": ("Our grid is coarser than the thesis' 10 cm and has fewer trials (20-minute budget); the noise model "
             "differs as explained for the tables. Shift variants: our SNR is referred to the mean power of v_sum, "
             "so shifts that stop the emissions overlapping (Kasami M*L) lower the per-sample power and with it "
-            "the noise - part of their advantage is that definition, not less MAI."),
+            "the noise - part of their advantage is that definition, not less MAI. Between the LS shifts of "
+            "Fig. 3.13 (all >= 3 samples) our p90s differ by less than the Monte Carlo scatter of these trial counts, "
+            "so which shift comes out best is not resolved (the thesis' own spread is 1.8-2 cm)."),
     "pnp": ("With four coplanar beacons 3.4 m away the 6-DoF pose is weakly determined: the Cramér-Rao bound "
             "(lps.pose.crb) of our image noise (~9 um per point at SNR 10 dB) gives decimetre x/y and degree "
             "alpha/beta errors, mostly the alpha-x / beta-y trade-off; IPPE's two planar solutions also flip "
             "without a prior (trials are independent: no tracking prior)."),
+    "pnp31": ("As for Fig. 4.26; in addition lps.pose's IPPE refuses beacons that are not coplanar (planarity "
+              "tolerance 1e-6, lps.pose.COPLANAR_REL_TOL), and a 1 cm error on one beacon's z makes them so: IPPE "
+              "gives no fix (the thesis' IPPE presumably fitted the plane through the four points)."),
     "coverage": ("lps.qada.coverage uses the exact geometry (ray through the aperture centre inside the disc, "
                  "resp. the whole spot inside it) with h_ap = 2.6 mm; the thesis' receiver height for "
                  "Fig. 4.6 depends on an h_ap it does not state for that figure."),
@@ -174,7 +182,9 @@ def _command(run: dict, d: Path) -> str:
 def _why_key(thesis_key: str, run: dict) -> str:
     if thesis_key == "fig-4.6":
         return "coverage"
-    if thesis_key in ("fig-4.26", "fig-4.31"):
+    if thesis_key == "fig-4.31":
+        return "pnp31"
+    if thesis_key == "fig-4.26":
         return "pnp"
     if thesis_key in ("table-3.2", "table-3.4", "fig-4.20", "fig-4.22"):
         return "z2m"
@@ -189,7 +199,7 @@ def _section_table(key: str, th: dict, metrics: dict, run: dict, d: Path) -> lis
          f"{tot['n']} fixes).", "",
          "| total (cm) | thesis | ours | verdict |", "|---|---|---|---|"]
     diffs = []
-    names = ("|mean| x", "|mean| y", "|mean| z", "std x", "std y", "std z")
+    names = ("abs mean x", "abs mean y", "abs mean z", "std x", "std y", "std z")
     stats = [("x", "abs_mean_error_cm"), ("y", "abs_mean_error_cm"), ("z", "abs_mean_error_cm"),
              ("x", "std_cm"), ("y", "std_cm"), ("z", "std_cm")]
     for name, tv, (c, s) in zip(names, th["total"], stats):
@@ -198,7 +208,7 @@ def _section_table(key: str, th: dict, metrics: dict, run: dict, d: Path) -> lis
         diffs.append(not v.startswith("within"))
         L.append(f"| {name} | {tv:.2f} | {_f(ov)} | {v} |")
     L += ["", "Per point (thesis / ours), cm:", "",
-          "| point | γ | |mean| x | |mean| y | |mean| z | std x | std y | std z |", "|---|---|---|---|---|---|---|---|"]
+          "| point | γ | abs mean x | abs mean y | abs mean z | std x | std y | std z |", "|---|---|---|---|---|---|---|---|"]
     ours_rows = {(p["label"], p["rotation_deg"][2]): p for p in res["points"]}
     for row in th["rows"]:
         p = ours_rows.get((row[0], row[1]))
