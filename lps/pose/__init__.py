@@ -37,6 +37,11 @@ METHODS = ("aoa", "epnp", "ippe", "rpnp", "ml", "sqpnp")
 COPLANAR_REL_TOL = 1e-6  # smallest / largest singular value of the centred beacons for IPPE
 # a pose whose reprojection RMS exceeds this fraction of the image-point spread is a failed solve
 FIT_FAIL_RATIO = 0.1
+# IPPE works on the beacons' best-fit plane: a layout off it by a few per cent of its size (a beacon
+# surveyed 1 cm off a 0.67 m square) is still solved, and the reprojection says how well.
+IPPE_PLANARITY_TOL = 0.02
+# With known image noise a fit is refused only when its residual is also far beyond the noise.
+FIT_FAIL_SIGMAS = 5.0
 
 
 def _planarity(b: np.ndarray) -> float:
@@ -201,13 +206,13 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
     why = _degeneracy(b, p, f, idx)
     if why:
         return no_fix(why, used, method)
-    planar = _planarity(b) <= COPLANAR_REL_TOL
+    planar = _planarity(b) <= IPPE_PLANARITY_TOL
     need = MIN_POINTS.get(method, 3)
     if n < need:
         return no_fix(f"{method} needs at least {need} points in OpenCV ({n} detected); "
                       "use rpnp, sqpnp, aoa or ml", used, method)
     if method == "ippe" and not planar:
-        return no_fix(f"ippe needs coplanar beacons (planarity {_planarity(b):.2g} > {COPLANAR_REL_TOL:g}); "
+        return no_fix(f"ippe needs coplanar beacons (planarity {_planarity(b):.2g} > {IPPE_PLANARITY_TOL:g}); "
                       "use epnp, rpnp, sqpnp or ml", used, method)
     try:
         cands, note = _closed_form(method, b, p, f, n, planar, sigma_used, prior, constraints)
@@ -225,7 +230,12 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
             and np.isfinite(best.residual_rms_mm)):
         return no_fix(f"{method} gave a non-finite pose", used, method)
     spread = float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1))))
-    if best.residual_rms_mm > FIT_FAIL_RATIO * spread:
+    limit = FIT_FAIL_RATIO * spread
+    if sigma_used is not None:  # noisy image points reproject with about their own noise: allow for it
+        info = information_matrices(sigma_used, n)
+        sigma_rms = float(np.sqrt(np.mean([np.trace(np.linalg.inv(w)) / 2 for w in info])))
+        limit = max(limit, FIT_FAIL_SIGMAS * sigma_rms)
+    if best.residual_rms_mm > limit:
         hint = " (AoA assumes a level receiver)" if method == "aoa" else ""
         return no_fix(f"{method} failed: the best pose reprojects with RMS {best.residual_rms_mm:.3g} mm, "
                       f"more than {FIT_FAIL_RATIO:g} of the image-point spread ({spread:.3g} mm){hint}",

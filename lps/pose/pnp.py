@@ -81,7 +81,11 @@ def solve_ippe(beacons_m, image_points_mm, h_ap_mm) -> list[PoseCandidate]:
     B = Vt.T.copy()  # columns: in-plane axes, then the normal
     if np.linalg.det(B) < 0:
         B[:, 2] = -B[:, 2]
-    return _generic(b, image_points_mm, h_ap_mm, cv2.SOLVEPNP_IPPE, "ippe", frame=(origin, B))
+    # OpenCV's IPPE needs exactly coplanar points: solve on the best-fit plane, score on the real beacons.
+    flat = origin + ((b - origin) @ B[:, :2]) @ B[:, :2].T
+    cands = _generic(flat, image_points_mm, h_ap_mm, cv2.SOLVEPNP_IPPE, "ippe", frame=(origin, B))
+    return sorted((candidate(b, image_points_mm, c.position_m, c.R, h_ap_mm, "ippe") for c in cands),
+                  key=lambda c: c.residual_rms_mm)
 
 
 def solve_epnp(beacons_m, image_points_mm, h_ap_mm, refine: bool = True) -> list[PoseCandidate]:
