@@ -220,8 +220,45 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _scenario_kind(path: Path) -> str | None:
+    """The ``[scenario] kind`` of a file, read before the Monte Carlo loader (which knows only its own kinds)."""
+    import tomllib
+
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError):
+        return None  # the loader reports it properly
+    kind = data.get("scenario", {}).get("kind") if isinstance(data.get("scenario"), dict) else None
+    return kind if isinstance(kind, str) else None
+
+
+def _run_other_kind(kind: str, args) -> int:
+    """Scenario kinds with their own runners: the centralized LPS (chapter 5) and IR/US fusion (§6.3)."""
+    if kind == "centralized":
+        from lps.centralized.evaluate import run_scenario as run_centralized
+
+        args.out.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        metrics = run_centralized(args.scenario, args.out, trials=args.trials,
+                                  seed=args.seed if args.seed is not None else 0, progress=not args.quiet)
+        print(f"{metrics['scenario']}: {time.perf_counter() - t0:.1f} s, results in {args.out}")
+        for series, res in metrics["results"].items():
+            t = res["total"]
+            if t.get("x"):
+                print(f"  {series:>18}: fix rate {t['fix_rate']:.3f}; p90 x {t['x']['p90_abs_cm'] * 10:.2f} "
+                      f"y {t['y']['p90_abs_cm'] * 10:.2f} z {t['z']['p90_abs_cm'] * 10:.2f} mm")
+        return 0
+    from lps.fusion.evaluate import main as run_fusion
+
+    extra = (["--seed", str(args.seed)] if args.seed is not None else [])
+    return run_fusion([str(args.scenario), "-o", str(args.out), *extra])
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    kind = _scenario_kind(args.scenario)
+    if kind in ("centralized", "robot_fusion"):
+        return _run_other_kind(kind, args)
     from lps.evaluation.metrics import compute_metrics
     from lps.evaluation.runner import run_scenario
     from lps.evaluation.scenario import load_scenario
