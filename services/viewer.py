@@ -39,7 +39,11 @@ class ViewerService(Service):
         self.mode = mode
         bind = os.environ.get("LPS_VIEW_BIND", "127.0.0.1")
         self.rec = rr.RecordingStream("lps", recording_id=f"{self.deployment.name}-{time.time_ns()}")
-        blueprint = default_blueprint(self.deployment.receivers)
+        # the 3D view's start camera from the beacons (beacon_control validates them; skip what is odd)
+        beacons_m = [b["position_m"] for b in self.deployment.table("cell").get("beacons", [])
+                     if isinstance(b, dict) and isinstance(b.get("position_m"), list) and len(b["position_m"]) == 3
+                     and all(isinstance(v, (int, float)) for v in b["position_m"])]
+        blueprint = default_blueprint(self.deployment.receivers, scene_points_m=beacons_m or None)
         self.web = None
         if mode == "save":
             out_dir = Path(os.environ.get("LPS_VIEW_DIR") or REPO_ROOT / "recordings")
@@ -51,7 +55,8 @@ class ViewerService(Service):
                                  grpc_port=take(t, "grpc_port", int, 9876, where="viewer"), default_blueprint=blueprint)
             self.event(f"web viewer at {self.web.web_url}")
         else:
-            self.viewer_proc = spawn_viewer(self.rec, bind=bind, default_blueprint=blueprint)
+            self.viewer_proc = spawn_viewer(self.rec, take(t, "grpc_port", int, 9876, where="viewer"), bind=bind,
+                                            default_blueprint=blueprint)
         self.logger = ViewerLogger(self.rec, trace_rate_hz=take(t, "trace_rate_hz", float, 2.0, where="viewer"))
         self.subscribe(keys.ALL, None, self.on_message)
 

@@ -84,6 +84,9 @@ def free_port(bind: str = "127.0.0.1") -> int:
 def _check_port_free(bind: str, port: int, what: str) -> None:
     family = socket.AF_INET6 if ":" in bind else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as s:
+        # as the servers themselves do (Rust's std sets it): a port with only TIME_WAIT connections
+        # left, e.g. after a restart, is free; one with a listener still is not
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((bind, port))
         except OSError as exc:
@@ -101,6 +104,37 @@ def _wait_listening(host: str, port: int, timeout_s: float, proc: subprocess.Pop
         except OSError:
             time.sleep(0.05)
     return False
+
+
+def _die_with_parent():
+    """A ``preexec_fn`` for children that must not outlive this process, or None where unsupported.
+
+    The web-viewer child holds its port: if the viewer service is killed (SIGKILL, no teardown), an
+    orphaned ``rerun --serve-web`` would keep it and every restart of the service would fail on
+    "port not available". Linux's ``PR_SET_PDEATHSIG`` sends the child SIGTERM when the thread that
+    started it ends (here the main thread of the service / ``lps view``). ``prctl`` is looked up
+    here, in the parent, so the forked child only makes the call.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+    import signal
+
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    prctl.restype = ctypes.c_int
+    parent = os.getpid()
+    pr_set_pdeathsig, sigterm = 1, int(signal.SIGTERM)
+
+    def preexec() -> None:
+        prctl(pr_set_pdeathsig, sigterm, 0, 0, 0)
+        if os.getppid() != parent:  # the parent died before the call took effect
+            os._exit(1)
+
+    return preexec
 
 
 def _connect_host(bind: str) -> str:
@@ -185,7 +219,8 @@ def serve_web(recording, bind: str = "127.0.0.1", web_port: int = 9090, grpc_por
     with tempfile.TemporaryFile() as log:  # the child keeps its own descriptor after we close ours
         proc = subprocess.Popen(
             [rerun_executable(), "--serve-web", "--bind", bind or "0.0.0.0", "--web-viewer-port", str(web_port), grpc_url],
-            stdin=subprocess.DEVNULL, stdout=log, stderr=log, env=env)
+            stdin=subprocess.DEVNULL, stdout=log, stderr=log, env=env,
+            preexec_fn=_die_with_parent())  # noqa: PLW1509 - only a prctl call, looked up before the fork
         if not _wait_listening(_probe_host(bind), web_port, timeout_s, proc):
             if proc.poll() is None:
                 proc.kill()

@@ -363,7 +363,9 @@ class ViewerLogger:
     # -- world ------------------------------------------------------------------------------------
 
     def _log_room(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        # Edges only: rerun 0.41 shades the faces by default, which hides the scene inside the room.
         self.rec.log("world/room", rr.Boxes3D(mins=[lo], sizes=[hi - lo], colors=[(90, 90, 90)],
+                                              fill_mode=rr.components.FillMode.MajorWireframe,
                                               labels=["room"], show_labels=False), static=True)
 
     def _on_config(self, key: str, msg, t: int) -> None:
