@@ -24,6 +24,8 @@ TOML (one receiver; :meth:`SimulatedReceiver.from_config`, :func:`receivers_from
     rotation_deg = [0.0, 0.0, 30.0]        # alpha, beta, gamma (or rotation_rad)
     # or: trajectory = { kind = "circle", centre_m = [1, 1, 0], radius_m = 0.3, period_s = 20 }
     snr_db = 10.0                          # or "absolute": amplifier + shot noise (lps.world.simulator)
+    noise_model = "quadrant"               # or "sum": one common noise sample on the four quadrants, i.e.
+                                           # noise on v_sum only (the thesis' apparent model; same SNR)
     seed = 1
     multipath = true                       # first reflections; noise = false renders noise-free frames
     patch_size_m = 0.25                    # also: reflect_floor, reflect_ceiling, led_cone,
@@ -267,7 +269,7 @@ class SimulatedReceiver:
     _KEYS = ("position_m", "rotation_deg", "rotation_rad", "trajectory", "snr_db", "seed", "multipath", "noise",
              "patch_size_m", "reflect_floor", "reflect_ceiling", "led_cone", "transimpedance_v_per_a",
              "noise_density_v_per_sqrt_hz", "intrinsics", "ambient", "room", "frontend", "n_preroll",
-             "start_time_ns", "targets")
+             "start_time_ns", "targets", "noise_model")
 
     @classmethod
     def from_config(cls, receiver_table: dict, cell, receiver_id: str = "rx0", source: str | None = None,
@@ -310,7 +312,7 @@ class SimulatedReceiver:
             raise ConfigError(f"{where}.snr_db", f"must be a number (dB) or \"absolute\", got {snr!r}", source)
         world["snr_db"] = None if snr is None else float(snr)
         for key in ("multipath", "noise", "patch_size_m", "reflect_floor", "reflect_ceiling", "led_cone",
-                    "transimpedance_v_per_a", "noise_density_v_per_sqrt_hz"):
+                    "transimpedance_v_per_a", "noise_density_v_per_sqrt_hz", "noise_model"):
             if key in d:
                 world[key] = d[key]
         room_table = d.get("room", room)

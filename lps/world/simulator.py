@@ -34,7 +34,7 @@ Model, per beacon i and receiver pose (t, R) (receiver → world, :mod:`lps.conv
 4. **Ambient light** (:class:`lps.world.channel.Ambient`): DC, 100 Hz flicker and harmonics, sunlight;
    equal on all quadrants (thesis §6.1), so it cancels in v_LR, v_BT and the band-pass removes it from
    v_sum.
-5. **Noise**, white Gaussian, iid on the four quadrant signals (before the band-pass).
+5. **Noise**, white Gaussian, on the quadrant signals (before the band-pass); by default iid on the four.
    With ``snr_db`` set (thesis §3.3 uses 10 dB): ``SNR = 10·log10(P_sum / σ_sum²)`` where ``P_sum`` is
    the mean square of the noise-free beacon part of ``v_sum`` over the frame (pre-roll excluded) and
    ``σ_sum² = 4 σ_q²`` the noise variance of ``v_sum``; so ``σ_q = sqrt(P_sum / (4·10^(SNR/10)))``. The
@@ -43,6 +43,17 @@ Model, per beacon i and receiver pose (t, R) (receiver → world, :mod:`lps.conv
    e_n = 15 nV/√Hz (§3.1.2), B = f_s/2, and I_q the DC photocurrent per quadrant (ambient steady light
    / 4 plus the beacons' mean currents). When no beacon reaches the photodiode, the SNR mode falls back
    to the absolute noise (there is no signal to refer to).
+
+   ``noise_model`` chooses where that noise enters (same σ_sum², so the same SNR on v_sum):
+
+   * ``"quadrant"`` (default): iid on the four quadrant outputs, as above. v_LR and v_BT carry the same
+     noise power as v_sum, so the ratio noise enters p_x, p_y and |p| alike.
+   * ``"sum"``: the thesis' apparent model (§3.3, §4.3.1: "a Gaussian noise has been added in the
+     received signal"; its Table 3.5 has 0.01 cm x/y spread with 3.5 cm z spread at the centre point,
+     which only noise on v_sum alone gives). The noise enters before the quadrant split: ONE sample
+     ``n[k]`` per time step, added to all four quadrants (common mode), with ``σ_c = σ_sum / 4``, i.e.
+     ``σ_c = sqrt(P_sum / (16·10^(SNR/10)))`` (absolute mode: ``σ_c = σ_q / 2``). Then v_sum carries
+     ``4·n`` and v_LR, v_BT carry no noise at all: ``p = r / (s + 4n)`` scales radially.
 
 Examples
 --------
@@ -77,7 +88,9 @@ from lps.world.channel import (
 )
 from lps.world.room import Room
 
-__all__ = ["BeaconSignals", "OpticalWorld", "Rendered", "WorldOptions", "responsivity_a_per_w"]
+__all__ = ["NOISE_MODELS", "BeaconSignals", "OpticalWorld", "Rendered", "WorldOptions", "responsivity_a_per_w"]
+
+NOISE_MODELS = ("quadrant", "sum")   # where the noise enters (module docstring, item 5)
 
 
 def responsivity_a_per_w(light: str) -> float:
@@ -113,14 +126,15 @@ class Rendered:
 
     quadrant_volts: np.ndarray   # (4, n_preroll + n)
     signals: BeaconSignals
-    sigma_q_v: float             # noise standard deviation per quadrant
+    sigma_q_v: float             # noise standard deviation per quadrant (common to all four with "sum")
     snr_db: float                # achieved SNR by the module's definition (inf without noise)
     signal_power_v2: float       # P_sum
     n_preroll: int
+    noise_model: str = "quadrant"
 
 
 _OPTION_KEYS = ("room", "ambient", "multipath", "noise", "patch_size_m", "reflect_floor", "reflect_ceiling", "snr_db",
-                "transimpedance_v_per_a", "noise_density_v_per_sqrt_hz", "led_cone")
+                "transimpedance_v_per_a", "noise_density_v_per_sqrt_hz", "led_cone", "noise_model")
 
 
 @dataclass(frozen=True)
@@ -138,6 +152,7 @@ class WorldOptions:
     transimpedance_v_per_a: float = 5e4
     noise_density_v_per_sqrt_hz: float = C.NOISE_DENSITY_V_PER_SQRT_HZ
     led_cone: str = "hemisphere"
+    noise_model: str = "quadrant"
 
     @classmethod
     def from_dict(cls, d: dict | None, prefix: str = "world", source: str | None = None) -> WorldOptions:
@@ -173,6 +188,8 @@ class WorldOptions:
             bad("noise_density_v_per_sqrt_hz", f"must be >= 0, got {self.noise_density_v_per_sqrt_hz}")
         if self.led_cone not in LED_CONES:
             bad("led_cone", f"must be one of {', '.join(LED_CONES)}, got {self.led_cone!r}")
+        if self.noise_model not in NOISE_MODELS:
+            bad("noise_model", f"must be one of {', '.join(NOISE_MODELS)}, got {self.noise_model!r}")
 
     def replace(self, **kw) -> WorldOptions:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -344,23 +361,29 @@ class OpticalWorld:
             tt = float(t0_s) + (np.arange(pre + n) - pre) / self.sample_rate_hz
             i_amb = amb.photocurrent_a(tt, self.area_m2, float(np.mean(self.resp)))
             v += (o.transimpedance_v_per_a / 4.0) * i_amb[None, :]
+        # v_sum noise variance = k·σ²: 4 iid quadrants, or 4² for one common sample (module docstring, 5.)
+        common = o.noise_model == "sum"
+        k_sum = 16.0 if common else 4.0
         if not (o.noise if noise is None else noise):
             sigma = 0.0
         elif o.snr_db is not None and p_sum > 0:
-            sigma = float(np.sqrt(p_sum / (4.0 * 10.0 ** (o.snr_db / 10.0))))
+            sigma = float(np.sqrt(p_sum / (k_sum * 10.0 ** (o.snr_db / 10.0))))
         else:
-            sigma = self.noise_sigma_absolute_v(sig)
+            sigma = self.noise_sigma_absolute_v(sig) * (0.5 if common else 1.0)
         if sigma > 0:
             gen = rng if rng is not None else self.rng
-            v += sigma * gen.standard_normal(v.shape)
+            if common:
+                v += sigma * gen.standard_normal(v.shape[1])[None, :]
+            else:
+                v += sigma * gen.standard_normal(v.shape)
         if p_sum <= 0:
             snr = float("-inf")
         elif sigma <= 0:
             snr = float("inf")
         else:
-            snr = float(10.0 * np.log10(p_sum / (4.0 * sigma**2)))
+            snr = float(10.0 * np.log10(p_sum / (k_sum * sigma**2)))
         return Rendered(quadrant_volts=v, signals=sig, sigma_q_v=sigma, snr_db=snr, signal_power_v2=p_sum,
-                        n_preroll=pre)
+                        n_preroll=pre, noise_model=o.noise_model)
 
     def quadrant_signals(self, position_m, R, n_samples: int, **kwargs) -> np.ndarray:
         """(4, n_preroll + n) volts at the transimpedance outputs (see :meth:`render`)."""
