@@ -117,8 +117,9 @@ def _stages(v: int):
     return st
 
 
-def _world_options(scn: Scenario) -> dict:
-    w = {"snr_db": scn.receiver.snr_db, "multipath": scn.receiver.multipath}
+def _world_options(scn: Scenario, variant=None) -> dict:
+    w = {"snr_db": scn.receiver.snr_db, "multipath": scn.receiver.multipath,
+         "noise_model": (variant.noise_model if variant is not None else None) or scn.receiver.noise_model}
     if scn.receiver.room is not None:
         w["room"] = scn.receiver.room
     if scn.receiver.patch_size_m is not None:
@@ -176,11 +177,11 @@ def _run_task(task):
     rseed = receiver_seed(seed, v, p, r)
     rid = "rx"
     frontend = dict(scn.receiver.frontend)
-    rx = SimulatedReceiver(variant.cell, rid, traj, scn.receiver.intrinsics, world=_world_options(scn),
+    rx = SimulatedReceiver(variant.cell, rid, traj, scn.receiver.intrinsics, world=_world_options(scn, variant),
                            frontend=frontend, seed=rseed)
     if scn.receiver.agc == "settled" and "fixed_gains" not in frontend:
         frontend["fixed_gains"] = list(settled_gains(rx, rseed))
-        rx = SimulatedReceiver(variant.cell, rid, traj, scn.receiver.intrinsics, world=_world_options(scn),
+        rx = SimulatedReceiver(variant.cell, rid, traj, scn.receiver.intrinsics, world=_world_options(scn, variant),
                                frontend=frontend, seed=rseed)
     M = len(scn.methods)
     n = t1 - t0

@@ -19,6 +19,12 @@ A scenario is a TOML file (see ``deploy/scenarios/thesis-*.toml``)::
 
     [receiver]                        # the simulated receiver and the estimator
     snr_db = 10.0                     # lps.world.simulator definition (SNR of v_sum per sample)
+    noise_model = "quadrant"          # lps.world.simulator: "quadrant" (iid per quadrant) or "sum" (noise
+                                      # on v_sum only, the thesis' apparent model). A list, e.g.
+                                      # ["quadrant", "sum"], runs every variant under each model: the first
+                                      # keeps the variant's name, the others add a copy named
+                                      # "<variant>+noise-<model>" ("noise-<model>" without variants), so the
+                                      # series read "aoa" and "aoa@noise-sum" side by side
     multipath = false                 # first reflections of the room's walls
     agc = "settled"                   # "settled": gains fixed where the AGC settles (per point);
                                       # "run": the AGC runs frame after frame (trials not independent)
@@ -79,14 +85,15 @@ from lps.beacons.cell import CellConfig
 from lps.errors import ConfigError
 from lps.qada.geometry import Intrinsics
 
-__all__ = ["KINDS", "Point", "ReceiverSpec", "Scenario", "Variant", "load_scenario", "scenario_from_dict"]
+__all__ = ["KINDS", "NOISE_PREFIX", "Point", "ReceiverSpec", "Scenario", "Variant", "load_scenario", "scenario_from_dict"]
 
 KINDS = ("montecarlo", "coverage")
 AGC_MODES = ("settled", "run")
+NOISE_PREFIX = "noise-"           # variant names of the extra noise models: "noise-sum", "ls-1151+noise-sum"
 _TOP = {"scenario", "cell", "variants", "receiver", "points", "rotations", "estimator", "coverage"}
 _SCENARIO_KEYS = {"name", "description", "kind", "trials", "seed", "methods", "thesis"}
-_RECEIVER_KEYS = {"snr_db", "multipath", "agc", "image_model", "room", "intrinsics", "assumed_intrinsics",
-                  "frontend", "patch_size_m"}
+_RECEIVER_KEYS = {"snr_db", "noise_model", "multipath", "agc", "image_model", "room", "intrinsics",
+                  "assumed_intrinsics", "frontend", "patch_size_m"}
 _COVERAGE_KEYS = {"cases", "x_m", "y_m", "beam_angle_deg", "n_required", "z_step_m"}
 _CASE_KEYS = {"name", "side_mm", "h_ap_mm", "criterion", "z_t_m"}
 
@@ -104,11 +111,13 @@ class Variant:
     name: str
     cell: CellConfig
     cell_table: dict
+    noise_model: str | None = None    # lps.world.simulator noise model; None: the receiver's first one
 
 
 @dataclass
 class ReceiverSpec:
     snr_db: float | None = 10.0
+    noise_model: str = "quadrant"     # the first of [receiver] noise_model (module docstring)
     multipath: bool = False
     agc: str = "settled"
     image_model: str = "auto"
@@ -341,6 +350,26 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
         snr = None
     elif snr is not None:
         snr = float(_num(snr, "receiver.snr_db", source))
+    from lps.world.simulator import NOISE_MODELS
+
+    models = rc.get("noise_model", "quadrant")
+    if isinstance(models, str):
+        models = [models]
+    if not isinstance(models, list) or not models:
+        raise _err("receiver.noise_model", f"expected one of {', '.join(NOISE_MODELS)} or a list of them, "
+                                           f"got {models!r}", source)
+    for i, m in enumerate(models):
+        _str(m, f"receiver.noise_model[{i}]", source, NOISE_MODELS)
+    if len(set(models)) != len(models):
+        raise _err("receiver.noise_model", f"models must be unique, got {models!r}", source)
+    base = list(variants)
+    for m in models[1:]:        # every cell variant again under each further noise model (appended:
+        for v in base:          # the first model's variants keep their indices, hence their seeds)
+            variants.append(Variant(f"{v.name}+{NOISE_PREFIX}{m}" if v.name else f"{NOISE_PREFIX}{m}",
+                                    v.cell, v.cell_table, m))
+    if len({v.name for v in variants}) != len(variants):
+        raise _err("receiver.noise_model", "a [[variants]] name collides with a noise-model variant name "
+                                           f"({', '.join(v.name for v in variants)})", source)
     intr = _intrinsics(rc.get("intrinsics", {}), "receiver.intrinsics", source)
     assumed = (_intrinsics(rc["assumed_intrinsics"], "receiver.assumed_intrinsics", source)
                if "assumed_intrinsics" in rc else None)
@@ -362,6 +391,7 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
         patch = float(_num(patch, "receiver.patch_size_m", source, positive=True))
     receiver = ReceiverSpec(
         snr_db=snr,
+        noise_model=models[0],
         multipath=_bool(rc.get("multipath", False), "receiver.multipath", source),
         agc=_str(rc.get("agc", "settled"), "receiver.agc", source, AGC_MODES),
         image_model=_str(rc.get("image_model", "auto"), "receiver.image_model", source, MODELS),
