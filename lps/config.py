@@ -72,14 +72,20 @@ def reject_unknown(table: dict[str, Any], allowed: set[str] | frozenset[str], wh
         raise ConfigError(f"{where}.{unknown[0]}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
 
 
+def read_toml(path: str | Path, key: str = "--config") -> dict[str, Any]:
+    """Parse a TOML file; a missing file or bad TOML is a ConfigError (``key`` names the option that gave it)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(key, f"no such file: {path}")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("(file)", f"not valid TOML: {exc}", str(path)) from None
+
+
 def load_deployment(path: str | Path | None = None) -> Deployment:
     path = Path(path) if path else DEFAULT_CONFIG
-    if not path.exists():
-        raise ConfigError("--config", f"no such file: {path}")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("(file)", f"not valid TOML: {exc}", str(path)) from exc
+    data = read_toml(path)
     unknown = sorted(set(data) - TOP_LEVEL)
     if unknown:
         raise ConfigError(unknown[0], f"unknown table (known: {', '.join(sorted(TOP_LEVEL))})", str(path))

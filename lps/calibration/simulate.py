@@ -35,8 +35,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import tomllib
 
+from lps.config import read_toml
 from lps.errors import ConfigError, LpsError
 from lps.qada.geometry import Intrinsics
 
@@ -85,12 +85,7 @@ def load_calibration_scenario(path) -> CalibrationScenario:
 
     path = Path(path)
     src = str(path)
-    if not path.exists():
-        raise ConfigError("scenario", f"no such file: {path}")
-    try:
-        d = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("(file)", f"not valid TOML: {exc}", src) from None
+    d = read_toml(path, "scenario")
     sc = d.get("scenario", {})
     if not isinstance(sc, dict):
         raise ConfigError("scenario", "must be a table", src)

@@ -48,12 +48,12 @@ from __future__ import annotations
 import json
 import math
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from lps.config import read_toml
 from lps.beacons.cell import CellConfig
 from lps.centralized import METHODS, RatioEKF, solve_target
 from lps.centralized.lse import FixedReceiver, observations_from_image_points
@@ -107,12 +107,7 @@ def load_scenario(path) -> CentralizedScenario:
     """Read and check a ``kind = "centralized"`` scenario (module docstring)."""
     path = Path(path)
     src = str(path)
-    if not path.exists():
-        raise ConfigError("scenario", f"no such file: {path}")
-    try:
-        d = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("(file)", f"not valid TOML: {exc}", src) from exc
+    d = read_toml(path, "scenario")
     for k in d:
         if k not in _TOP:
             raise ConfigError(k, f"unknown table (known: {', '.join(sorted(_TOP))})", src)

@@ -55,8 +55,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import tomllib
 
+from lps.config import read_toml
 from lps.errors import ConfigError, LpsError
 from lps.fusion.experiment import (
     IR_SOURCES,
@@ -112,12 +112,7 @@ def load_robot_scenario(path: str | Path) -> RobotScenario:
     """Read and check a ``kind = "robot_fusion"`` scenario (module docstring)."""
     path = Path(path)
     source = str(path)
-    if not path.exists():
-        raise ConfigError("scenario", f"no such file: {path}")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("(file)", f"not valid TOML: {exc}", source) from None
+    data = read_toml(path, "scenario")
     _unknown(data, _TOP, "", source)
     sc = dict(data.get("scenario", {}))
     _unknown(sc, _SCENARIO_KEYS, "scenario", source)
