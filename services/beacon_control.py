@@ -26,9 +26,11 @@ class BeaconControlService(Service):
         return str(dep.table("cell").get("id", "cell0"))
 
     def setup(self) -> None:
-        # Beacons must be above every receiver whose position the deployment states.
-        fixed = [r["position_m"] for r in self.deployment.table("receivers").values()
-                 if isinstance(r, dict) and isinstance(r.get("position_m"), list)]
+        # Beacons must be above every receiver whose position the deployment states (the centralized
+        # system, with LEDs on targets under ceiling receivers, is the exception).
+        fixed = [] if self.deployment.table("targets") else [
+            r["position_m"] for r in self.deployment.table("receivers").values()
+            if isinstance(r, dict) and isinstance(r.get("position_m"), list)]
         self.cell = CellConfig.from_dict(self.deployment.table("cell"), source=str(self.deployment.path)).validate(
             receiver_positions_m=fixed or None, source=str(self.deployment.path))
         if self.cell.cell_id != self.instance:

@@ -106,6 +106,16 @@ class Tally:
             else:
                 self.no_fix[msg.method] += 1
 
+    def on_target_fix(self, msg: pb.Fix) -> None:
+        """A centralized target fix: counted as ``<target>:<method>``, not scored (no target truth on the bus)."""
+        name = f"{msg.target_id or 'target'}:{msg.method}"
+        with self.lock:
+            if msg.status in (pb.FIX_OK, pb.FIX_AMBIGUOUS):
+                self.fixes[name] += 1
+                self.fix_times.append(time.monotonic())
+            else:
+                self.no_fix[name] += 1
+
     def on_fused(self, msg: pb.FusedFix) -> None:
         """A fused fix counts as method ``fused`` (scored against its receiver's truth like a Fix)."""
         fix = pb.Fix(method="fused", status=msg.status)
@@ -165,6 +175,7 @@ class Launcher:
         self.session.declare_subscriber("lps/v1/rx/*/truth", self._on_truth)
         self.session.declare_subscriber("lps/v1/rx/*/fix/*", self._on_fix)
         self.session.declare_subscriber(keys.fused("*"), self._on_fused)
+        self.session.declare_subscriber(keys.target_fix("*", "*"), self._on_target_fix)
         return endpoint
 
     def _on_truth(self, sample) -> None:
@@ -176,6 +187,12 @@ class Launcher:
     def _on_fix(self, sample) -> None:
         try:
             self.tally.on_fix(decode_sample(sample, pb.Fix).msg)
+        except DecodeError:
+            pass
+
+    def _on_target_fix(self, sample) -> None:
+        try:
+            self.tally.on_target_fix(decode_sample(sample, pb.Fix).msg)
         except DecodeError:
             pass
 
