@@ -204,3 +204,52 @@ def test_table_3_3_kasami_z_bias_5x_ls(tables_3_3_3_5):
     ls = tables_3_3_3_5["thesis-table-3.5"]["z"]["abs_mean_error_cm"]
     print(f"z |mean|: Kasami-1023 {k:.2f} cm, LS-1151 {ls:.2f} cm")
     assert k >= 5 * ls
+
+
+# --- Table 3.5 under the "sum" noise model (noise on v_sum only, lps.world.simulator) -------------------
+def _table_3_5_sum(snr_db: float, trials: int) -> dict:
+    s = load_scenario(SCN / "thesis-table-3.5.toml")
+    raw = json.loads(json.dumps(s.raw))
+    raw["receiver"].update(noise_model="sum", snr_db=snr_db)
+    s = scenario_from_dict(raw, name="thesis-table-3.5", source="sum-noise")
+    res = run_scenario(s, trials=trials, seed=1, jobs=2, progress=False, keep_messages=False)
+    return compute_metrics(res)["results"]["aoa"]
+
+
+@pytest.fixture(scope="module")
+def table_3_5_sum_10db():
+    return _table_3_5_sum(10.0, 60)
+
+
+@pytest.mark.slow
+def test_table_3_5_sum_noise_spread_pattern(table_3_5_sum_10db):
+    """Radial noise: no x/y spread at the centre P4 (thesis: 0.01 cm) while z spreads, and none across the
+    symmetry line our P1 (x = 1 m) and P5 (y = 1 m) lie on."""
+    pts = {(p["label"], p["rotation_deg"][2]): p for p in table_3_5_sum_10db["points"]}
+    for g in (5.0, 45.0):
+        p4 = pts[("P4", g)]
+        assert p4["x"]["std_cm"] < 0.05 and p4["y"]["std_cm"] < 0.05 and p4["z"]["std_cm"] > 0.5
+        assert pts[("P1", g)]["y"]["std_cm"] < 0.05 < pts[("P1", g)]["x"]["std_cm"]      # P1 on x = 1 m
+        assert pts[("P5", g)]["x"]["std_cm"] < 0.05 < pts[("P5", g)]["y"]["std_cm"]      # P5 on y = 1 m
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="known deviation: with noise on v_sum only at our SNR definition (10 dB) "
+                                       "the spreads are 2-4x smaller than the thesis' (x/y/z ~0.25/0.26/1.55 cm vs "
+                                       "0.50/0.83/6.20); see docs/reproduction.md")
+def test_table_3_5_sum_noise_spreads_within_factor_2(table_3_5_sum_10db):
+    tot = table_3_5_sum_10db["total"]
+    th = THESIS["table-3.5"]["total"]
+    for i, c in enumerate("xyz"):
+        assert 0.5 * th[3 + i] <= tot[c]["std_cm"] <= 2 * th[3 + i], c
+
+
+@pytest.mark.slow
+def test_table_3_5_sum_noise_at_minus_2_db_within_factor_2():
+    """Sum noise 12 dB stronger (the v_sum-referred 10 dB sample added to each quadrant: v_sum carries it 4x):
+    std x, y and z within 2x of Table 3.5 (an interpretation of the thesis' SNR; it does not define it)."""
+    tot = _table_3_5_sum(-2.0, 60)["total"]
+    th = THESIS["table-3.5"]["total"]
+    print("Table 3.5, sum noise at -2 dB:", {c: tot[c]["std_cm"] for c in "xyz"})
+    for i, c in enumerate("xyz"):
+        assert 0.5 * th[3 + i] <= tot[c]["std_cm"] <= 2 * th[3 + i], c

@@ -6,6 +6,10 @@ they come from. A value counts as **within tolerance** when ours is within a fac
 than ``ABS_TOL`` (0.3 cm, 0.3 deg) — Monte Carlo scatter with the trial counts of a 20-minute reproduction
 is about 10-20 % of a standard deviation — and, for a bound the thesis states ("below 10 cm"), when ours
 is at most twice the bound. Otherwise the report gives the reason we found (:data:`WHY`).
+
+Scenarios run under two noise models (``[receiver] noise_model = ["quadrant", "sum"]``) give each series a
+``...@noise-sum`` twin (:func:`noise_series`): tables show both side by side, figures list the twin's claims
+under the original's; verdict-driven reasons and the code-order checks use the default model only.
 """
 
 from __future__ import annotations
@@ -15,8 +19,9 @@ import json
 from pathlib import Path
 
 from lps.errors import ConfigError
+from lps.evaluation.scenario import NOISE_PREFIX
 
-__all__ = ["ABS_TOL", "THESIS", "WHY", "main", "render_report", "verdict"]
+__all__ = ["ABS_TOL", "NOISE_NOTE", "THESIS", "WHY", "main", "noise_series", "render_report", "verdict"]
 
 ABS_TOL = {"cm": 0.3, "deg": 0.3, "m": 0.1}
 _PTS = ["P1", "P2", "P3", "P4", "P5", "P6"]
@@ -111,6 +116,18 @@ THESIS: dict[str, dict] = {
              "2 x 2 m area of the maximum height, beacons at 3.4 m; the other beacon heights are listed."),
 }
 
+NOISE_NOTE = (
+    "Two noise models side by side (lps.world.simulator, `noise_model`; both SNR 10 dB on v_sum, same definition): "
+    "**quadrant** (our default; series without suffix) - iid Gaussian on the four quadrant outputs; **sum** "
+    "(series `...@noise-sum`) - the same noise on v_sum only (one common sample on the four quadrants, so v_LR and "
+    "v_BT carry none). Why both: the thesis only says \"a Gaussian noise has been added in the received signal in "
+    "order to have a SNR of 10 dB\" (sections 3.3, 4.3.1); its Table 3.5 centre point (0.01 cm x/y spread with "
+    "3.5 cm z spread) is what noise on v_sum alone gives (p = r/s then scales radially: z moves, x/y at the centre "
+    "do not), which iid quadrant noise cannot give.")
+
+NOISE_NOTE_SHORT = ("Two noise models side by side, both SNR 10 dB on v_sum: iid on the four quadrants (series "
+                    "without suffix) and on v_sum only (`...@noise-sum`); why, see Table 3.3.")
+
 # Why ours differs, found by investigation (see docs/reproduction.md for the measurements).
 WHY: dict[str, str] = {
     "table": (
@@ -144,6 +161,27 @@ WHY: dict[str, str] = {
     "pnp31": ("As for Fig. 4.26; in addition lps.pose's IPPE refuses beacons that are not coplanar (planarity "
               "tolerance 1e-6, lps.pose.COPLANAR_REL_TOL), and a 1 cm error on one beacon's z makes them so: IPPE "
               "gives no fix (the thesis' IPPE presumably fitted the plane through the four points)."),
+    "noise_sum_table": (
+        "noise on v_sum only reproduces the thesis' centre point (no x/y spread at P4, z spread kept); at P1 and "
+        "P5, which we put on the symmetry lines x = 1 m and y = 1 m (the thesis gives no coordinates), it leaves "
+        "no spread across the line where the thesis has some, so its points are probably off those lines. "
+        "At our SNR definition its spreads are 2-4x "
+        "*smaller* than the thesis' (Table 3.5: std x/y/z 0.25/0.26/1.55 cm against 0.50/0.83/6.20). The spreads "
+        "scale with the noise sigma: with the sum model at SNR -2 dB in our definition (12 dB lower: the same "
+        "v_sum-referred 10 dB noise sample added to each of the four quadrants, so v_sum carries it four times) "
+        "all three totals of Table 3.5 are within 2x of the thesis' (tests/test_evaluation.py, "
+        "test_table_3_5_sum_noise_at_minus_2_db_within_factor_2). That reading is ours; the thesis does not "
+        "define its SNR."),
+    "noise_sum_pnp": (
+        "with noise on v_sum only (the image points then move only radially, each beacon by its own s noise) "
+        "the 6-DoF errors shrink about 3x, but IPPE's p90s stay 2-3x above the thesis' "
+        "(x, y ~25 cm, z ~7 cm, alpha/beta ~4 deg, gamma 0.25 deg) and ML's 1.7-2x (x, y ~17 cm, z 6 cm, "
+        "alpha/beta 3.3 deg, gamma 0.12 deg). The lower SNR that matches Table 3.5 would make these worse, so no "
+        "single reading of the thesis' noise reproduces both chapters; our runs also use a 25 cm grid and 4 "
+        "trials per pose against the thesis' 10 cm and 50."),
+    "noise_sum_pnp31": (
+        "as for Fig. 4.26: noise on v_sum only shrinks the errors 2-3x, and IPPE's p90s stay about 4x above the "
+        "thesis' bounds (the 1 cm beacon error adds to them)."),
     "coverage": ("lps.qada.coverage uses the exact geometry (ray through the aperture centre inside the disc, "
                  "resp. the whole spot inside it) with h_ap = 2.6 mm; the thesis' receiver height for "
                  "Fig. 4.6 depends on an h_ap it does not state for that figure."),
@@ -191,13 +229,32 @@ def _why_key(thesis_key: str, run: dict) -> str:
     return "table" if thesis_key.startswith("table") else "fig"
 
 
+def noise_series(series: str, model: str = "sum") -> str:
+    """The series of ``series`` under another noise model: ``aoa`` -> ``aoa@noise-sum``, ``aoa@ls-1151`` ->
+    ``aoa@ls-1151+noise-sum`` (lps.evaluation.scenario, ``[receiver] noise_model`` lists)."""
+    method, _, var = series.partition("@")
+    return f"{method}@{var}+{NOISE_PREFIX}{model}" if var else f"{method}@{NOISE_PREFIX}{model}"
+
+
+def _is_noise_variant(series: str) -> bool:
+    var = series.partition("@")[2]
+    return var.startswith(NOISE_PREFIX) or f"+{NOISE_PREFIX}" in var
+
+
 def _section_table(key: str, th: dict, metrics: dict, run: dict, d: Path) -> list[str]:
     res = metrics["results"].get("aoa") or next(iter(metrics["results"].values()))
+    alt = metrics["results"].get(noise_series("aoa"))        # the same under the "sum" noise model
     tot = res["total"]
     L = [f"## {th['title']}", "", f"Thesis: line {th['line']}. Ours: `{_command(run, d)}` "
          f"({run['wall_time_s']:.0f} s wall on {run['jobs']} processes; fix rate {tot['fix_rate']:.3f}, "
-         f"{tot['n']} fixes).", "",
-         "| total (cm) | thesis | ours | verdict |", "|---|---|---|---|"]
+         f"{tot['n']} fixes" + (f"; sum noise: fix rate {alt['total']['fix_rate']:.3f}, {alt['total']['n']} fixes"
+                                if alt else "") + ").", ""]
+    if alt:
+        L += [NOISE_NOTE, "",
+              "| total (cm) | thesis | ours, quadrant noise | verdict | ours, sum noise | verdict |",
+              "|---|---|---|---|---|---|"]
+    else:
+        L += ["| total (cm) | thesis | ours | verdict |", "|---|---|---|---|"]
     diffs = []
     names = ("abs mean x", "abs mean y", "abs mean z", "std x", "std y", "std z")
     stats = [("x", "abs_mean_error_cm"), ("y", "abs_mean_error_cm"), ("z", "abs_mean_error_cm"),
@@ -206,19 +263,30 @@ def _section_table(key: str, th: dict, metrics: dict, run: dict, d: Path) -> lis
         ov = _stat(tot, c, s)
         v = verdict(tv, ov)
         diffs.append(not v.startswith("within"))
-        L.append(f"| {name} | {tv:.2f} | {_f(ov)} | {v} |")
-    L += ["", "Per point (thesis / ours), cm:", "",
+        row = f"| {name} | {tv:.2f} | {_f(ov)} | {v} |"
+        if alt:
+            ov2 = _stat(alt["total"], c, s)
+            row += f" {_f(ov2)} | {verdict(tv, ov2)} |"
+        L.append(row)
+    L += ["", "Per point (thesis / ours" + (" quadrant noise / ours sum noise" if alt else "") + "), cm:", "",
           "| point | γ | abs mean x | abs mean y | abs mean z | std x | std y | std z |", "|---|---|---|---|---|---|---|---|"]
     ours_rows = {(p["label"], p["rotation_deg"][2]): p for p in res["points"]}
+    alt_rows = {(p["label"], p["rotation_deg"][2]): p for p in alt["points"]} if alt else {}
     for row in th["rows"]:
         p = ours_rows.get((row[0], row[1]))
+        q = alt_rows.get((row[0], row[1]))
         cells = []
         for i, (c, s) in enumerate(stats):
             ov = _stat(p, c, s) if p else None
-            cells.append(f"{row[2 + i]:.2f} / {_f(ov)}")
+            cell = f"{row[2 + i]:.2f} / {_f(ov)}"
+            if alt:
+                cell += f" / {_f(_stat(q, c, s) if q else None)}"
+            cells.append(cell)
         L.append(f"| {row[0]} | {row[1]:g}° | " + " | ".join(cells) + " |")
     L.append("")
     L.append("Why: " + (WHY[_why_key(key, run)] if any(diffs) else "within tolerance."))
+    if alt:
+        L += ["", "Sum noise: " + WHY["noise_sum_table"]]
     L.append("")
     return L
 
@@ -227,12 +295,19 @@ def _section_fig(key: str, th: dict, metrics: dict, run: dict, d: Path) -> list[
     results = metrics["results"]
     L = [f"## {th['title']}", "", f"Thesis: line {th['line']}. Ours: `{_command(run, d)}` "
          f"({run['wall_time_s']:.0f} s wall on {run['jobs']} processes).", ""]
+    if any(_is_noise_variant(sr) for sr in results):
+        L += [NOISE_NOTE_SHORT, ""]
     if th.get("note"):
         L += [th["note"], ""]
     diffs = []
     if th["claims"]:
         L += ["| series | quantity | thesis | ours | verdict |", "|---|---|---|---|---|"]
-        for series, k, stat, tv, kind, line in th["claims"]:
+        claims = []
+        for c in th["claims"]:
+            claims.append(c)
+            if noise_series(c[0]) in results:
+                claims.append((noise_series(c[0]),) + tuple(c[1:]))
+        for series, k, stat, tv, kind, line in claims:
             r = results.get(series)
             if r is None:
                 L.append(f"| {series} | {k} | {tv:g} | — | not run |")
@@ -241,7 +316,8 @@ def _section_fig(key: str, th: dict, metrics: dict, run: dict, d: Path) -> list[
             ov = _stat(tot, k, stat)
             unit = "m" if stat is None else stat.rsplit("_", 1)[-1]
             v = verdict(tv, ov, kind, unit)
-            diffs.append(not v.startswith("within"))
+            if not _is_noise_variant(series):
+                diffs.append(not v.startswith("within"))
             q = f"{k} {stat or ''}".strip()
             L.append(f"| {series} | {q} | {'< ' if kind == '<' else ''}{tv:g} | {_f(ov)} | {v} |")
         L.append("")
@@ -261,7 +337,8 @@ def _section_fig(key: str, th: dict, metrics: dict, run: dict, d: Path) -> list[
     for what in ("order", "best"):
         if what in th:
             text, *names = th[what]
-            p90 = {s: _mean_p90(results[s]["total"]) for s in results if "x" in results[s]["total"]}
+            p90 = {s: _mean_p90(results[s]["total"]) for s in results
+                   if "x" in results[s]["total"] and not _is_noise_variant(s)}
             if not p90:
                 continue
             worst, best = max(p90, key=p90.get), min(p90, key=p90.get)
@@ -270,6 +347,8 @@ def _section_fig(key: str, th: dict, metrics: dict, run: dict, d: Path) -> list[
                   f"{'reproduced' if ok else 'not reproduced'}.", ""]
             diffs.append(not ok)
     L.append("Why: " + (WHY[_why_key(key, run)] if any(diffs) else "within tolerance."))
+    if any(_is_noise_variant(sr) for sr in results):
+        L += ["", "Sum noise: " + WHY["noise_sum_pnp31" if key == "fig-4.31" else "noise_sum_pnp"]]
     L.append("")
     return L
 
