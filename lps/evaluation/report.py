@@ -144,10 +144,9 @@ WHY: dict[str, str] = {
     "z2m": (
         "At z_t = 2 m we use the 7.8 mm aperture (non-linear image points, section 4.2.1): its ratios grow as "
         "x^1.5 near the centre (Fig. 4.8), so points imaging beacons near the photodiode centre are "
-        "noisier than in the thesis; the thesis' aperture for chapter 3 is not stated. The fix rate is low because "
-        "lps.pose rejects a pose whose reprojection RMS exceeds 10 % of the image-point spread "
-        "(FIT_FAIL_RATIO): with the noisy non-linear image points at 2 m, most AoA fits fail that gate, and "
-        "the statistics are over the accepted fixes only (the thesis keeps every estimate)."),
+        "noisier than in the thesis (spreads 4-13x the thesis'); the thesis' aperture for chapter 3 is not stated. "
+        "Every trial gives a fix: lps.pose refuses a fit only when its residual exceeds both 10 % of the "
+        "image-point spread and 5 sigma of the stated image noise."),
     "fig": ("Our grid is coarser than the thesis' 10 cm and has fewer trials (20-minute budget); the noise model "
             "differs as explained for the tables. Shift variants: our SNR is referred to the mean power of v_sum, "
             "so shifts that stop the emissions overlapping (Kasami M*L) lower the per-sample power and with it "
@@ -158,9 +157,9 @@ WHY: dict[str, str] = {
             "(lps.pose.crb) of our image noise (~9 um per point at SNR 10 dB) gives decimetre x/y and degree "
             "alpha/beta errors, mostly the alpha-x / beta-y trade-off; IPPE's two planar solutions also flip "
             "without a prior (trials are independent: no tracking prior)."),
-    "pnp31": ("As for Fig. 4.26; in addition lps.pose's IPPE refuses beacons that are not coplanar (planarity "
-              "tolerance 1e-6, lps.pose.COPLANAR_REL_TOL), and a 1 cm error on one beacon's z makes them so: IPPE "
-              "gives no fix (the thesis' IPPE presumably fitted the plane through the four points)."),
+    "pnp31": ("As for Fig. 4.26; in addition the beacon whose surveyed position is 1 cm off makes the layout "
+              "non-coplanar: lps.pose's IPPE solves on the beacons' best-fit plane (lps.pose.IPPE_PLANARITY_TOL) "
+              "and scores on the surveyed positions, so the survey error adds its own bias."),
     "noise_sum_table": (
         "noise on v_sum only reproduces the thesis' centre point (no x/y spread at P4, z spread kept); at P1 and "
         "P5, which we put on the symmetry lines x = 1 m and y = 1 m (the thesis gives no coordinates), it leaves "
