@@ -31,7 +31,10 @@ class TypedPublisher:
         self.encoding = encoding_of(msg_cls)
         self.epoch_ns = epoch_ns if epoch_ns is not None else time.time_ns()
         self.seq = 0
-        self._pub = session.declare_publisher(key, encoding=zenoh.Encoding(self.encoding))
+        # BLOCK rather than zenoh's default DROP: under a burst nothing is lost (subscribers here only
+        # enqueue in their callbacks, so a slow consumer cannot stall the publisher through zenoh).
+        self._pub = session.declare_publisher(key, encoding=zenoh.Encoding(self.encoding),
+                                              congestion_control=zenoh.CongestionControl.BLOCK)
 
     def has_subscribers(self) -> bool:
         return bool(self._pub.matching_status.matching)

@@ -28,7 +28,9 @@ def replay(path, session: zenoh.Session, speed: float | None = 1.0, topics=None,
     for rec in reader.records(set(topics) if topics else None):
         key = (rec.topic, rec.type_name)
         if key not in pubs:
-            pubs[key] = session.declare_publisher(rec.topic, encoding=zenoh.Encoding(ENCODING_PREFIX + rec.type_name))
+            # BLOCK: at --fast a burst would otherwise overflow the transmission queue and be dropped
+            pubs[key] = session.declare_publisher(rec.topic, encoding=zenoh.Encoding(ENCODING_PREFIX + rec.type_name),
+                                                  congestion_control=zenoh.CongestionControl.BLOCK)
             deadline = time.monotonic() + wait_s   # nothing lost while routes form
             while not pubs[key].matching_status.matching and time.monotonic() < deadline:
                 time.sleep(0.01)
