@@ -151,7 +151,48 @@ def corrupt(data: bytes, rng: np.random.Generator, kind: str) -> bytes:
     return bytes(buf)
 
 
-class BoardEmulator:
+class EmulatedDevice:
+    """Lifecycle shared by the device emulators: a pty, a worker thread running ``_run``, start/stop.
+
+    Subclasses set ``_pty`` (a :class:`PtyDevice`), ``_lock``, ``_stop`` and ``_thread = None`` in
+    ``__init__`` and implement ``_run`` (loop until ``_stop`` is set).
+    """
+
+    thread_name = "device-emulator"
+
+    def start(self):
+        with self._lock:
+            if not self._pty.is_open:
+                self._pty.open()
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name=self.thread_name, daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        with self._lock:
+            self._pty.close()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def device_path(self) -> str:
+        return self._pty.device_path
+
+    @property
+    def port(self) -> str:
+        return self._pty.port
+
+
+class BoardEmulator(EmulatedDevice):
     """The acquisition board on a pty, writing frames at ``rate_hz`` (see the module docstring).
 
     Use as a context manager (``with BoardEmulator(...).start() as board``) or call ``stop()``.
@@ -188,37 +229,8 @@ class BoardEmulator:
         self.sent_seqs: list[int] = []
         self.frames_sent = self.frames_corrupted = self.frames_dropped = self.unplugs = 0
 
-    # -- lifecycle ------------------------------------------------------------------------------
-    def start(self) -> "BoardEmulator":
-        with self._lock:
-            if not self._pty.is_open:
-                self._pty.open()
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="board-emulator", daemon=True)
-            self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        with self._lock:
-            self._pty.close()
-
-    def __enter__(self) -> "BoardEmulator":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-    @property
-    def device_path(self) -> str:
-        return self._pty.device_path
-
-    @property
-    def port(self) -> str:
-        return self._pty.port
+    # -- lifecycle (start, stop, device_path, port: EmulatedDevice) ----------------------------
+    thread_name = "board-emulator"
 
     @property
     def plugged(self) -> bool:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lps.acquisition.emulator import PtyDevice
+from lps.acquisition.emulator import EmulatedDevice, PtyDevice
 from lps.beacons import controller_protocol as P
 from lps.errors import ConfigError
 
@@ -32,7 +32,7 @@ class _Output:
     shift_samples: int = 0
 
 
-class BeaconControllerEmulator:
+class BeaconControllerEmulator(EmulatedDevice):
     """An emulated controller with ``n_channels`` beacon outputs on a pty (``.port`` for pyserial)."""
 
     FW_VERSION = (1, 0)
@@ -65,35 +65,8 @@ class BeaconControllerEmulator:
         self.requests = 0
         self.naks_sent = 0
 
-    # -- lifecycle ------------------------------------------------------------------------------
-    def start(self) -> "BeaconControllerEmulator":
-        if not self._pty.is_open:
-            self._pty.open()
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="beacon-controller-emulator", daemon=True)
-            self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        self._pty.close()
-
-    def __enter__(self) -> "BeaconControllerEmulator":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-    @property
-    def device_path(self) -> str:
-        return self._pty.device_path
-
-    @property
-    def port(self) -> str:
-        return self._pty.port
+    # -- lifecycle (start, stop, device_path, port: EmulatedDevice) ----------------------------
+    thread_name = "beacon-controller-emulator"
 
     def corrupt_next(self, n: int = 1) -> None:
         """Damage the next ``n`` requests as they arrive (one byte flipped in each)."""
