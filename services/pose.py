@@ -48,6 +48,9 @@ class PoseService(Service):
             if not isinstance(m, str):
                 raise ConfigError(f"pose.methods[{i}]", f"expected a method name, got {m!r}")
             method_spec(m)
+        primary = take(t, "primary", str, None, where="pose")
+        if primary is not None and primary not in methods:
+            raise ConfigError("pose.primary", f"{primary!r} is not one of pose.methods {methods}")
         self.stage = PoseStage(fetch_cell(self), methods, take(t, "h_ap_mm", float, None, where="pose"))
         self.subscribe(keys.image_points(self.instance), pb.ImagePoints, self.on_image_points)
         self.subscribe(keys.cell_config(cell_id(self)), pb.CellConfig, self.on_cell)

@@ -286,6 +286,7 @@ class Launcher:
 
     def summary(self) -> dict:
         out = {"deployment": self.dep.name, "services": [c.label for c in self.children],
+               "primary": self.dep.table("pose").get("primary"),
                "n_processes": len(self.children),
                "restarts": {c.label: c.restarts for c in self.children if c.restarts},
                "methods": {}, "recordings": [], "rrd": []}
@@ -346,7 +347,8 @@ class Launcher:
         for m, r in s["methods"].items():
             med = f"{r['e3d_median_m'] * 100:.2f} cm" if r["e3d_median_m"] is not None else "n/a"
             p90 = f"{r['e3d_p90_m'] * 100:.2f} cm" if r["e3d_p90_m"] is not None else "n/a"
-            print(f"  {m:<6} fixes {r['fixes']:>5}  no_fix {r['no_fix']:>4}  3D error median {med}  p90 {p90}")
+            mark = "  (primary)" if m == s.get("primary") else ""
+            print(f"  {m:<8} fixes {r['fixes']:>5}  no_fix {r['no_fix']:>4}  3D error median {med}  p90 {p90}{mark}")
         if not s["methods"]:
             print("  no fixes were published")
         for label, n in s["restarts"].items():
