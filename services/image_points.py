@@ -9,7 +9,6 @@ calibration queryable ``lps/v1/rx/<rx>/calibration``.
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 
 from lps.bus import keys
@@ -17,23 +16,14 @@ from lps.bus.service import Service, service_main
 from lps.config import reject_unknown, take
 from lps.errors import ConfigError
 from lps.msg import pb
-from lps.qada.geometry import Intrinsics
+from lps.qada.geometry import Intrinsics, intrinsics_from_file
 from lps.pipeline import ImagePointStage
 
 
 def load_calibration(path: Path, receiver_id: str) -> tuple[Intrinsics, str]:
-    """Intrinsics of ``receiver_id`` from a calibration TOML file."""
-    if not path.exists():
-        raise ConfigError("image_points.calibration", f"no such calibration file: {path}")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("image_points.calibration", f"{path} is not valid TOML: {exc}") from exc
-    table = data.get("receivers", {}).get(receiver_id, data).get("intrinsics")
-    if not isinstance(table, dict):
-        raise ConfigError("image_points.calibration", f"{path} has no [receivers.{receiver_id}.intrinsics] "
-                          "or [intrinsics] table")
-    return Intrinsics.from_dict(table, source=str(path)), str(data.get("method", "file"))
+    """Intrinsics of ``receiver_id`` from a calibration TOML file, and the method that produced it."""
+    intr, data = intrinsics_from_file(path, receiver_id, "image_points.calibration")
+    return intr, str(data.get("method", "file"))
 
 
 class ImagePointsService(Service):

@@ -24,10 +24,9 @@ import argparse
 import sys
 from pathlib import Path
 
-import tomllib
 
 from lps.errors import ConfigError
-from lps.qada.geometry import Intrinsics
+from lps.qada.geometry import Intrinsics, intrinsics_from_file
 
 from .model import DEFAULT_FREE, PARAMS, with_params
 
@@ -35,19 +34,7 @@ from .model import DEFAULT_FREE, PARAMS, with_params
 def load_nominal(path, receiver_id: str) -> Intrinsics:
     """Intrinsics from a TOML with ``[receivers.<rx>.intrinsics]`` or ``[intrinsics]`` (a deployment or a
     calibration file)."""
-    path = Path(path)
-    if not path.exists():
-        raise ConfigError("--nominal", f"no such file: {path}")
-    try:
-        d = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("--nominal", f"{path} is not valid TOML: {exc}") from None
-    rx = d.get("receivers", {}).get(receiver_id, {})
-    if isinstance(rx, dict) and isinstance(rx.get("intrinsics"), dict):
-        return Intrinsics.from_dict(rx["intrinsics"], str(path), where=f"receivers.{receiver_id}.intrinsics")
-    if isinstance(d.get("intrinsics"), dict):
-        return Intrinsics.from_dict(d["intrinsics"], str(path), where="intrinsics")
-    raise ConfigError("--nominal", f"{path} has no [receivers.{receiver_id}.intrinsics] or [intrinsics] table")
+    return intrinsics_from_file(path, receiver_id, "--nominal")[0]
 
 
 def main(argv: list[str]) -> int:

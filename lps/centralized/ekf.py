@@ -41,7 +41,7 @@ from __future__ import annotations
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from lps.centralized.lse import DEFAULT_SIGMA_MM, Observations
+from lps.centralized.lse import Observations
 from lps.centralized.nlse import MultiLedResult, _reprojection, initial_positions
 from lps.errors import LpsError
 from lps.qada.geometry import linear_gain_mm

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from lps.centralized.lse import DEFAULT_SIGMA_MM, Observations, lse, triangulate_rays
+from lps.centralized.lse import Observations, lse, triangulate_rays
 from lps.errors import LpsError
 
 __all__ = ["MultiLedResult", "initial_positions", "layout_distances", "nlse"]

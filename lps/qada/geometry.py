@@ -568,3 +568,20 @@ def ratio_tables(side_mm: float, radius_mm: float = QADA_RADIUS_MM, step_mm: flo
     key = tuple(None if v is None else round(float(v), 12) for v in (side_mm, radius_mm, step_mm, delta_rad,
                                                                     grid_mm))
     return _cached_tables(*key)
+
+
+def intrinsics_from_file(path, receiver_id: str, key: str = "intrinsics") -> tuple[Intrinsics, dict]:
+    """Intrinsics of ``receiver_id`` from a TOML file holding ``[receivers.<rx>.intrinsics]`` or a single
+    ``[intrinsics]`` table (a calibration file from ``lps calibrate``, or a deployment file).
+
+    Returns the intrinsics and the whole parsed file; errors name ``key`` (the option that gave the path).
+    """
+    from lps.config import read_toml
+
+    data = read_toml(path, key)
+    rx = data.get("receivers", {}).get(receiver_id, {}) if isinstance(data.get("receivers"), dict) else {}
+    if isinstance(rx, dict) and isinstance(rx.get("intrinsics"), dict):
+        return Intrinsics.from_dict(rx["intrinsics"], str(path), where=f"receivers.{receiver_id}.intrinsics"), data
+    if isinstance(data.get("intrinsics"), dict):
+        return Intrinsics.from_dict(data["intrinsics"], str(path), where="intrinsics"), data
+    raise ConfigError(key, f"{path} has no [receivers.{receiver_id}.intrinsics] or [intrinsics] table")
