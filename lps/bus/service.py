@@ -214,6 +214,9 @@ class Service:
                                      self.deployment.resolve(self.deployment.table("bus")["zenoh_config"]))
         self._status_pub = TypedPublisher(self.session, keys.status(self.name, self.instance), pb.ServiceStatus, self.source)
         self._event_pub = TypedPublisher(self.session, keys.events(self.name, self.instance), pb.Event, self.source)
+        # A recorder already on the bus must get this service's first status and event: give the
+        # routes a moment to form (returns at once when they exist; costs up to 2 s when nobody listens).
+        self._status_pub.wait_for_subscribers(2.0)
         self.setup()
         # The token goes last: who waits for it may rely on the subscriptions above existing.
         self._token = self.session.liveliness().declare_token(keys.alive(self.name, self.instance))
