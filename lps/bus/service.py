@@ -72,6 +72,11 @@ class Service:
         self._token = None
 
     # ---- what subclasses use -------------------------------------------------------------------
+    @classmethod
+    def default_instance(cls, deployment: Deployment) -> str:
+        """Instance id when ``--instance`` is not given (receiver services: the first receiver)."""
+        return "main"
+
     def setup(self) -> None:
         """Declare subscriptions, publishers and queryables. Override."""
 
@@ -308,9 +313,3 @@ def service_main(cls: type[Service], argv: list[str] | None = None) -> int:
         print(f"lps service {cls.name}: error: {exc}", file=sys.stderr)
         return 2
 
-
-def _default_instance(cls, dep: Deployment) -> str:
-    return "main"
-
-
-Service.default_instance = classmethod(_default_instance)

@@ -172,35 +172,22 @@ class Launcher:
         endpoint = self.args.listen or loopback_endpoint(free_tcp_port())
         self.session = open_router(self.args.router_config, listen=[endpoint])
         self.event_pub = TypedPublisher(self.session, keys.events("launcher", "main"), pb.Event, "launcher/main")
-        self.session.declare_subscriber("lps/v1/rx/*/truth", self._on_truth)
-        self.session.declare_subscriber("lps/v1/rx/*/fix/*", self._on_fix)
-        self.session.declare_subscriber(keys.fused("*"), self._on_fused)
-        self.session.declare_subscriber(keys.target_fix("*", "*"), self._on_target_fix)
+        for key, cls, handle in (("lps/v1/rx/*/truth", pb.GroundTruth, self.tally.on_truth),
+                                 ("lps/v1/rx/*/fix/*", pb.Fix, self.tally.on_fix),
+                                 (keys.fused("*"), pb.FusedFix, self.tally.on_fused),
+                                 (keys.target_fix("*", "*"), pb.Fix, self.tally.on_target_fix)):
+            self.session.declare_subscriber(key, self._tally_callback(cls, handle))
         return endpoint
 
-    def _on_truth(self, sample) -> None:
-        try:
-            self.tally.on_truth(decode_sample(sample, pb.GroundTruth).msg)
-        except DecodeError:
-            pass
-
-    def _on_fix(self, sample) -> None:
-        try:
-            self.tally.on_fix(decode_sample(sample, pb.Fix).msg)
-        except DecodeError:
-            pass
-
-    def _on_target_fix(self, sample) -> None:
-        try:
-            self.tally.on_target_fix(decode_sample(sample, pb.Fix).msg)
-        except DecodeError:
-            pass
-
-    def _on_fused(self, sample) -> None:
-        try:
-            self.tally.on_fused(decode_sample(sample, pb.FusedFix).msg)
-        except DecodeError:
-            pass
+    @staticmethod
+    def _tally_callback(cls, handle):
+        """A zenoh callback feeding the tally; what does not decode is not the launcher's to count."""
+        def on_sample(sample) -> None:
+            try:
+                handle(decode_sample(sample, cls).msg)
+            except DecodeError:
+                pass
+        return on_sample
 
     def _wait_alive(self, child: Child, timeout_s: float) -> bool:
         key = keys.alive(child.service, child.instance)
