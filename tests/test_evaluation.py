@@ -174,7 +174,9 @@ def tables_3_3_3_5():
     for name, trials in (("thesis-table-3.5", 150), ("thesis-table-3.3", 40)):
         s = load_scenario(SCN / f"{name}.toml")
         res = run_scenario(s, trials=trials, seed=1, jobs=2, progress=False, keep_messages=False)
-        out[name] = compute_metrics(res)["results"]["aoa"]["total"]
+        r = compute_metrics(res)["results"]
+        out[name] = r["aoa"]["total"]
+        out[name + "@noise-thesis"] = r["aoa@noise-thesis"]["total"]
     return out
 
 
@@ -245,11 +247,22 @@ def test_table_3_5_sum_noise_spreads_within_factor_2(table_3_5_sum_10db):
 
 
 @pytest.mark.slow
-def test_table_3_5_sum_noise_at_minus_2_db_within_factor_2():
-    """Sum noise 12 dB stronger (the v_sum-referred 10 dB sample added to each quadrant: v_sum carries it 4x):
-    std x, y and z within 2x of Table 3.5 (an interpretation of the thesis' SNR; it does not define it)."""
-    tot = _table_3_5_sum(-2.0, 60)["total"]
+def test_table_3_5_thesis_noise_spreads_within_factor_2(tables_3_3_3_5):
+    """Our reading of the thesis' SNR (lps.world.simulator "thesis": common noise whose power is the received
+    signal's / 10 dB, i.e. -2 dB on v_sum): std x, y and z within 2x of Table 3.5; the biases of x and y too."""
+    tot = tables_3_3_3_5["thesis-table-3.5@noise-thesis"]
     th = THESIS["table-3.5"]["total"]
-    print("Table 3.5, sum noise at -2 dB:", {c: tot[c]["std_cm"] for c in "xyz"})
+    print("Table 3.5, thesis noise:", {c: (tot[c]["abs_mean_error_cm"], tot[c]["std_cm"]) for c in "xyz"})
     for i, c in enumerate("xyz"):
         assert 0.5 * th[3 + i] <= tot[c]["std_cm"] <= 2 * th[3 + i], c
+    for i, c in enumerate("xy"):
+        assert tot[c]["abs_mean_error_cm"] <= 2 * th[i], c
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="known deviation: under the thesis noise reading our AoA z is biased ~2 cm "
+                                       "(|mean| > 2 x 0.77 cm): the single-lag peak ratio of section 4.1 picks the lag "
+                                       "of largest |s_i|, noise included; see docs/reproduction.md")
+def test_table_3_5_thesis_noise_z_bias_within_factor_2(tables_3_3_3_5):
+    tot = tables_3_3_3_5["thesis-table-3.5@noise-thesis"]
+    assert tot["z"]["abs_mean_error_cm"] <= 2 * THESIS["table-3.5"]["total"][2]

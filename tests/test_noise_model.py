@@ -1,4 +1,5 @@
-"""Noise models of the simulator (lps.world.simulator, item 5): "quadrant" (iid) and "sum" (common mode).
+"""Noise models of the simulator (lps.world.simulator, item 5): "quadrant" (iid), "sum" (common mode) and
+"thesis" (common mode referred to the whole received signal).
 
 * "sum": one noise sample on all four quadrants, so v_LR and v_BT of the noise carry nothing and the SNR
   measured on v_sum is still the requested one; absolute noise keeps the v_sum noise power of "quadrant";
@@ -58,6 +59,22 @@ def test_sum_model_noise_only_on_v_sum_and_snr_kept(snr_db):
     chq, _ = _noise(q, pos, R, 3)
     assert abs(10 * np.log10(p_sum / np.mean(chq[0] ** 2)) - snr_db) < 0.5
     assert np.allclose(chq.std(axis=1) / chq[0].std(), 1.0, atol=0.05)
+
+
+@pytest.mark.parametrize("snr_db", [10.0, 0.0])
+def test_thesis_model_common_noise_referred_to_the_received_signal(snr_db):
+    """One common sample per quadrant with power P_sum / 10^(SNR/10): v_sum carries it 4x (SNR - 12 dB
+    there), v_LR and v_BT none; the frame reports the model's own SNR."""
+    cell = default_cell()
+    world = OpticalWorld(cell, INTR, reflections=False, snr_db=snr_db, noise_model="thesis")
+    pos, R = np.array([1.3, 0.7, 0.0]), rotation_from_euler(0.0, 0.0, 0.4)
+    ch, p_sum = _noise(world, pos, R, 5)
+    assert ch[1].std() < 1e-12 * ch[0].std() and ch[2].std() < 1e-12 * ch[0].std()
+    assert 10 * np.log10(p_sum / np.mean((ch[0] / 4) ** 2)) == pytest.approx(snr_db, abs=0.3)   # per quadrant
+    assert 10 * np.log10(p_sum / np.mean(ch[0] ** 2)) == pytest.approx(snr_db - 20 * np.log10(4), abs=0.3)
+    r = world.render(pos, R, cell.frame_samples, rng=np.random.default_rng(5))
+    assert r.noise_model == "thesis" and r.snr_db == pytest.approx(snr_db)
+    assert r.sigma_q_v == pytest.approx(np.sqrt(r.signal_power_v2 / 10 ** (snr_db / 10)))
 
 
 def test_sum_model_absolute_noise_same_v_sum_power():
@@ -152,6 +169,24 @@ def test_scenario_noise_model_list_adds_variants():
                      ([], "receiver.noise_model")):
         with pytest.raises(ConfigError) as exc:
             _with_models(bad)
+        assert exc.value.key == key
+
+
+def test_scenario_variant_sets_its_own_noise():
+    from lps.evaluation.scenario import load_scenario, scenario_from_dict
+
+    s = load_scenario(SCN / "thesis-fig-4.26-snr.toml")
+    assert [(v.name, v.noise_model, v.snr_db) for v in s.variants] == [
+        ("sum-16dB", "sum", 16.0), ("sum-20dB", "sum", 20.0), ("sum-24dB", "sum", 24.0)]
+    raw = json.loads(json.dumps(s.raw))
+    raw["receiver"]["noise_model"] = ["quadrant", "thesis"]       # variants with their own noise are not copied
+    assert len(scenario_from_dict(raw, name="x", source="t.toml").variants) == 3
+    for field, value, key in (("noise_model", "loud", "variants[1].noise_model"),
+                              ("snr_db", "high", "variants[1].snr_db")):
+        bad = json.loads(json.dumps(s.raw))
+        bad["variants"][1][field] = value
+        with pytest.raises(ConfigError) as exc:
+            scenario_from_dict(bad, name="x", source="t.toml")
         assert exc.value.key == key
 
 

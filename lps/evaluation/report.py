@@ -7,9 +7,9 @@ than ``ABS_TOL`` (0.3 cm, 0.3 deg) — Monte Carlo scatter with the trial counts
 is about 10-20 % of a standard deviation — and, for a bound the thesis states ("below 10 cm"), when ours
 is at most twice the bound. Otherwise the report gives the reason we found (:data:`WHY`).
 
-Scenarios run under two noise models (``[receiver] noise_model = ["quadrant", "sum"]``) give each series a
-``...@noise-sum`` twin (:func:`noise_series`): tables show both side by side, figures list the twin's claims
-under the original's; verdict-driven reasons and the code-order checks use the default model only.
+Scenarios run under several noise models (``[receiver] noise_model = ["quadrant", "thesis"]``) give each
+series a ``...@noise-thesis`` twin (:func:`noise_series`): tables show them side by side, figures list the
+twins' claims under the original's; verdict-driven reasons and the code-order checks use the first model only.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from pathlib import Path
 
 from lps.errors import ConfigError
 from lps.evaluation.scenario import NOISE_PREFIX
+from lps.world.simulator import NOISE_MODELS
 
 __all__ = ["ABS_TOL", "NOISE_NOTE", "THESIS", "WHY", "main", "noise_series", "render_report", "verdict"]
 
@@ -103,6 +104,15 @@ THESIS: dict[str, dict] = {
         ("rpnp", "alpha", "p90_abs_deg", 4.0, "<", 1528), ("rpnp", "beta", "p90_abs_deg", 4.0, "<", 1528),
         ("ippe", "gamma", "p90_abs_deg", 0.2, "=", 1528), ("rpnp", "gamma", "p90_abs_deg", 0.4, "=", 1528),
         ("epnp", "gamma", "p90_abs_deg", 10.0, "=", 1528)]),
+    "fig-4.26-snr": dict(
+        title="Fig. 4.26 at higher SNR (what the thesis' section 4.3.2 numbers need)", line=1526, claims=[
+            (f"ippe@sum-{db}dB", k, st, v, "<", 1526) for db in (16, 20, 24)
+            for k, st, v in (("e2d", "p90_abs_cm", 10.0), ("z", "p90_abs_cm", 3.0), ("alpha", "p90_abs_deg", 1.5),
+                             ("beta", "p90_abs_deg", 1.5), ("gamma", "p90_abs_deg", 0.2))],
+        note="The thesis' IPPE p90s of Fig. 4.26 (x, y < 10 cm, z 3 cm, alpha, beta < 1.5 deg, gamma 0.2 deg) "
+             "read as bounds, against IPPE under common-mode noise at 16, 20 and 24 dB on v_sum "
+             "(deploy/scenarios/thesis-fig-4.26-snr.toml). The reading that reproduces Table 3.5 (`thesis` noise) "
+             "is -2 dB on v_sum by the same definition."),
     "fig-4.31": dict(title="Fig. 4.31 (as Fig. 4.26, beacon B1 known with sigma = 1 cm)", line=1585, claims=[
         ("ippe", "e2d", "p90_abs_cm", 10.0, "<", 1585), ("ippe", "z", "p90_abs_cm", 3.0, "=", 1585),
         ("ippe", "alpha", "p90_abs_deg", 1.5, "<", 1585), ("ippe", "beta", "p90_abs_deg", 1.5, "<", 1585),
@@ -117,16 +127,19 @@ THESIS: dict[str, dict] = {
 }
 
 NOISE_NOTE = (
-    "Two noise models side by side (lps.world.simulator, `noise_model`; both SNR 10 dB on v_sum, same definition): "
-    "**quadrant** (our default; series without suffix) - iid Gaussian on the four quadrant outputs; **sum** "
-    "(series `...@noise-sum`) - the same noise on v_sum only (one common sample on the four quadrants, so v_LR and "
-    "v_BT carry none). Why both: the thesis only says \"a Gaussian noise has been added in the received signal in "
-    "order to have a SNR of 10 dB\" (sections 3.3, 4.3.1); its Table 3.5 centre point (0.01 cm x/y spread with "
-    "3.5 cm z spread) is what noise on v_sum alone gives (p = r/s then scales radially: z moves, x/y at the centre "
-    "do not), which iid quadrant noise cannot give.")
+    "Two noise models side by side (lps.world.simulator, `noise_model`): **quadrant** (our default; series "
+    "without suffix) - iid Gaussian on the four quadrant outputs, SNR 10 dB on v_sum per sample; **thesis** "
+    "(series `...@noise-thesis`) - our reading of the thesis' SNR: one common Gaussian sample on the four "
+    "quadrants (so v_LR and v_BT carry none) whose power is the whole received signal's power / 10 dB, i.e. "
+    "`awgn(received, 10, 'measured')` with that noise on every quadrant signal (-2 dB on v_sum by the quadrant "
+    "definition). Why: the thesis only says \"a Gaussian noise has been added in the received signal in order "
+    "to have a SNR of 10 dB\" (sections 3.3, 4.3.1); its centre point (0.01 cm x/y spread with 3.5 cm z spread) "
+    "is what common noise gives (p = r/s then scales radially: z moves, x/y at the centre do not), which iid "
+    "quadrant noise cannot give, and at this level the Table 3.5 spreads come out within 2x.")
 
-NOISE_NOTE_SHORT = ("Two noise models side by side, both SNR 10 dB on v_sum: iid on the four quadrants (series "
-                    "without suffix) and on v_sum only (`...@noise-sum`); why, see Table 3.3.")
+NOISE_NOTE_SHORT = ("Two noise models side by side: iid on the four quadrants at 10 dB on v_sum (series without "
+                    "suffix) and the thesis reading (`...@noise-thesis`: common noise, 10 dB below the whole "
+                    "received signal); why, see Table 3.3.")
 
 # Why ours differs, found by investigation (see docs/reproduction.md for the measurements).
 WHY: dict[str, str] = {
@@ -160,27 +173,32 @@ WHY: dict[str, str] = {
     "pnp31": ("As for Fig. 4.26; in addition the beacon whose surveyed position is 1 cm off makes the layout "
               "non-coplanar: lps.pose's IPPE solves on the beacons' best-fit plane (lps.pose.IPPE_PLANARITY_TOL) "
               "and scores on the surveyed positions, so the survey error adds its own bias."),
-    "noise_sum_table": (
-        "noise on v_sum only reproduces the thesis' centre point (no x/y spread at P4, z spread kept); at P1 and "
-        "P5, which we put on the symmetry lines x = 1 m and y = 1 m (the thesis gives no coordinates), it leaves "
-        "no spread across the line where the thesis has some, so its points are probably off those lines. "
-        "At our SNR definition its spreads are 2-4x "
-        "*smaller* than the thesis' (Table 3.5: std x/y/z 0.25/0.26/1.55 cm against 0.50/0.83/6.20). The spreads "
-        "scale with the noise sigma: with the sum model at SNR -2 dB in our definition (12 dB lower: the same "
-        "v_sum-referred 10 dB noise sample added to each of the four quadrants, so v_sum carries it four times) "
-        "all three totals of Table 3.5 are within 2x of the thesis' (tests/test_evaluation.py, "
-        "test_table_3_5_sum_noise_at_minus_2_db_within_factor_2). That reading is ours; the thesis does not "
-        "define its SNR."),
-    "noise_sum_pnp": (
-        "with noise on v_sum only (the image points then move only radially, each beacon by its own s noise) "
-        "the 6-DoF errors shrink about 3x, but IPPE's p90s stay 2-3x above the thesis' "
-        "(x, y ~25 cm, z ~7 cm, alpha/beta ~4 deg, gamma 0.25 deg) and ML's 1.7-2x (x, y ~17 cm, z 6 cm, "
-        "alpha/beta 3.3 deg, gamma 0.12 deg). The lower SNR that matches Table 3.5 would make these worse, so no "
-        "single reading of the thesis' noise reproduces both chapters; our runs also use a 25 cm grid and 4 "
-        "trials per pose against the thesis' 10 cm and 50."),
-    "noise_sum_pnp31": (
-        "as for Fig. 4.26: noise on v_sum only shrinks the errors 2-3x, and IPPE's p90s stay about 4x above the "
-        "thesis' bounds (the 1 cm beacon error adds to them)."),
+    "noise_thesis_table": (
+        "common noise reproduces the thesis' centre point (no x/y spread at P4, z spread kept); at P1 and P5, "
+        "which we put on the symmetry lines x = 1 m and y = 1 m (the thesis gives no coordinates), it leaves no "
+        "spread across the line where the thesis has some, so its points are probably off those lines. In Table "
+        "3.5 (LS-1151, 3.4 m) the three spreads and the x, y biases are within 2x of the thesis'; the z bias "
+        "(about 2 cm against 0.77 cm) is not. It comes from the peak search of section 4.1, which reads each "
+        "beacon's ratio at the lag of largest |s_i| - noise included - and so favours lags where the noise "
+        "inflates s: the image points shrink and Eq. 4.56 puts the receiver low (reading the ratios at the "
+        "emission's known lag instead - the simulator's sync is exact - brings the total z bias from 1.95 to "
+        "0.67 cm, but x std to 1.05 cm, just over 2x). The thesis' own 0.77 cm is about the "
+        "Monte Carlo floor of its 50 trials (E|mean| = 0.8 x 6.2 / sqrt(50) = 0.70 cm). Under the same reading "
+        "the 6-DoF PnP errors of section 4.3.2 are decimetres (Fig. 4.26): no single reading of the noise "
+        "reproduces chapters 3 and 4."),
+    "noise_thesis_pnp": (
+        "the thesis reading (common noise 12 dB stronger on v_sum than the quadrant model's) gives 6-DoF errors "
+        "of the same size as the quadrant model: decimetres. The thesis' PnP figures need about 20 dB on v_sum "
+        "with common noise (see the next section, Fig. 4.26 at higher SNR), 22 dB less noise power than the "
+        "reading that reproduces Table 3.5. ML is at the Cramer-Rao bound (docs/pose_efficiency.md), so no "
+        "estimator closes that gap; our runs also use a 25 cm grid and 4 trials per pose against the thesis' "
+        "10 cm and 50."),
+    "noise_thesis_pnp31": (
+        "as for Fig. 4.26. The 1 cm survey error alone, without any image noise, already gives IPPE p90s of "
+        "about 30 cm (x, y), 9 cm (z), 5 deg (alpha, beta) and 0.7 deg (gamma) on this layout (first-order "
+        "projective geometry; ML: 24 cm, 8 cm, 4 deg, 0.6 deg), 3x the thesis' bounds - if its Fig. 4.31 "
+        "perturbs the beacon the estimator uses, those bounds cannot be reached by any estimator that fits "
+        "the image points exactly."),
     "coverage": ("lps.qada.coverage uses the exact geometry (ray through the aperture centre inside the disc, "
                  "resp. the whole spot inside it) with h_ap = 2.6 mm; the thesis' receiver height for "
                  "Fig. 4.6 depends on an h_ap it does not state for that figure."),
@@ -221,16 +239,16 @@ def _why_key(thesis_key: str, run: dict) -> str:
         return "coverage"
     if thesis_key == "fig-4.31":
         return "pnp31"
-    if thesis_key == "fig-4.26":
+    if thesis_key in ("fig-4.26", "fig-4.26-snr"):
         return "pnp"
     if thesis_key in ("table-3.2", "table-3.4", "fig-4.20", "fig-4.22"):
         return "z2m"
     return "table" if thesis_key.startswith("table") else "fig"
 
 
-def noise_series(series: str, model: str = "sum") -> str:
-    """The series of ``series`` under another noise model: ``aoa`` -> ``aoa@noise-sum``, ``aoa@ls-1151`` ->
-    ``aoa@ls-1151+noise-sum`` (lps.evaluation.scenario, ``[receiver] noise_model`` lists)."""
+def noise_series(series: str, model: str = "thesis") -> str:
+    """The series of ``series`` under another noise model: ``aoa`` -> ``aoa@noise-thesis``, ``aoa@ls-1151`` ->
+    ``aoa@ls-1151+noise-thesis`` (lps.evaluation.scenario, ``[receiver] noise_model`` lists)."""
     method, _, var = series.partition("@")
     return f"{method}@{var}+{NOISE_PREFIX}{model}" if var else f"{method}@{NOISE_PREFIX}{model}"
 
@@ -242,16 +260,18 @@ def _is_noise_variant(series: str) -> bool:
 
 def _section_table(key: str, th: dict, metrics: dict, run: dict, d: Path) -> list[str]:
     res = metrics["results"].get("aoa") or next(iter(metrics["results"].values()))
-    alt = metrics["results"].get(noise_series("aoa"))        # the same under the "sum" noise model
+    alts = [(m, metrics["results"][noise_series("aoa", m)]) for m in NOISE_MODELS
+            if noise_series("aoa", m) in metrics["results"]]          # the same under other noise models
     tot = res["total"]
     L = [f"## {th['title']}", "", f"Thesis: line {th['line']}. Ours: `{_command(run, d)}` "
          f"({run['wall_time_s']:.0f} s wall on {run['jobs']} processes; fix rate {tot['fix_rate']:.3f}, "
-         f"{tot['n']} fixes" + (f"; sum noise: fix rate {alt['total']['fix_rate']:.3f}, {alt['total']['n']} fixes"
-                                if alt else "") + ").", ""]
-    if alt:
+         f"{tot['n']} fixes" + "".join(f"; {m} noise: fix rate {a['total']['fix_rate']:.3f}, {a['total']['n']} fixes"
+                                       for m, a in alts) + ").", ""]
+    if alts:
         L += [NOISE_NOTE, "",
-              "| total (cm) | thesis | ours, quadrant noise | verdict | ours, sum noise | verdict |",
-              "|---|---|---|---|---|---|"]
+              "| total (cm) | thesis | ours, quadrant noise | verdict |"
+              + "".join(f" ours, {m} noise | verdict |" for m, _ in alts),
+              "|---|---|---|---|" + "---|---|" * len(alts)]
     else:
         L += ["| total (cm) | thesis | ours | verdict |", "|---|---|---|---|"]
     diffs = []
@@ -263,29 +283,30 @@ def _section_table(key: str, th: dict, metrics: dict, run: dict, d: Path) -> lis
         v = verdict(tv, ov)
         diffs.append(not v.startswith("within"))
         row = f"| {name} | {tv:.2f} | {_f(ov)} | {v} |"
-        if alt:
-            ov2 = _stat(alt["total"], c, s)
+        for _, a in alts:
+            ov2 = _stat(a["total"], c, s)
             row += f" {_f(ov2)} | {verdict(tv, ov2)} |"
         L.append(row)
-    L += ["", "Per point (thesis / ours" + (" quadrant noise / ours sum noise" if alt else "") + "), cm:", "",
+    L += ["", "Per point (thesis / ours" + "".join(f" / {m} noise" for m, _ in alts) + "), cm:", "",
           "| point | γ | abs mean x | abs mean y | abs mean z | std x | std y | std z |", "|---|---|---|---|---|---|---|---|"]
     ours_rows = {(p["label"], p["rotation_deg"][2]): p for p in res["points"]}
-    alt_rows = {(p["label"], p["rotation_deg"][2]): p for p in alt["points"]} if alt else {}
+    alt_rows = [{(p["label"], p["rotation_deg"][2]): p for p in a["points"]} for _, a in alts]
     for row in th["rows"]:
         p = ours_rows.get((row[0], row[1]))
-        q = alt_rows.get((row[0], row[1]))
         cells = []
         for i, (c, s) in enumerate(stats):
             ov = _stat(p, c, s) if p else None
             cell = f"{row[2 + i]:.2f} / {_f(ov)}"
-            if alt:
+            for rows in alt_rows:
+                q = rows.get((row[0], row[1]))
                 cell += f" / {_f(_stat(q, c, s) if q else None)}"
             cells.append(cell)
         L.append(f"| {row[0]} | {row[1]:g}° | " + " | ".join(cells) + " |")
     L.append("")
     L.append("Why: " + (WHY[_why_key(key, run)] if any(diffs) else "within tolerance."))
-    if alt:
-        L += ["", "Sum noise: " + WHY["noise_sum_table"]]
+    for m, _ in alts:
+        if f"noise_{m}_table" in WHY:
+            L += ["", f"{m.capitalize()} noise: " + WHY[f"noise_{m}_table"]]
     L.append("")
     return L
 
@@ -304,8 +325,8 @@ def _section_fig(key: str, th: dict, metrics: dict, run: dict, d: Path) -> list[
         claims = []
         for c in th["claims"]:
             claims.append(c)
-            if noise_series(c[0]) in results:
-                claims.append((noise_series(c[0]),) + tuple(c[1:]))
+            claims += [(noise_series(c[0], m),) + tuple(c[1:]) for m in NOISE_MODELS
+                       if noise_series(c[0], m) in results]
         for series, k, stat, tv, kind, line in claims:
             r = results.get(series)
             if r is None:
@@ -346,8 +367,12 @@ def _section_fig(key: str, th: dict, metrics: dict, run: dict, d: Path) -> list[
                   f"{'reproduced' if ok else 'not reproduced'}.", ""]
             diffs.append(not ok)
     L.append("Why: " + (WHY[_why_key(key, run)] if any(diffs) else "within tolerance."))
-    if any(_is_noise_variant(sr) for sr in results):
-        L += ["", "Sum noise: " + WHY["noise_sum_pnp31" if key == "fig-4.31" else "noise_sum_pnp"]]
+    for m in NOISE_MODELS:
+        why = WHY.get(f"noise_{m}_{'pnp31' if key == 'fig-4.31' else 'pnp'}")
+        if why and any(sr.endswith(f"{NOISE_PREFIX}{m}") for sr in results):
+            L += ["", f"{m.capitalize()} noise: " + why]
+    if th.get("after"):
+        L += ["", th["after"]]
     L.append("")
     return L
 

@@ -118,7 +118,8 @@ def _stages(v: int):
 
 
 def _world_options(scn: Scenario, variant=None) -> dict:
-    w = {"snr_db": scn.receiver.snr_db, "multipath": scn.receiver.multipath,
+    snr = variant.snr_db if variant is not None and variant.snr_db is not None else scn.receiver.snr_db
+    w = {"snr_db": snr, "multipath": scn.receiver.multipath,
          "noise_model": (variant.noise_model if variant is not None else None) or scn.receiver.noise_model}
     if scn.receiver.room is not None:
         w["room"] = scn.receiver.room

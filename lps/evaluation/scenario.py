@@ -16,11 +16,14 @@ A scenario is a TOML file (see ``deploy/scenarios/thesis-*.toml``)::
     [[variants]]                      # optional: each variant overrides [cell] fields; its results
     name = "kasami-255"               # appear as METHOD@NAME (e.g. "aoa@kasami-255")
     cell = { family = "kasami", code_length = 255, shift_samples = 5 }
+    # a variant may also fix its own noise: snr_db = 20.0, noise_model = "sum" (then the
+    # [receiver] noise_model list does not copy it)
 
     [receiver]                        # the simulated receiver and the estimator
     snr_db = 10.0                     # lps.world.simulator definition (SNR of v_sum per sample)
-    noise_model = "quadrant"          # lps.world.simulator: "quadrant" (iid per quadrant) or "sum" (noise
-                                      # on v_sum only, the thesis' apparent model). A list, e.g.
+    noise_model = "quadrant"          # lps.world.simulator: "quadrant" (iid per quadrant), "sum" (noise
+                                      # on v_sum only) or "thesis" (common noise referred to the whole
+                                      # received signal: our reading of the thesis' SNR). A list, e.g.
                                       # ["quadrant", "sum"], runs every variant under each model: the first
                                       # keeps the variant's name, the others add a copy named
                                       # "<variant>+noise-<model>" ("noise-<model>" without variants), so the
@@ -112,6 +115,7 @@ class Variant:
     cell: CellConfig
     cell_table: dict
     noise_model: str | None = None    # lps.world.simulator noise model; None: the receiver's first one
+    snr_db: float | None = None       # None: the receiver's snr_db
 
 
 @dataclass
@@ -331,7 +335,7 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
             where = f"variants[{i}]"
             if not isinstance(v, dict):
                 raise _err(where, f"expected a table, got {v!r}", source)
-            _unknown(v, {"name", "cell"}, where, source)
+            _unknown(v, {"name", "cell", "snr_db", "noise_model"}, where, source)
             vname = _str(v.get("name"), f"{where}.name", source)
             if any(c in vname for c in "/*$ @") or vname in [x.name for x in variants]:
                 raise _err(f"{where}.name", f"must be unique and free of '/ * $ @' and spaces, got {vname!r}",
@@ -341,7 +345,12 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
                 raise _err(f"{where}.cell", "expected a table of [cell] fields", source)
             t = copy.deepcopy(cell_table)
             t.update(over)
-            variants.append(Variant(vname, _cell(t, f"{where}.cell", source), t))
+            from lps.world.simulator import NOISE_MODELS
+
+            v_model = (_str(v["noise_model"], f"{where}.noise_model", source, NOISE_MODELS)
+                       if "noise_model" in v else None)
+            v_snr = float(_num(v["snr_db"], f"{where}.snr_db", source)) if "snr_db" in v else None
+            variants.append(Variant(vname, _cell(t, f"{where}.cell", source), t, v_model, v_snr))
 
     rc = _table(data, "receiver", source)
     _unknown(rc, _RECEIVER_KEYS, "receiver", source)
@@ -362,7 +371,7 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
         _str(m, f"receiver.noise_model[{i}]", source, NOISE_MODELS)
     if len(set(models)) != len(models):
         raise _err("receiver.noise_model", f"models must be unique, got {models!r}", source)
-    base = list(variants)
+    base = [v for v in variants if v.noise_model is None and v.snr_db is None]
     for m in models[1:]:        # every cell variant again under each further noise model (appended:
         for v in base:          # the first model's variants keep their indices, hence their seeds)
             variants.append(Variant(f"{v.name}+{NOISE_PREFIX}{m}" if v.name else f"{NOISE_PREFIX}{m}",

@@ -54,6 +54,12 @@ Model, per beacon i and receiver pose (t, R) (receiver → world, :mod:`lps.conv
      ``n[k]`` per time step, added to all four quadrants (common mode), with ``σ_c = σ_sum / 4``, i.e.
      ``σ_c = sqrt(P_sum / (16·10^(SNR/10)))`` (absolute mode: ``σ_c = σ_q / 2``). Then v_sum carries
      ``4·n`` and v_LR, v_BT carry no noise at all: ``p = r / (s + 4n)`` scales radially.
+   * ``"thesis"``: our reading of the thesis' SNR, the one that reproduces its chapter-3 tables
+     (docs/reproduction.md). Common mode as ``"sum"``, but the 10 dB refer the noise added to *each*
+     quadrant output to the power of the *whole* received signal: ``σ_c = sqrt(P_sum / 10^(SNR/10))``
+     (what ``awgn(received, SNR, 'measured')`` and that noise on every quadrant signal give). On v_sum
+     this is SNR − 12 dB by the definition above; ``Rendered.snr_db`` reports the model's own figure
+     (SNR as set). Absolute mode: as ``"sum"``.
 
 Examples
 --------
@@ -90,7 +96,7 @@ from lps.world.room import Room
 
 __all__ = ["NOISE_MODELS", "BeaconSignals", "OpticalWorld", "Rendered", "WorldOptions", "responsivity_a_per_w"]
 
-NOISE_MODELS = ("quadrant", "sum")   # where the noise enters (module docstring, item 5)
+NOISE_MODELS = ("quadrant", "sum", "thesis")   # where the noise enters and what it is referred to (module doc, 5.)
 
 
 def responsivity_a_per_w(light: str) -> float:
@@ -361,9 +367,10 @@ class OpticalWorld:
             tt = float(t0_s) + (np.arange(pre + n) - pre) / self.sample_rate_hz
             i_amb = amb.photocurrent_a(tt, self.area_m2, float(np.mean(self.resp)))
             v += (o.transimpedance_v_per_a / 4.0) * i_amb[None, :]
-        # v_sum noise variance = k·σ²: 4 iid quadrants, or 4² for one common sample (module docstring, 5.)
-        common = o.noise_model == "sum"
-        k_sum = 16.0 if common else 4.0
+        # SNR = P_sum / (k·σ²): k = 4 for 4 iid quadrants and 4² for one common sample (both on v_sum);
+        # k = 1 for "thesis", whose σ per quadrant output is referred to the whole signal (module doc, 5.)
+        common = o.noise_model in ("sum", "thesis")
+        k_sum = {"quadrant": 4.0, "sum": 16.0, "thesis": 1.0}[o.noise_model]
         if not (o.noise if noise is None else noise):
             sigma = 0.0
         elif o.snr_db is not None and p_sum > 0:
