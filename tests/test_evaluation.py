@@ -266,3 +266,22 @@ def test_table_3_5_thesis_noise_spreads_within_factor_2(tables_3_3_3_5):
 def test_table_3_5_thesis_noise_z_bias_within_factor_2(tables_3_3_3_5):
     tot = tables_3_3_3_5["thesis-table-3.5@noise-thesis"]
     assert tot["z"]["abs_mean_error_cm"] <= 2 * THESIS["table-3.5"]["total"][2]
+
+
+# --- Fig. 4.31: the floor a 1 cm survey error sets without any image noise (lps.evaluation.floors) -------
+def test_survey_error_floor_exceeds_fig_4_31_bounds():
+    """Noise-free image points of the true layout solved on the surveyed one (one beacon off by sigma = 1 cm
+    per axis) already give IPPE p90s well above the thesis' Fig. 4.31 bounds (x, y < 10 cm, z 3 cm,
+    alpha, beta < 1.5 deg); ML is no better than ~2x under them. With sigma = 0 the floor is zero (below 1 um)."""
+    from lps.constants import TABLE_3_1_BEACONS_M
+    from lps.evaluation.floors import survey_error_floor
+
+    grid = [(x, y, 0.0) for x in np.arange(0.0, 2.01, 0.5) for y in np.arange(0.0, 2.01, 0.5)]
+    p90 = survey_error_floor(TABLE_3_1_BEACONS_M, grid, [0.0, 120.0, 240.0], sigma_m=0.01, draws=6)
+    print("survey-error floor p90 (x, y, z cm; alpha, beta, gamma deg):",
+          {m: np.round(v, 2).tolist() for m, v in p90.items()})
+    ippe, ml = p90["ippe"], p90["ml"]
+    assert ippe[0] > 15 and ippe[1] > 15 and ippe[2] > 4 and ippe[3] > 2.5 and ippe[4] > 2.5
+    assert ml[0] > 10 and ml[1] > 10 and ml[3] > 1.5
+    zero = survey_error_floor(TABLE_3_1_BEACONS_M, grid[:5], [0.0], sigma_m=0.0, draws=1)
+    assert all(np.all(v < 1e-4) for v in zero.values())          # < 1 um and 1e-4 deg

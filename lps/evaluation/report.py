@@ -195,10 +195,11 @@ WHY: dict[str, str] = {
         "10 cm and 50."),
     "noise_thesis_pnp31": (
         "as for Fig. 4.26. The 1 cm survey error alone, without any image noise, already gives IPPE p90s of "
-        "about 30 cm (x, y), 9 cm (z), 5 deg (alpha, beta) and 0.7 deg (gamma) on this layout (first-order "
-        "projective geometry; ML: 24 cm, 8 cm, 4 deg, 0.6 deg), 3x the thesis' bounds - if its Fig. 4.31 "
+        "about 27 cm (x, y), 10 cm (z), 4.5 deg (alpha, beta) and 0.8 deg (gamma) on this layout (ML: 24 cm, "
+        "9 cm, 4 deg, 0.7 deg; lps.evaluation.floors.survey_error_floor, tests/test_evaluation.py::"
+        "test_survey_error_floor_exceeds_fig_4_31_bounds), about 3x the thesis' bounds: if its Fig. 4.31 "
         "perturbs the beacon the estimator uses, those bounds cannot be reached by any estimator that fits "
-        "the image points exactly."),
+        "the image points."),
     "coverage": ("lps.qada.coverage uses the exact geometry (ray through the aperture centre inside the disc, "
                  "resp. the whole spot inside it) with h_ap = 2.6 mm; the thesis' receiver height for "
                  "Fig. 4.6 depends on an h_ap it does not state for that figure."),
