@@ -69,6 +69,18 @@ class ImagePointStage:
         self.intr_msg = intrinsics.to_proto()
         self.calibration_method = calibration_method
 
+    @property
+    def nonlinear(self) -> bool:
+        """True when this stage solves the non-linear model (section 4.2.1) and so needs ratio tables."""
+        return self.model == "nonlinear" or (self.model == "auto" and not self.intr.is_linear)
+
+    def warm(self) -> None:
+        """Build the ratio tables of a non-linear aperture now (~1-2 s), not at the first frame."""
+        if self.nonlinear:
+            from lps.qada.geometry import ratio_tables
+
+            ratio_tables(self.intr.side_mm, self.intr.radius_mm, delta_rad=self.intr.delta_rad)
+
     def process(self, msg: pb.CorrelationPeaks) -> pb.ImagePoints:
         from lps.image_points import estimate_image_points
 

@@ -52,6 +52,7 @@ class ImagePointsService(Service):
         else:
             self.intr = Intrinsics()
         self.stage = ImagePointStage(self.intr, self.model, method)
+        self.stage.warm()      # the first frame of a non-linear aperture would otherwise wait for its tables
         self.calibration = pb.Calibration(receiver_id=self.instance, method=method)
         self.calibration.intrinsics.CopyFrom(self.intr.to_proto())
         self.queryable(keys.calibration(self.instance), lambda _q: self.calibration)

@@ -205,3 +205,24 @@ def test_noisy_ratios_stay_close():
         assert est.valid.all()
         assert np.hypot(*(est.u_mm - u).T).max() < 0.05
         assert math.isfinite(est.u_mm.sum())
+
+
+def test_image_point_stage_warm_builds_the_nonlinear_tables_once():
+    """The image-point service warms its stage at setup: a non-linear aperture's ratio tables are built
+    there (not at the first frame); a linear aperture needs none."""
+    from lps.pipeline import ImagePointStage
+    from lps.qada import geometry
+
+    lin = ImagePointStage(Intrinsics(side_mm=2.75))
+    assert not lin.nonlinear
+    before = geometry._cached_tables.cache_info()
+    lin.warm()
+    assert geometry._cached_tables.cache_info() == before
+    odd = Intrinsics(side_mm=7.7)                    # a side no other test builds tables for
+    st = ImagePointStage(odd)
+    assert st.nonlinear
+    st.warm()
+    info = geometry._cached_tables.cache_info()
+    assert info.misses == before.misses + 1
+    st.warm()
+    assert geometry._cached_tables.cache_info().hits == info.hits + 1
