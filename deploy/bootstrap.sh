@@ -8,8 +8,11 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 stamp=.venv/.lps-installed
-if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+# deploy/constraints.txt pins the versions the tests last passed with (the pyproject ranges stay open for
+# users installing lps into their own environment); refresh it with
+#   .venv/bin/python -m pip freeze --exclude-editable > deploy/constraints.txt
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ deploy/constraints.txt -nt "$stamp" ]; then
   .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e ".[test]"
+  .venv/bin/python -m pip install -q -e ".[test]" -c deploy/constraints.txt
   touch "$stamp"
 fi
