@@ -35,9 +35,10 @@ class AcquisitionService(Service):
         self.raw_pub = self.publisher(keys.raw(self.instance), pb.RawFrame)
         self.k = 0
         if self.source_kind == "sim":
-            from lps.acquisition.sim_source import SimulatedReceiver, truth_to_proto
+            from lps.acquisition.sim_source import SimulatedReceiver, target_truth_to_proto, truth_to_proto
 
             self._truth_to_proto = truth_to_proto
+            self._target_truth_to_proto = target_truth_to_proto
 
             receivers = self.deployment.table("receivers")
             if self.instance not in receivers:
@@ -46,6 +47,12 @@ class AcquisitionService(Service):
                                                      source=str(self.deployment.path),
                                                      targets=self.deployment.table("targets"))
             self.truth_pub = self.publisher(keys.truth(self.instance), pb.GroundTruth)
+            # a moving target's truth (centralized LPS) comes from one receiver only: the first, in name
+            # order, whose table lists it (every receiver simulates the same target motion)
+            listing = {rid: tb.get("targets", []) for rid, tb in receivers.items() if isinstance(tb, dict)}
+            self.target_truth_pubs = {
+                tid: self.publisher(keys.target_truth(tid), pb.GroundTruth) for tid in self.sim.targets
+                if min(rid for rid, ts in listing.items() if isinstance(ts, list) and tid in ts) == self.instance}
             self.tick_period_s = self.sim.frame_period_s
         elif self.source_kind == "serial":
             from lps.acquisition.serial_source import SerialReceiver
@@ -70,6 +77,10 @@ class AcquisitionService(Service):
             frame.cell_version = self.cell.version
             self.publish(self.raw_pub, frame.to_proto())
             self.publish(self.truth_pub, self._truth_to_proto(truth))
+            if self.target_truth_pubs:
+                for tid, (position, R) in self.sim.target_truth(frame.frame_seq).items():
+                    if tid in self.target_truth_pubs:
+                        self.publish(self.target_truth_pubs[tid], self._target_truth_to_proto(truth, position, R))
             self.gauges.update({f"gain_{i}": float(g) for i, g in enumerate(frame.gains)})
         else:
             for frame in self.serial.poll(timeout=0.005):

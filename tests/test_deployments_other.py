@@ -26,3 +26,7 @@ def test_deployment_publishes_fixes(tmp_path, config, expect):
     assert not s["restarts"]
     if config == "fusion.toml":   # fused fixes are scored against the robot's truth
         assert s["methods"]["fused"]["e3d_median_m"] < 0.15
+    if config == "centralized.toml":   # target fixes against lps/v1/target/<target>/truth (30 dB, 3 receivers)
+        for m in ("T1:nlse", "T1:ekf", "T2:ekf"):
+            assert s["methods"][m]["scored"] >= 5, (m, s["methods"][m])
+            assert s["methods"][m]["e3d_median_m"] < 0.06, (m, s["methods"][m])

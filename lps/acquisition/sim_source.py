@@ -69,7 +69,8 @@ from lps.world.room import Room
 from lps.world.simulator import OpticalWorld, Rendered, WorldOptions
 from lps.world.trajectory import StaticPose, Trajectory, as_trajectory, trajectory_from_dict
 
-__all__ = ["SimulatedReceiver", "Truth", "TruthData", "frame_rng", "receivers_from_config", "truth_to_proto"]
+__all__ = ["SimulatedReceiver", "Truth", "TruthData", "frame_rng", "receivers_from_config", "target_truth_to_proto",
+           "truth_to_proto"]
 
 DEFAULT_PREROLL = 500
 
@@ -111,6 +112,17 @@ def truth_to_proto(truth: Truth, msg: pb.GroundTruth | None = None) -> pb.Ground
         if not vis:
             ip.reason = "not visible"
     msg.snr_db = float(truth.snr_db)
+    return msg
+
+
+def target_truth_to_proto(truth: Truth, position_m, R) -> pb.GroundTruth:
+    """``lps.v1.GroundTruth`` of a moving target at the frame of ``truth`` (its receiver, seq and time)."""
+    msg = pb.GroundTruth()
+    msg.frame.receiver_id = truth.receiver_id
+    msg.frame.frame_seq = int(truth.frame_seq)
+    msg.frame.acq_time_ns = int(truth.acq_time_ns)
+    msg.position_m.x, msg.position_m.y, msg.position_m.z = (float(v) for v in position_m)
+    msg.rotation_rad.x, msg.rotation_rad.y, msg.rotation_rad.z = (float(v) for v in euler_from_rotation(R))
     return msg
 
 
@@ -174,6 +186,7 @@ class SimulatedReceiver:
         if beacon_motion is not None and not callable(beacon_motion):
             raise ConfigError("beacon_motion", f"must be callable (t_s -> positions, boresights), got {beacon_motion!r}")
         self.beacon_motion = beacon_motion
+        self.targets: dict = {}      # {id: lps.centralized.world.Target} moved by beacon_motion (from_config)
         self._moved_key: bytes | None = None
         self.world = OpticalWorld.from_options(cell, self.intrinsics, world)
         if beacon_motion is not None:
@@ -255,6 +268,16 @@ class SimulatedReceiver:
                       image_points_mm=np.array(sig.image_points_mm), visible=np.array(sig.visible),
                       snr_db=float(rendered.snr_db), saturated=acq.saturated.copy())
         return raw, truth
+
+    def target_truth(self, k: int) -> dict:
+        """``{target: (position_m (3,), R (3, 3))}`` of the moving targets at frame k's time (the time the
+        beacons are rendered at), or ``{}`` without targets."""
+        t = self.frame_time_s(k)
+        out = {}
+        for tid, tg in self.targets.items():
+            pose = tg.pose(t)
+            out[tid] = (np.asarray(pose.position_m, dtype=float), np.asarray(pose.R, dtype=float))
+        return out
 
     def frames(self, start: int = 0, count: int | None = None):
         """Iterate ``(raw, truth)`` from frame ``start`` (forever when ``count`` is None)."""
@@ -338,7 +361,7 @@ class SimulatedReceiver:
         t0 = d.get("start_time_ns", 0)
         if isinstance(t0, bool) or not isinstance(t0, int):
             raise ConfigError(f"{where}.start_time_ns", f"must be an integer, got {t0!r}", source)
-        motion = None
+        motion, tg = None, {}
         if "targets" in d:
             wanted = d["targets"]
             if not isinstance(wanted, list) or not all(isinstance(x, str) for x in wanted):
@@ -352,8 +375,10 @@ class SimulatedReceiver:
                     raise ConfigError(f"{where}.targets", f"no [targets.{missing[0]}] table", source)
                 tg = targets_from_config({x: table[x] for x in wanted}, cell, source)
                 motion = beacon_motion(cell, tg)
-        return cls(cell, receiver_id, trajectory, intr, world_options, fe, seed=seed, start_time_ns=t0,
-                   n_preroll=n_pre, beacon_motion=motion)
+        rx = cls(cell, receiver_id, trajectory, intr, world_options, fe, seed=seed, start_time_ns=t0,
+                 n_preroll=n_pre, beacon_motion=motion)
+        rx.targets = tg
+        return rx
 
 
 def receivers_from_config(receivers: dict, cell, source: str | None = None,

@@ -91,6 +91,12 @@ def target_fix(target: str, method: str | None = None) -> str:
     return f"{ROOT}/target/{target}/fix" + (f"/{method}" if method else "")
 
 
+def target_truth(target: str) -> str:
+    """``lps/v1/target/<target>/truth``: the simulated target's pose per frame (``lps.v1.GroundTruth``; in
+    simulation only, published by the first receiver, in name order, whose table lists the target)."""
+    return f"{ROOT}/target/{target}/truth"
+
+
 def target_pose(target: str, method: str) -> str:
     """foxglove.PoseInFrame twin of :func:`target_fix`, for viewers."""
     return f"{ROOT}/target/{target}/pose/{method}"

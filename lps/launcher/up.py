@@ -77,6 +77,10 @@ class Tally:
     errors_3d: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     truth: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)
     pending: dict[tuple[str, int], list[tuple[str, np.ndarray]]] = field(default_factory=lambda: defaultdict(list))
+    # centralized LPS: per (target, frame_seq), from lps/v1/target/<target>/truth
+    target_truth: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)
+    target_pending: dict[tuple[str, int], list[tuple[str, np.ndarray]]] = field(
+        default_factory=lambda: defaultdict(list))
     fix_times: deque = field(default_factory=lambda: deque(maxlen=2000))
     last_error: dict[str, float] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -106,13 +110,31 @@ class Tally:
             else:
                 self.no_fix[msg.method] += 1
 
+    def on_target_truth(self, target: str, msg: pb.GroundTruth) -> None:
+        k = (target, msg.frame.frame_seq)
+        t = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
+        with self.lock:
+            self.target_truth[k] = t
+            for name, pos in self.target_pending.pop(k, []):
+                self._score(name, pos, t)
+            if len(self.target_truth) > 5000:
+                for old in sorted(self.target_truth)[:1000]:
+                    self.target_truth.pop(old, None)
+
     def on_target_fix(self, msg: pb.Fix) -> None:
-        """A centralized target fix: counted as ``<target>:<method>``, not scored (no target truth on the bus)."""
-        name = f"{msg.target_id or 'target'}:{msg.method}"
+        """A centralized target fix: counted, and scored against the target's truth, as ``<target>:<method>``."""
+        target = msg.target_id or "target"
+        name = f"{target}:{msg.method}"
         with self.lock:
             if msg.status in (pb.FIX_OK, pb.FIX_AMBIGUOUS):
                 self.fixes[name] += 1
                 self.fix_times.append(time.monotonic())
+                pos = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
+                k = (target, msg.frame.frame_seq)
+                if k in self.target_truth:
+                    self._score(name, pos, self.target_truth[k])
+                elif len(self.target_pending) < 5000:       # a target without truth (hardware) never scores
+                    self.target_pending[k].append((name, pos))
             else:
                 self.no_fix[name] += 1
 
@@ -177,7 +199,20 @@ class Launcher:
                                  (keys.fused("*"), pb.FusedFix, self.tally.on_fused),
                                  (keys.target_fix("*", "*"), pb.Fix, self.tally.on_target_fix)):
             self.session.declare_subscriber(key, self._tally_callback(cls, handle))
+        self.session.declare_subscriber(keys.target_truth("*"), self._target_truth_callback())
         return endpoint
+
+    def _target_truth_callback(self):
+        """lps/v1/target/<target>/truth -> Tally.on_target_truth(target, msg)."""
+        def on_sample(sample) -> None:
+            try:
+                rec = decode_sample(sample, pb.GroundTruth)
+            except DecodeError:
+                return
+            parts = rec.key.split("/")
+            if len(parts) >= 4 and parts[-1] == "truth":
+                self.tally.on_target_truth(parts[-2], rec.msg)
+        return on_sample
 
     @staticmethod
     def _tally_callback(cls, handle):
