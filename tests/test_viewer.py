@@ -495,3 +495,27 @@ def test_serve_web_binds_loopback_only():
         web.close()
         rec.disconnect()
     assert web.process is None
+
+
+def test_centralized_targets_have_their_own_entities(tmp_path):
+    """lps/v1/target/<t>/... (centralized LPS): each target's fixes and truth under world/target/<t>, the error
+    against its own truth; two targets solved by the same method do not share an entity."""
+    msgs = []
+    for seq in range(3):
+        for tid, x in (("T1", 1.0), ("T2", 2.0)):
+            truth = pb.GroundTruth()
+            truth.frame.receiver_id, truth.frame.frame_seq, truth.frame.acq_time_ns = "rxA", seq, 1_000 + seq
+            truth.position_m.x, truth.position_m.y, truth.position_m.z = x, 0.5, 1.0
+            msgs.append((f"lps/v1/target/{tid}/truth", truth, 10 + seq))
+            fix = pb.Fix(method="ekf", target_id=tid, status=pb.FIX_OK)
+            fix.frame.receiver_id, fix.frame.frame_seq, fix.frame.acq_time_ns = "centralized", seq, 1_000 + seq
+            fix.position_m.x, fix.position_m.y, fix.position_m.z = x + 0.02, 0.5, 1.0
+            msgs.append((f"lps/v1/target/{tid}/fix/ekf", fix, 11 + seq))
+    path = tmp_path / "t.rrd"
+    _log_all(path, msgs)
+    rrd = Rrd(path)
+    for tid in ("T1", "T2"):
+        assert rrd.rows(f"world/target/{tid}/fix/ekf") > 0 and rrd.rows(f"world/target/{tid}/truth") > 0
+        errs = np.concatenate(rrd.column(f"metrics/error_position_m/{tid}/ekf", "scalars"))
+        np.testing.assert_allclose(errs, 0.02, atol=1e-9)
+    assert not any(e.startswith("world/rx/") for e in rrd.chunks)

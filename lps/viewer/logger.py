@@ -11,7 +11,8 @@ Entity layout
 ``world/``        3D scene, metres, Z up (see :mod:`lps.conventions`): ``world/room``,
                   ``world/beacons`` (+ ``/cones``), ``world/rx/<rx>/fix/<method>`` (Transform3D,
                   axes, body, ``/covariance`` ellipsoid), ``world/rx/<rx>/truth``,
-                  ``world/rx/<rx>/trajectory/<method|truth>``, ``world/fusion/<target>/fused|us``.
+                  ``world/rx/<rx>/trajectory/<method|truth>``, ``world/fusion/<target>/fused|us``;
+                  centralized targets (``lps/v1/target/<t>/...``) the same under ``world/target/<t>``.
 ``sensor/<rx>/``  QADA image plane in mm: ``photodiode`` (disc r and quadrant lines), ``quadrants``
                   (Q1..Q4 labels), ``aperture`` (square of side l, rotated by delta, at the optical
                   centre), ``image_points`` (+ ``/uncertainty`` ellipses), ``truth``.
@@ -281,6 +282,7 @@ class ViewerLogger:
         self._bodies_seen: set[str] = set()
         self._fix_keys_seen: set[tuple[str, str]] = set()
         self._truth: OrderedDict = OrderedDict()      # (rx, seq) -> (position, R)
+        self._target_names: set[str] = set()           # centralized targets, shown under world/target/<t>
         self._pending: OrderedDict = OrderedDict()    # (rx, seq) -> [(method, position, R)]
         self._status_errors: dict[tuple[str, str], int] = {}
         if self.room_m is not None:
@@ -346,7 +348,16 @@ class ViewerLogger:
             st = self._rx[rx] = _RxState()
         return st
 
+    def _root(self, rx: str) -> str:
+        """Entity root of a receiver (``world/rx/<rx>``) or of a centralized target (``world/target/<t>``)."""
+        return f"world/{'target' if rx in self._target_names else 'rx'}/{_part(rx)}"
+
     def _rx_of(self, msg, key: str, default: str = "rx") -> str:
+        """The receiver a message is about; for ``lps/v1/target/<t>/...`` keys (centralized), the target."""
+        parts = _key_parts(key)
+        if len(parts) >= 3 and parts[0] == "target":
+            self._target_names.add(parts[1])
+            return parts[1]
         rx = msg.frame.receiver_id if msg.HasField("frame") else ""
         if not rx:
             parts = _key_parts(key)
@@ -414,7 +425,7 @@ class ViewerLogger:
         last = self._trajectory_logged.get((rx, name))
         if len(traj) >= 2 and (last is None or not 0 <= now_ns - last < self.trajectory_period_ns):
             self._trajectory_logged[(rx, name)] = now_ns
-            self.rec.log(path or f"world/rx/{_part(rx)}/trajectory/{_part(name)}",
+            self.rec.log(path or f"{self._root(rx)}/trajectory/{_part(name)}",
                          rr.LineStrips3D([np.array(traj)], colors=[color], radii=rr.Radius.ui_points(1.0)))
 
     def _on_fix(self, key: str, msg, t: int) -> None:
@@ -431,7 +442,7 @@ class ViewerLogger:
         has_pose = status in (_FIX_OK, _FIX_AMBIGUOUS) and np.all(np.isfinite(position))
         ultrasonic = method == "us"
         base = (f"world/fusion/{_part(msg.target_id or rx)}/us" if ultrasonic
-                else f"world/rx/{_part(rx)}/fix/{_part(method)}")
+                else f"{self._root(rx)}/fix/{_part(method)}")
 
         if has_pose:
             if ultrasonic:  # a position only: no attitude
@@ -502,7 +513,7 @@ class ViewerLogger:
         self._time_frame(msg.frame, t)
         position = _vec3(msg.position_m)
         R = rotation_from_euler(*_vec3(msg.rotation_rad))
-        path = f"world/rx/{_part(rx)}/truth"
+        path = f"{self._root(rx)}/truth"
         self._log_pose(path, position, R, _TRUTH_COLOR, f"{rx} truth", half_sizes=(0.03, 0.03, 0.008))
         self._append_trajectory(rx, "truth", position, _TRUTH_COLOR, self._frame_time_ns(msg.frame, t))
         pts = [(p.beacon_id, p.x_mm, p.y_mm) for p in msg.image_points
@@ -547,8 +558,10 @@ class ViewerLogger:
     def _on_pose(self, key: str, msg, t: int) -> None:
         """foxglove.PoseInFrame: shown only when no lps.v1.Fix twin is in the stream."""
         parts = _key_parts(key)
-        if len(parts) >= 4 and parts[0] == "rx" and parts[2] == "pose":
+        if len(parts) >= 4 and parts[0] in ("rx", "target") and parts[2] == "pose":
             rx, method = parts[1], parts[3]
+            if parts[0] == "target":
+                self._target_names.add(rx)
         else:
             rx, method = msg.frame_id or "rx", "pose"
         if (rx, method) in self._fix_keys_seen:
@@ -561,7 +574,7 @@ class ViewerLogger:
         q = np.array([o.x, o.y, o.z, o.w], dtype=float)
         R = Rotation.from_quat(q).as_matrix() if np.linalg.norm(q) > 1e-9 else np.eye(3)
         self._state(rx)
-        self._log_pose(f"world/rx/{_part(rx)}/fix/{_part(method)}", np.array([p.x, p.y, p.z]), R,
+        self._log_pose(f"{self._root(rx)}/fix/{_part(method)}", np.array([p.x, p.y, p.z]), R,
                        _METHOD_COLORS.get(method, (200, 200, 200)), f"{rx} {method}")
 
     # -- sensor -----------------------------------------------------------------------------------
