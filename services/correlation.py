@@ -13,6 +13,7 @@ from lps.beacons.cell import CellConfig
 from lps.bus import keys
 from lps.bus.service import Service, service_main
 from lps.config import reject_unknown, take
+from lps.errors import ConfigError
 from lps.msg import pb
 from lps.pipeline import CorrelationStage, copy_frame
 from services._common import cell_id, fetch_cell
@@ -29,12 +30,19 @@ class CorrelationService(Service):
 
     def setup(self) -> None:
         t = self.deployment.table("correlation")
-        reject_unknown(t, {"trace_rate_hz", "search_halfwidth", "min_snr_db", "min_psr_db"}, "correlation")
+        reject_unknown(t, {"trace_rate_hz", "search_halfwidth", "min_snr_db", "min_psr_db", "ratio", "lobe_halfwidth"},
+                       "correlation")
         self.trace_period_s = 1.0 / take(t, "trace_rate_hz", float, 2.0, where="correlation")
         self.options = {"search_halfwidth": take(t, "search_halfwidth", int, None, where="correlation")}
         for k in ("min_snr_db", "min_psr_db"):
             if k in t:
                 self.options[k] = take(t, k, float, where="correlation")
+        from lps.correlation.peaks import RATIOS
+
+        self.options["ratio"] = take(t, "ratio", str, "peak", where="correlation")
+        if self.options["ratio"] not in RATIOS:
+            raise ConfigError("correlation.ratio", f"expected one of {', '.join(RATIOS)}, got {self.options['ratio']!r}")
+        self.options["lobe_halfwidth"] = take(t, "lobe_halfwidth", int, 2, where="correlation")
         self.stage = CorrelationStage(fetch_cell(self), **self.options)
         self.subscribe(keys.raw(self.instance), pb.RawFrame, self.on_raw)
         self.subscribe(keys.cell_config(cell_id(self)), pb.CellConfig, self.on_cell)

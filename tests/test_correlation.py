@@ -278,3 +278,39 @@ def test_threshold_aliases_of_the_service_config():
     assert all(p.detected for p in detect(res, ["A", "B", "C"], min_snr_db=12.0, min_psr_db=3.0))
     strict = detect(res, ["A", "B", "C"], min_snr_db=200.0)
     assert not any(p.detected for p in strict) and "below 200 dB threshold" in strict[0].reason
+
+
+def test_lobe_ratio_is_exact_without_noise_and_removes_the_peak_choice_bias():
+    """ratio="lobe" (least squares over the main lobe): the noise-free ratios of every beacon as "peak" gives
+    them; with a peak straddling two lags and noise on v_sum only (common mode), "peak" reads the ratio where
+    the noise inflated s, so |p| comes out low; the lobe fit is nearly unbiased."""
+    w = _bpsk(_ls())
+    lags = [3, 7, 11]
+    amp, px, py = [1.0, 0.4, 0.2], [0.3, -0.5, 0.9], [-0.2, 0.6, 0.0]
+    n = w.shape[1] + 30
+    bank = CorrelationBank(w, n, expected_lags=lags, search_halfwidth=2 * M)
+    res = bank.correlate(_frame(w, lags, amp, px, py, n))
+    for a, b in zip(detect(res, "ABC"), detect(res, "ABC", ratio="lobe")):
+        assert b.p_x == pytest.approx(a.p_x, abs=1e-5) and b.p_y == pytest.approx(a.p_y, abs=1e-5)
+    # one beacon half a sample late: equal weights on two adjacent lags
+    w1 = _bpsk(_ls(1))
+    n1 = w1.shape[1] + 4 * M
+    b1 = CorrelationBank(w1, n1, expected_lags=[M], search_halfwidth=2 * M)
+    clean = 0.5 * (_frame(w1, [M], [1.0], [0.5], [0.5], n1) + _frame(w1, [M + 1], [1.0], [0.5], [0.5], n1))
+    rng = np.random.default_rng(7)
+    est = {"peak": [], "lobe": []}
+    for _ in range(300):
+        v = clean.copy()
+        v[0] += 0.25 * rng.standard_normal(n1)               # noise on v_sum only
+        r = b1.correlate(v)
+        for mode in est:
+            (p,) = detect(r, ["A"], ratio=mode)
+            assert p.detected
+            est[mode].append(p.p_x)
+    bias = {m: float(np.mean(v)) - 0.5 for m, v in est.items()}
+    assert bias["peak"] < -2e-3 and abs(bias["lobe"]) < 0.3 * abs(bias["peak"]), bias
+    for bad, key in (({"ratio": "mean"}, "correlation.ratio"), ({"ratio": "lobe", "lobe_halfwidth": M},
+                                                                 "correlation.lobe_halfwidth")):
+        with pytest.raises(ConfigError) as exc:
+            detect(res, "ABC", **bad)
+        assert exc.value.key == key

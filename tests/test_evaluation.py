@@ -262,7 +262,8 @@ def test_table_3_5_thesis_noise_spreads_within_factor_2(tables_3_3_3_5):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="known deviation: under the thesis noise reading our AoA z is biased ~2 cm "
                                        "(|mean| > 2 x 0.77 cm): the single-lag peak ratio of section 4.1 picks the lag "
-                                       "of largest |s_i|, noise included; see docs/reproduction.md")
+                                       "of largest |s_i|, noise included (ratio=\"lobe\" fixes it, lps.correlation.peaks); "
+                                       "see docs/reproduction.md")
 def test_table_3_5_thesis_noise_z_bias_within_factor_2(tables_3_3_3_5):
     tot = tables_3_3_3_5["thesis-table-3.5@noise-thesis"]
     assert tot["z"]["abs_mean_error_cm"] <= 2 * THESIS["table-3.5"]["total"][2]
@@ -285,3 +286,22 @@ def test_survey_error_floor_exceeds_fig_4_31_bounds():
     assert ml[0] > 10 and ml[1] > 10 and ml[3] > 1.5
     zero = survey_error_floor(TABLE_3_1_BEACONS_M, grid[:5], [0.0], sigma_m=0.0, draws=1)
     assert all(np.all(v < 1e-4) for v in zero.values())          # < 1 um and 1e-4 deg
+
+
+@pytest.mark.slow
+def test_table_3_5_thesis_noise_lobe_ratio_removes_the_z_bias(tables_3_3_3_5):
+    """[estimator] ratio = "lobe" (lps.correlation.peaks): under the thesis noise reading the AoA z bias of the
+    single-lag peak ratio goes (|mean| within 2x of Table 3.5's 0.77 cm, less than half the peak one) and the
+    spreads stay put."""
+    s = load_scenario(SCN / "thesis-table-3.5.toml")
+    raw = json.loads(json.dumps(s.raw))
+    raw.setdefault("estimator", {})["ratio"] = "lobe"
+    s = scenario_from_dict(raw, name="thesis-table-3.5", source="lobe")
+    res = run_scenario(s, trials=150, seed=1, jobs=2, progress=False, keep_messages=False)
+    lobe = compute_metrics(res)["results"]["aoa@noise-thesis"]["total"]
+    peak = tables_3_3_3_5["thesis-table-3.5@noise-thesis"]
+    print("thesis noise, z |mean| peak / lobe:", peak["z"]["abs_mean_error_cm"], lobe["z"]["abs_mean_error_cm"])
+    assert lobe["z"]["abs_mean_error_cm"] <= min(2 * THESIS["table-3.5"]["total"][2],
+                                                  0.5 * peak["z"]["abs_mean_error_cm"])
+    for c in "xyz":
+        assert lobe[c]["std_cm"] == pytest.approx(peak[c]["std_cm"], rel=0.1), c

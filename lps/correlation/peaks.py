@@ -40,6 +40,19 @@ Their mean squares and mean product (scaled by the lag's coverage) are the three
 fewer than ``MIN_RESIDUAL_LAGS`` such lags the pooled ``Σ`` above is used. ``σ_s`` (for the SNR)
 comes from the pooled ``Σ``.
 
+Ratio over the main lobe (``ratio="lobe"``)
+-----------------------------------------
+The thesis reads the ratios at the one lag of largest ``|s_i|`` (``ratio="peak"``, the default). When the
+front end's group delay puts the true peak between two samples, that choice is made by the noise: it
+favours the lag where the noise inflates ``s``, which shrinks the image points and biases the AoA height
+(Eq. 4.56) — with common-mode noise on Table 3.5's layout, z by about 2 cm at SNR -2 dB on v_sum.
+``ratio="lobe"`` fits ``(r, t) = p·s`` by least squares over the ``2·lobe_halfwidth + 1`` lags around
+that peak, ``p_x = Σ r·s / Σ s²`` (the same for ``p_y``): the beacon's signal has the same ratios at every
+lag, so the fit is exact without noise, and the chosen lag's noise is diluted among its neighbours
+(measured on deploy/scenarios/thesis-table-3.5.toml with its ``thesis`` noise, 200 trials: z bias
+1.95 → 0.71 cm, spreads unchanged within their scatter, x 0.98 → 1.01 cm; with iid quadrant noise nothing
+changes: 0.75 → 0.73 cm). ``sigma_p`` is still the single-lag figure, slightly conservative.
+
 Definitions
 -----------
 snr_db
@@ -68,7 +81,7 @@ import numpy as np
 from lps.correlation.bank import CHANNELS, CorrelationResult
 from lps.errors import ConfigError
 
-__all__ = ["DB_CAP", "PSR_THRESHOLD_DB", "SNR_THRESHOLD_DB", "BeaconPeakData", "detect", "noise_covariance"]
+__all__ = ["DB_CAP", "PSR_THRESHOLD_DB", "RATIOS", "SNR_THRESHOLD_DB", "BeaconPeakData", "detect", "noise_covariance"]
 
 DB_CAP = 200.0
 SNR_THRESHOLD_DB = 12.0   # ~4σ: below 1e-3 false alarms per beacon over ~70 correlated noise lags
@@ -76,6 +89,7 @@ PSR_THRESHOLD_DB = 3.0    # peak >= 1.41x anything outside its main lobe: LS cod
                           # the whole sequence (Fig. 3.11), which a full-range search sees
 MIN_COVERAGE = 0.9        # noise lags must overlap the frame by >= 90 % of the waveform energy
 MIN_RESIDUAL_LAGS = 8     # fewer ratio-residual lags than this: use the pooled covariance instead
+RATIOS = ("peak", "lobe")  # how the ratios are read (module docstring)
 
 
 @dataclass
@@ -181,7 +195,8 @@ def noise_covariance(result: CorrelationResult, peak_index=None, side=None) -> t
 def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_halfwidth: int | None = None,
            saturated=None, snr_threshold_db: float = SNR_THRESHOLD_DB,
            psr_threshold_db: float = PSR_THRESHOLD_DB, reject_saturated: bool = True,
-           min_snr_db: float | None = None, min_psr_db: float | None = None) -> list[BeaconPeakData]:
+           min_snr_db: float | None = None, min_psr_db: float | None = None, ratio: str = "peak",
+           lobe_halfwidth: int = 2) -> list[BeaconPeakData]:
     """Peaks of ``s_i``, ratios (Eqs. 4.3–4.4) and quality records, one per beacon.
 
     Parameters
@@ -203,6 +218,9 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
         A clipped channel biases the ratios: by default such beacons are not detected.
     min_snr_db, min_psr_db : float, optional
         Aliases of ``snr_threshold_db`` / ``psr_threshold_db`` (the ``[correlation]`` TOML keys).
+    ratio : {"peak", "lobe"}
+        ``peak``: Eqs. 4.3-4.4 at the peak lag (thesis); ``lobe``: least squares over the
+        ``lobe_halfwidth`` lags either side of it (module docstring).
 
     Returns
     -------
@@ -222,6 +240,12 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
     >>> a.detected, a.lag_samples, round(a.p_x, 2), round(a.p_y, 2), b.detected
     (True, 10, 0.2, -0.1, False)
     """
+    if ratio not in RATIOS:
+        raise ConfigError("correlation.ratio", f"expected one of {', '.join(RATIOS)}, got {ratio!r}")
+    if isinstance(lobe_halfwidth, bool) or not isinstance(lobe_halfwidth, (int, np.integer)) \
+            or not 1 <= lobe_halfwidth < result.samples_per_chip:
+        raise ConfigError("correlation.lobe_halfwidth", f"expected an integer in [1, {result.samples_per_chip - 1}] "
+                                                        f"(inside the main lobe), got {lobe_halfwidth!r}")
     if min_snr_db is not None:
         snr_threshold_db = float(min_snr_db)
     if min_psr_db is not None:
@@ -281,6 +305,13 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
 
         if detected:
             p_x, p_y = r / s, t / s
+            if ratio == "lobe":
+                w = slice(max(int(idx[k]) - lobe_halfwidth, 0), int(idx[k]) + lobe_halfwidth + 1)
+                sw = result.corr[0, k, w].astype(np.float64)
+                ss = float(sw @ sw)
+                if ss > 0.0:
+                    p_x = float(result.corr[1, k, w].astype(np.float64) @ sw) / ss
+                    p_y = float(result.corr[2, k, w].astype(np.float64) @ sw) / ss
             s2 = s * s
             if n_res[k] >= MIN_RESIDUAL_LAGS:   # measured numerators of J Σ Jᵀ: free of the signal
                 vx, vy, cxy = float(m_rr[k]) / s2, float(m_tt[k]) / s2, float(m_rt[k]) / s2

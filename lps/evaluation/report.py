@@ -180,9 +180,9 @@ WHY: dict[str, str] = {
         "3.5 (LS-1151, 3.4 m) the three spreads and the x, y biases are within 2x of the thesis'; the z bias "
         "(about 2 cm against 0.77 cm) is not. It comes from the peak search of section 4.1, which reads each "
         "beacon's ratio at the lag of largest |s_i| - noise included - and so favours lags where the noise "
-        "inflates s: the image points shrink and Eq. 4.56 puts the receiver low (reading the ratios at the "
-        "emission's known lag instead - the simulator's sync is exact - brings the total z bias from 1.95 to "
-        "0.67 cm, but x std to 1.05 cm, just over 2x). The thesis' own 0.77 cm is about the "
+        "inflates s: the image points shrink and Eq. 4.56 puts the receiver low (lps.correlation.peaks: with the "
+        "least-squares ratio over the main lobe, `[estimator] ratio = \"lobe\"`, the z bias drops to 0.71 cm and "
+        "every bias is within 2x, while x std becomes 1.01 cm, 2.02x, within the Monte Carlo scatter of 2x). The thesis' own 0.77 cm is about the "
         "Monte Carlo floor of its 50 trials (E|mean| = 0.8 x 6.2 / sqrt(50) = 0.70 cm). Under the same reading "
         "the 6-DoF PnP errors of section 4.3.2 are decimetres (Fig. 4.26): no single reading of the noise "
         "reproduces chapters 3 and 4."),

@@ -111,7 +111,7 @@ def _stages(v: int):
         scn: Scenario = _STATE["scn"]
         cell = scn.variants[v].cell
         intr_est = scn.receiver.estimator_intrinsics
-        st = (CorrelationStage(cell), ImagePointStage(intr_est, scn.receiver.image_model),
+        st = (CorrelationStage(cell, ratio=scn.ratio), ImagePointStage(intr_est, scn.receiver.image_model),
               PoseStage(cell, scn.methods, h_ap_mm=intr_est.h_ap_mm))
         _STATE["stages"][v] = st
     return st

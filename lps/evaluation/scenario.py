@@ -55,6 +55,8 @@ A scenario is a TOML file (see ``deploy/scenarios/thesis-*.toml``)::
     [estimator]                       # optional
     beacon_sigma_m = 0.01             # Gaussian error on one beacon position known to the estimator
     beacon_index = 0                  # (drawn afresh in every trial)
+    ratio = "peak"                    # correlation ratios at the peak lag (thesis) or "lobe" (least squares
+                                      # over the main lobe, lps.correlation.peaks)
 
     [coverage]                        # kind = "coverage" only (lps.qada.coverage.max_receiver_height)
     cases = [{ name = "a", side_mm = 7.8, criterion = "centre_ray" }, ...]
@@ -155,6 +157,7 @@ class Scenario:
     beacon_index: int = 0
     coverage: dict | None = None
     raw: dict = field(default_factory=dict)
+    ratio: str = "peak"               # lps.correlation.peaks ratio reading ([estimator] ratio)
 
     def series(self, method: str, variant: Variant) -> str:
         """Result key of a method on a variant: ``aoa`` or ``aoa@kasami-255``."""
@@ -407,7 +410,10 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
         room=room, intrinsics=intr, assumed_intrinsics=assumed, frontend=frontend, patch_size_m=patch)
 
     est = _table(data, "estimator", source)
-    _unknown(est, {"beacon_sigma_m", "beacon_index"}, "estimator", source)
+    _unknown(est, {"beacon_sigma_m", "beacon_index", "ratio"}, "estimator", source)
+    from lps.correlation.peaks import RATIOS
+
+    ratio = _str(est.get("ratio", "peak"), "estimator.ratio", source, RATIOS)
     sigma = float(_num(est.get("beacon_sigma_m", 0.0), "estimator.beacon_sigma_m", source, minimum=0.0))
     n_b = len(variants[0].cell.beacons)
     b_idx = int(_num(est.get("beacon_index", 0), "estimator.beacon_index", source, integer=True, minimum=0))
@@ -460,7 +466,7 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
                                      f"(lowest at {top} m)", source)
     return Scenario(name=name, source=source or "", kind=kind, description=description, trials=trials, seed=seed,
                     methods=list(methods), thesis=thesis, variants=variants, receiver=receiver, points=points,
-                    grid_shape=grid_shape, rotations_deg=rotations, beacon_sigma_m=sigma, beacon_index=b_idx,
+                    grid_shape=grid_shape, rotations_deg=rotations, beacon_sigma_m=sigma, beacon_index=b_idx, ratio=ratio,
                     coverage=coverage, raw=data)
 
 

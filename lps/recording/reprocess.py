@@ -39,8 +39,12 @@ class _Stamper:
         return msg
 
 
-def reprocess(path: str | Path, out_path: str | Path, methods=None, intrinsics=None, model=None) -> dict:
-    """Run the chain over ``path``; write ``out_path``; return counts and the fixes by (rx, method, seq)."""
+def reprocess(path: str | Path, out_path: str | Path, methods=None, intrinsics=None, model=None,
+              ratio: str = "peak") -> dict:
+    """Run the chain over ``path``; write ``out_path``; return counts and the fixes by (rx, method, seq).
+
+    ``ratio`` is the correlation peaks' ratio reading (lps.correlation.peaks: ``peak`` or ``lobe``); give the
+    one the live ``[correlation]`` used (the peaks do not record it) to reproduce its fixes."""
     reader = RecordReader(path)
     cell = None
     frames = []
@@ -68,7 +72,7 @@ def reprocess(path: str | Path, out_path: str | Path, methods=None, intrinsics=N
     from lps.qada.geometry import Intrinsics
 
     methods = list(methods or sorted(recorded_methods) or ["ippe", "ml"])
-    corr = CorrelationStage(cell)
+    corr = CorrelationStage(cell, ratio=ratio)
     stages: dict[str, tuple[ImagePointStage, PoseStage]] = {}
     stamp = _Stamper()
     fixes = {}
@@ -106,10 +110,12 @@ def main(argv: list[str]) -> int:
     p.add_argument("recording", help="input MCAP")
     p.add_argument("-o", "--output", required=True, help="output MCAP")
     p.add_argument("--methods", nargs="*", default=None, help="pose methods (default: those recorded)")
+    p.add_argument("--ratio", choices=("peak", "lobe"), default="peak",
+                   help="correlation ratio reading, as the live [correlation] ratio (default: peak, thesis 4.1)")
     args = p.parse_args(argv)
     if Path(args.output).resolve() == Path(args.recording).resolve():
         raise RecordingError("the output must not overwrite the input")
-    res = reprocess(args.recording, args.output, methods=args.methods)
+    res = reprocess(args.recording, args.output, methods=args.methods, ratio=args.ratio)
     ok = sum(1 for f in res["fixes"].values() if f.status == pb.FIX_OK)
     print(f"reprocessed {res['frames']} frames with {', '.join(res['methods'])}: {len(res['fixes'])} fixes "
           f"({ok} ok) -> {args.output}" + (" (input was truncated; read up to its last chunk)"
