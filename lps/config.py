@@ -8,10 +8,11 @@ Unknown tables or keys are errors naming the key: a typo must not silently fall 
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 from lps.errors import ConfigError
 

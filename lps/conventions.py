@@ -25,13 +25,13 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "euler_from_rotation",
+    "project",
     "rot_x",
     "rot_y",
     "rot_z",
     "rotation_from_euler",
-    "euler_from_rotation",
     "world_to_receiver",
-    "project",
     "wrap_angle",
 ]
 

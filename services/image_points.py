@@ -16,8 +16,8 @@ from lps.bus.service import Service, service_main
 from lps.config import reject_unknown, take
 from lps.errors import ConfigError
 from lps.msg import pb
-from lps.qada.geometry import Intrinsics, intrinsics_from_file
 from lps.pipeline import ImagePointStage
+from lps.qada.geometry import Intrinsics, intrinsics_from_file
 
 
 def load_calibration(path: Path, receiver_id: str) -> tuple[Intrinsics, str]:

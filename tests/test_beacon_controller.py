@@ -8,8 +8,13 @@ import pytest
 from lps import constants as C
 from lps.beacons import controller_protocol as P
 from lps.beacons.cell import Beacon, Carrier
-from lps.beacons.controller import (BeaconControllerLink, ControllerBank, ControllerError, ControllerNak,
-                                    ControllerTimeout)
+from lps.beacons.controller import (
+    BeaconControllerLink,
+    ControllerBank,
+    ControllerError,
+    ControllerNak,
+    ControllerTimeout,
+)
 from lps.beacons.controller_emulator import BeaconControllerEmulator
 from lps.codes import ls_codes
 from lps.errors import ConfigError

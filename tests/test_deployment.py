@@ -66,7 +66,7 @@ def _alive(session, service: str, instance: str) -> bool:
 
 def _malformed(session) -> list[tuple[str, bytes, str]]:
     """(key, payload, encoding) triples: garbage, a valid message of the wrong type, absurd sizes."""
-    enc = lambda name: "application/protobuf;" + name  # noqa: E731
+    enc = lambda name: "application/protobuf;" + name
     absurd = pb.RawFrame(n_channels=3, n_samples=1 << 30, sample_rate_hz=250e3, samples=b"\x00" * 64)
     absurd.gains.extend([1.0, 1.0, 1.0])
     absurd.frame.receiver_id = "rx0"

@@ -77,7 +77,7 @@ def test_thesis_config_matches_eqs_6_3_to_6_5():
 def test_gating_rejects_and_counts_wild_fixes(config):
     kf = FusionFilter(config)
     rng = np.random.default_rng(3)
-    truth = lambda t: np.array([0.5 + 0.15 * t, 1.0])  # noqa: E731
+    truth = lambda t: np.array([0.5 + 0.15 * t, 1.0])
     wild = {5: "ir", 9: "us", 14: "ir", 20: "us"}
     for k in range(30):
         t = 0.5 * k

@@ -18,7 +18,7 @@ def test_generated_module_is_current(tmp_path):
     fresh = (tmp_path / "lps_v1_pb2.py").read_text()
     committed = (ROOT / "lps" / "msg" / "lps_v1_pb2.py").read_text()
     # The serialized descriptor is what matters; protoc version comments may differ.
-    strip = lambda s: [ln for ln in s.splitlines() if not ln.startswith("#")]  # noqa: E731
+    strip = lambda s: [ln for ln in s.splitlines() if not ln.startswith("#")]
     assert strip(fresh) == strip(committed), ("lps/msg/lps_v1_pb2.py is stale: regenerate with "
                                               "python -m grpc_tools.protoc -I schemas --python_out=lps/msg "
                                               "schemas/lps_v1.proto")

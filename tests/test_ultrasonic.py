@@ -6,8 +6,13 @@ import pytest
 from lps import constants as K
 from lps.codes import kasami
 from lps.errors import ConfigError
-from lps.fusion.ultrasonic import (UltrasonicSystem, atmospheric_absorption_db_per_m, bpsk_sine_waveform,
-                                   corner_beacons, speed_of_sound_m_s)
+from lps.fusion.ultrasonic import (
+    UltrasonicSystem,
+    atmospheric_absorption_db_per_m,
+    bpsk_sine_waveform,
+    corner_beacons,
+    speed_of_sound_m_s,
+)
 
 ROOM = K.SCENARIO2_ROOM_SIZE_M
 

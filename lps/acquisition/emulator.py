@@ -29,8 +29,8 @@ import sys
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import replace
-from typing import Callable
 
 import numpy as np
 

@@ -70,7 +70,7 @@ class RawFrameData:
         return msg
 
     @classmethod
-    def from_proto(cls, msg: pb.RawFrame) -> "RawFrameData":
+    def from_proto(cls, msg: pb.RawFrame) -> RawFrameData:
         """Decode and check a RawFrame; raise DecodeError naming the field that is wrong."""
         if msg.dtype not in _DTYPES:
             raise DecodeError(f"RawFrame.dtype: unknown sample type {msg.dtype}")

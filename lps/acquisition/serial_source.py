@@ -19,8 +19,8 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Iterator
 from dataclasses import replace
-from typing import Callable, Iterator
 
 import serial
 
@@ -89,7 +89,7 @@ class SerialReceiver:
         self.last_error = ""
 
     # -- lifecycle ------------------------------------------------------------------------------
-    def __enter__(self) -> "SerialReceiver":
+    def __enter__(self) -> SerialReceiver:
         return self
 
     def __exit__(self, *exc) -> None:

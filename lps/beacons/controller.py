@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import serial
@@ -93,7 +93,7 @@ class BeaconControllerLink:
         self.last_nak: tuple[int, str] | None = None
 
     # -- port -----------------------------------------------------------------------------------
-    def open(self) -> "BeaconControllerLink":
+    def open(self) -> BeaconControllerLink:
         if self._ser is None:
             try:
                 self._ser = serial.serial_for_url(self.port_url, baudrate=self.baudrate, timeout=0.02,
@@ -111,7 +111,7 @@ class BeaconControllerLink:
             except (serial.SerialException, OSError):
                 pass
 
-    def __enter__(self) -> "BeaconControllerLink":
+    def __enter__(self) -> BeaconControllerLink:
         return self.open()
 
     def __exit__(self, *exc) -> None:
@@ -323,7 +323,7 @@ class ControllerBank:
         for link in self.links.values():
             link.close()
 
-    def __enter__(self) -> "ControllerBank":
+    def __enter__(self) -> ControllerBank:
         return self
 
     def __exit__(self, *exc) -> None:

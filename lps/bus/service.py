@@ -22,7 +22,7 @@ import threading
 import time
 import traceback
 from collections import defaultdict
-from typing import Callable
+from collections.abc import Callable
 
 import zenoh
 from google.protobuf.message import Message

@@ -24,7 +24,6 @@ import argparse
 import sys
 from pathlib import Path
 
-
 from lps.errors import ConfigError
 from lps.qada.geometry import Intrinsics, intrinsics_from_file
 

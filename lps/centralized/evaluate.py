@@ -53,12 +53,12 @@ from pathlib import Path
 
 import numpy as np
 
-from lps.config import read_toml
 from lps.beacons.cell import CellConfig
 from lps.centralized import METHODS, RatioEKF, solve_target
 from lps.centralized.lse import FixedReceiver, observations_from_image_points
 from lps.centralized.nlse import layout_distances
 from lps.centralized.world import CentralizedWorld, Target, cell_with_leds_at, ideal_observations
+from lps.config import read_toml
 from lps.conventions import rotation_from_euler, wrap_angle
 from lps.errors import ConfigError
 from lps.qada.geometry import Intrinsics
@@ -250,7 +250,7 @@ def run_scenario(path, out_dir=None, trials: int | None = None, seed: int = 0, s
             series = m if len(scn.deployments) == 1 else f"{dname}/{m}"
             results[series] = {"total": total, "points": rows}
     metrics = {"scenario": scn.name, "seed": int(seed), "kind": "centralized", "thesis": scn.thesis,
-               "trials": trials, "points": int(len(points)), "fidelity": scn.fidelity,
+               "trials": trials, "points": len(points), "fidelity": scn.fidelity,
                "snr_db": scn.receiver["snr_db"], "wall_time_s": round(time.perf_counter() - t0, 1),
                "results": results}
     if out_dir is not None:

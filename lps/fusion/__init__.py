@@ -11,7 +11,15 @@ from lps.fusion.trilateration import Trilateration, range_residuals_m, trilatera
 from lps.fusion.ultrasonic import ToFDetection, UltrasonicSystem, corner_beacons, speed_of_sound_m_s
 
 __all__ = [
-    "FIX_STATUSES", "FusedEstimate", "FusionConfig", "FusionFilter",
-    "Trilateration", "range_residuals_m", "trilaterate",
-    "ToFDetection", "UltrasonicSystem", "corner_beacons", "speed_of_sound_m_s",
+    "FIX_STATUSES",
+    "FusedEstimate",
+    "FusionConfig",
+    "FusionFilter",
+    "ToFDetection",
+    "Trilateration",
+    "UltrasonicSystem",
+    "corner_beacons",
+    "range_residuals_m",
+    "speed_of_sound_m_s",
+    "trilaterate",
 ]

@@ -55,7 +55,7 @@ from filterpy.kalman import KalmanFilter
 from lps import constants as K
 from lps.errors import ConfigError
 
-__all__ = ["FusionConfig", "FusedEstimate", "FusionFilter", "FIX_STATUSES"]
+__all__ = ["FIX_STATUSES", "FusedEstimate", "FusionConfig", "FusionFilter"]
 
 # Statuses of an epoch in which the filter answered to at least one input fix (accepted or not):
 # its availability. "predicted" (no input at all: coasting) and "no_fix" are not fixes.
@@ -104,7 +104,7 @@ class FusionConfig:
     init_order: tuple[str, ...] = ("us", "ir")
 
     @classmethod
-    def thesis(cls, **overrides) -> "FusionConfig":
+    def thesis(cls, **overrides) -> FusionConfig:
         """The filter of Eqs. 6.3-6.5: random walk, Q = P0 = 1e-2 I, R_a / R_b, 35 cm gate."""
         s2 = K.FUSION_SIGMA2_M2
         base = dict(motion_model="random_walk", q_step_m2=s2, p0_m2=s2,
@@ -113,7 +113,7 @@ class FusionConfig:
         base.update(overrides)
         return cls(**base)
 
-    def validate(self) -> "FusionConfig":
+    def validate(self) -> FusionConfig:
         if self.dims not in (2, 3):
             raise ConfigError("fusion.dims", f"must be 2 or 3, got {self.dims!r}")
         if self.motion_model not in _MODELS:

@@ -36,7 +36,7 @@ import numpy as np
 from lps import constants as K
 from lps.errors import ConfigError
 
-__all__ = ["Trilateration", "trilaterate", "range_residuals_m"]
+__all__ = ["Trilateration", "range_residuals_m", "trilaterate"]
 
 
 class Trilateration(NamedTuple):

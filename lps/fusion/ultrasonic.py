@@ -69,13 +69,13 @@ from lps.codes import kasami
 from lps.errors import ConfigError
 
 __all__ = [
-    "speed_of_sound_m_s",
-    "atmospheric_absorption_db_per_m",
-    "room_bounds_m",
-    "corner_beacons",
-    "bpsk_sine_waveform",
     "ToFDetection",
     "UltrasonicSystem",
+    "atmospheric_absorption_db_per_m",
+    "bpsk_sine_waveform",
+    "corner_beacons",
+    "room_bounds_m",
+    "speed_of_sound_m_s",
 ]
 
 

@@ -8,7 +8,7 @@ for a full name, ours or foxglove's; ``file_descriptor_set(name)`` is the serial
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache, lru_cache
 
 from google.protobuf import descriptor_pb2
 from google.protobuf.message import Message
@@ -17,7 +17,7 @@ from lps.msg import lps_v1_pb2 as pb
 
 ENCODING_PREFIX = "application/protobuf;"
 
-__all__ = ["pb", "ENCODING_PREFIX", "encoding_of", "message_class", "file_descriptor_set", "type_from_encoding"]
+__all__ = ["ENCODING_PREFIX", "encoding_of", "file_descriptor_set", "message_class", "pb", "type_from_encoding"]
 
 
 def encoding_of(msg_or_cls) -> str:
@@ -33,7 +33,7 @@ def type_from_encoding(encoding: str) -> str | None:
     return name or None
 
 
-@lru_cache(maxsize=None)
+@cache
 def _registry() -> dict[str, type[Message]]:
     reg: dict[str, type[Message]] = {}
     for name in pb.DESCRIPTOR.message_types_by_name:
@@ -53,7 +53,7 @@ def message_class(full_name: str) -> type[Message] | None:
     return _registry().get(full_name)
 
 
-@lru_cache(maxsize=None)
+@cache
 def file_descriptor_set(full_name: str) -> bytes:
     """Serialized FileDescriptorSet holding the message's file and all its dependencies."""
     cls = message_class(full_name)

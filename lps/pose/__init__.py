@@ -23,8 +23,16 @@ from __future__ import annotations
 import numpy as np
 
 from lps.errors import ConfigError, LpsError
-from lps.pose._result import (AMBIGUITY_RATIO, PoseCandidate, PoseResult, candidate, choose, invalid, no_fix,
-                              prior_pose)
+from lps.pose._result import (
+    AMBIGUITY_RATIO,
+    PoseCandidate,
+    PoseResult,
+    candidate,
+    choose,
+    invalid,
+    no_fix,
+    prior_pose,
+)
 from lps.pose.aoa import solve_aoa
 from lps.pose.crb import information_matrices, pose_crb
 from lps.pose.ml import check_constraints, ml_candidates, ml_covariance

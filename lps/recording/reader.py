@@ -6,9 +6,9 @@ complete chunk; ``RecordReader.truncated`` then says so instead of raising.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 from mcap.reader import NonSeekingReader
 

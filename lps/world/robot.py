@@ -68,7 +68,7 @@ class LineFollowingRobot:
         self._cum = np.concatenate([[0.0], np.cumsum(seg_len)])
 
     @classmethod
-    def square(cls, side_m: float, centre_xy=(0.0, 0.0), **kwargs) -> "LineFollowingRobot":
+    def square(cls, side_m: float, centre_xy=(0.0, 0.0), **kwargs) -> LineFollowingRobot:
         """Closed square path of ``side_m``, counter-clockwise from its (min x, min y) corner."""
         if not side_m > 0:
             raise ConfigError("side_m", f"must be positive, got {side_m!r}")
