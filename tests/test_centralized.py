@@ -272,3 +272,18 @@ def test_fig_5_6_ordering_geometry(tmp_path):
     # against the axis-aligned square the advantage is a grid effect (its receiver rows coincide with grid rows
     # on the thesis' 10 cm grid, not on this coarse one): here the two are comparable
     assert s["d-4-nonaligned-20cm"] < 1.25 * s["c-4-square-20cm"]
+
+
+def test_scenario_noise_model_is_checked_and_used(tmp_path):
+    """[receiver] noise_model of a centralized scenario (lps.world.simulator): a bad one names the key."""
+    from lps.errors import ConfigError
+
+    src = (ROOT / "deploy" / "scenarios" / "thesis-fig-5.8.toml").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(src.replace("[receiver]\n", "[receiver]\nnoise_model = \"loud\"\n", 1))
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(bad)
+    assert exc.value.key == "receiver.noise_model"
+    good = tmp_path / "good.toml"
+    good.write_text(src.replace("[receiver]\n", "[receiver]\nnoise_model = \"thesis\"\n", 1))
+    assert load_scenario(good).receiver["noise_model"] == "thesis"

@@ -131,11 +131,17 @@ def load_scenario(path) -> CentralizedScenario:
     rc = dict(d.get("receiver", {}))
     intr = Intrinsics.from_dict(rc.pop("intrinsics", {}), src, where="receiver.intrinsics")
     rrot = np.radians(np.asarray(rc.pop("rotation_deg", [180.0, 0.0, 0.0]), dtype=float))
+    from lps.world.simulator import NOISE_MODELS
+
+    noise_model = rc.pop("noise_model", "quadrant")
+    if noise_model not in NOISE_MODELS:
+        raise ConfigError("receiver.noise_model", f"expected one of {', '.join(NOISE_MODELS)}, got {noise_model!r}",
+                          src)
     receiver = {"snr_db": float(rc.pop("snr_db", 10.0)), "multipath": bool(rc.pop("multipath", False)),
-                "intrinsics": intr}
+                "intrinsics": intr, "noise_model": noise_model}
     if rc:
-        raise ConfigError(f"receiver.{sorted(rc)[0]}", "unknown key (allowed: snr_db, multipath, rotation_deg, "
-                                                      "intrinsics)", src)
+        raise ConfigError(f"receiver.{sorted(rc)[0]}", "unknown key (allowed: snr_db, noise_model, multipath, "
+                                                      "rotation_deg, intrinsics)", src)
     deps = {}
     for name, dd in d.get("deployments", {}).items():
         pos = np.asarray(dd.get("positions_m", []), dtype=float)
@@ -181,7 +187,8 @@ def _signal_sims(scn: CentralizedScenario, receivers, leds_m, d: int, p: int, se
     from lps.world.trajectory import StaticPose
 
     cell = cell_with_leds_at(scn.cell, leds_m, scn.cell_boresights_world)
-    world = {"snr_db": scn.receiver["snr_db"], "multipath": scn.receiver["multipath"]}
+    world = {"snr_db": scn.receiver["snr_db"], "multipath": scn.receiver["multipath"],
+             "noise_model": scn.receiver.get("noise_model", "quadrant")}
     sims = {}
     for j, rx in enumerate(receivers):
         from lps.conventions import euler_from_rotation
