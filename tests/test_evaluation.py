@@ -305,3 +305,20 @@ def test_table_3_5_thesis_noise_lobe_ratio_removes_the_z_bias(tables_3_3_3_5):
                                                   0.5 * peak["z"]["abs_mean_error_cm"])
     for c in "xyz":
         assert lobe[c]["std_cm"] == pytest.approx(peak[c]["std_cm"], rel=0.1), c
+
+
+@pytest.mark.slow
+def test_fig_4_26_numbers_reached_at_20_db_common_mode():
+    """deploy/scenarios/thesis-fig-4.26-snr.toml, variant sum-20dB: IPPE's p90s at or below the thesis' section
+    4.3.2 numbers (x, y < 10 cm, z 3 cm, alpha, beta < 1.5 deg, gamma 0.2 deg) and ML below IPPE - the noise level
+    those numbers need (the Table 3.5 reading, noise_model "thesis", is -2 dB on the same scale)."""
+    s = load_scenario(SCN / "thesis-fig-4.26-snr.toml")
+    s = dataclasses.replace(s, variants=[v for v in s.variants if v.name == "sum-20dB"])
+    res = run_scenario(s, trials=2, seed=1, jobs=2, progress=False, keep_messages=False)
+    r = compute_metrics(res)["results"]
+    ippe, ml = r["ippe@sum-20dB"]["total"], r["ml@sum-20dB"]["total"]
+    p90 = {c: ippe[c].get("p90_abs_cm", ippe[c].get("p90_abs_deg")) for c in ("x", "y", "z", "alpha", "beta", "gamma")}
+    print("IPPE p90 at 20 dB common mode:", p90)
+    assert p90["x"] < 10 and p90["y"] < 10 and p90["z"] < 3
+    assert p90["alpha"] < 1.5 and p90["beta"] < 1.5 and p90["gamma"] < 0.2
+    assert ml["e2d"]["p90_abs_cm"] < ippe["e2d"]["p90_abs_cm"] and ml["z"]["p90_abs_cm"] < ippe["z"]["p90_abs_cm"]
