@@ -136,7 +136,7 @@ METHOD_VARIANTS = {
     "ml-level": ("ml", {"level": True}),
 }
 # Tracking: an EKF over the pose updated directly from the image points (lps.pose.tracking).
-TRACKERS = ("track",)
+TRACKERS = ("track", "track-level")     # track-level: alpha = beta = 0 held (the thesis' robot case)
 
 
 def method_spec(name: str) -> tuple[str, dict | None]:
@@ -193,7 +193,7 @@ class PoseStage:
             if solver in TRACKERS:
                 from lps.pose.tracking import PoseTracker
 
-                trk = self.trackers.setdefault(m, PoseTracker(h_ap))
+                trk = self.trackers.setdefault(m, PoseTracker(h_ap, level=(m == "track-level")))
                 result = trk.update(msg.frame.acq_time_ns * 1e-9, beacons, pts, cov)
             else:
                 result = solve(beacons, pts, h_ap, method=solver, sigma_mm=cov, prior=self.priors.get(m),

@@ -68,3 +68,31 @@ def test_first_update_without_fix_is_no_fix():
     p = np.full((len(B), 2), np.nan)
     r = trk.update(0.0, B, p, 1e-3)
     assert r.status == "no_fix" and not trk.initialised
+
+
+def test_level_tracker_holds_alpha_beta_and_beats_the_6dof_tracker_and_per_frame_fixes():
+    """level=True (the thesis' robot case): alpha = beta = 0 exactly, and with four coplanar beacons 3.4 m away
+    the 4-DoF track is far better than the 6-DoF one and better than the per-frame ml-level fixes."""
+    from lps.pose import solve
+
+    b4 = B[:4]
+    rng = np.random.default_rng(3)
+    sigma = 9e-3                                       # ~ the image noise of SNR 10 dB (mm)
+    lvl, full = PoseTracker(2.6, accel_std_m_s2=0.05, level=True), PoseTracker(2.6, accel_std_m_s2=0.05)
+    e_lvl, e_full, e_fix = [], [], []
+    for k in range(120):
+        ts = 0.5 * k
+        t = np.array([1.0 + 0.25 * np.cos(ts / 10), 1.0 + 0.25 * np.sin(ts / 10), 0.0])
+        R = rotation_from_euler(0.0, 0.0, 0.5 + ts / 10)
+        p = project(b4, t, R, 2.6) + rng.normal(0, sigma, (4, 2))
+        a, f = lvl.update(ts, b4, p, sigma), full.update(ts, b4, p, sigma)
+        fix = solve(b4, p, 2.6, method="ml", sigma_mm=sigma, constraints={"level": True})
+        assert a.status == "ok" and a.rotation_rad[0] == 0.0 and a.rotation_rad[1] == 0.0
+        assert np.all(a.covariance[3:5] == 0.0)
+        if k >= 20:
+            e_lvl.append(np.linalg.norm(a.position_m - t))
+            e_full.append(np.linalg.norm(f.position_m - t))
+            e_fix.append(np.linalg.norm(fix.position_m - t))
+    rms = {n: float(np.sqrt(np.mean(np.square(e)))) for n, e in (("level", e_lvl), ("full", e_full), ("fix", e_fix))}
+    print("RMS 3D error (m):", rms)
+    assert rms["level"] < 0.25 * rms["full"] and rms["level"] < 0.8 * rms["fix"], rms

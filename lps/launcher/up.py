@@ -368,11 +368,12 @@ class Launcher:
     @staticmethod
     def print_summary(s: dict) -> None:
         print(f"\n== lps up summary: {s['deployment']} ({s['n_processes']} service processes) ==")
+        width = max([8, *(len(m) for m in s["methods"])])
         for m, r in s["methods"].items():
             med = f"{r['e3d_median_m'] * 100:.2f} cm" if r["e3d_median_m"] is not None else "n/a"
             p90 = f"{r['e3d_p90_m'] * 100:.2f} cm" if r["e3d_p90_m"] is not None else "n/a"
             mark = "  (primary)" if m == s.get("primary") else ""
-            print(f"  {m:<8} fixes {r['fixes']:>5}  no_fix {r['no_fix']:>4}  3D error median {med}  p90 {p90}{mark}")
+            print(f"  {m:<{width}} fixes {r['fixes']:>5}  no_fix {r['no_fix']:>4}  3D error median {med}  p90 {p90}{mark}")
         if not s["methods"]:
             print("  no fixes were published")
         for label, n in s["restarts"].items():

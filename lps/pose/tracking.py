@@ -11,6 +11,11 @@ Per-point gating: a beacon whose innovation ``nu_i`` has ``nu_i.T inv(S_i) nu_i`
 ``PoseTracker.rejections``. The filter is initialised from a closed-form + ML fix (:func:`lps.pose.solve`,
 method ``ml``), and re-initialised (with the current pose as the prior) after ``max_rejected_updates``
 consecutive updates in which every beacon was rejected.
+
+``level=True`` is the thesis' robot case (a receiver kept level, alpha = beta = 0): those two angles and
+their rates hold zero variance and no process noise, so the filter tracks (x, y, z, gamma) only — the
+4-DoF problem that four coplanar beacons 3.4 m away determine to centimetres, where the full 6-DoF pose is
+uncertain by decimetres (the alpha-x / beta-y trade-off). Initialised from ``ml`` with ``{"level": True}``.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ __all__ = ["GATE_CHI2_2DOF_99", "PoseTracker"]
 
 GATE_CHI2_2DOF_99 = float(chi2.ppf(0.99, 2))  # 9.21
 _POSE = [0, 1, 2, 6, 7, 8]  # state indices of (x, y, z, alpha, beta, gamma)
+_TILT = [6, 7, 9, 10]       # alpha, beta and their rates (held at zero by a level tracker)
 
 
 class PoseTracker:
@@ -40,6 +46,7 @@ class PoseTracker:
     ang_accel_std_rad_s2 : white-noise angular acceleration per angle.
     init_velocity_std_m_s, init_rate_std_rad_s : initial uncertainty of the rates (the fix gives none).
     max_rejected_updates : consecutive all-rejected updates before re-initialising from a fresh fix.
+    level : track a level receiver (alpha = beta = 0 held exactly; module docstring).
 
     Examples
     --------
@@ -55,8 +62,9 @@ class PoseTracker:
 
     def __init__(self, h_ap_mm: float, accel_std_m_s2: float = 0.5, ang_accel_std_rad_s2: float = 0.5,
                  init_velocity_std_m_s: float = 0.5, init_rate_std_rad_s: float = 0.5,
-                 max_rejected_updates: int = 3):
+                 max_rejected_updates: int = 3, level: bool = False):
         self.h_ap_mm = float(h_ap_mm)
+        self.level = bool(level)
         self.accel_var = float(accel_std_m_s2) ** 2
         self.ang_accel_var = float(ang_accel_std_rad_s2) ** 2
         self.init_velocity_var = float(init_velocity_std_m_s) ** 2
@@ -82,6 +90,8 @@ class PoseTracker:
                 i, j = base + k, base + 3 + k
                 F[i, j] = dt
                 Q[np.ix_([i, j], [i, j])] = q * var
+        if self.level:                 # alpha, beta and their rates stay exactly zero
+            Q[np.ix_(_TILT, _TILT)] = 0.0
         return F, Q
 
     def _pose(self, x):
@@ -91,7 +101,8 @@ class PoseTracker:
     def _initialise(self, t_s, beacons_m, image_points_mm, sigma_mm, prior=None) -> PoseResult:
         from lps.pose import solve  # the front door imports this module's package
 
-        fix = solve(beacons_m, image_points_mm, self.h_ap_mm, method="ml", sigma_mm=sigma_mm, prior=prior)
+        fix = solve(beacons_m, image_points_mm, self.h_ap_mm, method="ml", sigma_mm=sigma_mm, prior=prior,
+                    constraints={"level": True} if self.level else None)
         if not fix.has_pose:
             self.ekf = None
             return fix
@@ -103,6 +114,11 @@ class PoseTracker:
         P = np.diag([0.1**2] * 3 + [self.init_velocity_var] * 3 + [0.1**2] * 3 + [self.init_rate_var] * 3)
         if fix.covariance is not None:
             P[np.ix_(_POSE, _POSE)] = fix.covariance + np.diag([1e-12] * 6)
+        if self.level:
+            x[_TILT] = 0.0
+            P[_TILT, :] = 0.0
+            P[:, _TILT] = 0.0
+            ekf.x = x.reshape(12, 1)
         ekf.P = P
         self.ekf, self.t_s = ekf, float(t_s)
         self._all_rejected_run = 0
