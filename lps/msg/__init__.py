@@ -8,7 +8,7 @@ for a full name, ours or foxglove's; ``file_descriptor_set(name)`` is the serial
 
 from __future__ import annotations
 
-from functools import cache, lru_cache
+from functools import cache
 
 from google.protobuf import descriptor_pb2
 from google.protobuf.message import Message
