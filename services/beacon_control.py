@@ -35,6 +35,11 @@ class BeaconControlService(Service):
             receiver_positions_m=fixed or None, source=str(self.deployment.path))
         if self.cell.cell_id != self.instance:
             raise ConfigError("cell.id", f"{self.cell.cell_id!r} differs from the service instance {self.instance!r}")
+        if self.deployment.table("targets"):      # centralized LPS: say which beacons ride on targets
+            from lps.centralized.world import mark_target_beacons, targets_from_config
+
+            mark_target_beacons(self.cell, targets_from_config(self.deployment.table("targets"), self.cell,
+                                                               str(self.deployment.path)))
         t = self.deployment.table("beacon_control")
         reject_unknown(t, {"mode", "controllers", "timeout_s"}, "beacon_control")
         self.mode = take(t, "mode", str, "sim", where="beacon_control")

@@ -222,3 +222,20 @@ def test_equality_sees_positions_and_codes():
     assert a == b
     b.beacons[0] = Beacon("B1", (1.33, 0.66, 3.41), 0, 0)
     assert a != b
+
+
+def test_target_beacons_round_trip_and_are_marked_from_the_targets_table():
+    """Beacon.target_id (centralized LPS): set from [targets.<t>] beacons, kept through lps.v1.CellConfig."""
+    from lps.centralized.world import mark_target_beacons, targets_from_config
+    from lps.config import load_deployment
+
+    from pathlib import Path
+
+    dep = load_deployment(Path(__file__).resolve().parents[1] / "deploy" / "centralized.toml")
+    cell = CellConfig.from_dict(dep.table("cell"))
+    mark_target_beacons(cell, targets_from_config(dep.table("targets"), cell))
+    owners = {b.id: b.target_id for b in cell.beacons}
+    assert owners["T1-L1"] == "T1" and owners["T2-L3"] == "T2" and set(owners.values()) == {"T1", "T2"}
+    back = CellConfig.from_proto(cell.to_proto())
+    assert [b.target_id for b in back.beacons] == [b.target_id for b in cell.beacons] and back == cell
+    assert all(b.target_id == "" for b in CellConfig.from_proto(default_cell().to_proto()).beacons)

@@ -519,3 +519,19 @@ def test_centralized_targets_have_their_own_entities(tmp_path):
         errs = np.concatenate(rrd.column(f"metrics/error_position_m/{tid}/ekf", "scalars"))
         np.testing.assert_allclose(errs, 0.02, atol=1e-9)
     assert not any(e.startswith("world/rx/") for e in rrd.chunks)
+
+
+def test_leds_on_targets_ride_on_their_truth_not_in_world_beacons(tmp_path):
+    """A CellConfig whose beacons carry target_id (centralized): those LEDs are logged in the target's body
+    frame under world/target/<t>/truth/leds; world/beacons holds only the fixed beacons."""
+    cfg = pb.CellConfig(cell_id="c", family="ls", code_length=1151, version=1)
+    for bid, pos, tid in (("F1", (1.0, 1.0, 3.4), ""), ("T1-L1", (0.05, 0.0, 0.0), "T1"),
+                          ("T1-L2", (-0.05, 0.0, 0.0), "T1")):
+        b = cfg.beacons.add(id=bid, target_id=tid)
+        b.position_m.x, b.position_m.y, b.position_m.z = pos
+    path = tmp_path / "leds.rrd"
+    _log_all(path, [("lps/v1/cell/c/config", cfg, 1)])
+    rrd = Rrd(path)
+    assert rrd.rows("world/target/T1/truth/leds") > 0
+    pos = np.concatenate(rrd.column("world/beacons", "positions"))
+    assert np.allclose(pos, [[1.0, 1.0, 3.4]])

@@ -90,6 +90,7 @@ class Beacon:
     beam_angle_deg: float = C.IR_LED_BEAM_ANGLE_DEG
     light: str = "ir"
     boresight: np.ndarray = field(default_factory=lambda: np.array(_DEFAULT_BORESIGHT))
+    target_id: str = ""      # "" fixed; else the target carrying it: position_m, boresight in its body frame
 
     def __post_init__(self) -> None:
         self.position_m = _vec3(self.position_m)
@@ -103,6 +104,7 @@ class Beacon:
         return (self.id == other.id and self.code_index == other.code_index
                 and self.shift_samples == other.shift_samples and self.power_w == other.power_w
                 and self.beam_angle_deg == other.beam_angle_deg and self.light == other.light
+                and self.target_id == other.target_id
                 and np.array_equal(self.position_m, other.position_m)
                 and np.allclose(self.boresight, other.boresight, rtol=0, atol=1e-12))
 
@@ -494,6 +496,7 @@ class CellConfig:
             bm.beam_angle_deg = float(b.beam_angle_deg)
             bm.light = _LIGHT_TO_PB[b.light]
             bm.boresight.x, bm.boresight.y, bm.boresight.z = (float(v) for v in b.boresight)
+            bm.target_id = b.target_id
         msg.carrier.carrier_hz = float(self.carrier.carrier_hz)
         msg.carrier.sample_rate_hz = float(self.carrier.sample_rate_hz)
         msg.carrier.periods_per_chip = int(self.carrier.periods_per_chip)
@@ -529,6 +532,7 @@ class CellConfig:
                     beam_angle_deg=bm.beam_angle_deg,
                     light=light[bm.light],
                     boresight=bs if any(bs) else _DEFAULT_BORESIGHT,
+                    target_id=bm.target_id,
                 ))
             codes = None
             if len(msg.codes):

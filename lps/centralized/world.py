@@ -115,6 +115,14 @@ def targets_from_config(table: dict, cell, source: str | None = None) -> dict[st
     return out
 
 
+def mark_target_beacons(cell, targets: dict) -> None:
+    """Set ``Beacon.target_id`` on the cell's beacons carried by ``targets`` (from :func:`targets_from_config`),
+    so that the published cell configuration says which positions are body-frame (viewers, consumers)."""
+    owner = {b: tid for tid, tg in targets.items() for b in tg.beacon_ids}
+    for b in cell.beacons:
+        b.target_id = owner.get(b.id, "")
+
+
 def beacon_motion(cell, targets):
     """``motion(t_s) -> (positions (K, 3), boresights (K, 3))`` of every beacon of ``cell`` in the world: the
     targets' LEDs follow their target, any other beacon stays where the cell puts it."""

@@ -385,12 +385,31 @@ class ViewerLogger:
         self._beacon_rows = {bid: i for i, bid in enumerate(ids)}
         if not ids:
             return
-        pos = np.array([_vec3(b.position_m) for b in msg.beacons])
+        # LEDs on centralized targets have body-frame positions: they ride on their target's truth pose
+        carried: dict[str, list] = {}
+        for b in msg.beacons:
+            if getattr(b, "target_id", ""):
+                carried.setdefault(b.target_id, []).append(b)
+        for tid, leds in carried.items():
+            self._target_names.add(tid)
+            self.rec.log(f"world/target/{_part(tid)}/truth/leds", rr.Points3D(
+                np.array([_vec3(b.position_m) for b in leds]), labels=[b.id for b in leds],
+                colors=[self._beacon_color(b.id) for b in leds], radii=0.015, show_labels=True), static=True)
+        fixed = [b for b in msg.beacons if not getattr(b, "target_id", "")]
+        self._time_log(t)
+        self.rec.log("log/config", rr.TextLog(
+            f"cell {msg.cell_id or '?'} v{msg.version}: {len(ids)} beacons ({', '.join(ids)}), "
+            f"{msg.family or '?'} {msg.code_length}" + (f"; on targets: {', '.join(sorted(carried))}" if carried
+                                                         else ""), level=rr.TextLogLevel.INFO))
+        if not fixed:
+            return
+        ids = [b.id for b in fixed]
+        pos = np.array([_vec3(b.position_m) for b in fixed])
         colors = [self._beacon_color(bid) for bid in ids]
         self.rec.log("world/beacons", rr.Points3D(pos, labels=ids, colors=colors, radii=0.04,
                                                   show_labels=True), static=True)
         strips, strip_colors = [], []
-        for b, p, c in zip(msg.beacons, pos, colors):
+        for b, p, c in zip(fixed, pos, colors):
             beam_deg = b.beam_angle_deg or (
                 VISIBLE_LED_BEAM_ANGLE_DEG if b.light == _LIGHT_VISIBLE else IR_LED_BEAM_ANGLE_DEG)
             bore = _vec3(b.boresight) if b.HasField("boresight") else np.array([0.0, 0.0, -1.0])
@@ -404,10 +423,6 @@ class ViewerLogger:
             lo = np.array([pos[:, 0].min() - margin, pos[:, 1].min() - margin, min(0.0, pos[:, 2].min())])
             hi = np.array([pos[:, 0].max() + margin, pos[:, 1].max() + margin, max(pos[:, 2].max(), lo[2] + 0.1)])
             self._log_room(lo, hi)
-        self._time_log(t)
-        self.rec.log("log/config", rr.TextLog(
-            f"cell {msg.cell_id or '?'} v{msg.version}: {len(ids)} beacons ({', '.join(ids)}), "
-            f"{msg.family or '?'} {msg.code_length}", level=rr.TextLogLevel.INFO))
 
     def _log_pose(self, path: str, position: np.ndarray, R: np.ndarray, color, label: str,
                   half_sizes=(0.04, 0.04, 0.01)) -> None:
