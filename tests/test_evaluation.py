@@ -56,6 +56,9 @@ def test_fig_3_10_variants_are_series():
     ({"rotations": {"gamma_deg": "45"}}, "rotations.gamma_deg"),
     ({"variants": [{"name": "x", "cell": {"family": "gold"}}]}, "variants[0].cell.family"),
     ({"estimator": {"beacon_index": 9}}, "estimator.beacon_index"),
+    ({"estimator": {"ratio": "mean"}}, "estimator.ratio"),
+    ({"receiver": {"noise_model": "loud"}}, "receiver.noise_model[0]"),
+    ({"variants": [{"name": "x", "snr_db": "high"}]}, "variants[0].snr_db"),
 ])
 def test_bad_scenario_names_the_key(patch, key):
     base = load_scenario(SCN / "thesis-table-3.5.toml").raw
