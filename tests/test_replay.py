@@ -100,3 +100,18 @@ def test_lps_view_shows_the_shipped_recording(tmp_path):
                    "correlation/rx0/B1/s", "metrics/agc_gain/rx0/v_sum", "metrics/error_position_m/rx0/aoa",
                    "log/events"):
         assert rrd.rows(entity) > 0, entity
+
+
+def test_reprocess_scores_methods_against_the_recorded_truth(tmp_path):
+    """Comparing methods offline on one recording: each method's fixes scored against the receiver truth it
+    holds (lps.v1.GroundTruth on lps/v1/rx/<rx>/truth); without truth nothing is invented."""
+    from lps.recording.reprocess import score_fixes
+
+    res = reprocess(SAMPLE, tmp_path / "o.mcap", methods=["aoa", "ml-level", "track-level", "ml"])
+    s = res["summary"]
+    assert set(s) == {"aoa", "ml-level", "track-level", "ml"}
+    for m in ("aoa", "ml-level", "track-level"):
+        assert s[m]["scored"] >= 15 and s[m]["e3d_median_m"] < 0.06, (m, s[m])
+    assert s["ml"]["e3d_median_m"] > s["ml-level"]["e3d_median_m"]        # 6-DoF from 4 coplanar beacons
+    bare = score_fixes(res["fixes"], {}, ["aoa"])["aoa"]
+    assert bare["scored"] == 0 and bare["e3d_median_m"] is None and bare["fixes"] == s["aoa"]["fixes"]

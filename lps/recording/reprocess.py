@@ -13,6 +13,8 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
+
 from lps.beacons.cell import CellConfig
 from lps.bus import keys
 from lps.errors import RecordingError
@@ -52,6 +54,7 @@ def reprocess(path: str | Path, out_path: str | Path, methods=None, intrinsics=N
     model_by_rx = {}
     recorded_methods = set()
     copies = []
+    truth = {}                 # (rx, frame_seq) -> receiver position (simulated recordings)
     for rec in reader.records():
         if rec.type_name == "lps.v1.CellConfig" and cell is None:
             cell = CellConfig.from_proto(rec.decode())
@@ -63,6 +66,10 @@ def reprocess(path: str | Path, out_path: str | Path, methods=None, intrinsics=N
             model_by_rx.setdefault(m.frame.receiver_id, m.model)
         elif rec.type_name == "lps.v1.Fix":
             recorded_methods.add(rec.decode().method)
+        elif rec.type_name == "lps.v1.GroundTruth" and "/rx/" in rec.topic:
+            m = rec.decode()
+            truth[(m.frame.receiver_id, int(m.frame.frame_seq))] = np.array(
+                [m.position_m.x, m.position_m.y, m.position_m.z])
         if rec.type_name in COPIED:
             copies.append(rec)
     if cell is None:
@@ -102,7 +109,22 @@ def reprocess(path: str | Path, out_path: str | Path, methods=None, intrinsics=N
                 k = keys.fix(rx, mf.method)
                 writer.write(k, "lps.v1.Fix", stamp(k, mf.fix, t).SerializeToString(), t, t)
                 fixes[(rx, mf.method, seq)] = mf.fix
-    return {"frames": len(decoded), "methods": methods, "fixes": fixes, "truncated_input": reader.truncated}
+    return {"frames": len(decoded), "methods": methods, "fixes": fixes, "truncated_input": reader.truncated,
+            "summary": score_fixes(fixes, truth, methods)}
+
+
+def score_fixes(fixes: dict, truth: dict, methods) -> dict:
+    """Per method: good fixes, no-fixes and, where the recording holds the truth, 3D error median / p90 (m)."""
+    out = {}
+    for m in methods:
+        good = [(k, f) for k, f in fixes.items() if k[1] == m and f.status in (pb.FIX_OK, pb.FIX_AMBIGUOUS)]
+        errs = np.array([np.linalg.norm(np.array([f.position_m.x, f.position_m.y, f.position_m.z])
+                                        - truth[(k[0], k[2])]) for k, f in good if (k[0], k[2]) in truth])
+        out[m] = {"fixes": len(good), "no_fix": sum(1 for k in fixes if k[1] == m) - len(good),
+                  "scored": int(errs.size),
+                  "e3d_median_m": float(np.median(errs)) if errs.size else None,
+                  "e3d_p90_m": float(np.percentile(errs, 90)) if errs.size else None}
+    return out
 
 
 def main(argv: list[str]) -> int:
@@ -120,4 +142,9 @@ def main(argv: list[str]) -> int:
     print(f"reprocessed {res['frames']} frames with {', '.join(res['methods'])}: {len(res['fixes'])} fixes "
           f"({ok} ok) -> {args.output}" + (" (input was truncated; read up to its last chunk)"
                                            if res["truncated_input"] else ""), file=sys.stderr)
+    width = max([8, *(len(m) for m in res["summary"])])
+    for m, r in res["summary"].items():
+        err = (f"3D error median {r['e3d_median_m'] * 100:.2f} cm  p90 {r['e3d_p90_m'] * 100:.2f} cm"
+               if r["scored"] else "no truth in the recording")
+        print(f"  {m:<{width}} fixes {r['fixes']:>5}  no_fix {r['no_fix']:>4}  {err}", file=sys.stderr)
     return 0
