@@ -3,7 +3,9 @@
 The recording's cell configuration and raw frames go through the same stages the services run
 (:mod:`lps.pipeline`), in frame order, and the results are written to OUT.mcap beside copies of the
 inputs (cell configuration, raw frames, truth). Deterministic: headers are stamped from the frame's
-acquisition time, not the wall clock, so two runs write identical messages.
+acquisition time, not the wall clock, so two runs write identical messages. With ``--methods`` it compares
+pose methods on the same frames: each method's fixes are scored against the recording's receiver truth
+(:func:`score_fixes`), e.g. ``lps reprocess rec.mcap -o out.mcap --methods aoa ml-level ippe track-level``.
 """
 
 from __future__ import annotations
