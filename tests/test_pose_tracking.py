@@ -96,3 +96,43 @@ def test_level_tracker_holds_alpha_beta_and_beats_the_6dof_tracker_and_per_frame
     rms = {n: float(np.sqrt(np.mean(np.square(e)))) for n, e in (("level", e_lvl), ("full", e_full), ("fix", e_fix))}
     print("RMS 3D error (m):", rms)
     assert rms["level"] < 0.25 * rms["full"] and rms["level"] < 0.8 * rms["fix"], rms
+
+
+def test_rotvec_jacobian_matches_finite_differences():
+    from scipy.spatial.transform import Rotation
+
+    from lps.pose.tracking import image_jacobian_rotvec
+
+    t = np.array([0.4, 0.7, 0.1])
+    R = rotation_from_euler(0.2, -0.3, 1.1)
+    G = image_jacobian_rotvec(B, t, R, 2.6)
+    eps = 1e-6
+    for j in range(6):
+        d = np.zeros(6)
+        d[j] = eps
+        up = project(B, t + d[:3], R @ Rotation.from_rotvec(d[3:]).as_matrix(), 2.6)
+        dn = project(B, t - d[:3], R @ Rotation.from_rotvec(-d[3:]).as_matrix(), 2.6)
+        np.testing.assert_allclose(G[:, :, j], (up - dn) / (2 * eps), rtol=1e-5, atol=1e-8)
+
+
+def test_tracks_through_beta_90_degrees():
+    """Beacons on a wall, the receiver looking at it and pitching through beta = 90 deg (the Euler angles'
+    gimbal lock): the multiplicative orientation state tracks it without a jump."""
+    wall = np.array([[3.0, 0.4, 0.8], [3.0, 1.6, 0.9], [3.0, 1.5, 2.1], [3.0, 0.5, 2.0], [3.2, 1.0, 1.4]])
+    rng = np.random.default_rng(1)
+    trk = PoseTracker(2.6, accel_std_m_s2=0.05, ang_accel_std_rad_s2=0.2)
+    pos_err, ang_err = [], []
+    for k in range(100):
+        ts = 0.1 * k
+        t = np.array([0.5, 0.9 + 0.02 * ts, 1.3])
+        R = rotation_from_euler(0.0, np.radians(90.0 + 12.0 * np.sin(ts / 2)), 0.05)
+        p = project(wall, t, R, 2.6) + rng.normal(0, 1e-3, (len(wall), 2))
+        r = trk.update(ts, wall, p, 1e-3)
+        assert r.status == "ok", r.reason
+        assert np.all(np.isfinite(r.covariance)) or abs(r.rotation_rad[1]) > np.radians(89.0)
+        if k >= 10:
+            pos_err.append(np.linalg.norm(r.position_m - t))
+            c = (np.trace(r.R.T @ R) - 1.0) / 2.0
+            ang_err.append(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    print("max errors through beta = 90 deg (m, deg):", max(pos_err), max(ang_err))
+    assert max(pos_err) < 0.03 and max(ang_err) < 1.0, (max(pos_err), max(ang_err))   # Euler state: 2.5 deg

@@ -1,10 +1,13 @@
 """Tightly coupled pose tracker: an extended Kalman filter (filterpy) whose measurements are the image points.
 
-State (12): position (3, m), velocity (3, m/s), Euler angles (alpha, beta, gamma; rad) and their rates
-(rad/s); constant-velocity model driven by white acceleration noise. The measurement of beacon i is its
-image point ``h_i(x) = project(b_i; t, R(alpha, beta, gamma))`` (lps.conventions), with Jacobian from
-:func:`lps.pose.crb.image_jacobian`, so one or two beacons still correct the state (a loosely coupled
-filter would need a full fix).
+State (12): position t (3, m), velocity (3, m/s), an orientation error ``dtheta`` (3, rad) and the body
+angular rate (3, rad/s); constant-velocity model driven by white acceleration noise. The orientation is
+multiplicative: ``R = R_ref · Exp(dtheta)`` (receiver frame, :mod:`scipy.spatial.transform`), and after
+every prediction and update ``dtheta`` is folded into ``R_ref`` and zeroed — so the filter has no Euler
+singularity (a receiver tilted through beta = ±90° is tracked like any other). The measurement of beacon i
+is its image point ``h_i(x) = project(b_i; t, R)`` (lps.conventions), with the Jacobian of
+:func:`image_jacobian_rotvec`, so one or two beacons still correct the state (a loosely coupled filter
+would need a full fix). Fixes report (alpha, beta, gamma) and their covariance, converted at the output.
 
 Per-point gating: a beacon whose innovation ``nu_i`` has ``nu_i.T inv(S_i) nu_i`` above the chi-square(2)
 99 % quantile (9.21) is rejected for that update (a reflection or a wrong correlation peak) and counted in
@@ -12,8 +15,9 @@ Per-point gating: a beacon whose innovation ``nu_i`` has ``nu_i.T inv(S_i) nu_i`
 method ``ml``), and re-initialised (with the current pose as the prior) after ``max_rejected_updates``
 consecutive updates in which every beacon was rejected.
 
-``level=True`` is the thesis' robot case (a receiver kept level, alpha = beta = 0): those two angles and
-their rates hold zero variance and no process noise, so the filter tracks (x, y, z, gamma) only — the
+``level=True`` is the thesis' robot case (a receiver kept level, alpha = beta = 0): the body-x and body-y
+parts of ``dtheta`` and of the rate hold zero variance and no process noise (``R_ref = Rz(gamma)``, so
+body z is world z), and the filter tracks (x, y, z, gamma) only — the
 4-DoF problem that four coplanar beacons 3.4 m away determine to centimetres, where the full 6-DoF pose is
 uncertain by decimetres (the alpha-x / beta-y trade-off). Initialised from ``ml`` with ``{"level": True}``.
 """
@@ -24,16 +28,68 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
-from lps.conventions import project, rotation_from_euler, wrap_angle
+from scipy.spatial.transform import Rotation
+
+from lps.conventions import euler_from_rotation, project, rotation_from_euler, wrap_angle
 from lps.errors import LpsError
 from lps.pose._result import PoseResult, no_fix, reprojection_rms_mm
-from lps.pose.crb import image_jacobian, information_matrices
+from lps.pose.crb import information_matrices
 
-__all__ = ["GATE_CHI2_2DOF_99", "PoseTracker"]
+__all__ = ["GATE_CHI2_2DOF_99", "PoseTracker", "image_jacobian_rotvec"]
 
 GATE_CHI2_2DOF_99 = float(chi2.ppf(0.99, 2))  # 9.21
-_POSE = [0, 1, 2, 6, 7, 8]  # state indices of (x, y, z, alpha, beta, gamma)
-_TILT = [6, 7, 9, 10]       # alpha, beta and their rates (held at zero by a level tracker)
+_POSE = [0, 1, 2, 6, 7, 8]  # state indices of (x, y, z, dtheta)
+_TILT = [6, 7, 9, 10]       # body-x, body-y parts of dtheta and of the rate (held at zero by a level tracker)
+_EPS = 1e-7                 # finite-difference step (rad) of the Euler <-> dtheta conversions
+
+
+def _exp(w) -> np.ndarray:
+    return Rotation.from_rotvec(np.asarray(w, dtype=float)).as_matrix()
+
+
+def image_jacobian_rotvec(beacons_m, position_m, R, h_ap_mm: float) -> np.ndarray:
+    """Jacobian ``d p_i / d (t, dtheta)`` of every image point at ``R · Exp(dtheta)``, dtheta = 0; (N, 2, 6).
+
+    With ``q = Rᵀ(b − t)`` (receiver frame), ``dq/dt = −Rᵀ`` and ``dq/d(dtheta) = [q]×`` (the cross-product
+    matrix of q); ``p = −h_ap (q_x, q_y) / q_z`` as in lps.conventions.project.
+    """
+    b = np.atleast_2d(np.asarray(beacons_m, dtype=float))
+    R = np.asarray(R, dtype=float)
+    q = (b - np.asarray(position_m, dtype=float)) @ R
+    X, Y, Z = q[:, 0], q[:, 1], q[:, 2]
+    dp_dq = np.zeros((len(b), 2, 3))
+    dp_dq[:, 0, 0] = dp_dq[:, 1, 1] = 1.0
+    dp_dq[:, 0, 2], dp_dq[:, 1, 2] = -X / Z, -Y / Z
+    dp_dq *= (-h_ap_mm / Z)[:, None, None]
+    dq = np.zeros((len(b), 3, 6))
+    dq[:, :, :3] = -R.T[None]
+    dq[:, 0, 4], dq[:, 0, 5] = -Z, Y          # [q]x = [[0, -Z, Y], [Z, 0, -X], [-Y, X, 0]]
+    dq[:, 1, 3], dq[:, 1, 5] = Z, -X
+    dq[:, 2, 3], dq[:, 2, 4] = -Y, X
+    return dp_dq @ dq
+
+
+def _euler_of_dtheta(R) -> np.ndarray:
+    """d(alpha, beta, gamma) / d(dtheta) at R (3, 3), by central differences (singular only at beta = ±90°)."""
+    J = np.zeros((3, 3))
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = _EPS
+        J[:, i] = wrap_angle(euler_from_rotation(R @ _exp(e)) - euler_from_rotation(R @ _exp(-e))) / (2 * _EPS)
+    return J
+
+
+def _dtheta_of_euler(angles) -> np.ndarray:
+    """d(dtheta) / d(alpha, beta, gamma) at the given Euler angles (3, 3)."""
+    R = rotation_from_euler(*angles)
+    J = np.zeros((3, 3))
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = _EPS
+        up = Rotation.from_matrix(R.T @ rotation_from_euler(*(np.asarray(angles) + e))).as_rotvec()
+        dn = Rotation.from_matrix(R.T @ rotation_from_euler(*(np.asarray(angles) - e))).as_rotvec()
+        J[:, i] = (up - dn) / (2 * _EPS)
+    return J
 
 
 class PoseTracker:
@@ -71,6 +127,7 @@ class PoseTracker:
         self.init_rate_var = float(init_rate_std_rad_s) ** 2
         self.max_rejected_updates = int(max_rejected_updates)
         self.ekf: ExtendedKalmanFilter | None = None
+        self.R_ref = np.eye(3)        # the orientation dtheta is relative to (module docstring)
         self.t_s: float | None = None
         self.rejections = 0           # beacons rejected by the gate, in total
         self.last_rejected: list[int] = []
@@ -96,7 +153,27 @@ class PoseTracker:
 
     def _pose(self, x):
         x = np.asarray(x).ravel()
-        return x[0:3], rotation_from_euler(*x[6:9])
+        return x[0:3], self.R_ref @ _exp(x[6:9])
+
+    def _fold(self) -> None:
+        """Move dtheta into R_ref (the reset of a multiplicative EKF; the covariance is kept)."""
+        x = self.ekf.x
+        if np.any(x[6:9, 0]):
+            self.R_ref = self.R_ref @ _exp(x[6:9, 0])
+            x[6:9, 0] = 0.0
+        if self.level:           # keep R_ref exactly Rz(gamma)
+            g = float(np.arctan2(self.R_ref[1, 0], self.R_ref[0, 0]))
+            self.R_ref = rotation_from_euler(0.0, 0.0, g)
+
+    def _pose_covariance(self, R) -> np.ndarray:
+        """(6, 6) covariance of (position, alpha, beta, gamma) from the state's (t, dtheta) block."""
+        T = np.eye(6)
+        T[3:, 3:] = _euler_of_dtheta(R)
+        C = T @ self.ekf.P[np.ix_(_POSE, _POSE)] @ T.T
+        if self.level:
+            C[3:5, :] = 0.0
+            C[:, 3:5] = 0.0
+        return C
 
     def _initialise(self, t_s, beacons_m, image_points_mm, sigma_mm, prior=None) -> PoseResult:
         from lps.pose import solve  # the front door imports this module's package
@@ -109,22 +186,25 @@ class PoseTracker:
         ekf = ExtendedKalmanFilter(dim_x=12, dim_z=2)
         x = np.zeros(12)
         x[0:3] = fix.position_m
-        x[6:9] = fix.rotation_rad
         ekf.x = x.reshape(12, 1)
+        self.R_ref = np.asarray(fix.R, dtype=float).copy()
         P = np.diag([0.1**2] * 3 + [self.init_velocity_var] * 3 + [0.1**2] * 3 + [self.init_rate_var] * 3)
         if fix.covariance is not None:
-            P[np.ix_(_POSE, _POSE)] = fix.covariance + np.diag([1e-12] * 6)
+            T = np.eye(6)
+            T[3:, 3:] = _dtheta_of_euler(fix.rotation_rad)
+            C = T @ fix.covariance @ T.T
+            P[np.ix_(_POSE, _POSE)] = 0.5 * (C + C.T) + np.diag([1e-12] * 6)
         if self.level:
-            x[_TILT] = 0.0
             P[_TILT, :] = 0.0
             P[:, _TILT] = 0.0
-            ekf.x = x.reshape(12, 1)
         ekf.P = P
         self.ekf, self.t_s = ekf, float(t_s)
         self._all_rejected_run = 0
         self.last_rejected = []
+        if self.level:
+            self._fold()
         return PoseResult(status=fix.status, position_m=fix.position_m, R=fix.R, rotation_rad=fix.rotation_rad,
-                          covariance=P[np.ix_(_POSE, _POSE)].copy(),
+                          covariance=self._pose_covariance(self.R_ref),
                           reason=("initialised from an ml fix" + (f"; {fix.reason}" if fix.reason else "")),
                           used=fix.used, residual_rms_mm=fix.residual_rms_mm, method="ekf",
                           alternatives=fix.alternatives)
@@ -159,7 +239,7 @@ class PoseTracker:
         ekf = self.ekf
         ekf.F, ekf.Q = self._F_Q(dt)
         ekf.predict()
-        ekf.x[6:9, 0] = wrap_angle(ekf.x[6:9, 0])
+        self._fold()
         self.t_s = float(t_s)
 
         idx = np.flatnonzero(det)
@@ -167,7 +247,7 @@ class PoseTracker:
         z_pred = project(b[idx], t_pred, R_pred, self.h_ap_mm)
         accepted, rejected = [], []
         if len(idx):
-            G = image_jacobian(b[idx], t_pred, R_pred, self.h_ap_mm)
+            G = image_jacobian_rotvec(b[idx], t_pred, R_pred, self.h_ap_mm)
             for k, i in enumerate(idx):
                 if not np.all(np.isfinite(z_pred[k])):
                     rejected.append(int(i))
@@ -199,11 +279,11 @@ class PoseTracker:
             def Hj(x):
                 t, R = self._pose(x)
                 H = np.zeros((2 * len(acc), 12))
-                H[:, _POSE] = image_jacobian(bi, t, R, self.h_ap_mm).reshape(-1, 6)
+                H[:, _POSE] = image_jacobian_rotvec(bi, t, R, self.h_ap_mm).reshape(-1, 6)
                 return H
 
             ekf.update(z, Hj, hx, R=Rz)
-            ekf.x[6:9, 0] = wrap_angle(ekf.x[6:9, 0])
+            self._fold()
             used[idx[acc]] = True
         elif len(idx):
             self._all_rejected_run += 1
@@ -223,6 +303,6 @@ class PoseTracker:
         if not accepted:
             notes.append("prediction only (no beacon accepted)")
         resid = (reprojection_rms_mm(b[used], p[used], t, R, self.h_ap_mm) if used.any() else None)
-        return PoseResult(status="ok", position_m=t.copy(), R=R, rotation_rad=x[6:9].copy(),
-                          covariance=ekf.P[np.ix_(_POSE, _POSE)].copy(), reason="; ".join(notes), used=used,
+        return PoseResult(status="ok", position_m=t.copy(), R=R, rotation_rad=euler_from_rotation(R),
+                          covariance=self._pose_covariance(R), reason="; ".join(notes), used=used,
                           residual_rms_mm=resid, method="ekf")
