@@ -180,6 +180,8 @@ def tables_3_3_3_5():
         r = compute_metrics(res)["results"]
         out[name] = r["aoa"]["total"]
         out[name + "@noise-thesis"] = r["aoa@noise-thesis"]["total"]
+        if "aoa@noise-thesis+ratio-lobe" in r:
+            out[name + "@noise-thesis+ratio-lobe"] = r["aoa@noise-thesis+ratio-lobe"]["total"]
     return out
 
 
@@ -293,15 +295,10 @@ def test_survey_error_floor_exceeds_fig_4_31_bounds():
 
 @pytest.mark.slow
 def test_table_3_5_thesis_noise_lobe_ratio_removes_the_z_bias(tables_3_3_3_5):
-    """[estimator] ratio = "lobe" (lps.correlation.peaks): under the thesis noise reading the AoA z bias of the
-    single-lag peak ratio goes (|mean| within 2x of Table 3.5's 0.77 cm, less than half the peak one) and the
-    spreads stay put."""
-    s = load_scenario(SCN / "thesis-table-3.5.toml")
-    raw = json.loads(json.dumps(s.raw))
-    raw.setdefault("estimator", {})["ratio"] = "lobe"
-    s = scenario_from_dict(raw, name="thesis-table-3.5", source="lobe")
-    res = run_scenario(s, trials=150, seed=1, jobs=2, progress=False, keep_messages=False)
-    lobe = compute_metrics(res)["results"]["aoa@noise-thesis"]["total"]
+    """The scenario's [estimator] ratio = ["peak", "lobe"] (lps.correlation.peaks), on the same frames: under
+    the thesis noise reading the lobe ratio removes the AoA z bias of the single-lag peak ratio (|mean| within
+    2x of Table 3.5's 0.77 cm, less than half the peak one) and leaves the spreads."""
+    lobe = tables_3_3_3_5["thesis-table-3.5@noise-thesis+ratio-lobe"]
     peak = tables_3_3_3_5["thesis-table-3.5@noise-thesis"]
     print("thesis noise, z |mean| peak / lobe:", peak["z"]["abs_mean_error_cm"], lobe["z"]["abs_mean_error_cm"])
     assert lobe["z"]["abs_mean_error_cm"] <= min(2 * THESIS["table-3.5"]["total"][2],

@@ -153,6 +153,7 @@ def _with_models(models, name="thesis-table-3.5"):
 
     raw = json.loads(json.dumps(load_scenario(SCN / f"{name}.toml").raw))
     raw["receiver"]["noise_model"] = models
+    raw.get("estimator", {}).pop("ratio", None)         # noise variants only
     return scenario_from_dict(raw, name=name, source="test.toml")
 
 
@@ -210,3 +211,26 @@ def test_scenario_noise_variant_runs_and_default_unchanged():
     tq, ts = r["aoa"]["total"], r["aoa@noise-sum"]["total"]
     assert ts["x"]["std_cm"] < 0.1 * tq["x"]["std_cm"] and ts["y"]["std_cm"] < 0.1 * tq["y"]["std_cm"]
     assert ts["z"]["std_cm"] > 0.3
+
+
+def test_ratio_list_copies_variants_on_the_same_frames():
+    """[estimator] ratio = ["peak", "lobe"]: every variant again as "...+ratio-lobe", seeded like its base, so
+    both readings see the same frames: without noise they agree; with it only the estimator differs."""
+    from lps.evaluation.metrics import compute_metrics
+    from lps.evaluation.runner import run_scenario
+    from lps.evaluation.scenario import Point, load_scenario
+
+    s = load_scenario(SCN / "thesis-table-3.5.toml")
+    assert [(v.name, v.ratio, v.seed_of) for v in s.variants] == [
+        ("", None, None), ("noise-thesis", None, None), ("ratio-lobe", "lobe", 0),
+        ("noise-thesis+ratio-lobe", "lobe", 1)]
+    s = dataclasses.replace(s, points=[Point("Q", (1.3, 1.3, 0.0))], rotations_deg=[(0.0, 0.0, 5.0)],
+                            grid_shape=None)
+    res = run_scenario(s, trials=12, seed=2, jobs=1, progress=False, keep_messages=False)
+    r = compute_metrics(res)["results"]
+    assert r["aoa@noise-thesis"]["total"]["n"] == r["aoa@noise-thesis+ratio-lobe"]["total"]["n"] == 12
+    z = res.estimates[:, 0, 0, :, 0, 2]                          # (variant, trial) AoA z
+    assert np.allclose(res.truth[0], res.truth[2]) and np.allclose(res.truth[1], res.truth[3])
+    # same frames: per trial the two readings move together (different frames would be uncorrelated)
+    for base, copy in ((0, 2), (1, 3)):
+        assert np.corrcoef(z[base], z[copy])[0, 1] > 0.8, (base, z[base], z[copy])

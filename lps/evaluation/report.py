@@ -180,9 +180,9 @@ WHY: dict[str, str] = {
         "3.5 (LS-1151, 3.4 m) the three spreads and the x, y biases are within 2x of the thesis'; the z bias "
         "(about 2 cm against 0.77 cm) is not. It comes from the peak search of section 4.1, which reads each "
         "beacon's ratio at the lag of largest |s_i| - noise included - and so favours lags where the noise "
-        "inflates s: the image points shrink and Eq. 4.56 puts the receiver low (lps.correlation.peaks: with the "
-        "least-squares ratio over the main lobe, `[estimator] ratio = \"lobe\"`, the z bias drops to 0.71 cm and "
-        "every bias is within 2x, while x std becomes 1.01 cm, 2.02x, within the Monte Carlo scatter of 2x). The thesis' own 0.77 cm is about the "
+        "inflates s: the image points shrink and Eq. 4.56 puts the receiver low (lps.correlation.peaks). The "
+        "least-squares ratio over the main lobe (columns \"lobe ratio\", the same frames) removes it: 0.71 cm, "
+        "every bias within 2x, while x std becomes 1.01 cm, 2.02x, within the Monte Carlo scatter of 2x. The thesis' own 0.77 cm is about the "
         "Monte Carlo floor of its 50 trials (E|mean| = 0.8 x 6.2 / sqrt(50) = 0.70 cm). Under the same reading "
         "the 6-DoF PnP errors of section 4.3.2 are decimetres (Fig. 4.26): no single reading of the noise "
         "reproduces chapters 3 and 4."),
@@ -216,7 +216,7 @@ def verdict(thesis: float, ours: float | None, kind: str = "=", unit: str = "cm"
                                                           f"above the bound (x{ours / thesis:.1f})")
     if abs(ours - thesis) <= tol or (thesis > 0 and 0.5 <= ours / thesis <= 2.0):
         return "within tolerance"
-    return f"differs (x{ours / thesis:.2g})" if thesis > 0 else "differs"
+    return f"differs (x{ours / thesis:.3g})" if thesis > 0 else "differs"
 
 
 def _f(v, nd=2) -> str:
@@ -254,6 +254,15 @@ def noise_series(series: str, model: str = "thesis") -> str:
     return f"{method}@{var}+{NOISE_PREFIX}{model}" if var else f"{method}@{NOISE_PREFIX}{model}"
 
 
+def _variant_label(var: str) -> str:
+    """``noise-thesis+ratio-lobe`` -> ``thesis noise, lobe ratio``."""
+    out = []
+    for part in var.split("+"):
+        kind, _, what = part.partition("-")
+        out.append(f"{what} {kind}" if kind in ("noise", "ratio") and what else part)
+    return ", ".join(out)
+
+
 def _is_noise_variant(series: str) -> bool:
     var = series.partition("@")[2]
     return var.startswith(NOISE_PREFIX) or f"+{NOISE_PREFIX}" in var
@@ -261,17 +270,18 @@ def _is_noise_variant(series: str) -> bool:
 
 def _section_table(key: str, th: dict, metrics: dict, run: dict, d: Path) -> list[str]:
     res = metrics["results"].get("aoa") or next(iter(metrics["results"].values()))
-    alts = [(m, metrics["results"][noise_series("aoa", m)]) for m in NOISE_MODELS
-            if noise_series("aoa", m) in metrics["results"]]          # the same under other noise models
+    # the same under other noise models / ratio readings: "aoa@noise-thesis", "aoa@ratio-lobe", ...
+    alts = [(_variant_label(k.partition("@")[2]), r) for k, r in metrics["results"].items()
+            if k.startswith("aoa@") and (_is_noise_variant(k) or "ratio-" in k)]
     tot = res["total"]
     L = [f"## {th['title']}", "", f"Thesis: line {th['line']}. Ours: `{_command(run, d)}` "
          f"({run['wall_time_s']:.0f} s wall on {run['jobs']} processes; fix rate {tot['fix_rate']:.3f}, "
-         f"{tot['n']} fixes" + "".join(f"; {m} noise: fix rate {a['total']['fix_rate']:.3f}, {a['total']['n']} fixes"
+         f"{tot['n']} fixes" + "".join(f"; {m}: fix rate {a['total']['fix_rate']:.3f}, {a['total']['n']} fixes"
                                        for m, a in alts) + ").", ""]
     if alts:
         L += [NOISE_NOTE, "",
               "| total (cm) | thesis | ours, quadrant noise | verdict |"
-              + "".join(f" ours, {m} noise | verdict |" for m, _ in alts),
+              + "".join(f" ours, {m} | verdict |" for m, _ in alts),
               "|---|---|---|---|" + "---|---|" * len(alts)]
     else:
         L += ["| total (cm) | thesis | ours | verdict |", "|---|---|---|---|"]
@@ -288,7 +298,7 @@ def _section_table(key: str, th: dict, metrics: dict, run: dict, d: Path) -> lis
             ov2 = _stat(a["total"], c, s)
             row += f" {_f(ov2)} | {verdict(tv, ov2)} |"
         L.append(row)
-    L += ["", "Per point (thesis / ours" + "".join(f" / {m} noise" for m, _ in alts) + "), cm:", "",
+    L += ["", "Per point (thesis / ours" + "".join(f" / {m}" for m, _ in alts) + "), cm:", "",
           "| point | γ | abs mean x | abs mean y | abs mean z | std x | std y | std z |", "|---|---|---|---|---|---|---|---|"]
     ours_rows = {(p["label"], p["rotation_deg"][2]): p for p in res["points"]}
     alt_rows = [{(p["label"], p["rotation_deg"][2]): p for p in a["points"]} for _, a in alts]
@@ -305,8 +315,8 @@ def _section_table(key: str, th: dict, metrics: dict, run: dict, d: Path) -> lis
         L.append(f"| {row[0]} | {row[1]:g}° | " + " | ".join(cells) + " |")
     L.append("")
     L.append("Why: " + (WHY[_why_key(key, run)] if any(diffs) else "within tolerance."))
-    for m, _ in alts:
-        if f"noise_{m}_table" in WHY:
+    for m in NOISE_MODELS:
+        if f"noise_{m}_table" in WHY and noise_series("aoa", m) in metrics["results"]:
             L += ["", f"{m.capitalize()} noise: " + WHY[f"noise_{m}_table"]]
     L.append("")
     return L

@@ -8,7 +8,8 @@ each trial (a prior is tracking, not Monte Carlo).
 
 Reproducibility. The noise of trial k at (variant v, point p, rotation r) is frame k of a receiver whose
 seed is ``SeedSequence([seed, v, p, r])``; the beacon error of ``[estimator] beacon_sigma_m`` comes from
-``default_rng([seed, v, p, r, k, 7])``. Results are assembled by index, so they do not depend on
+``default_rng([seed, v, p, r, k, 7])``; a ratio copy (``[estimator] ratio`` lists) uses its base variant's
+``v``, so both readings see the same frames. Results are assembled by index, so they do not depend on
 ``--jobs`` or on how trials are split into tasks.
 
 Gains (``receiver.agc``). ``"settled"`` (default): the front end's gains are fixed per (point, rotation)
@@ -111,7 +112,8 @@ def _stages(v: int):
         scn: Scenario = _STATE["scn"]
         cell = scn.variants[v].cell
         intr_est = scn.receiver.estimator_intrinsics
-        st = (CorrelationStage(cell, ratio=scn.ratio), ImagePointStage(intr_est, scn.receiver.image_model),
+        ratio = scn.variants[v].ratio or scn.ratio
+        st = (CorrelationStage(cell, ratio=ratio), ImagePointStage(intr_est, scn.receiver.image_model),
               PoseStage(cell, scn.methods, h_ap_mm=intr_est.h_ap_mm))
         _STATE["stages"][v] = st
     return st
@@ -175,7 +177,8 @@ def _run_task(task):
     variant = scn.variants[v]
     rot_rad = tuple(math.radians(a) for a in scn.rotations_deg[r])
     traj = StaticPose(scn.points[p].position_m, rot_rad)
-    rseed = receiver_seed(seed, v, p, r)
+    sv = v if variant.seed_of is None else variant.seed_of   # a ratio copy sees its base variant's frames
+    rseed = receiver_seed(seed, sv, p, r)
     rid = "rx"
     frontend = dict(scn.receiver.frontend)
     rx = SimulatedReceiver(variant.cell, rid, traj, scn.receiver.intrinsics, world=_world_options(scn, variant),
@@ -195,7 +198,7 @@ def _run_task(task):
         peaks_msg, _, _ = corr.process(raw.to_proto())
         ip_msg = ips.process(peaks_msg)
         if scn.beacon_sigma_m > 0:
-            rng = np.random.default_rng([int(seed), v, p, r, k, 7])
+            rng = np.random.default_rng([int(seed), sv, p, r, k, 7])
             pose_stage.set_cell(_perturbed_cell(variant.cell, scn.beacon_index,
                                                 scn.beacon_sigma_m * rng.standard_normal(3)))
         else:

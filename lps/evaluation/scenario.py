@@ -56,7 +56,8 @@ A scenario is a TOML file (see ``deploy/scenarios/thesis-*.toml``)::
     beacon_sigma_m = 0.01             # Gaussian error on one beacon position known to the estimator
     beacon_index = 0                  # (drawn afresh in every trial)
     ratio = "peak"                    # correlation ratios at the peak lag (thesis) or "lobe" (least squares
-                                      # over the main lobe, lps.correlation.peaks)
+                                      # over the main lobe, lps.correlation.peaks); a list, e.g.
+                                      # ["peak", "lobe"], copies every variant as "<variant>+ratio-lobe"
 
     [coverage]                        # kind = "coverage" only (lps.qada.coverage.max_receiver_height)
     cases = [{ name = "a", side_mm = 7.8, criterion = "centre_ray" }, ...]
@@ -77,6 +78,7 @@ Examples
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -118,6 +120,8 @@ class Variant:
     cell_table: dict
     noise_model: str | None = None    # lps.world.simulator noise model; None: the receiver's first one
     snr_db: float | None = None       # None: the receiver's snr_db
+    ratio: str | None = None          # lps.correlation.peaks ratio reading; None: the scenario's
+    seed_of: int | None = None        # index of the variant whose seeds (frames) it reuses; None: its own
 
 
 @dataclass
@@ -413,7 +417,23 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
     _unknown(est, {"beacon_sigma_m", "beacon_index", "ratio"}, "estimator", source)
     from lps.correlation.peaks import RATIOS
 
-    ratio = _str(est.get("ratio", "peak"), "estimator.ratio", source, RATIOS)
+    ratios = est.get("ratio", "peak")
+    ratios = [ratios] if isinstance(ratios, str) else ratios
+    if not isinstance(ratios, list) or not ratios:
+        raise _err("estimator.ratio", f"expected one of {', '.join(RATIOS)} or a list of them, got {ratios!r}",
+                   source)
+    for i, r in enumerate(ratios):
+        _str(r, f"estimator.ratio[{i}]" if len(ratios) > 1 else "estimator.ratio", source, RATIOS)
+    if len(set(ratios)) != len(ratios):
+        raise _err("estimator.ratio", f"ratios must be unique, got {ratios!r}", source)
+    ratio = ratios[0]
+    base = list(variants)
+    for r in ratios[1:]:        # every variant again with the other ratio reading, on the same frames
+        for i, v in enumerate(base):
+            variants.append(dataclasses.replace(v, name=f"{v.name}+ratio-{r}" if v.name else f"ratio-{r}",
+                                                ratio=r, seed_of=i))
+    if len({v.name for v in variants}) != len(variants):
+        raise _err("estimator.ratio", "a variant name collides with a ratio variant name", source)
     sigma = float(_num(est.get("beacon_sigma_m", 0.0), "estimator.beacon_sigma_m", source, minimum=0.0))
     n_b = len(variants[0].cell.beacons)
     b_idx = int(_num(est.get("beacon_index", 0), "estimator.beacon_index", source, integer=True, minimum=0))
