@@ -176,16 +176,20 @@ WHY: dict[str, str] = {
     "noise_thesis_table": (
         "common noise reproduces the thesis' centre point (no x/y spread at P4, z spread kept); at P1 and P5, "
         "which we put on the symmetry lines x = 1 m and y = 1 m (the thesis gives no coordinates), it leaves no "
-        "spread across the line where the thesis has some, so its points are probably off those lines. In Table "
-        "3.5 (LS-1151, 3.4 m) the three spreads and the x, y biases are within 2x of the thesis'; the z bias "
-        "(about 2 cm against 0.77 cm) is not. It comes from the peak search of section 4.1, which reads each "
+        "spread across the line where the thesis has some, so its points are probably off those lines. At "
+        "z_t = 2 m (7.8 mm aperture) it brings our spreads from 2.6-18x the thesis' to 0.35-1.5x: radial noise does "
+        "not meet the non-linear ratios' flat centre. The Kasami biases depend on which codes go to which beacon "
+        "(the thesis does not say)."),
+    "noise_thesis_table-3.5": (
+        "In Table 3.5 (LS-1151, 3.4 m) the three spreads and the x, y biases are within 2x of the thesis'; the z "
+        "bias (about 2 cm against 0.77 cm) is not. It comes from the peak search of section 4.1, which reads each "
         "beacon's ratio at the lag of largest |s_i| - noise included - and so favours lags where the noise "
         "inflates s: the image points shrink and Eq. 4.56 puts the receiver low (lps.correlation.peaks). The "
         "least-squares ratio over the main lobe (columns \"lobe ratio\", the same frames) removes it: 0.71 cm, "
-        "every bias within 2x, while x std becomes 1.01 cm, 2.02x, within the Monte Carlo scatter of 2x. The thesis' own 0.77 cm is about the "
-        "Monte Carlo floor of its 50 trials (E|mean| = 0.8 x 6.2 / sqrt(50) = 0.70 cm). Under the same reading "
-        "the 6-DoF PnP errors of section 4.3.2 are decimetres (Fig. 4.26): no single reading of the noise "
-        "reproduces chapters 3 and 4."),
+        "every bias within 2x, while x std becomes 1.01 cm, 2.02x, within the Monte Carlo scatter of 2x. The "
+        "thesis' own 0.77 cm is about the Monte Carlo floor of its 50 trials (E|mean| = 0.8 x 6.2 / sqrt(50) = "
+        "0.70 cm). Under the same reading the 6-DoF PnP errors of section 4.3.2 are decimetres (Fig. 4.26): no "
+        "single reading of the noise reproduces chapters 3 and 4."),
     "noise_thesis_pnp": (
         "the thesis reading (common noise 12 dB stronger on v_sum than the quadrant model's) gives 6-DoF errors "
         "of the same size as the quadrant model: decimetres. The thesis' PnP figures need about 20 dB on v_sum "
@@ -318,6 +322,8 @@ def _section_table(key: str, th: dict, metrics: dict, run: dict, d: Path) -> lis
     for m in NOISE_MODELS:
         if f"noise_{m}_table" in WHY and noise_series("aoa", m) in metrics["results"]:
             L += ["", f"{m.capitalize()} noise: " + WHY[f"noise_{m}_table"]]
+            if f"noise_{m}_{key}" in WHY:
+                L += ["", WHY[f"noise_{m}_{key}"]]
     L.append("")
     return L
 
