@@ -165,7 +165,8 @@ def test_fig_3_10_order_kasami_255_worst_ls_1151_best():
     s = dataclasses.replace(s, points=pts, grid_shape=None)
     res = run_scenario(s, trials=6, seed=3, jobs=2, progress=False, keep_messages=False)
     tot = {k: v["total"] for k, v in compute_metrics(res)["results"].items()}
-    score = {k: t["x"]["p90_abs_cm"] + t["y"]["p90_abs_cm"] for k, t in tot.items()}
+    # the thesis' Fig. 3.10 is "the CDF of the absolute position error for the three coordinates"
+    score = {k: t["x"]["p90_abs_cm"] + t["y"]["p90_abs_cm"] + t["z"]["p90_abs_cm"] for k, t in tot.items()}
     assert max(score, key=score.get) == "aoa@kasami-255"
     assert min(score, key=score.get) == "aoa@ls-1151"
 

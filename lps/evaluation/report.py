@@ -80,7 +80,8 @@ THESIS: dict[str, dict] = {
         ("aoa@kasami-1023", "x", "p90_abs_cm", 10.0, "=", 950), ("aoa@kasami-1023", "y", "p90_abs_cm", 10.0, "=", 950),
         ("aoa@kasami-1023", "z", "p90_abs_cm", 40.0, "=", 950), ("aoa@ls-1151", "x", "p90_abs_cm", 3.0, "<", 950),
         ("aoa@ls-1151", "y", "p90_abs_cm", 3.0, "<", 950)],
-        order=("Kasami-255 worst, LS-1151 best", "aoa@kasami-255", "aoa@ls-1151")),
+        order=("Kasami-255 worst, LS-1151 best", "aoa@kasami-255", "aoa@ls-1151"),
+        order_coords=("x", "y", "z")),   # "the CDF of the absolute position error for the three coordinates"
     "fig-3.13": dict(title="Fig. 3.13 (LS-1151 shifts 3, 4, 10, 12, 15)", line=973, claims=[
         (f"aoa@shift-{s}", c, "p90_abs_cm", 2.0, "=", 973) for s in (3, 4, 10, 12, 15) for c in ("x", "y")],
         best=("shift 10 best", "aoa@shift-10")),
@@ -374,13 +375,14 @@ def _section_fig(key: str, th: dict, metrics: dict, run: dict, d: Path) -> list[
     for what in ("order", "best"):
         if what in th:
             text, *names = th[what]
-            p90 = {s: _mean_p90(results[s]["total"]) for s in results
+            coords = th.get("order_coords", ("x", "y"))
+            p90 = {s: _mean_p90(results[s]["total"], coords) for s in results
                    if "x" in results[s]["total"] and not _is_noise_variant(s)}
             if not p90:
                 continue
             worst, best = max(p90, key=p90.get), min(p90, key=p90.get)
             ok = (what == "order" and worst == names[0] and best == names[1]) or (what == "best" and best == names[0])
-            L += [f"Thesis: {text}. Ours (mean of the x/y p90): worst {worst}, best {best} — "
+            L += [f"Thesis: {text}. Ours (mean of the {'/'.join(coords)} p90): worst {worst}, best {best} — "
                   f"{'reproduced' if ok else 'not reproduced'}.", ""]
             diffs.append(not ok)
     L.append("Why: " + (WHY[_why_key(key, run)] if any(diffs) else "within tolerance."))
@@ -394,8 +396,8 @@ def _section_fig(key: str, th: dict, metrics: dict, run: dict, d: Path) -> list[
     return L
 
 
-def _mean_p90(tot: dict) -> float:
-    return 0.5 * (tot["x"]["p90_abs_cm"] + tot["y"]["p90_abs_cm"])
+def _mean_p90(tot: dict, coords=("x", "y")) -> float:
+    return float(sum(tot[c]["p90_abs_cm"] for c in coords) / len(coords))
 
 
 def render_report(dirs: list[Path]) -> str:
