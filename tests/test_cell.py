@@ -226,10 +226,10 @@ def test_equality_sees_positions_and_codes():
 
 def test_target_beacons_round_trip_and_are_marked_from_the_targets_table():
     """Beacon.target_id (centralized LPS): set from [targets.<t>] beacons, kept through lps.v1.CellConfig."""
+    from pathlib import Path
+
     from lps.centralized.world import mark_target_beacons, targets_from_config
     from lps.config import load_deployment
-
-    from pathlib import Path
 
     dep = load_deployment(Path(__file__).resolve().parents[1] / "deploy" / "centralized.toml")
     cell = CellConfig.from_dict(dep.table("cell"))

@@ -77,66 +77,48 @@ class Tally:
     errors_3d: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     truth: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)
     pending: dict[tuple[str, int], list[tuple[str, np.ndarray]]] = field(default_factory=lambda: defaultdict(list))
-    # centralized LPS: per (target, frame_seq), from lps/v1/target/<target>/truth
-    target_truth: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)
-    target_pending: dict[tuple[str, int], list[tuple[str, np.ndarray]]] = field(
-        default_factory=lambda: defaultdict(list))
     fix_times: deque = field(default_factory=lambda: deque(maxlen=2000))
     last_error: dict[str, float] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
-    def on_truth(self, msg: pb.GroundTruth) -> None:
-        k = (msg.frame.receiver_id, msg.frame.frame_seq)
+    # Truth and fixes meet on a key: (receiver_id, frame_seq) for receivers, ("target:<t>", frame_seq) for
+    # centralized targets; whichever arrives second scores the pair.
+    def _add_truth(self, k, msg: pb.GroundTruth) -> None:
         t = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
         with self.lock:
             self.truth[k] = t
-            for method, pos in self.pending.pop(k, []):
-                self._score(method, pos, t)
+            for name, pos in self.pending.pop(k, []):
+                self._score(name, pos, t)
             if len(self.truth) > 5000:
                 for old in sorted(self.truth)[:1000]:
                     self.truth.pop(old, None)
 
-    def on_fix(self, msg: pb.Fix) -> None:
+    def _add_fix(self, name: str, k, msg: pb.Fix) -> None:
         with self.lock:
-            if msg.status in (pb.FIX_OK, pb.FIX_AMBIGUOUS):
-                self.fixes[msg.method] += 1
-                self.fix_times.append(time.monotonic())
-                pos = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
-                k = (msg.frame.receiver_id, msg.frame.frame_seq)
-                if k in self.truth:
-                    self._score(msg.method, pos, self.truth[k])
-                else:
-                    self.pending[k].append((msg.method, pos))
-            else:
-                self.no_fix[msg.method] += 1
+            if msg.status not in (pb.FIX_OK, pb.FIX_AMBIGUOUS):
+                self.no_fix[name] += 1
+                return
+            self.fixes[name] += 1
+            self.fix_times.append(time.monotonic())
+            pos = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
+            if k in self.truth:
+                self._score(name, pos, self.truth[k])
+            elif len(self.pending) < 5000:        # a source without truth (hardware) never scores
+                self.pending[k].append((name, pos))
+
+    def on_truth(self, msg: pb.GroundTruth) -> None:
+        self._add_truth((msg.frame.receiver_id, msg.frame.frame_seq), msg)
+
+    def on_fix(self, msg: pb.Fix) -> None:
+        self._add_fix(msg.method, (msg.frame.receiver_id, msg.frame.frame_seq), msg)
 
     def on_target_truth(self, target: str, msg: pb.GroundTruth) -> None:
-        k = (target, msg.frame.frame_seq)
-        t = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
-        with self.lock:
-            self.target_truth[k] = t
-            for name, pos in self.target_pending.pop(k, []):
-                self._score(name, pos, t)
-            if len(self.target_truth) > 5000:
-                for old in sorted(self.target_truth)[:1000]:
-                    self.target_truth.pop(old, None)
+        self._add_truth((f"target:{target}", msg.frame.frame_seq), msg)
 
     def on_target_fix(self, msg: pb.Fix) -> None:
         """A centralized target fix: counted, and scored against the target's truth, as ``<target>:<method>``."""
         target = msg.target_id or "target"
-        name = f"{target}:{msg.method}"
-        with self.lock:
-            if msg.status in (pb.FIX_OK, pb.FIX_AMBIGUOUS):
-                self.fixes[name] += 1
-                self.fix_times.append(time.monotonic())
-                pos = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
-                k = (target, msg.frame.frame_seq)
-                if k in self.target_truth:
-                    self._score(name, pos, self.target_truth[k])
-                elif len(self.target_pending) < 5000:       # a target without truth (hardware) never scores
-                    self.target_pending[k].append((name, pos))
-            else:
-                self.no_fix[name] += 1
+        self._add_fix(f"{target}:{msg.method}", (f"target:{target}", msg.frame.frame_seq), msg)
 
     def on_fused(self, msg: pb.FusedFix) -> None:
         """A fused fix counts as method ``fused`` (scored against its receiver's truth like a Fix)."""

@@ -26,9 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
-from scipy.stats import chi2
-
 from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
 
 from lps.conventions import euler_from_rotation, project, rotation_from_euler, wrap_angle
 from lps.errors import LpsError
