@@ -13,7 +13,6 @@ from lps.beacons.cell import CellConfig
 from lps.bus import keys
 from lps.bus.service import Service, service_main
 from lps.config import reject_unknown, take
-from lps.errors import ConfigError
 from lps.msg import pb
 from lps.pipeline import CorrelationStage, copy_frame
 from services._common import cell_id, fetch_cell
@@ -37,11 +36,9 @@ class CorrelationService(Service):
         for k in ("min_snr_db", "min_psr_db"):
             if k in t:
                 self.options[k] = take(t, k, float, where="correlation")
-        from lps.correlation.peaks import RATIOS
+        from lps.correlation.peaks import check_ratio
 
-        self.options["ratio"] = take(t, "ratio", str, "peak", where="correlation")
-        if self.options["ratio"] not in RATIOS:
-            raise ConfigError("correlation.ratio", f"expected one of {', '.join(RATIOS)}, got {self.options['ratio']!r}")
+        self.options["ratio"] = check_ratio(take(t, "ratio", str, "peak", where="correlation"))
         self.options["lobe_halfwidth"] = take(t, "lobe_halfwidth", int, 2, where="correlation")
         self.stage = CorrelationStage(fetch_cell(self), **self.options)
         self.subscribe(keys.raw(self.instance), pb.RawFrame, self.on_raw)

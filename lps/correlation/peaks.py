@@ -81,7 +81,8 @@ import numpy as np
 from lps.correlation.bank import CHANNELS, CorrelationResult
 from lps.errors import ConfigError
 
-__all__ = ["DB_CAP", "PSR_THRESHOLD_DB", "RATIOS", "SNR_THRESHOLD_DB", "BeaconPeakData", "detect", "noise_covariance"]
+__all__ = ["DB_CAP", "PSR_THRESHOLD_DB", "RATIOS", "SNR_THRESHOLD_DB", "BeaconPeakData", "check_ratio", "detect",
+           "noise_covariance"]
 
 DB_CAP = 200.0
 SNR_THRESHOLD_DB = 12.0   # ~4σ: below 1e-3 false alarms per beacon over ~70 correlated noise lags
@@ -192,6 +193,13 @@ def noise_covariance(result: CorrelationResult, peak_index=None, side=None) -> t
     return (z @ z.T) / count, count
 
 
+def check_ratio(ratio) -> str:
+    """``ratio`` if it is one of :data:`RATIOS`, else ConfigError naming ``correlation.ratio``."""
+    if ratio not in RATIOS:
+        raise ConfigError("correlation.ratio", f"expected one of {', '.join(RATIOS)}, got {ratio!r}")
+    return ratio
+
+
 def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_halfwidth: int | None = None,
            saturated=None, snr_threshold_db: float = SNR_THRESHOLD_DB,
            psr_threshold_db: float = PSR_THRESHOLD_DB, reject_saturated: bool = True,
@@ -240,8 +248,7 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
     >>> a.detected, a.lag_samples, round(a.p_x, 2), round(a.p_y, 2), b.detected
     (True, 10, 0.2, -0.1, False)
     """
-    if ratio not in RATIOS:
-        raise ConfigError("correlation.ratio", f"expected one of {', '.join(RATIOS)}, got {ratio!r}")
+    check_ratio(ratio)
     if isinstance(lobe_halfwidth, bool) or not isinstance(lobe_halfwidth, (int, np.integer)) \
             or not 1 <= lobe_halfwidth < result.samples_per_chip:
         raise ConfigError("correlation.lobe_halfwidth", f"expected an integer in [1, {result.samples_per_chip - 1}] "
