@@ -235,6 +235,19 @@ def _str(v, key, source, choices=None) -> str:
     return v
 
 
+def _choice_list(v, key, source, choices, index_single: bool = True) -> list:
+    """One of ``choices`` or a non-empty list of distinct ones, as a list; errors name ``key`` (``key[i]``
+    for an element; a single value is ``key[0]`` unless ``index_single`` is False)."""
+    items = [v] if isinstance(v, str) else v
+    if not isinstance(items, list) or not items:
+        raise _err(key, f"expected one of {', '.join(choices)} or a list of them, got {v!r}", source)
+    for i, x in enumerate(items):
+        _str(x, f"{key}[{i}]" if index_single or len(items) > 1 else key, source, choices)
+    if len(set(items)) != len(items):
+        raise _err(key, f"values must be unique, got {items!r}", source)
+    return items
+
+
 def _cell(table: dict, key: str, source) -> CellConfig:
     try:
         return CellConfig.from_dict(table)
@@ -368,16 +381,7 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
         snr = float(_num(snr, "receiver.snr_db", source))
     from lps.world.simulator import NOISE_MODELS
 
-    models = rc.get("noise_model", "quadrant")
-    if isinstance(models, str):
-        models = [models]
-    if not isinstance(models, list) or not models:
-        raise _err("receiver.noise_model", f"expected one of {', '.join(NOISE_MODELS)} or a list of them, "
-                                           f"got {models!r}", source)
-    for i, m in enumerate(models):
-        _str(m, f"receiver.noise_model[{i}]", source, NOISE_MODELS)
-    if len(set(models)) != len(models):
-        raise _err("receiver.noise_model", f"models must be unique, got {models!r}", source)
+    models = _choice_list(rc.get("noise_model", "quadrant"), "receiver.noise_model", source, NOISE_MODELS)
     base = [v for v in variants if v.noise_model is None and v.snr_db is None]
     for m in models[1:]:        # every cell variant again under each further noise model (appended:
         for v in base:          # the first model's variants keep their indices, hence their seeds)
@@ -417,15 +421,7 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
     _unknown(est, {"beacon_sigma_m", "beacon_index", "ratio"}, "estimator", source)
     from lps.correlation.peaks import RATIOS
 
-    ratios = est.get("ratio", "peak")
-    ratios = [ratios] if isinstance(ratios, str) else ratios
-    if not isinstance(ratios, list) or not ratios:
-        raise _err("estimator.ratio", f"expected one of {', '.join(RATIOS)} or a list of them, got {ratios!r}",
-                   source)
-    for i, r in enumerate(ratios):
-        _str(r, f"estimator.ratio[{i}]" if len(ratios) > 1 else "estimator.ratio", source, RATIOS)
-    if len(set(ratios)) != len(ratios):
-        raise _err("estimator.ratio", f"ratios must be unique, got {ratios!r}", source)
+    ratios = _choice_list(est.get("ratio", "peak"), "estimator.ratio", source, RATIOS, index_single=False)
     ratio = ratios[0]
     base = list(variants)
     for r in ratios[1:]:        # every variant again with the other ratio reading, on the same frames
