@@ -60,22 +60,41 @@ class CorrelationStage:
         return out, result, peaks
 
 
-class ImagePointStage:
-    """CorrelationPeaks → ImagePoints (thesis §4.2: Eq. 4.39 or the non-linear estimate of §4.2.1)."""
+_IP_CODES = {"": pb.IMAGE_POINT_USED, "not_detected": pb.IMAGE_POINT_NOT_DETECTED, "saturated": pb.IMAGE_POINT_SATURATED,
+             "outside_fov": pb.IMAGE_POINT_OUTSIDE_FOV, "ratio_out_of_range": pb.IMAGE_POINT_RATIO_OUT_OF_RANGE,
+             "not_converged": pb.IMAGE_POINT_NOT_CONVERGED, "not_finite": pb.IMAGE_POINT_NOT_FINITE}
 
-    def __init__(self, intrinsics, model: str = "auto", calibration_method: str = "nominal"):
+
+class ImagePointStage:
+    """CorrelationPeaks → ImagePoints (thesis §4.2: Eq. 4.39 or the non-linear estimate of §4.2.1).
+
+    Every point says whether it is used and why not (``ImagePoint.code``, and ``reason`` starting with
+    the code): ``not_detected``, ``saturated`` (a clipped channel), or the field-of-view gate of
+    ``lps.image_points`` (``outside_fov``, ``ratio_out_of_range``, ...). ``gate_alpha`` sets that gate's
+    ``k`` (``lps.image_points.gate_k``).
+    """
+
+    def __init__(self, intrinsics, model: str = "auto", calibration_method: str = "nominal",
+                 gate_alpha: float | None = None):
+        from lps.image_points import GATE_ALPHA, gate_k
+
         self.intr = intrinsics
         self.model = model
         self.intr_msg = intrinsics.to_proto()
         self.calibration_method = calibration_method
+        self.gate_alpha = GATE_ALPHA if gate_alpha is None else float(gate_alpha)
+        gate_k(self.gate_alpha)            # a bad value fails here, naming the key
 
     @property
     def nonlinear(self) -> bool:
-        """True when this stage solves the non-linear model (section 4.2.1) and so needs ratio tables."""
-        return self.model == "nonlinear" or (self.model == "auto" and not self.intr.is_linear)
+        """True when this stage may solve the non-linear model (section 4.2.1) and so needs ratio tables
+        (``auto`` falls back to it per point outside the linear region)."""
+        from lps.image_points import nonlinear_fallback
+
+        return nonlinear_fallback(self.intr, self.model)
 
     def warm(self) -> None:
-        """Build the ratio tables of a non-linear aperture now (~1-2 s), not at the first frame."""
+        """Build the ratio tables now (~1-2 s), not at the first frame that needs them."""
         if self.nonlinear:
             from lps.qada.geometry import ratio_tables
 
@@ -93,19 +112,23 @@ class ImagePointStage:
         cov_p = np.array([[[pk.sigma_p_x ** 2, pk.cov_p_xy], [pk.cov_p_xy, pk.sigma_p_y ** 2]] for pk in msg.peaks])
         detected = np.array([pk.detected for pk in msg.peaks]) & np.all(np.isfinite(p), axis=1)
         est = estimate_image_points(np.where(detected[:, None], p, 0.0), self.intr, model=self.model,
-                                    cov_p=np.where(np.isfinite(cov_p), cov_p, 0.0))
+                                    cov_p=np.where(detected[:, None, None], cov_p, 0.0), gate_alpha=self.gate_alpha)
         out.model = getattr(est, "model", self.model)
         for i, pk in enumerate(msg.peaks):
             ip = out.points.add(beacon_id=pk.beacon_id, p_x=pk.p_x, p_y=pk.p_y)
             if not detected[i]:
-                ip.valid, ip.reason = False, f"not detected: {pk.reason or 'non-finite ratio'}"
+                code = "saturated" if pk.saturated and "saturated" in pk.reason else "not_detected"
+                ip.valid, ip.reason = False, f"{code}: {pk.reason or 'non-finite ratio'}"
             elif not est.valid[i]:
+                code = est.codes[i]
                 ip.valid, ip.reason = False, est.reasons[i]
             else:
-                ip.valid = True
+                code = ""
+                ip.valid, ip.model = True, est.models[i]
                 ip.x_mm, ip.y_mm = float(est.u_mm[i, 0]), float(est.u_mm[i, 1])
                 c = est.cov_mm2[i]
                 ip.cov_xx_mm2, ip.cov_xy_mm2, ip.cov_yy_mm2 = float(c[0, 0]), float(c[0, 1]), float(c[1, 1])
+            ip.code = _IP_CODES.get(code, pb.IMAGE_POINT_CODE_UNSPECIFIED)
         return out
 
 

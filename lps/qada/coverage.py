@@ -16,6 +16,11 @@ A level receiver (``R = Rz(yaw)``) at floor point (x, y) and height z receives b
      restrictive case, Fig. 4.6.b; only possible for ``l < r sqrt(2)``).
    * ``"centre_ray"``: only the ray through the aperture centre must land on the photodiode,
      ``|s| < r`` (the thesis' general case, Fig. 4.6.a).
+   * ``"linear"``: the spot centre is inside the linear model's region (Eq. 4.23,
+     ``geometry.linear_half_width_mm``).
+
+   ``"all_quadrants"`` and ``"linear"`` are ``geometry.in_field_of_view`` ("nonlinear" / "linear"), the
+   gate the estimator (``lps.image_points``) and the simulator's truth (``lps.world``) use.
 
 Moving the receiver up shrinks ``bz - z``, so the incidence angles grow and the spots move out
 from the photodiode centre: that, not the beam, is what limits the height for the Table 3.1 cell
@@ -33,11 +38,11 @@ import numpy as np
 from lps.constants import IR_LED_BEAM_ANGLE_DEG
 from lps.conventions import rot_z
 from lps.errors import ConfigError
-from lps.qada.geometry import Intrinsics, lights_all_quadrants, spot_centre_from_image_point, spot_inside_disc
+from lps.qada.geometry import Intrinsics, in_field_of_view, spot_centre_from_image_point, spot_inside_disc
 
 __all__ = ["CRITERIA", "CoverageMap", "coverage_map_png", "max_receiver_height", "received"]
 
-CRITERIA = ("all_quadrants", "inside_disc", "centre_ray")
+CRITERIA = ("all_quadrants", "inside_disc", "centre_ray", "linear")
 
 
 @dataclass
@@ -73,7 +78,7 @@ def received(beacons_m, positions_m, intr: Intrinsics, beam_angle_deg: float = I
     if criterion == "centre_ray":
         ok = np.einsum("ni,ni->n", s, s) < intr.radius_mm**2
     else:
-        ok = lights_all_quadrants(s, intr.side_mm, intr.delta_rad)
+        ok = in_field_of_view(s, intr, "linear" if criterion == "linear" else "nonlinear")
         if criterion == "inside_disc":
             ok &= spot_inside_disc(s, intr.side_mm, intr.radius_mm, intr.delta_rad)
     return above & in_beam & ok.reshape(above.shape)

@@ -34,6 +34,18 @@ Validity
     "All quadrants must be illuminated" (section 4.2): that holds exactly when the photodiode
     centre lies strictly inside the spot square (``lights_all_quadrants``); otherwise at least one
     quadrant is dark and the image point cannot be estimated.
+Field of view (``in_field_of_view``, the one gate of the simulator's truth, the coverage maps and
+    the estimators)
+    Where the measured ratios determine the spot centre, per aperture model. ``"linear"``: the
+    largest square ``|s_x|, |s_y| < a`` inside the linear region (``linear_half_width_mm``:
+    ``a = min((l/2)(cos δ − |sin δ|), a_disc)``, ``a_disc`` the half-width at which a spot corner
+    reaches the disc rim — for ``l <= r/sqrt(2)`` and δ = 0 that is ``a = l/2``, where the spot
+    stops straddling the centre and the ratio saturates at ±1). ``"nonlinear"``: the region where
+    all quadrants are lit (the ratio tables' informative domain; beyond it a ratio is saturated and
+    says nothing about how far the spot went). With a spot covariance and ``k`` the region is
+    shrunk by ``k`` standard deviations per axis (in the region's own axes), so that a point whose
+    ±kσ ellipse reaches the saturated region is refused: a ratio measured near saturation is
+    ambiguous.
 
 Area computation
 ----------------
@@ -59,9 +71,12 @@ __all__ = [
     "Intrinsics",
     "RatioTables",
     "image_point_from_spot_centre",
+    "FOV_MODELS",
+    "in_field_of_view",
     "in_linear_region",
     "lights_all_quadrants",
     "linear_gain_mm",
+    "linear_half_width_mm",
     "mixing_matrix",
     "quadrant_areas",
     "ratio_tables",
@@ -261,6 +276,78 @@ def in_linear_region(spot_centre_mm, side_mm: float, radius_mm: float, delta_rad
     s = _as_points(spot_centre_mm, "spot_centre_mm")
     lim = 0.5 * side_mm * (math.cos(delta_rad) - abs(math.sin(delta_rad)))
     return np.all(np.abs(s) <= lim, axis=1) & spot_inside_disc(s, side_mm, radius_mm, delta_rad)
+
+
+FOV_MODELS = ("linear", "nonlinear")
+
+
+def linear_half_width_mm(intr: Intrinsics) -> float:
+    """Half-width ``a`` of the largest square ``|s_x|, |s_y| <= a`` where Eq. 4.23 holds exactly.
+
+    Two conditions (``in_linear_region``): each photodiode axis cuts two opposite sides of the spot,
+    ``|s_i| <= (l/2)(cos δ − |sin δ|)``; and the whole spot lies on the disc. For the second, a spot
+    corner at offset ``c`` from the spot centre stays inside the disc for every ``|s_i| <= a`` iff
+    ``(a + |c_x|)^2 + (a + |c_y|)^2 <= r^2`` (the worst corner of the square), i.e.
+    ``a <= (−(|c_x| + |c_y|) + sqrt((|c_x| + |c_y|)^2 − 2(|c|^2 − r^2))) / 2``, the minimum over the
+    four corners. No tuned constant: it is the geometry's.
+
+    Examples
+    --------
+    >>> linear_half_width_mm(Intrinsics(side_mm=2.75))          # l <= r / sqrt(2): the straddle limit l/2
+    1.375
+    >>> round(linear_half_width_mm(Intrinsics(side_mm=4.0)), 4)  # larger: the disc cuts first
+    0.7577
+    """
+    d, l, r = intr.delta_rad, intr.side_mm, intr.radius_mm
+    straddle = 0.5 * l * (math.cos(d) - abs(math.sin(d)))
+    h = 0.5 * l
+    corners = np.array([[h, h], [-h, h], [-h, -h], [h, -h]]) @ _rot(d).T
+    A = np.abs(corners).sum(axis=1)
+    c2 = np.einsum("ki,ki->k", corners, corners)
+    disc = A * A - 2.0 * (c2 - r * r)
+    a_disc = float(np.min(np.where(disc >= 0.0, 0.5 * (-A + np.sqrt(np.maximum(disc, 0.0))), -np.inf)))
+    return max(min(straddle, a_disc), 0.0)
+
+
+def in_field_of_view(spot_centre_mm, intr: Intrinsics, model: str = "nonlinear", cov_s_mm2=None,
+                     k: float = 0.0) -> np.ndarray:
+    """(N,) bool: the spot centre lies where ``model``'s ratios determine it (module notes).
+
+    Parameters
+    ----------
+    spot_centre_mm : (N, 2) spot centres ``s`` on the photodiode.
+    intr : the receiver.
+    model : ``"linear"`` (strictly inside the square of ``linear_half_width_mm``) or ``"nonlinear"``
+        (all four quadrants lit: ``lights_all_quadrants``).
+    cov_s_mm2 : optional (N, 2, 2) covariance of ``s``; with ``k`` > 0 the region shrinks by ``k``
+        standard deviations along each of its own axes (photodiode axes for the linear square, the
+        spot's axes, rotated by δ, for the lit region).
+    k : number of standard deviations (e.g. from a chi-square quantile).
+
+    Examples
+    --------
+    >>> intr = Intrinsics(side_mm=2.75)
+    >>> in_field_of_view([[1.3, 0.0], [1.4, 0.0]], intr, "linear").tolist()
+    [True, False]
+    >>> in_field_of_view([[1.3, 0.0]], intr, "linear", cov_s_mm2=[np.eye(2) * 0.02**2], k=4.0).tolist()
+    [False]
+    """
+    if model not in FOV_MODELS:
+        raise LpsError(f"in_field_of_view: model must be one of {', '.join(FOV_MODELS)}, got {model!r}")
+    s = _as_points(spot_centre_mm, "spot_centre_mm")
+    if model == "linear":
+        local, limit, R = s, linear_half_width_mm(intr), None
+    else:
+        R = _rot(intr.delta_rad)
+        local, limit = s @ R, 0.5 * intr.side_mm          # the spot centre in the spot's own axes
+    margin = np.zeros_like(local)
+    if cov_s_mm2 is not None and k > 0.0:
+        C = np.asarray(cov_s_mm2, dtype=float).reshape(s.shape[0], 2, 2)
+        if R is not None:
+            C = R.T @ C @ R
+        var = np.diagonal(C, axis1=1, axis2=2)
+        margin = float(k) * np.sqrt(np.where(np.isfinite(var), np.maximum(var, 0.0), np.inf))
+    return np.all(np.abs(local) + margin < limit, axis=1)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -83,7 +83,7 @@ from lps import constants as C
 from lps.beacons.emission import cell_emission
 from lps.conventions import project
 from lps.errors import ConfigError
-from lps.qada.geometry import Intrinsics, quadrant_areas, spot_centre_from_image_point
+from lps.qada.geometry import Intrinsics, in_field_of_view, quadrant_areas, spot_centre_from_image_point
 from lps.world.channel import (
     LED_CONES,
     Ambient,
@@ -116,7 +116,7 @@ class BeaconSignals:
     reflected_v: np.ndarray      # (K, 4) first-reflection amplitudes (zeros without reflections)
     image_points_mm: np.ndarray  # (K, 2) ideal image points; 0 where the beacon is behind the receiver
     in_front: np.ndarray         # (K,) beacon in front of the aperture (Z_r > 0)
-    visible: np.ndarray          # (K,) its direct light reaches the photodiode
+    visible: np.ndarray          # (K,) lit, and in the field of view (geometry.in_field_of_view)
     los_gain: np.ndarray         # (K,) H_i
     spot_centres_mm: np.ndarray  # (K, 2) spot centres (0 where not in front)
     dc_current_a: float = 0.0    # beacons' mean photocurrent per quadrant (shot noise)
@@ -307,7 +307,7 @@ class OpticalWorld:
                                                p.normals[idx], p.areas_m2[idx], p.reflectance[idx], t, R[:, 2],
                                                self.area_m2, self.beam_deg, o.led_cone)
                     refl = scale[:, None] * (dH @ pf[lit])
-        visible = in_front & (H > 0) & (frac.sum(axis=1) > 0)
+        visible = in_front & (H > 0) & (frac.sum(axis=1) > 0) & in_field_of_view(s, intr)
         dc = float((self.resp * self.power_w * H * frac.sum(axis=1)).sum() / 4.0)
         for a in (los, refl, u0, in_front, visible, H, s):
             a.setflags(write=False)        # shared through the pose cache
