@@ -26,15 +26,33 @@ def copy_frame(dst: pb.FrameRef, src: pb.FrameRef) -> None:
 
 
 class CorrelationStage:
-    """RawFrame → CorrelationPeaks (thesis §4.1, Eqs. 4.3-4.4)."""
+    """RawFrame → CorrelationPeaks (thesis §4.1, Eqs. 4.3-4.4).
 
-    def __init__(self, cell: CellConfig, search_halfwidth: int | None = None, **detect_kwargs):
+    ``mai="joint"`` (default, every code family): the beacons' amplitudes are estimated jointly over their
+    detected lags, cancelling the multiple-access interference (``lps.correlation.peaks``); ``"none"``: the
+    thesis' single-code reading. The joint model needs the receiver's band-pass: ``frontend`` (a
+    ``FrontEndOptions`` or its TOML table; default the nominal 2-75 kHz band-pass at the cell's sample rate).
+    Other keywords go to ``lps.correlation.detect`` (``ratio``, ``lobe_halfwidth``, thresholds).
+    """
+
+    def __init__(self, cell: CellConfig, search_halfwidth: int | None = None, mai: str = "joint", frontend=None,
+                 **detect_kwargs):
+        from lps.acquisition.frontend import FrontEndOptions, bandpass_sos
         from lps.correlation import CorrelationBank
+        from lps.correlation.peaks import check_mai
 
         self.cell = cell
-        self.detect_kwargs = detect_kwargs
+        self.mai = check_mai(mai)
+        self.detect_kwargs = dict(detect_kwargs, mai=self.mai)
+        if frontend is None or isinstance(frontend, dict):
+            frontend = FrontEndOptions.from_dict({"sample_rate_hz": float(cell.carrier.sample_rate_hz),
+                                                  **(frontend or {})})
+        sos = (bandpass_sos(frontend.low_hz, frontend.high_hz, frontend.sample_rate_hz, frontend.filter_order)
+               if frontend.bandpass else None)
         self.bank = CorrelationBank(cell.waveforms(), cell.frame_samples, expected_lags=cell.expected_lags(),
-                                    search_halfwidth=search_halfwidth)
+                                    search_halfwidth=search_halfwidth, template_sos=sos)
+        if self.mai == "joint":
+            self.bank.crosstalk()          # built now (~50 ms), not at the first frame
         self.last_ms = 0.0
 
     def process(self, msg: pb.RawFrame):

@@ -29,8 +29,8 @@ class CorrelationService(Service):
 
     def setup(self) -> None:
         t = self.deployment.table("correlation")
-        reject_unknown(t, {"trace_rate_hz", "search_halfwidth", "min_snr_db", "min_psr_db", "ratio", "lobe_halfwidth"},
-                       "correlation")
+        reject_unknown(t, {"trace_rate_hz", "search_halfwidth", "min_snr_db", "min_psr_db", "ratio", "lobe_halfwidth",
+                           "mai"}, "correlation")
         self.trace_period_s = 1.0 / take(t, "trace_rate_hz", float, 2.0, where="correlation")
         self.options = {"search_halfwidth": take(t, "search_halfwidth", int, None, where="correlation")}
         for k in ("min_snr_db", "min_psr_db"):
@@ -40,6 +40,7 @@ class CorrelationService(Service):
 
         self.options["ratio"] = check_ratio(take(t, "ratio", str, "peak", where="correlation"))
         self.options["lobe_halfwidth"] = take(t, "lobe_halfwidth", int, 2, where="correlation")
+        self.options["mai"] = take(t, "mai", str, "joint", where="correlation")
         self.stage = CorrelationStage(fetch_cell(self), **self.options)
         self.subscribe(keys.raw(self.instance), pb.RawFrame, self.on_raw)
         self.subscribe(keys.cell_config(cell_id(self)), pb.CellConfig, self.on_cell)

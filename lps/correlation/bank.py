@@ -43,7 +43,7 @@ Examples
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.fft
@@ -51,7 +51,7 @@ from numpy.lib.stride_tricks import as_strided
 
 from lps.errors import ConfigError, DecodeError
 
-__all__ = ["CHANNELS", "METHODS", "CorrelationBank", "CorrelationResult", "factor_waveforms"]
+__all__ = ["CHANNELS", "METHODS", "CorrelationBank", "CorrelationResult", "Crosstalk", "factor_waveforms"]
 
 CHANNELS = ("v_sum", "v_LR", "v_BT")
 METHODS = ("auto", "direct", "fft")
@@ -91,6 +91,11 @@ class CorrelationResult:
     expected_lags: np.ndarray | None = None
     search_halfwidth: int | None = None
     method: str = "fft"
+    bank: CorrelationBank | None = field(default=None, repr=False, compare=False)
+
+    def crosstalk(self) -> Crosstalk | None:
+        """The bank's template cross-correlations (MAI model), or None without a bank."""
+        return None if self.bank is None else self.bank.crosstalk()
 
     @property
     def s(self) -> np.ndarray:
@@ -214,6 +219,11 @@ class CorrelationBank:
         ``scipy.signal.correlate(mode="full")``).
     samples_per_chip : int, optional
         Main-lobe width; by default the largest factorisation block with ≥ 2 chips (N_c·M for BPSK).
+    template_sos : (n_sections, 6) array, optional
+        The receiver's band-pass as second-order sections (``lps.acquisition.frontend.bandpass_sos``):
+        what every received waveform went through before the ADC. Used only by ``crosstalk()``, the
+        model of the multiple-access interference (``lps.correlation.peaks``, ``mai="joint"``); None:
+        the received waveforms are the emitted ones.
 
     Raises
     ------
@@ -223,7 +233,7 @@ class CorrelationBank:
 
     def __init__(self, waveforms, n_samples: int, expected_lags=None, search_halfwidth: int | None = None,
                  dtype=np.float32, method: str = "auto", lag_range: tuple[int, int] | None = None,
-                 samples_per_chip: int | None = None):
+                 samples_per_chip: int | None = None, template_sos=None):
         w = np.asarray(waveforms, dtype=np.float64)
         if w.ndim == 1:
             w = w[None, :]
@@ -306,6 +316,13 @@ class CorrelationBank:
         self.method = method if method != "auto" else min(self.cost, key=self.cost.get)
         self._wspec = None
         self._waveforms = w
+        if template_sos is not None:
+            template_sos = np.asarray(template_sos, dtype=np.float64)
+            if template_sos.ndim != 2 or template_sos.shape[1] != 6 or not np.all(np.isfinite(template_sos)):
+                raise ConfigError("template_sos", f"expected finite (n_sections, 6) second-order sections, "
+                                                  f"got shape {template_sos.shape}")
+        self.template_sos = template_sos
+        self._crosstalk = None
         if self.method == "fft":
             self._build_fft()
 
@@ -352,7 +369,14 @@ class CorrelationBank:
         else:
             raise ConfigError("method", f"must be 'direct' or 'fft', got {method!r}")
         return CorrelationResult(self.lags, corr, self.energy, self.coverage, self.samples_per_chip,
-                                 self.expected_lags, self.search_halfwidth, method)
+                                 self.expected_lags, self.search_halfwidth, method, bank=self)
+
+    def crosstalk(self) -> Crosstalk:
+        """The ``Crosstalk`` of this bank's waveforms through ``template_sos`` (built once, on first use)."""
+        if self._crosstalk is None:
+            self._crosstalk = Crosstalk(self._waveforms, self.energy, self.lags, self.samples_per_chip,
+                                        self.template_sos)
+        return self._crosstalk
 
     def _pulse_filter(self, seg: np.ndarray, ny: int) -> np.ndarray:
         """``y[q] = Σ_p pulse[p]·seg[q + p]`` for q < ny: box sums over the pulse's constant runs
@@ -403,3 +427,67 @@ class CorrelationBank:
         prod = X[:, None, :] * self._wspec[None, :, :]                   # (3, K, nf/2+1)
         full = scipy.fft.irfft(prod, nf, axis=-1, workers=1)            # 3K inverse transforms, batched
         return np.ascontiguousarray(full[:, :, :m], dtype=self.dtype)
+
+
+class Crosstalk:
+    """Cross-correlations of the received templates with the bank's references: the MAI model (REFERENCES §8).
+
+    Beacon k's part of a channel is ``a_k · x_k(n − τ_k)`` with ``x_k = h * w_k`` its emitted waveform
+    through the receiver's band-pass ``h`` (zero state: the band-pass is linear, and the emission starts at
+    its lag ``τ_k``), so the bank's output for beacon i at lag τ is, exactly,
+
+        ``corr_i[τ] = Σ_k a_k X[i, k](τ − τ_k) + noise``,  ``X[i, k](Δ) = Σ_n x_k[n + Δ] w_i[n] / E_i``
+
+    (for every lag the bank computes: before the frame both are zero, and no lag reads past its end).
+    ``X`` is computed once per bank by FFT over the lag differences the bank's window can produce,
+    ``Δ ∈ [lo − hi − m, hi − lo + m]`` with ``m = 2·samples_per_chip`` (room for the band-pass delay).
+    ``W[i, j](Δ) = Σ_n w_j[n + Δ] w_i[n] / E_i`` is the same for the bare references: the covariance of
+    two correlator outputs in white noise, ``cov(corr_i[τ_i], corr_j[τ_j]) = σ² W[i, j](τ_i − τ_j) / E_j``.
+
+    Attributes
+    ----------
+    delta : (n_delta,) int64 lag differences; ``X``, ``W`` : (K, K, n_delta) float64.
+    peak_offset : (K,) int: ``argmax_Δ |X[k, k](Δ)|`` over ``0 ≤ Δ < samples_per_chip`` — where beacon k's
+        own peak sits after its emission lag (the band-pass's delay, ~1 sample).
+    """
+
+    def __init__(self, waveforms, energy, lags, samples_per_chip: int, template_sos=None):
+        from scipy import signal
+
+        w = np.asarray(waveforms, dtype=np.float64)
+        K, Lw = w.shape
+        lo, hi = int(lags[0]), int(lags[-1])
+        m = 2 * int(samples_per_chip)
+        d_lo, d_hi = lo - hi - m, hi - lo + m
+        self.delta = np.arange(d_lo, d_hi + 1, dtype=np.int64)
+        Lx = Lw + max(d_hi, 0)                           # x_k[n + Δ] for n < Lw, Δ <= d_hi
+        pad = np.zeros((K, Lx))
+        pad[:, :Lw] = w
+        x = signal.sosfilt(template_sos, pad, axis=-1) if template_sos is not None else pad
+        nfft = scipy.fft.next_fast_len(Lx + Lw, real=True)
+        ref = np.conj(scipy.fft.rfft(w, nfft, axis=-1)) / np.asarray(energy, dtype=np.float64)[:, None]
+        # circular index of Δ; only -(Lw-1) <= Δ <= Lx-1 can be non-zero (no wrap: nfft >= Lx + Lw)
+        live = (self.delta > -Lw) & (self.delta < Lx)
+        idx = np.where(live, self.delta % nfft, 0)
+        self.X = np.zeros((K, K, self.delta.size))
+        self.W = np.zeros((K, K, self.delta.size))
+        for k in range(K):
+            for arr, src in ((self.X, x[k]), (self.W, pad[k])):
+                full = scipy.fft.irfft(scipy.fft.rfft(src, nfft)[None, :] * ref, nfft, axis=-1)   # (K_i, nfft)
+                arr[:, k, :] = np.where(live[None, :], full[:, idx], 0.0)
+        self._d0 = d_lo
+        diag = self.X[np.arange(K), np.arange(K)]           # (K, n_delta)
+        offs = np.arange(int(samples_per_chip))
+        self.peak_offset = np.argmax(np.abs(diag[:, offs - d_lo]), axis=1).astype(np.int64)
+
+    def index(self, delta) -> np.ndarray:
+        """Column of ``delta`` (array of ints) in ``X``/``W``; raises if outside the table."""
+        j = np.asarray(delta, dtype=np.int64) - self._d0
+        if np.any(j < 0) or np.any(j >= self.delta.size):
+            raise ConfigError("crosstalk", f"lag difference outside the table [{self.delta[0]}, {self.delta[-1]}]")
+        return j
+
+    def at(self, i, k, delta, table: str = "X") -> np.ndarray:
+        """``X[i, k](delta)`` (or ``W``) for broadcastable index arrays."""
+        T = self.X if table == "X" else self.W
+        return T[np.asarray(i), np.asarray(k), self.index(delta)]

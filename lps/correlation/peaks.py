@@ -81,8 +81,8 @@ import numpy as np
 from lps.correlation.bank import CHANNELS, CorrelationResult
 from lps.errors import ConfigError
 
-__all__ = ["DB_CAP", "PSR_THRESHOLD_DB", "RATIOS", "SNR_THRESHOLD_DB", "BeaconPeakData", "check_ratio", "detect",
-           "noise_covariance"]
+__all__ = ["DB_CAP", "MAI", "PSR_THRESHOLD_DB", "RATIOS", "SNR_THRESHOLD_DB", "BeaconPeakData", "check_mai",
+           "check_ratio", "detect", "joint_amplitudes", "noise_covariance"]
 
 DB_CAP = 200.0
 SNR_THRESHOLD_DB = 12.0   # ~4σ: below 1e-3 false alarms per beacon over ~70 correlated noise lags
@@ -91,6 +91,7 @@ PSR_THRESHOLD_DB = 3.0    # peak >= 1.41x anything outside its main lobe: LS cod
 MIN_COVERAGE = 0.9        # noise lags must overlap the frame by >= 90 % of the waveform energy
 MIN_RESIDUAL_LAGS = 8     # fewer ratio-residual lags than this: use the pooled covariance instead
 RATIOS = ("peak", "lobe")  # how the ratios are read (module docstring)
+MAI = ("joint", "none")    # multiple-access interference: cancelled jointly, or the thesis' single-code reading
 
 
 @dataclass
@@ -193,6 +194,116 @@ def noise_covariance(result: CorrelationResult, peak_index=None, side=None) -> t
     return (z @ z.T) / count, count
 
 
+def check_mai(mai) -> str:
+    """``mai`` if it is one of :data:`MAI`, else ConfigError naming ``correlation.mai``."""
+    if mai not in MAI:
+        raise ConfigError("correlation.mai", f"expected one of {', '.join(MAI)}, got {mai!r}")
+    return mai
+
+
+@dataclass
+class _Joint:
+    row: dict                 # beacon index -> row of the arrays below
+    clean: np.ndarray         # (3, K, n_lags) correlations with the other present beacons' parts removed
+    amplitudes: np.ndarray    # (P, 3) joint amplitudes a_s, a_r, a_t (volts of the received template)
+    tau: np.ndarray           # (P,) emission lags
+    inflation: np.ndarray     # (P,) E_k G_kk² (B C Bᵀ)_kk: variance of a cleaned peak over a single-code one
+    moments: np.ndarray       # (P, 3) mean e_r'², e_t'², e_r'·e_t' of the model residuals at the noise lags
+    sigma_w: np.ndarray       # (3, 3) pooled white-equivalent noise covariance of the residuals
+    failed: dict              # beacon index -> reason (not separable, amplitude not positive)
+
+
+def _joint_amplitudes(result: CorrelationResult, ct, idx: np.ndarray, present: np.ndarray,
+                      noise_lags: np.ndarray) -> _Joint:
+    """Decorrelating detector over the detected lags (REFERENCES §8; module docstring, "MAI")."""
+    lags = result.lags
+    n = lags.size
+    corr = result.corr.astype(np.float64)
+    P = np.flatnonzero(present)
+    spc = result.samples_per_chip
+    # emission lag of each present beacon: its peak minus the band-pass delay, refined to the integer
+    # shift whose template shape fits s around the peak best (adjacent lags can nearly tie)
+    tau = np.empty(P.size, dtype=np.int64)
+    for j, k in enumerate(P):
+        cols = np.arange(max(idx[k] - (spc - 1), 0), min(idx[k] + spc, n))
+        sw = corr[0, k, cols]
+        base = int(lags[idx[k]]) - int(ct.peak_offset[k])
+        best = None
+        for c in (base - 1, base, base + 1):
+            x = ct.at(k, k, lags[cols] - c)
+            xx = float(x @ x)
+            res = float(sw @ sw) - (float(x @ sw) ** 2 / xx if xx > 0 else 0.0)
+            if best is None or res < best[0]:
+                best = (res, c)
+        tau[j] = best[1]
+    # one row per present beacon, at its detected peak: G a = z, per channel (a square system)
+    G = ct.at(P[:, None], P[None, :], lags[idx[P]][:, None] - tau[None, :])            # (P, P)
+    Z = corr[:, P, idx[P]].T                                                           # (P, 3)
+    failed = {}
+    sv = np.linalg.svd(G, compute_uv=False)
+    if not sv[-1] > 1e-9 * sv[0]:
+        for k in P:
+            failed[k] = "MAI: the templates are not separable at these lags (singular cross-correlation matrix)"
+        return _Joint({}, corr, np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((0, 3)),
+                      np.zeros((3, 3)), failed)
+    A = np.linalg.solve(G, Z)                                                          # (P, 3)
+    # covariance: a = B z with B = G^-1 and cov(z_i, z_j) = σ² W[i, j](τ̂_i − τ̂_j) / E_j (white-equivalent);
+    # the cleaned peak of beacon k is G_kk a_k, so its variance over the single-code one is E_k G_kk² V_kk
+    B = np.linalg.inv(G)
+    tl = lags[idx[P]]
+    C = ct.at(P[:, None], P[None, :], tl[:, None] - tl[None, :], "W") / result.energy[P][None, :]
+    C = 0.5 * (C + C.T)
+    inflation = np.einsum("ij,jk,ik->i", B, C, B) * result.energy[P] * np.diag(G) ** 2
+    # every beacon's modelled correlation functions; the cleaned rows keep only their own beacon's part
+    Xall = ct.at(np.arange(result.n_beacons)[:, None, None], P[None, :, None],
+                 lags[None, None, :] - tau[None, :, None])                             # (K, P, n)
+    parts = np.einsum("kpn,pc->ckpn", Xall, A)                                         # (3, K, P, n)
+    model = parts.sum(axis=2)
+    e = corr - model                                                                   # residuals: noise only
+    clean = corr - model
+    clean[:, P] += parts[:, P, np.arange(P.size)]                                      # add back the own part
+    wgt = np.zeros(noise_lags.shape)
+    np.divide(1.0, result.coverage, out=wgt, where=noise_lags)
+    cnt = np.maximum(noise_lags.sum(axis=1), 1)
+    moments = np.zeros((P.size, 3))
+    for j, k in enumerate(P):
+        s_pk = clean[0, k, idx[k]]
+        px, py = (clean[1, k, idx[k]] / s_pk, clean[2, k, idx[k]] / s_pk) if s_pk > 0 else (0.0, 0.0)
+        er = e[1, k] - px * e[0, k]
+        et = e[2, k] - py * e[0, k]
+        moments[j] = [np.sum(wgt[k] * er * er) / cnt[k], np.sum(wgt[k] * et * et) / cnt[k],
+                      np.sum(wgt[k] * er * et) / cnt[k]]
+        if not s_pk > 0.0:
+            failed[k] = f"MAI: s of the beacon alone is not positive ({s_pk:.3g})"
+    scale = np.zeros(noise_lags.shape)
+    np.sqrt(result.energy[:, None] / result.coverage, out=scale, where=noise_lags)
+    z = (e * scale[None]).reshape(3, -1)
+    count = int(noise_lags.sum())
+    sigma_w = (z @ z.T) / count if count else np.zeros((3, 3))
+    return _Joint({int(k): j for j, k in enumerate(P)}, clean, A, tau, inflation, moments, sigma_w, failed)
+
+
+def joint_amplitudes(result: CorrelationResult, present=None, crosstalk=None) -> tuple[np.ndarray, np.ndarray]:
+    """Joint least-squares amplitudes (K, 3) of every beacon in s, r, t and their emission lags (K,).
+
+    ``present`` (K,) bool selects the beacons of the model (default: all), at their dominant ``|s|`` peaks;
+    rows not in it are NaN / -1. The core of ``detect(..., mai="joint")``, for analysis and tests.
+    """
+    K = result.n_beacons
+    present = np.ones(K, dtype=bool) if present is None else np.asarray(present, dtype=bool)
+    ct = crosstalk if crosstalk is not None else result.crosstalk()
+    if ct is None:
+        raise ConfigError("correlation.mai", "joint amplitudes need the bank's crosstalk")
+    idx = _peak_index(result)
+    noise_lags = _outside_main_lobe(result, idx) & (result.coverage >= MIN_COVERAGE)
+    j = _joint_amplitudes(result, ct, idx, present, noise_lags)
+    A = np.full((K, 3), np.nan)
+    tau = np.full(K, -1, dtype=np.int64)
+    for k, row in j.row.items():
+        A[k], tau[k] = j.amplitudes[row], j.tau[row]
+    return A, tau
+
+
 def check_ratio(ratio) -> str:
     """``ratio`` if it is one of :data:`RATIOS`, else ConfigError naming ``correlation.ratio``."""
     if ratio not in RATIOS:
@@ -204,7 +315,7 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
            saturated=None, snr_threshold_db: float = SNR_THRESHOLD_DB,
            psr_threshold_db: float = PSR_THRESHOLD_DB, reject_saturated: bool = True,
            min_snr_db: float | None = None, min_psr_db: float | None = None, ratio: str = "peak",
-           lobe_halfwidth: int = 2) -> list[BeaconPeakData]:
+           lobe_halfwidth: int = 2, mai: str = "joint", crosstalk=None) -> list[BeaconPeakData]:
     """Peaks of ``s_i``, ratios (Eqs. 4.3–4.4) and quality records, one per beacon.
 
     Parameters
@@ -229,6 +340,11 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
     ratio : {"peak", "lobe"}
         ``peak``: Eqs. 4.3-4.4 at the peak lag (thesis); ``lobe``: least squares over the
         ``lobe_halfwidth`` lags either side of it (module docstring).
+    mai : {"joint", "none"}
+        ``joint`` (default): every detected beacon's amplitudes in s, r, t estimated jointly, free of the
+        other beacons' interference (module docstring); ``none``: the thesis' single-code reading.
+    crosstalk : lps.correlation.bank.Crosstalk, optional
+        For ``mai="joint"``; default: the bank's (``result.crosstalk()``).
 
     Returns
     -------
@@ -249,6 +365,7 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
     (True, 10, 0.2, -0.1, False)
     """
     check_ratio(ratio)
+    check_mai(mai)
     if isinstance(lobe_halfwidth, bool) or not isinstance(lobe_halfwidth, (int, np.integer)) \
             or not 1 <= lobe_halfwidth < result.samples_per_chip:
         raise ConfigError("correlation.lobe_halfwidth", f"expected an integer in [1, {result.samples_per_chip - 1}] "
@@ -286,44 +403,76 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
     at_peak = result.corr[:, cols, idx].astype(np.float64)            # (3, K): s, r, t at each peak
     var_scale = result.coverage[cols, idx] / result.energy
     peak_lags = result.lags[idx]
+    # 1. the checks of the single-code reading (s peak, SNR, PSR, lag); saturation is judged apart, so a
+    #    clipped frame's beacons still enter the MAI model below (their peaks are real)
+    signal_reasons, sat_reason = [], ""
+    if sat_names and reject_saturated:
+        sat_reason = f"channel{'s' if len(sat_names) > 1 else ''} {', '.join(sat_names)} saturated"
+    snr, psr = np.zeros(K), np.zeros(K)
+    for k in range(K):
+        lag = int(peak_lags[k])
+        s_k = float(at_peak[0, k])
+        sigma_s = math.sqrt(max(float(sigma_w[0, 0] * var_scale[k]), 0.0))
+        snr[k] = _db(abs(s_k), sigma_s)
+        psr[k] = _db(abs(s_k), float(sidelobes[k]))
+        reasons = []
+        if not s_k > 0.0:
+            reasons.append(f"dominant peak of s is not positive ({s_k:.3g} at lag {lag})")
+        if n_noise == 0:
+            reasons.append("no lags outside the main lobe to measure the noise floor")
+        elif snr[k] < snr_threshold_db:
+            reasons.append(f"snr {snr[k]:.1f} dB below {snr_threshold_db:g} dB threshold")
+        if has_side[k] and psr[k] < psr_threshold_db:
+            reasons.append(f"psr {psr[k]:.1f} dB below {psr_threshold_db:g} dB threshold")
+        if expected_lags is not None and abs(lag - int(expected_lags[k])) > search_halfwidth:
+            reasons.append(f"peak at lag {lag}, expected {int(expected_lags[k])} ± {search_halfwidth}")
+        signal_reasons.append(reasons)
+    present = np.array([not r for r in signal_reasons], dtype=bool)
+
+    # 2. the joint (decorrelating) amplitudes of every present beacon in s, r and t (module docstring)
+    joint = None
+    if mai == "joint" and present.any():
+        ct = crosstalk if crosstalk is not None else result.crosstalk()
+        if ct is None:
+            raise ConfigError("correlation.mai", "'joint' needs the bank's crosstalk (a CorrelationResult from "
+                                                 "CorrelationBank.correlate, or crosstalk=bank.crosstalk())")
+        joint = _joint_amplitudes(result, ct, idx, present, noise_lags)
+        for k in np.flatnonzero(present):
+            if k in joint.failed:
+                signal_reasons[k].append(joint.failed[k])
+
     out = []
     for k in range(K):
         lag = int(peak_lags[k])
         s, r, t = float(at_peak[0, k]), float(at_peak[1, k]), float(at_peak[2, k])
         cov3 = sigma_w * var_scale[k]
-        sigma_s = math.sqrt(max(cov3[0, 0], 0.0))
-        snr_db = _db(abs(s), sigma_s)
-        psr_db = _db(abs(s), float(sidelobes[k]))
-
-        reasons = []
-        if sat_names and reject_saturated:
-            reasons.append(f"channel{'s' if len(sat_names) > 1 else ''} {', '.join(sat_names)} saturated")
-        if not s > 0.0:
-            reasons.append(f"dominant peak of s is not positive ({s:.3g} at lag {lag})")
-        if n_noise == 0:
-            reasons.append("no lags outside the main lobe to measure the noise floor")
-        elif snr_db < snr_threshold_db:
-            reasons.append(f"snr {snr_db:.1f} dB below {snr_threshold_db:g} dB threshold")
-        if has_side[k] and psr_db < psr_threshold_db:
-            reasons.append(f"psr {psr_db:.1f} dB below {psr_threshold_db:g} dB threshold")
-        if expected_lags is not None and abs(lag - int(expected_lags[k])) > search_halfwidth:
-            reasons.append(f"peak at lag {lag}, expected {int(expected_lags[k])} ± {search_halfwidth}")
+        reasons = ([sat_reason] if sat_reason else []) + signal_reasons[k]
         detected = not reasons
+        jk = None if joint is None else joint.row.get(k)
 
         if detected:
+            if jk is not None:              # joint: the correlations of this beacon alone (MAI removed)
+                src, f = joint.clean, float(joint.inflation[jk])
+                s, r, t = (float(v) for v in src[:, k, idx[k]])
+                mrr, mtt, mrt = joint.moments[jk]
+                sig3 = joint.sigma_w * var_scale[k] * f
+            else:
+                src, f = result.corr, 1.0
+                mrr, mtt, mrt = float(m_rr[k]), float(m_tt[k]), float(m_rt[k])
+                sig3 = cov3
             p_x, p_y = r / s, t / s
             if ratio == "lobe":
                 w = slice(max(int(idx[k]) - lobe_halfwidth, 0), int(idx[k]) + lobe_halfwidth + 1)
-                sw = result.corr[0, k, w].astype(np.float64)
+                sw = src[0, k, w].astype(np.float64)
                 ss = float(sw @ sw)
                 if ss > 0.0:
-                    p_x = float(result.corr[1, k, w].astype(np.float64) @ sw) / ss
-                    p_y = float(result.corr[2, k, w].astype(np.float64) @ sw) / ss
+                    p_x = float(src[1, k, w].astype(np.float64) @ sw) / ss
+                    p_y = float(src[2, k, w].astype(np.float64) @ sw) / ss
             s2 = s * s
             if n_res[k] >= MIN_RESIDUAL_LAGS:   # measured numerators of J Σ Jᵀ: free of the signal
-                vx, vy, cxy = float(m_rr[k]) / s2, float(m_tt[k]) / s2, float(m_rt[k]) / s2
+                vx, vy, cxy = f * mrr / s2, f * mtt / s2, f * mrt / s2
             else:                   # J Σ Jᵀ with the pooled Σ, written out
-                (ss, sr, st), (_, rr, rt), (_, _, tt) = cov3.tolist()
+                (ss, sr, st), (_, rr, rt), (_, _, tt) = sig3.tolist()
                 vx = (rr - 2.0 * p_x * sr + p_x * p_x * ss) / s2
                 vy = (tt - 2.0 * p_y * st + p_y * p_y * ss) / s2
                 cxy = (rt - p_y * sr - p_x * st + p_x * p_y * ss) / s2
@@ -332,6 +481,6 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
             p_x = p_y = 0.0
             sx = sy = math.inf
             cxy = 0.0
-        out.append(BeaconPeakData(ids[k], lag, s, r, t, p_x, p_y, psr_db, snr_db, bool(sat.any()), detected,
-                                  "; ".join(reasons), sx, sy, cxy))
+        out.append(BeaconPeakData(ids[k], lag, s, r, t, p_x, p_y, float(psr[k]), float(snr[k]), bool(sat.any()),
+                                  detected, "; ".join(reasons), sx, sy, cxy))
     return out
