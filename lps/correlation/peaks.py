@@ -53,6 +53,28 @@ lag, so the fit is exact without noise, and the chosen lag's noise is diluted am
 1.95 → 0.71 cm, spreads unchanged within their scatter, x 0.98 → 1.01 cm; with iid quadrant noise nothing
 changes: 0.75 → 0.73 cm). ``sigma_p`` is still the single-lag figure, slightly conservative.
 
+Multiple-access interference (``mai="joint"``, the default; REFERENCES §8)
+-------------------------------------------------------------------------
+With codes that interfere (Kasami: no interference-free window; LS beyond four beacons or across cells),
+beacon i's peak also holds the other beacons' cross-correlations, which bias its ratios by micrometres on
+the image plane (13.8 µm for Kasami-1023 shift 5 on the thesis square, ~10 cm in AoA z). The codes, the
+receiver's band-pass and the lags are known, so the amplitudes can be separated. Beacon k's part of a
+channel is ``a_k·x_k(n − τ_k)`` with ``x_k`` its waveform through the band-pass, and the bank's output for
+beacon i at its detected peak ``τ̂_i`` is exactly ``z_i = Σ_k G_ik a_k + noise`` with
+``G_ik = X[i, k](τ̂_i − τ_k)`` (``lps.correlation.bank.Crosstalk``: the templates' cross-correlations at
+the lag differences). ``a = G⁻¹ z`` per channel (s, r, t: three right-hand sides of one K×K system, over
+the beacons that pass the detection checks) is the decorrelating detector: no MAI at all, without noise
+exact. The emission lag ``τ_k`` is the detected peak minus the band-pass delay (``Crosstalk.peak_offset``),
+refined to the integer shift whose template fits ``s`` over the main lobe best (adjacent lags can nearly tie).
+Every present beacon's modelled part is then removed from the other beacons' rows, and the ratios are read
+on those cleaned correlations exactly as above (``peak`` or ``lobe``); at the peak this is
+``p_x = a_r,k / a_s,k``. Covariance: ``cov(z_i, z_j) = σ² W[i, j](τ̂_i − τ̂_j) / E_j`` (white-equivalent
+noise, ``W`` the bare references' cross-correlations), so the cleaned peak's variance over the single-code
+one is ``E_k G_kk² (G⁻¹ C G⁻ᵀ)_kk`` (≥ 1: the Gram inverse inflates it), which multiplies the measured
+numerators; those are now measured on the residuals of the whole model, free of the other beacons' MAI
+too. Cost per frame: one K×K solve and K gathers of the precomputed table (no convolution).
+``mai="none"`` is the thesis' single-code reading, unchanged.
+
 Definitions
 -----------
 snr_db
@@ -366,8 +388,8 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
     """
     check_ratio(ratio)
     check_mai(mai)
-    if isinstance(lobe_halfwidth, bool) or not isinstance(lobe_halfwidth, (int, np.integer)) \
-            or not 1 <= lobe_halfwidth < result.samples_per_chip:
+    if ratio == "lobe" and (isinstance(lobe_halfwidth, bool) or not isinstance(lobe_halfwidth, (int, np.integer))
+                            or not 1 <= lobe_halfwidth < result.samples_per_chip):
         raise ConfigError("correlation.lobe_halfwidth", f"expected an integer in [1, {result.samples_per_chip - 1}] "
                                                         f"(inside the main lobe), got {lobe_halfwidth!r}")
     if min_snr_db is not None:
