@@ -51,6 +51,7 @@ Examples
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -79,10 +80,18 @@ def combine_quadrants(quadrant_volts: np.ndarray) -> np.ndarray:
 
 def bandpass_sos(low_hz: float = C.BANDPASS_LOW_HZ, high_hz: float = C.BANDPASS_HIGH_HZ,
                  sample_rate_hz: float = C.SAMPLE_RATE_HZ, order: int = 2) -> np.ndarray:
-    """Second-order sections of the receiver band-pass (Butterworth, prototype ``order``)."""
+    """Second-order sections of the receiver band-pass (Butterworth, prototype ``order``).
+
+    The design is cached (a few ms of scipy per call; Monte Carlo runs build thousands of front ends):
+    each call returns a fresh copy of it."""
     if not (0 < low_hz < high_hz < sample_rate_hz / 2):
         raise ConfigError("bandpass", f"need 0 < low ({low_hz}) < high ({high_hz}) < fs/2 ({sample_rate_hz / 2})")
-    return signal.butter(int(order), [low_hz, high_hz], btype="bandpass", fs=sample_rate_hz, output="sos")
+    return _butter_bandpass(int(order), float(low_hz), float(high_hz), float(sample_rate_hz)).copy()
+
+
+@functools.lru_cache(maxsize=32)
+def _butter_bandpass(order: int, low_hz: float, high_hz: float, sample_rate_hz: float) -> np.ndarray:
+    return signal.butter(order, [low_hz, high_hz], btype="bandpass", fs=sample_rate_hz, output="sos")
 
 
 @dataclass

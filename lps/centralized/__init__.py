@@ -50,11 +50,14 @@ class TargetFix:
 
 def solve_target(method: str, obs: Observations, receivers, layout_m, *, max_sigma_m: float = 0.1,
                  sigma_d_m: float = 1e-3, use_distances: bool = True, x0=None, tracker: RatioEKF | None = None,
-                 t_s: float = 0.0) -> TargetFix:
+                 t_s: float = 0.0, lse_results: list | None = None) -> TargetFix:
     """Estimate a target's LEDs with ``method`` ("lse", "nlse" or "ekf") and its pose by :func:`align`.
 
     ``layout_m`` (I, 3) is the body-frame layout in the order of ``obs.led_ids`` (its distances are Eq. 5.9's).
     ``tracker``: for "ekf", a :class:`RatioEKF` to step (tracking) instead of a snapshot solve.
+    ``lse_results``: :func:`lse` of these observations, when already computed (several methods on one frame):
+    the "lse" answer and the NLSE / EKF starting point (:func:`lps.centralized.nlse.initial_positions`) reuse
+    it instead of solving Eq. 5.7 again; the results are the same.
     """
     layout = np.asarray(layout_m, dtype=float).reshape(-1, 3)
     I = len(obs.led_ids)
@@ -63,12 +66,19 @@ def solve_target(method: str, obs: Observations, receivers, layout_m, *, max_sig
     dist = layout_distances(layout) if use_distances and I > 1 else {}
     reasons = [""] * I
     if method == "lse":
-        res = lse(obs, receivers, max_sigma_m=max_sigma_m)
+        res = lse_results if lse_results is not None else lse(obs, receivers, max_sigma_m=max_sigma_m)
         ok = np.array([r.status == "ok" for r in res])
         pos = np.array([r.position_m if r.status == "ok" else np.zeros(3) for r in res]).reshape(I, 3)
         reasons = [r.reason for r in res]
         its = 0
     elif method in ("nlse", "ekf"):
+        if x0 is None and lse_results is not None and tracker is None:
+            from lps.centralized.nlse import initial_positions
+
+            start, have = initial_positions(obs, receivers, lse_results)
+            if have.any():                       # else: let the solver report "no starting point"
+                start[~have] = start[have].mean(axis=0)
+                x0 = start
         if method == "nlse":
             mr: MultiLedResult = nlse(obs, receivers, dist, x0=x0, sigma_d_m=sigma_d_m)
         elif tracker is not None:

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -181,68 +182,178 @@ class _Chain:
         return self.ips[rid].process(peaks)
 
 
-def _signal_sims(scn: CentralizedScenario, receivers, leds_m, d: int, p: int, seed: int):
+def _signal_sims(scn: CentralizedScenario, receivers, leds_m, d: int, p: int, seed: int, shared: dict | None = None):
+    """Simulated receivers of deployment d watching the target at point p, their gains fixed where the AGC settles.
+
+    ``shared`` (a dict kept across points) holds what does not change from point to point: the target's unit
+    emissions (the same codes at every point; only the geometry moves) and the front end with its band-pass.
+    Frames are the same as from receivers built from scratch (tests/test_centralized.py checks it).
+    """
+    import copy
+    import dataclasses
+
+    from lps.acquisition.frontend import FrontEnd, FrontEndOptions
     from lps.acquisition.sim_source import SimulatedReceiver
+    from lps.conventions import euler_from_rotation
     from lps.evaluation.runner import settled_gains
     from lps.world.trajectory import StaticPose
 
+    shared = {} if shared is None else shared
     cell = cell_with_leds_at(scn.cell, leds_m, scn.cell_boresights_world)
     world = {"snr_db": scn.receiver["snr_db"], "multipath": scn.receiver["multipath"],
              "noise_model": scn.receiver.get("noise_model", "quadrant")}
+    if "frontend" not in shared:
+        shared["frontend"] = FrontEndOptions.from_dict({})
     sims = {}
     for j, rx in enumerate(receivers):
-        from lps.conventions import euler_from_rotation
-
         s = _seed(seed, d, p, j)
         traj = StaticPose(rx.position_m, euler_from_rotation(rx.R))
-        sim = SimulatedReceiver(cell, rx.id, traj, rx.intrinsics, world=world, seed=s)
+        sim = SimulatedReceiver(cell, rx.id, traj, rx.intrinsics, world=world, frontend=shared["frontend"], seed=s)
+        _share_emission(sim.world, shared)
         gains = settled_gains(sim, s)
-        sims[rx.id] = SimulatedReceiver(cell, rx.id, traj, rx.intrinsics, world=world,
-                                        frontend={"fixed_gains": list(gains)}, seed=s)
+        # the same receiver with its gains fixed: a copy of its front end with fixed_gains (no new filter design)
+        fe = copy.copy(sim.frontend)
+        fe.options = dataclasses.replace(sim.frontend.options, fixed_gains=tuple(float(g) for g in gains))
+        fe.steps = sim.frontend.steps.copy()
+        sim.frontend, sim.fixed_gains = fe, True
+        sims[rx.id] = sim
     return sims
 
 
-def run_scenario(path, out_dir=None, trials: int | None = None, seed: int = 0, step_m: float | None = None,
-                 progress: bool = False) -> dict:
+def _share_emission(world, shared: dict) -> None:
+    """Give an optical world the unit emissions computed for an earlier point (same cell codes and window)."""
+    cache = getattr(world, "_emission_cache", None)
+    if not isinstance(cache, dict):
+        return                   # the simulator changed its internals: it computes its own (same result)
+    if "emission" in shared:
+        cache.update(shared["emission"])
+    else:
+        shared["emission"] = cache   # filled by this world's first render, reused by the next points'
+
+
+CHUNK_POINTS = 8        # grid points per task
+
+
+def point_tasks(scn: CentralizedScenario, n_points: int) -> list[tuple[int, int, int]]:
+    """(deployment, first point, end point) tasks."""
+    return [(d, p0, min(n_points, p0 + CHUNK_POINTS)) for d in range(len(scn.deployments))
+            for p0 in range(0, n_points, CHUNK_POINTS)]
+
+
+# --- worker side ------------------------------------------------------------------------------------
+_STATE: dict = {}
+
+
+def _init_worker(scn: CentralizedScenario, seed: int, trials: int, points: np.ndarray) -> None:
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    _STATE.clear()
+    _STATE.update(scn=scn, seed=int(seed), trials=int(trials), points=points, chains={}, shared={})
+
+
+def _run_points(task):
+    """Every trial of points [p0, p1) of deployment d: (task, estimates (n, T, M, 3) NaN where no fix)."""
+    from lps.centralized.lse import lse
+
+    d, p0, p1 = task
+    scn: CentralizedScenario = _STATE["scn"]
+    seed, trials, points = _STATE["seed"], _STATE["trials"], _STATE["points"]
+    receivers = list(scn.deployments.values())[d]
+    rids = [rx.id for rx in receivers]
+    led_ids = scn.cell.beacon_ids()
+    layout = scn.layout_m
+    chain = None
+    if scn.fidelity == "signal":
+        chain = _STATE["chains"].get(d)
+        if chain is None:
+            chain = _STATE["chains"][d] = _Chain(scn.cell, receivers)
+    M = len(scn.methods)
+    est = np.full((p1 - p0, trials, M, 3), np.nan)
+    for n, p in enumerate(range(p0, p1)):
+        leds = layout @ scn.target_R.T + points[p]
+        sims = (_signal_sims(scn, receivers, leds, d, p, seed, _STATE["shared"].setdefault(d, {}))
+                if chain is not None else None)
+        rng = np.random.default_rng([seed, d, p, 99])
+        for k in range(trials):
+            if sims is not None:
+                msgs = {rid: chain.image_points(rid, sim.frame(k)[0]) for rid, sim in sims.items()}
+                obs = observations_from_image_points(msgs, rids, led_ids)
+            else:
+                obs = ideal_observations(leds, receivers, led_ids, scn.sigma_mm, rng)
+            res_lse = lse(obs, receivers, max_sigma_m=scn.max_sigma_m)     # once: LSE and the solvers' start
+            for m, method in enumerate(scn.methods):
+                f = solve_target(method, obs, receivers, layout, max_sigma_m=scn.max_sigma_m, lse_results=res_lse)
+                if f.led_ok[scn.led_index]:
+                    est[n, k, m] = f.led_positions_m[scn.led_index]
+    return task, est
+
+
+# --- parent side ------------------------------------------------------------------------------------
+def run_scenario(path, out_dir=None, trials: int | None = None, seed: int | None = None, step_m: float | None = None,
+                 progress: bool = False, jobs: int = 1) -> dict:
     """Run a centralized scenario; write ``out_dir/metrics.json`` (module docstring) and return the metrics.
 
-    ``trials`` overrides the scenario's trials per point, ``step_m`` its grid spacing (smaller runs).
+    ``trials`` overrides the scenario's trials per point, ``step_m`` its grid spacing (smaller runs), ``seed``
+    its seed. ``jobs`` worker processes share the grid points; the noise of every trial is fixed by (seed,
+    deployment, point, receiver, trial) and results are assembled by index, so they do not depend on ``jobs``.
     """
     from lps.evaluation.metrics import errors, point_stats, total_stats
+    from lps.evaluation.runner import Progress
 
     scn = load_scenario(path) if not isinstance(path, CentralizedScenario) else path
     trials = int(trials or scn.trials)
-    layout = scn.layout_m
+    seed = int(scn.seed if seed is None else seed)
+    if trials < 1:
+        raise ConfigError("--trials", f"must be >= 1, got {trials}")
+    if jobs < 1:
+        raise ConfigError("--jobs", f"must be >= 1, got {jobs}")
+    if step_m is not None and not step_m > 0:
+        raise ConfigError("--grid-step-m", f"must be > 0, got {step_m}")
     scn.cell_boresights_world = np.array([b.boresight for b in scn.cell.beacons]) @ scn.target_R.T
     points = scn.points(step_m)
     t0 = time.perf_counter()
+    dnames = list(scn.deployments)
+    M = len(scn.methods)
+    est_all = np.full((len(dnames), len(points), trials, M, 3), np.nan)
+    tasks = point_tasks(scn, len(points))
+    bar = Progress(len(dnames) * len(points) * trials, scn.name, enabled=progress)
+
+    def store(out):
+        (d, p0, p1), e = out
+        est_all[d, p0:p1] = e
+        bar.update((p1 - p0) * trials)
+
+    if jobs == 1:
+        saved = dict(_STATE)
+        _init_worker(scn, seed, trials, points)
+        try:
+            for t in tasks:
+                store(_run_points(t))
+        finally:
+            _STATE.clear()
+            _STATE.update(saved)
+    else:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from multiprocessing import get_context
+
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")     # inherited by the spawned workers
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"), initializer=_init_worker,
+                                 initargs=(scn, seed, trials, points)) as pool:
+            for fut in as_completed([pool.submit(_run_points, t) for t in tasks]):
+                store(fut.result())
+    bar.close()
+    layout = scn.layout_m
+    truth = np.zeros((len(points), 6))
+    truth[:, :3] = (layout @ scn.target_R.T)[scn.led_index] + points
     results = {}
-    for d, (dname, receivers) in enumerate(scn.deployments.items()):
-        chain = _Chain(scn.cell, receivers) if scn.fidelity == "signal" else None
-        est = {m: np.full((len(points), trials, 6), np.nan) for m in scn.methods}
-        truth = np.zeros((len(points), 6))
-        for p, pt in enumerate(points):
-            leds = layout @ scn.target_R.T + pt
-            truth[p, :3] = leds[scn.led_index]
-            sims = _signal_sims(scn, receivers, leds, d, p, seed) if chain is not None else None
-            rng = np.random.default_rng([seed, d, p, 99])
-            for k in range(trials):
-                if sims is not None:
-                    msgs = {rid: chain.image_points(rid, sim.frame(k)[0]) for rid, sim in sims.items()}
-                    obs = observations_from_image_points(msgs, [rx.id for rx in receivers], scn.cell.beacon_ids())
-                else:
-                    obs = ideal_observations(leds, receivers, scn.cell.beacon_ids(), scn.sigma_mm, rng)
-                for m in scn.methods:
-                    f = solve_target(m, obs, receivers, layout, max_sigma_m=scn.max_sigma_m)
-                    if f.led_ok[scn.led_index]:
-                        est[m][p, k, :3] = f.led_positions_m[scn.led_index]
-                        est[m][p, k, 3:] = 0.0
-            if progress and (p + 1) % max(1, len(points) // 10) == 0:
-                print(f"{scn.name} {dname}: {p + 1}/{len(points)} points, {time.perf_counter() - t0:.0f} s", flush=True)
-        for m in scn.methods:
+    for d, dname in enumerate(dnames):
+        for m_i, m in enumerate(scn.methods):
             rows, pooled = [], {c: [] for c in ("x", "y", "z", "e2d", "e3d")}
             for p, pt in enumerate(points):
-                e = est[m][p]
+                e = np.zeros((trials, 6))
+                e[:, :3] = est_all[d, p, :, m_i]
+                e[~np.all(np.isfinite(e[:, :3]), axis=1), 3:] = np.nan
                 st = point_stats(e, truth[p], (), trials)
                 good = np.all(np.isfinite(e), axis=1)
                 errs = errors(e[good], truth[p])
@@ -257,9 +368,9 @@ def run_scenario(path, out_dir=None, trials: int | None = None, seed: int = 0, s
             series = m if len(scn.deployments) == 1 else f"{dname}/{m}"
             results[series] = {"total": total, "points": rows}
     metrics = {"scenario": scn.name, "seed": int(seed), "kind": "centralized", "thesis": scn.thesis,
-               "trials": trials, "points": len(points), "fidelity": scn.fidelity,
-               "snr_db": scn.receiver["snr_db"], "wall_time_s": round(time.perf_counter() - t0, 1),
-               "results": results}
+               "trials": trials, "points": len(points), "grid_step_m": float(step_m or scn.step_m),
+               "fidelity": scn.fidelity, "snr_db": scn.receiver["snr_db"], "jobs": int(jobs),
+               "wall_time_s": round(time.perf_counter() - t0, 1), "results": results}
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)

@@ -201,6 +201,12 @@ class LedEstimate:
     conditioning: float = float("inf")    # cond(A^T A) of Eq. 5.7 with unit rows
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (..., 3) arrays (``np.cross`` without its per-call overhead)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
 def ray_directions(u_mm, receivers) -> np.ndarray:
     """(J, ..., 3) unit world directions ``R_j (-u_x, -u_y, h_ap)`` of image points ``u_mm`` (J, ..., 2)."""
     u = np.asarray(u_mm, dtype=float)
@@ -251,11 +257,15 @@ def lse_led(u_mm, valid, receivers, cov_mm2=None, axis=None, max_sigma_m: float 
     n = reference_axis(receivers) if axis is None else np.asarray(axis, dtype=float) / np.linalg.norm(axis)
     e1, e2 = plane_basis(n)
     E = np.stack([e1, e2])                                     # (2, 3)
-    rx = [r for r, v in zip(receivers, valid) if v]
-    uu = u[valid]
-    d = ray_directions(uu[:, None, :], rx)[:, 0]               # (k, 3)
-    C = np.stack([r.position_m for r in rx])
-    w = np.cross(d, n)                                          # d_j × n
+    idx = np.flatnonzero(valid)
+    Rs = np.stack([receivers[j].R for j in idx])               # (k, 3, 3), vectorised over the receivers
+    h = np.array([receivers[j].intrinsics.h_ap_mm for j in idx], dtype=float)
+    C = np.stack([np.asarray(receivers[j].position_m, dtype=float) for j in idx])
+    uu = u[idx]
+    local = np.column_stack([-uu, h])                           # (-u_x, -u_y, h_ap): ray_directions' frame
+    d = np.einsum("kij,kj->ki", Rs, local)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)              # (k, 3) unit world directions
+    w = _cross(d, n[None, :])                                   # d_j × n
     A = w @ E.T                                                 # (k, 2) rows of Eq. 5.7
     b = np.einsum("ki,ki->k", C, w)
     norms = np.linalg.norm(A, axis=1)
@@ -276,16 +286,15 @@ def lse_led(u_mm, valid, receivers, cov_mm2=None, axis=None, max_sigma_m: float 
     p_perp = xy @ E                                             # in-plane part of b (3,)
     # linearised covariance of xy from the image-point covariances (module docstring)
     cov = (np.asarray(cov_mm2, dtype=float).reshape(-1, 2, 2)[valid] if cov_mm2 is not None
-           else np.zeros((len(rx), 2, 2)))
-    S = np.zeros((2, 2))
-    for k, r in enumerate(rx):
-        c = cov[k]
-        if not (np.all(np.isfinite(c)) and c[0, 0] > 0 and np.linalg.det(c) > 0):
-            c = np.eye(2) * sigma_mm**2
-        # r_k = (p - c_k)·(d_k × n) = d_k·(n × (p - c_k)); d_k ∝ R_k (-u, h), unnormalised as in A
-        g = -(np.cross(n, p_perp - C[k]) @ r.R[:, :2]) / np.linalg.norm(
-            np.append(-uu[k], r.intrinsics.h_ap_mm))        # dr/du, consistent with the unit d used in A
-        S += np.outer(A[k], A[k]) * float(g @ c @ g)
+           else np.zeros((idx.size, 2, 2)))
+    det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0]
+    good = np.all(np.isfinite(cov), axis=(1, 2)) & (cov[:, 0, 0] > 0) & (det > 0)
+    cov = np.where(good[:, None, None], cov, np.eye(2) * sigma_mm**2)
+    # r_k = (p - c_k)·(d_k × n) = d_k·(n × (p - c_k)); d_k ∝ R_k (-u, h), unnormalised as in A
+    q = _cross(np.broadcast_to(n, C.shape), p_perp[None, :] - C)
+    g = -np.einsum("ki,kij->kj", q, Rs[:, :, :2]) / np.linalg.norm(local, axis=1)[:, None]   # dr/du
+    var = np.einsum("ki,kij,kj->k", g, cov, g)
+    S = (A * var[:, None]).T @ A
     cov_xy = M @ S @ M
     sigma_max = float(np.sqrt(max(np.linalg.eigvalsh(cov_xy)[-1], 0.0)))
     if sigma_max > max_sigma_m:
