@@ -177,34 +177,47 @@ def write_mcap(result, path: Path) -> Path:
     return path
 
 
-def run_coverage(scn, out_dir: Path) -> dict:
-    """Fig. 4.6: maximum receiver height over the floor per case and beacon height."""
+def _coverage_case(task) -> tuple[str, dict]:
+    """One (case, beacon height) of Fig. 4.6: its PNG and its heights (a worker task of :func:`run_coverage`)."""
     from lps.qada.coverage import coverage_map_png
     from lps.qada.geometry import Intrinsics
 
+    case, zt, b0, cv, out_dir = task
+    xs, ys = cv["x_m"], cv["y_m"]
+    b = b0.copy()
+    b[:, 2] = zt
+    intr = Intrinsics(h_ap_mm=case["h_ap_mm"], side_mm=case["side_mm"])
+    name = f"{case['name']}@z_t={zt:g}"
+    step = float(xs[1] - xs[0]) if len(xs) > 1 else 0.05
+    cmap = coverage_map_png(Path(out_dir) / f"coverage_{_safe(name)}.png", b, intr, (xs[0], xs[-1]),
+                            (ys[0], ys[-1]), step_m=step,
+                            title=f"{name}: l = {case['side_mm']:g} mm, {case['criterion']}",
+                            beam_angle_deg=cv["beam_angle_deg"], n_required=cv["n_required"],
+                            z_grid_m=np.arange(0.0, zt - 1e-9, cv["z_step_m"]),
+                            criterion=case["criterion"])
+    h = np.where(cmap.covered, cmap.max_height_m, 0.0)
+    return name, {"side_mm": case["side_mm"], "criterion": case["criterion"], "z_t_m": zt,
+                  "min_height_m": round(float(h.min()), 4), "mean_height_m": round(float(h.mean()), 4),
+                  "max_height_m": round(float(h.max()), 4), "covered_fraction": round(float(cmap.covered.mean()), 4)}
+
+
+def run_coverage(scn, out_dir: Path, jobs: int = 1) -> dict:
+    """Fig. 4.6: maximum receiver height over the floor per case and beacon height.
+
+    The (case, beacon height) maps are independent (pure geometry, no noise): ``jobs`` worker processes share
+    them and the results are assembled in the scenario's order, the same for any ``jobs``."""
     cv = scn.coverage
     b0 = scn.variants[0].cell.beacon_positions_m()
-    xs, ys = cv["x_m"], cv["y_m"]
-    results = {}
-    for case in cv["cases"]:
-        for zt in case["z_t_m"]:
-            b = b0.copy()
-            b[:, 2] = zt
-            intr = Intrinsics(h_ap_mm=case["h_ap_mm"], side_mm=case["side_mm"])
-            name = f"{case['name']}@z_t={zt:g}"
-            step = float(xs[1] - xs[0]) if len(xs) > 1 else 0.05
-            cmap = coverage_map_png(out_dir / f"coverage_{_safe(name)}.png", b, intr, (xs[0], xs[-1]),
-                                    (ys[0], ys[-1]), step_m=step,
-                                    title=f"{name}: l = {case['side_mm']:g} mm, {case['criterion']}",
-                                    beam_angle_deg=cv["beam_angle_deg"], n_required=cv["n_required"],
-                                    z_grid_m=np.arange(0.0, zt - 1e-9, cv["z_step_m"]),
-                                    criterion=case["criterion"])
-            h = np.where(cmap.covered, cmap.max_height_m, 0.0)
-            results[name] = {"side_mm": case["side_mm"], "criterion": case["criterion"], "z_t_m": zt,
-                             "min_height_m": round(float(h.min()), 4), "mean_height_m": round(float(h.mean()), 4),
-                             "max_height_m": round(float(h.max()), 4),
-                             "covered_fraction": round(float(cmap.covered.mean()), 4)}
-    return {"scenario": scn.name, "seed": int(scn.seed), "kind": "coverage", "results": results}
+    tasks = [(case, zt, b0, cv, str(out_dir)) for case in cv["cases"] for zt in case["z_t_m"]]
+    if jobs > 1 and len(tasks) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        from multiprocessing import get_context
+
+        with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=get_context("spawn")) as pool:
+            done = list(pool.map(_coverage_case, tasks))
+    else:
+        done = [_coverage_case(t) for t in tasks]
+    return {"scenario": scn.name, "seed": int(scn.seed), "kind": "coverage", "results": dict(done)}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -216,6 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="master seed (default: the scenario's)")
     p.add_argument("--jobs", type=int, default=max(1, os.cpu_count() or 1), help="worker processes")
     p.add_argument("--no-mcap", action="store_true", help="do not write run.mcap")
+    p.add_argument("--grid-step-m", type=float, help="centralized scenarios: grid spacing (default: the scenario's)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -232,16 +246,27 @@ def _scenario_kind(path: Path) -> str | None:
     return kind if isinstance(kind, str) else None
 
 
-def _run_other_kind(kind: str, args) -> int:
+def _run_other_kind(kind: str, args, argv=None) -> int:
     """Scenario kinds with their own runners: the centralized LPS (chapter 5) and IR/US fusion (§6.3)."""
+    if args.jobs < 1:
+        raise ConfigError("--jobs", f"must be >= 1, got {args.jobs}")
+    if args.grid_step_m is not None and kind != "centralized":
+        raise ConfigError("--grid-step-m", f"only for kind = \"centralized\" scenarios, not {kind!r}")
     if kind == "centralized":
         from lps.centralized.evaluate import run_scenario as run_centralized
 
         args.out.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
-        metrics = run_centralized(args.scenario, args.out, trials=args.trials,
-                                  seed=args.seed if args.seed is not None else 0, progress=not args.quiet)
-        print(f"{metrics['scenario']}: {time.perf_counter() - t0:.1f} s, results in {args.out}")
+        metrics = run_centralized(args.scenario, args.out, trials=args.trials, seed=args.seed,
+                                  step_m=args.grid_step_m, progress=not args.quiet, jobs=args.jobs)
+        wall = time.perf_counter() - t0
+        command = "lps simulate " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+        run = {"scenario": metrics["scenario"], "file": str(args.scenario), "kind": kind,
+               "thesis": metrics.get("thesis", ""), "command": command, "trials": metrics["trials"],
+               "seed": metrics["seed"], "jobs": args.jobs, "points": metrics["points"],
+               "grid_step_m": metrics["grid_step_m"], "wall_time_s": round(wall, 2)}
+        (args.out / "run.json").write_text(json.dumps(run, indent=1) + "\n")
+        print(f"{metrics['scenario']}: {wall:.1f} s, results in {args.out}")
         for series, res in metrics["results"].items():
             t = res["total"]
             if t.get("x"):
@@ -250,7 +275,7 @@ def _run_other_kind(kind: str, args) -> int:
         return 0
     from lps.fusion.evaluate import main as run_fusion
 
-    extra = (["--seed", str(args.seed)] if args.seed is not None else [])
+    extra = (["--seed", str(args.seed)] if args.seed is not None else []) + ["--jobs", str(args.jobs)]
     return run_fusion([str(args.scenario), "-o", str(args.out), *extra])
 
 
@@ -258,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     kind = _scenario_kind(args.scenario)
     if kind in ("centralized", "robot_fusion"):
-        return _run_other_kind(kind, args)
+        return _run_other_kind(kind, args, argv)
     from lps.evaluation.metrics import compute_metrics
     from lps.evaluation.runner import run_scenario
     from lps.evaluation.scenario import load_scenario
@@ -270,15 +295,16 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--seed", f"must be >= 0, got {args.seed}")
     if args.jobs < 1:
         raise ConfigError("--jobs", f"must be >= 1, got {args.jobs}")
+    if args.grid_step_m is not None:
+        raise ConfigError("--grid-step-m", "only for kind = \"centralized\" scenarios")
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     command = "lps simulate " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     if scn.kind == "coverage":
-        metrics = compute = run_coverage(scn, out)
+        metrics = run_coverage(scn, out, jobs=args.jobs)
         trials = 0
         seed = scn.seed
-        del compute
     else:
         result = run_scenario(scn, trials=args.trials, seed=args.seed, jobs=args.jobs, progress=not args.quiet)
         metrics = compute_metrics(result)

@@ -167,7 +167,7 @@ def load_robot_scenario(path: str | Path) -> RobotScenario:
                          expected=dict(expected))
 
 
-def run(scn: RobotScenario, seed: int | None = None, laps: float | None = None) -> ExperimentResult:
+def run(scn: RobotScenario, seed: int | None = None, laps: float | None = None, jobs: int = 1) -> ExperimentResult:
     """Run the experiment of a scenario (every series, even those not in ``methods``)."""
     from lps.world.robot import thesis_robot
 
@@ -180,7 +180,7 @@ def run(scn: RobotScenario, seed: int | None = None, laps: float | None = None) 
     return run_robot_experiment(scn.path, n_laps=scn.laps if laps is None else laps, seed=seed, robot=robot,
                                 us_system=us_system_from_dict(scn.us_table, seed), fusion_config=scn.fusion,
                                 us_known_z=scn.us_known_z, us_max_residual_m=scn.us_max_residual_m,
-                                ir_source=scn.ir_source, ir_options=scn.ir_options, extra_filters=extra)
+                                ir_source=scn.ir_source, ir_options=scn.ir_options, extra_filters=extra, jobs=jobs)
 
 
 def _r(v: float):
@@ -305,6 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="seed (default: the scenario's)")
     p.add_argument("--laps", type=float, help="laps (default: the scenario's)")
     p.add_argument("--ir-source", choices=IR_SOURCES, help="override the scenario's IR source")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes for the optical chain (same results)")
     return p
 
 
@@ -318,9 +319,11 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("--seed", f"must be >= 0, got {args.seed}")
         if args.laps is not None and not args.laps > 0:
             raise ConfigError("--laps", f"must be positive, got {args.laps}")
+        if args.jobs < 1:
+            raise ConfigError("--jobs", f"must be >= 1, got {args.jobs}")
         seed = scn.seed if args.seed is None else args.seed
         t0 = time.perf_counter()
-        res = run(scn, seed=seed, laps=args.laps)
+        res = run(scn, seed=seed, laps=args.laps, jobs=args.jobs)
         metrics = compute_metrics(res, scn, seed)
     except LpsError as exc:
         print(f"lps.fusion.evaluate: error: {exc}", file=sys.stderr)
@@ -335,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
     (out / "run.json").write_text(json.dumps({
         "scenario": scn.name, "file": str(args.scenario), "kind": KIND, "thesis": scn.thesis,
         "description": scn.description, "command": command, "seed": seed, "laps": args.laps or scn.laps,
-        "epochs": res.n_epochs, "ir_source": res.ir_source, "methods": scn.methods,
+        "epochs": res.n_epochs, "ir_source": res.ir_source, "methods": scn.methods, "jobs": args.jobs,
         "wall_time_s": round(wall, 2)}, indent=1) + "\n")
     print(f"{scn.name}: {res.n_epochs} epochs ({scn.path}, IR from the {res.ir_source}), {wall:.1f} s, "
           f"results in {out}")

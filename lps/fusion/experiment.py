@@ -298,6 +298,31 @@ class OpticalChainIr:
         self.image_points = ImagePointStage(self.intrinsics, model=image_model)
         self.pose = PoseStage(self.cell, [method])
         self.log: list[tuple[int, str, str, int]] = []
+        self._args = (robot, dict(cell=cell, method=method, intrinsics=intrinsics, seed=seed, snr_db=snr_db,
+                                  multipath=multipath, room_size_m=room_size_m, frontend=frontend,
+                                  image_model=image_model, receiver_id=receiver_id))
+        self._precomputed: dict = {}
+
+    def precompute(self, frames, jobs: int = 1) -> None:
+        """Compute the fixes of ``frames`` in ``jobs`` worker processes; calls then return them.
+
+        Each worker gets a contiguous chunk and builds the same chain; its receiver runs the AGC through the
+        frames before its chunk (:class:`~lps.acquisition.sim_source.SimulatedReceiver`), so every frame, and
+        its fix, is the one a single process gives: the results do not depend on ``jobs``."""
+        ks = sorted({int(k) for k in frames})
+        if jobs <= 1 or len(ks) < 2:
+            return
+        import os
+        from concurrent.futures import ProcessPoolExecutor
+        from multiprocessing import get_context
+
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
+        chunks = [list(map(int, c)) for c in np.array_split(np.array(ks), min(jobs, len(ks))) if len(c)]
+        with ProcessPoolExecutor(max_workers=len(chunks), mp_context=get_context("spawn")) as pool:
+            for part in pool.map(_chain_fixes, [(self._args, c) for c in chunks]):
+                for k, pos, entry, truth_m in part:
+                    self._precomputed[k] = (pos, entry, truth_m)
 
     @property
     def frame_period_s(self) -> float:
@@ -320,10 +345,15 @@ class OpticalChainIr:
         if k < 0 or abs(k * period - float(t_s)) > 1e-6:
             raise ConfigError("epoch_s", f"t = {t_s} s is not a frame time of the optical chain "
                                          f"(frames every {period} s)")
-        pos, _, truth = self.frame_fix(k)
-        if np.linalg.norm(truth.position_m - np.asarray(position_m, dtype=float)) > 1e-6:
+        if k in self._precomputed:
+            pos, entry, truth_m = self._precomputed.pop(k)
+            self.log.append(entry)
+        else:
+            pos, _, truth = self.frame_fix(k)
+            truth_m = truth.position_m
+        if np.linalg.norm(truth_m - np.asarray(position_m, dtype=float)) > 1e-6:
             raise ConfigError("robot", "the optical chain's receiver is not where the experiment's robot is "
-                                       f"(t = {t_s} s: {truth.position_m} vs {position_m})")
+                                       f"(t = {t_s} s: {truth_m} vs {position_m})")
         return pos
 
     def reasons(self) -> Counter:
@@ -335,6 +365,17 @@ class OpticalChainIr:
                 head = re.sub(r"[-+]?\d+(\.\d+)?(e[-+]?\d+)?", "#", head).strip()
                 out[head or status] += 1
         return out
+
+
+def _chain_fixes(task) -> list:
+    """Worker of :meth:`OpticalChainIr.precompute`: ``(k, position | None, log entry, truth position)``."""
+    (robot, kwargs), ks = task
+    ir = OpticalChainIr(robot, **kwargs)
+    out = []
+    for k in ks:
+        pos, _, truth = ir.frame_fix(k)
+        out.append((k, pos, ir.log[-1], np.asarray(truth.position_m, dtype=float)))
+    return out
 
 
 @dataclass
@@ -381,7 +422,7 @@ def run_robot_experiment(path: str = "outer", ir_error_model: Callable | None = 
                          duration_s: float | None = None, ir_source: str = "model",
                          ir_options: dict | None = None,
                          receiver_height_m: float = THESIS_RECEIVER_HEIGHT_M,
-                         extra_filters: dict | None = None) -> ExperimentResult:
+                         extra_filters: dict | None = None, jobs: int = 1) -> ExperimentResult:
     """Simulate the §6.3.3 experiment and score IR, US and the fused (KF) fixes.
 
     Parameters
@@ -402,6 +443,8 @@ def run_robot_experiment(path: str = "outer", ir_error_model: Callable | None = 
         exceeds this is dropped (a range locked onto a reflection); None disables it.
     extra_filters : ``{name: FusionConfig}``, more filters fed the same IR and US fixes (their
         series appear under ``name`` beside "kf").
+    jobs : worker processes for the optical chain's frames (:meth:`OpticalChainIr.precompute`); the
+        filters run in order in this process. The results do not depend on it.
     """
     robot = thesis_robot(path, height_m=receiver_height_m) if robot is None else robot
     if ir_source not in IR_SOURCES:
@@ -426,6 +469,8 @@ def run_robot_experiment(path: str = "outer", ir_error_model: Callable | None = 
     if t.size == 0:
         raise ConfigError("n_laps", "the run is shorter than one epoch")
     truth = robot.position_m(t)
+    if jobs > 1 and isinstance(ir, OpticalChainIr):
+        ir.precompute([round(float(tk) / ir.frame_period_s) for tk in t], jobs)
     rng = np.random.default_rng([int(seed), 0x1E])
     names = ("ir", "us", *filters)
     est = {k: np.full((t.size, 2), np.nan) for k in names}
