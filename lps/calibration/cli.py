@@ -1,5 +1,8 @@
 """``lps calibrate FILE.mcap... --ground-truth GT.csv|recording [--method thesis|joint] -o CALIB.toml``.
 
+``lps calibrate --simulate SCENARIO.toml -o DIR [--runs N] [--jobs J]`` instead records the §6.2.2
+experiment in simulation, calibrates it with both methods and compares (:mod:`lps.calibration.simulate`).
+
 Estimate a receiver's intrinsics from recordings of it at known poses (thesis §4.4, §6.2.2):
 
 * the recordings' raw frames are correlated again (or their recorded peaks used) for the ratios of
@@ -37,6 +40,13 @@ def load_nominal(path, receiver_id: str) -> Intrinsics:
 
 
 def main(argv: list[str]) -> int:
+    argv = list(argv)
+    if "--simulate" in argv:
+        from .simulate import main as simulate_main
+
+        rest = list(argv)
+        rest.remove("--simulate")
+        return simulate_main(rest, prog="lps calibrate --simulate")
     p = argparse.ArgumentParser(prog="lps calibrate", description=__doc__.splitlines()[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="\n".join(__doc__.splitlines()[2:]))

@@ -1,6 +1,7 @@
 """The calibration experiment of thesis §6.2.2 in simulation: record it, calibrate it, compare (Fig. 6.16).
 
-``python -m lps.calibration.simulate deploy/scenarios/thesis-sec-6.2.2.toml -o DIR [--runs N]``
+``lps calibrate --simulate deploy/scenarios/thesis-sec-6.2.2.toml -o DIR [--runs N] [--jobs J]``
+(also ``python -m lps.calibration.simulate``, the same options)
 
 1. :func:`simulate_scenario` renders every point and rotation of the scenario with the simulated
    receiver (:class:`lps.acquisition.sim_source.SimulatedReceiver`, the scenario's *true*
@@ -14,7 +15,7 @@
 2. :func:`run_experiment` loads the recording with the CSV ground truth, calibrates it with both
    methods (``DIR/thesis.toml``, ``DIR/joint.toml``) and positions every recorded frame with the AoA
    using the nominal, the thesis-calibrated, the jointly calibrated and the true intrinsics
-   (``DIR/report.md``, ``DIR/cdf.png``).
+   (``DIR/report.md``, ``DIR/cdf.png``; ``DIR/metrics.json`` and ``DIR/run.json`` for ``lps report``).
 
 The scenario file is a ``kind = "montecarlo"`` scenario of :mod:`lps.evaluation.scenario` (so
 ``lps simulate`` can run it too); this module reads the subset it needs with its own small loader:
@@ -141,55 +142,103 @@ def _toml_intrinsics(intr: Intrinsics, comment: str, method: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def simulate_scenario(scn: CalibrationScenario, out_dir, runs: int | None = None, seed: int | None = None,
-                      receiver_id: str = "rx0", warmup_frames: int = WARMUP_FRAMES, progress=None) -> dict:
-    """Record the scenario (module docstring, step 1). Returns the paths written and the frame count."""
+def _record_pose(task) -> tuple[int, list, list]:
+    """Worker of :func:`simulate_scenario`: the frames of one (point, rotation), numbered from ``seq0``.
+
+    Returns ``(pose index, [(t_ns, raw bytes, truth bytes)], ground-truth rows)``. The receiver's seed comes from
+    (seed, point label, angles) and its frame numbers from the pose's place in the scenario, never from the
+    worker, so the recording is the same for any number of jobs."""
     from lps.acquisition.sim_source import SimulatedReceiver, truth_to_proto
+    from lps.world.trajectory import StaticPose
+
+    (i_pose, label, xyz, (a, b, g), seq0, cell, intr, world, frontend, runs, seed, receiver_id, warmup_frames,
+     period_ns) = task
+    rot = np.radians([a, b, g])
+    rx_seed = zlib.crc32(f"{seed}/{label}/{a}/{b}/{g}".encode())
+    pose = StaticPose(list(xyz), list(rot))
+    rx = SimulatedReceiver(cell, receiver_id, pose, intr, world=world, frontend=frontend, seed=rx_seed)
+    if warmup_frames > 0 and "fixed_gains" not in frontend:
+        # let the AGC settle, then hold its gains with headroom: its limit cycle would clip ~8 %
+        # of the frames (module docstring)
+        gains = rx.frame(warmup_frames - 1)[0].gains
+        fe = dict(frontend, fixed_gains=[float(v) * GAIN_HEADROOM for v in gains])
+        fe.pop("agc_ranges", None)
+        rx = SimulatedReceiver(cell, receiver_id, pose, intr, world=world, frontend=fe, seed=rx_seed)
+    frames, rows = [], []
+    for n, k in enumerate(range(warmup_frames, warmup_frames + runs)):
+        seq = seq0 + n
+        raw, truth = rx.frame(k)
+        t_ns = seq * period_ns + period_ns
+        msg = raw.to_proto()
+        msg.frame.frame_seq, msg.frame.acq_time_ns = seq, t_ns
+        msg.header.topic_seq, msg.header.stamp_ns, msg.header.source = seq, t_ns, "calibration-sim"
+        tmsg = truth_to_proto(truth)
+        tmsg.frame.frame_seq, tmsg.frame.acq_time_ns = seq, t_ns
+        tmsg.header.topic_seq, tmsg.header.stamp_ns, tmsg.header.source = seq, t_ns, "calibration-sim"
+        frames.append((t_ns, msg.SerializeToString(), tmsg.SerializeToString()))
+        rows.append((t_ns, seq, f"{label}@{g:g}", *xyz, a, b, g))
+    return i_pose, frames, rows
+
+
+def simulate_scenario(scn: CalibrationScenario, out_dir, runs: int | None = None, seed: int | None = None,
+                      receiver_id: str = "rx0", warmup_frames: int = WARMUP_FRAMES, progress=None,
+                      jobs: int = 1) -> dict:
+    """Record the scenario (module docstring, step 1). Returns the paths written and the frame count.
+
+    ``jobs`` worker processes render the (point, rotation) poses (:func:`_record_pose`); this process writes
+    them in the scenario's order, so the recording does not depend on ``jobs``."""
     from lps.bus import keys
     from lps.recording.writer import McapRecorder
-    from lps.world.trajectory import StaticPose
 
     runs = int(runs or scn.runs)
     seed = scn.seed if seed is None else int(seed)
+    if jobs < 1:
+        raise ConfigError("--jobs", f"must be >= 1, got {jobs}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     mcap_path = out / "calibration.mcap"
     cell = scn.cell
     world = {"multipath": scn.multipath, "snr_db": scn.snr_db}
     period_ns = round(float(cell.sync.period_s) * 1e9)
+    poses = list(itertools.product(scn.points, scn.rotations_deg))
+    tasks = [(i, label, xyz, rot, i * runs, cell, scn.true_intrinsics, world, dict(scn.frontend), runs, seed,
+              receiver_id, warmup_frames, period_ns) for i, ((label, xyz), rot) in enumerate(poses)]
+    done: dict = {}
     rows = []
-    seq = 0
     with McapRecorder(path=mcap_path) as rec:
         rec.write(keys.cell_config(cell.cell_id), "lps.v1.CellConfig", cell.to_proto().SerializeToString(), 1, 1)
-        for (label, xyz), (a, b, g) in itertools.product(scn.points, scn.rotations_deg):
-            rot = np.radians([a, b, g])
-            rx_seed = zlib.crc32(f"{seed}/{label}/{a}/{b}/{g}".encode())
-            pose = StaticPose(list(xyz), list(rot))
-            rx = SimulatedReceiver(cell, receiver_id, pose, scn.true_intrinsics, world=world, frontend=scn.frontend,
-                                   seed=rx_seed)
-            if warmup_frames > 0 and "fixed_gains" not in scn.frontend:
-                # let the AGC settle, then hold its gains with headroom: its limit cycle would clip ~8 %
-                # of the frames (module docstring)
-                gains = rx.frame(warmup_frames - 1)[0].gains
-                fe = dict(scn.frontend, fixed_gains=[float(g) * GAIN_HEADROOM for g in gains])
-                fe.pop("agc_ranges", None)
-                rx = SimulatedReceiver(cell, receiver_id, pose, scn.true_intrinsics, world=world, frontend=fe,
-                                       seed=rx_seed)
-            for k in range(warmup_frames, warmup_frames + runs):
-                raw, truth = rx.frame(k)
-                t_ns = seq * period_ns + period_ns
-                msg = raw.to_proto()
-                msg.frame.frame_seq, msg.frame.acq_time_ns = seq, t_ns
-                msg.header.topic_seq, msg.header.stamp_ns, msg.header.source = seq, t_ns, "calibration-sim"
-                tmsg = truth_to_proto(truth)
-                tmsg.frame.frame_seq, tmsg.frame.acq_time_ns = seq, t_ns
-                tmsg.header.topic_seq, tmsg.header.stamp_ns, tmsg.header.source = seq, t_ns, "calibration-sim"
-                rec.write(keys.raw(receiver_id), "lps.v1.RawFrame", msg.SerializeToString(), t_ns, t_ns)
-                rec.write(keys.truth(receiver_id), "lps.v1.GroundTruth", tmsg.SerializeToString(), t_ns, t_ns)
-                rows.append((t_ns, seq, f"{label}@{g:g}", *xyz, a, b, g))
-                seq += 1
-            if progress:
-                progress(f"{label} gamma {g:g} deg: {runs} frames")
+        nxt = 0
+
+        def flush():
+            nonlocal nxt
+            while nxt in done:                       # write in the scenario's order whatever finishes first
+                frames, pose_rows = done.pop(nxt)
+                for t_ns, raw_b, truth_b in frames:
+                    rec.write(keys.raw(receiver_id), "lps.v1.RawFrame", raw_b, t_ns, t_ns)
+                    rec.write(keys.truth(receiver_id), "lps.v1.GroundTruth", truth_b, t_ns, t_ns)
+                rows.extend(pose_rows)
+                if progress:
+                    (label, _), (_, _, g) = poses[nxt]
+                    progress(f"{label} gamma {g:g} deg: {runs} frames ({nxt + 1}/{len(poses)} poses)")
+                nxt += 1
+
+        if jobs == 1:
+            for t in tasks:
+                i, frames, pose_rows = _record_pose(t)
+                done[i] = (frames, pose_rows)
+                flush()
+        else:
+            import os
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+            from multiprocessing import get_context
+
+            for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+                os.environ.setdefault(var, "1")
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+                for fut in as_completed([pool.submit(_record_pose, t) for t in tasks]):
+                    i, frames, pose_rows = fut.result()
+                    done[i] = (frames, pose_rows)
+                    flush()
     gt_path = out / "ground_truth.csv"
     with open(gt_path, "w", newline="") as fh:
         w = csv.writer(fh)
@@ -201,7 +250,7 @@ def simulate_scenario(scn: CalibrationScenario, out_dir, runs: int | None = None
     (out / "true.toml").write_text(_toml_intrinsics(scn.true_intrinsics, f"{scn.name}: the simulated (true) receiver",
                                                     "true"))
     return {"mcap": mcap_path, "ground_truth": gt_path, "nominal": out / "nominal.toml", "true": out / "true.toml",
-            "frames": seq, "receiver_id": receiver_id}
+            "frames": len(rows), "receiver_id": receiver_id}
 
 
 _ROWS = (("nominal (before calibration)", "nominal"), ("thesis calibration (Algorithm 1)", "thesis"),
@@ -329,24 +378,57 @@ def synthetic_data(truth: Intrinsics, sigma_p: float = 0.005, points=((1.33, 1.0
                            np.array(grp), labels, np.arange(F), np.arange(F) * 500_000_000)
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m lps.calibration.simulate", description=__doc__.splitlines()[0])
+def build_parser(prog: str = "lps calibrate --simulate") -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     p.add_argument("scenario", help="calibration scenario TOML (deploy/scenarios/thesis-sec-6.2.2.toml)")
     p.add_argument("-o", "--output", required=True, help="output directory")
     p.add_argument("--runs", type=int, default=None, help="runs per point and rotation (default: scenario trials)")
     p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--jobs", type=int, default=1, help="worker processes for the recording (same recording)")
     p.add_argument("--no-calibrate", action="store_true", help="only record the experiment")
     p.add_argument("--literal", action="store_true", help="Algorithm 1 with the thesis' tolerances (0.025 mm, 0.05)")
     p.add_argument("--pose-method", default="aoa")
-    args = p.parse_args(argv)
+    return p
+
+
+def experiment_metrics(scn: CalibrationScenario, res: dict, runs: int, seed: int) -> dict:
+    """``metrics.json`` of the experiment: the intrinsics each method found (with their 1σ) and the positioning
+    statistics per receiver model (:func:`lps.calibration.model.positioning_errors`), for ``lps report``."""
+    def clean(v):
+        if isinstance(v, (bool, np.bool_)):
+            return bool(v)
+        if isinstance(v, (int, np.integer)):
+            return int(v)
+        if isinstance(v, (float, np.floating)):
+            return round(float(v), 6) if math.isfinite(v) else None
+        if isinstance(v, dict):
+            return {str(k): clean(x) for k, x in v.items()}
+        return v
+
+    return {"scenario": scn.name, "seed": int(seed), "kind": "calibration", "runs": int(runs),
+            "frames": int(res["data"].n_frames), "poses": len(res["data"].group_labels),
+            "intrinsics": {k: clean(v.as_dict()) for k, v in res["intrinsics"].items()},
+            "std": {"thesis": clean(dict(res["thesis"].std)), "joint": clean(dict(res["joint"].std))},
+            "results": {k: clean(dict(v)) for k, v in res["stats"].items()}}
+
+
+def main(argv: list[str] | None = None, prog: str = "lps calibrate --simulate") -> int:
+    import json
+    import shlex
+    import time
+
+    args = build_parser(prog).parse_args(argv)
     if args.runs is not None and args.runs < 1:
         raise ConfigError("--runs", f"must be >= 1, got {args.runs}")
+    if args.seed is not None and args.seed < 0:
+        raise ConfigError("--seed", f"must be >= 0, got {args.seed}")
     scn = load_calibration_scenario(args.scenario)
 
     def say(msg):
         print(msg, file=sys.stderr, flush=True)
 
-    rec = simulate_scenario(scn, args.output, args.runs, args.seed, progress=say)
+    t0 = time.perf_counter()
+    rec = simulate_scenario(scn, args.output, args.runs, args.seed, progress=say, jobs=args.jobs)
     say(f"recorded {rec['frames']} frames -> {rec['mcap']}")
     if args.no_calibrate:
         return 0
@@ -355,13 +437,22 @@ def main(argv: list[str] | None = None) -> int:
     opt = (ThesisOptions.literal(pose_method=args.pose_method) if args.literal
            else ThesisOptions(pose_method=args.pose_method))
     res = run_experiment(scn, args.output, rec, opt, pose_method=args.pose_method, progress=say)
+    runs = int(args.runs or scn.runs)
+    seed = scn.seed if args.seed is None else int(args.seed)
+    out = Path(args.output)
+    (out / "metrics.json").write_text(json.dumps(experiment_metrics(scn, res, runs, seed), indent=1) + "\n")
+    command = f"{prog} " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    (out / "run.json").write_text(json.dumps({
+        "scenario": scn.name, "file": str(args.scenario), "kind": "calibration", "thesis": "sec-6.2.2",
+        "description": scn.description, "command": command, "trials": runs, "seed": seed, "jobs": args.jobs,
+        "pose_method": args.pose_method, "wall_time_s": round(time.perf_counter() - t0, 2)}, indent=1) + "\n")
     print(res["report"])
     return 0
 
 
 def _entry() -> int:
     try:
-        return main()
+        return main(prog="python -m lps.calibration.simulate")
     except LpsError as exc:
         print(f"lps.calibration.simulate: error: {exc}", file=sys.stderr)
         return 2
