@@ -289,6 +289,33 @@ def _run_points(task):
 
 
 # --- parent side ------------------------------------------------------------------------------------
+BOOTSTRAP_RESAMPLES = 200
+
+
+def p90_standard_error(est_m: np.ndarray, truth_m: np.ndarray, seed=(0,), resamples: int = BOOTSTRAP_RESAMPLES) -> dict:
+    """Monte Carlo standard error (cm) of the pooled p90 of |error| per coordinate, x, y, z and e3d.
+
+    ``est_m`` (P, T, 3) estimates with NaN for no fix, ``truth_m`` (P, 3). The grid points are resampled with
+    replacement (a cluster bootstrap: a point's trials share its geometry, so they are not independent draws),
+    ``resamples`` times with ``default_rng(seed)``; the standard deviation of the resampled p90s is the error of
+    the p90 that a run with this grid and these trials reports. It is what ``lps report`` prints beside ours
+    when a reproduction runs fewer points or trials than the thesis."""
+    err = np.abs(est_m - truth_m[:, None, :]) * 100.0                 # (P, T, 3) cm
+    e3d = np.sqrt(np.sum(err**2, axis=2))
+    cols = {"x": err[..., 0], "y": err[..., 1], "z": err[..., 2], "e3d": e3d}
+    P = est_m.shape[0]
+    rng = np.random.default_rng([int(v) for v in np.atleast_1d(seed)])
+    idx = rng.integers(0, P, size=(resamples, P))
+    out = {}
+    for c, a in cols.items():
+        if not np.isfinite(a).any():
+            out[c] = None
+            continue
+        boot = np.nanpercentile(a[idx].reshape(resamples, -1), 90, axis=1)
+        out[c] = round(float(np.nanstd(boot, ddof=1)), 5)
+    return out
+
+
 def run_scenario(path, out_dir=None, trials: int | None = None, seed: int | None = None, step_m: float | None = None,
                  progress: bool = False, jobs: int = 1) -> dict:
     """Run a centralized scenario; write ``out_dir/metrics.json`` (module docstring) and return the metrics.
@@ -366,7 +393,9 @@ def run_scenario(path, out_dir=None, trials: int | None = None, seed: int | None
             for r in rows:
                 r.pop("_trials")
             series = m if len(scn.deployments) == 1 else f"{dname}/{m}"
-            results[series] = {"total": total, "points": rows}
+            results[series] = {"total": total, "points": rows,
+                               "p90_se_cm": p90_standard_error(est_all[d, :, :, m_i], truth[:, :3],
+                                                               seed=(seed, d, m_i))}
     metrics = {"scenario": scn.name, "seed": int(seed), "kind": "centralized", "thesis": scn.thesis,
                "trials": trials, "points": len(points), "grid_step_m": float(step_m or scn.step_m),
                "fidelity": scn.fidelity, "snr_db": scn.receiver["snr_db"], "jobs": int(jobs),
