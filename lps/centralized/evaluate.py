@@ -48,7 +48,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -192,7 +191,7 @@ def _signal_sims(scn: CentralizedScenario, receivers, leds_m, d: int, p: int, se
     import copy
     import dataclasses
 
-    from lps.acquisition.frontend import FrontEnd, FrontEndOptions
+    from lps.acquisition.frontend import FrontEndOptions
     from lps.acquisition.sim_source import SimulatedReceiver
     from lps.conventions import euler_from_rotation
     from lps.evaluation.runner import settled_gains
@@ -338,7 +337,6 @@ def run_scenario(path, out_dir=None, trials: int | None = None, seed: int | None
         raise ConfigError("--grid-step-m", f"must be > 0, got {step_m}")
     scn.cell_boresights_world = np.array([b.boresight for b in scn.cell.beacons]) @ scn.target_R.T
     points = scn.points(step_m)
-    t0 = time.perf_counter()
     dnames = list(scn.deployments)
     M = len(scn.methods)
     est_all = np.full((len(dnames), len(points), trials, M, 3), np.nan)
@@ -398,8 +396,7 @@ def run_scenario(path, out_dir=None, trials: int | None = None, seed: int | None
                                                                seed=(seed, d, m_i))}
     metrics = {"scenario": scn.name, "seed": int(seed), "kind": "centralized", "thesis": scn.thesis,
                "trials": trials, "points": len(points), "grid_step_m": float(step_m or scn.step_m),
-               "fidelity": scn.fidelity, "snr_db": scn.receiver["snr_db"], "jobs": int(jobs),
-               "wall_time_s": round(time.perf_counter() - t0, 1), "results": results}
+               "fidelity": scn.fidelity, "snr_db": scn.receiver["snr_db"], "results": results}
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
