@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
-# Re-run the thesis' chapter 3-4 simulations and regenerate docs/reproduction.md (about 10 min on 2 cores).
-#   bash deploy/reproduce.sh [OUT_DIR]      (default /tmp/repro; run deploy/bootstrap.sh first)
+# Re-run every simulated result of the thesis' chapters 3-6 (deploy/scenarios/thesis-*.toml) and write the
+# reproduction report beside the thesis' values (lps/evaluation/reproduce.py; about 15 min on 2 idle cores).
+#   bash deploy/reproduce.sh OUT_DIR [--update-docs] [--jobs N] [--full] [--only a,b]
+# OUT_DIR gets one folder per scenario, their logs, reproduce.json and reproduction.md; --update-docs also
+# copies the report to docs/reproduction.md (nothing is written into the repository otherwise).
+# Python: $PYTHON, else .venv/bin/python (deploy/bootstrap.sh), else python3.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-out="${1:-/tmp/repro}"
-lps=".venv/bin/lps"
-scenarios=(thesis-table-3.2 thesis-table-3.3 thesis-table-3.4 thesis-table-3.5 thesis-fig-3.10 thesis-fig-3.13
-           thesis-fig-3.14 thesis-fig-4.20 thesis-fig-4.22 thesis-fig-4.26 thesis-fig-4.26-snr thesis-fig-4.31
-           thesis-fig-4.6)
-dirs=()
-for s in "${scenarios[@]}"; do
-  "$lps" simulate --scenario "deploy/scenarios/$s.toml" -o "$out/$s" --seed 1 --jobs 2 --quiet
-  dirs+=("$out/$s")
-done
-"$lps" report "${dirs[@]}" -o docs/reproduction.md
+if [[ $# -lt 1 || "$1" == -* ]]; then
+  echo "usage: bash deploy/reproduce.sh OUT_DIR [--update-docs] [--jobs N] [--full] [--only a,b]" >&2
+  exit 2
+fi
+py="${PYTHON:-}"
+if [[ -z "$py" ]]; then
+  if [[ -x .venv/bin/python ]]; then py=.venv/bin/python; else py=python3; fi
+fi
+exec "$py" -m lps.evaluation.reproduce "$@"

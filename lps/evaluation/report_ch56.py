@@ -67,8 +67,8 @@ WHY_CH56 = {
         "thesis' decimetre NLSE tail of Fig. 5.9 - does not occur here."),
     "fusion": (
         "The thesis' values are experimental (a robot in the room, a total station as ground truth); ours simulate "
-        "the chain with the scenario's error budget (deploy/scenarios/thesis-fig-6.26.toml): a bound we meet says the "
-        "fusion is no worse than the thesis' in this simulation, not that the experiment is reproduced."),
+        "the chain with the error budget its scenario file explains: a bound we meet says the fusion is no worse "
+        "than the thesis' in this simulation, not that the experiment is reproduced."),
     "calibration": (
         "The thesis' numbers are experimental (its receiver and set-up); ours simulate a receiver whose true "
         "intrinsics are the ones the thesis' calibration found and compare the positioning before and after "
