@@ -9,6 +9,11 @@ Per point and rotation, for each of ``x``, ``y``, ``z``, the horizontal ``e2d`` 
 * ``mean_abs_cm`` = mean(|d|);
 * ``p90_abs_cm`` = 90th percentile of |d| (where the CDFs are read).
 
+``nees``: the consistency of the fixes' own covariances (:func:`nees`, REFERENCES.md section 7): the median
+position NEES ``e^T P^-1 e`` (3 x 3 position block of each fix's covariance; chi-square with 3 dof, median 2.37,
+when the covariance is honest), the share inside the 95 % ellipsoid (NEES < 7.81), the share beyond 5 sigma
+(NEES > 25) and the count of fixes without a covariance.
+
 For e2d and e3d, d is the error norm itself. Angles ``alpha``, ``beta``, ``gamma`` (degrees, differences
 wrapped to (-180, 180]) where the method estimates them (AoA: gamma only). Plus ``fix_rate`` (poses /
 trials; "ambiguous" answers carry a pose and count) and ``n`` (poses).
@@ -22,7 +27,7 @@ Examples
 >>> import numpy as np
 >>> d = point_stats(np.array([[0.01, 0.0, 0.0, 0, 0, 0], [0.03, 0.0, 0.0, 0, 0, 0]]), np.zeros(6), ("gamma",), 2)
 >>> d["x"]["abs_mean_error_cm"], d["x"]["std_cm"], d["fix_rate"], d["n"]
-(2.0, 1.414, 1.0, 2)
+(2.0, 1.4142, 1.0, 2)
 """
 
 from __future__ import annotations
@@ -30,12 +35,19 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import scipy.stats
 
-__all__ = ["ANGLES", "COORDS", "angles_estimated", "compute_metrics", "errors", "point_stats", "total_stats"]
+__all__ = ["ANGLES", "COORDS", "NEES_5SIGMA", "NEES_INSIDE_95", "angles_estimated", "compute_metrics", "errors",
+           "fix_position_covariance", "nees", "nees_stats", "point_stats", "total_stats"]
 
 COORDS = ("x", "y", "z", "e2d", "e3d")
 ANGLES = ("alpha", "beta", "gamma")
 _NDIGITS = 4
+# Consistency of a position fix (REFERENCES.md section 7; Bar-Shalom et al., Estimation with Applications to
+# Tracking and Navigation, section 5.4): for a consistent estimator NEES is chi-square with 3 dof.
+NEES_DOF = 3
+NEES_INSIDE_95 = float(scipy.stats.chi2.ppf(0.95, NEES_DOF))   # 7.815: inside the 95 % ellipsoid
+NEES_5SIGMA = 25.0                                              # beyond 5 sigma: (5 sigma)^2
 
 
 def angles_estimated(method: str) -> tuple:
@@ -104,14 +116,19 @@ def total_stats(rows: list[dict], pooled: dict[str, np.ndarray], angles=ANGLES) 
 
 def compute_metrics(result) -> dict:
     """``metrics.json`` of a :class:`lps.evaluation.runner.RunResult`:
-    ``{"scenario", "seed", "results": {SERIES: {"total": STATS, "points": [...]}}}``."""
+    ``{"scenario", "seed", "results": {SERIES: {"total": STATS, "points": [...]}}}``.
+
+    With the fixes' covariances (``RunResult.position_cov``) every point and the total also carry
+    ``"nees": {"nees_median", "inside_95", "beyond_5sigma", "n_nees", "no_cov"}`` (:func:`nees_stats` of the
+    position NEES of the fixes with a pose; the total pools every fix of the series)."""
     scn = result.scenario
     out = {"scenario": scn.name, "seed": int(result.seed), "results": {}}
     ok = result.has_pose
+    pcov = getattr(result, "position_cov", None)
     for v, variant in enumerate(scn.variants):
         for m, method in enumerate(scn.methods):
             angles = angles_estimated(method)
-            rows, pooled = [], {k: [] for k in COORDS + ANGLES}
+            rows, pooled, pooled_nees = [], {k: [] for k in COORDS + ANGLES}, []
             for p, pt in enumerate(scn.points):
                 for r, rot in enumerate(scn.rotations_deg):
                     est = np.where(ok[v, p, r, :, m, None], result.estimates[v, p, r, :, m], np.nan)
@@ -121,12 +138,98 @@ def compute_metrics(result) -> dict:
                     e = errors(est[good], truth)
                     for k in pooled:
                         pooled[k].append(e[k])
+                    if pcov is not None:
+                        q = nees(est[good, :3] - truth[:3], pcov[v, p, r, good, m])
+                        st["nees"] = nees_stats(q)
+                        pooled_nees.append(q)
                     row = {"label": pt.label, "truth": [float(x) for x in pt.position_m],
                            "rotation_deg": [float(a) for a in rot], **st, "_trials": result.trials}
                     rows.append(row)
             pooled = {k: np.concatenate(v_) if v_ else np.zeros(0) for k, v_ in pooled.items()}
             total = total_stats(rows, pooled, angles)
+            if pcov is not None:   # pooled over every fix of the series, as the p90s are
+                total["nees"] = nees_stats(np.concatenate(pooled_nees) if pooled_nees else np.zeros(0))
             for row in rows:
                 row.pop("_trials")
             out["results"][scn.series(method, variant)] = {"total": total, "points": rows}
+    return out
+
+
+# --- consistency (NEES) -------------------------------------------------------------------------------
+def nees(err_m, cov_m2) -> np.ndarray:
+    """Normalised estimation error squared ``e^T P^-1 e`` of position errors (REFERENCES.md section 7).
+
+    Parameters
+    ----------
+    err_m : (n, k) or (k,) array
+        Estimate minus truth (metres).
+    cov_m2 : (n, k, k) or (k, k) array
+        The estimates' own covariances of the same k components (m^2), e.g. the 3 x 3 position block of a
+        ``lps.v1.Fix`` covariance (:func:`fix_position_covariance`).
+
+    Returns
+    -------
+    (n,) array
+        NEES per estimate; NaN where the covariance is missing (non-finite) or not positive definite (a
+        covariance that claims no uncertainty in some direction cannot be tested; counted apart by
+        :func:`nees_stats`). For a consistent estimator the values are chi-square with k dof (k = 3: median
+        2.37, 95 % below 7.81).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> P = np.diag([1e-4, 4e-4, 9e-4])          # sigmas 1, 2, 3 cm
+    >>> nees(np.array([[0.01, 0.02, 0.03], [0.02, 0.0, 0.0]]), P).round(6).tolist()
+    [3.0, 4.0]
+    >>> bool(np.isnan(nees(np.zeros(3), np.zeros((3, 3)))[0]))
+    True
+    """
+    e = np.atleast_2d(np.asarray(err_m, dtype=float))
+    n, k = e.shape
+    P = np.asarray(cov_m2, dtype=float)
+    P = np.broadcast_to(P, (n, k, k)) if P.ndim == 2 else P.reshape(n, k, k)
+    out = np.full(n, np.nan)
+    for i in range(n):
+        if not (np.all(np.isfinite(P[i])) and np.all(np.isfinite(e[i]))):
+            continue
+        S = 0.5 * (P[i] + P[i].T)
+        try:
+            L = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            continue
+        w = np.linalg.solve(L, e[i])
+        out[i] = float(w @ w)
+    return out
+
+
+def fix_position_covariance(values) -> np.ndarray | None:
+    """The 3 x 3 position block of a ``lps.v1.Fix`` covariance (36 values, 6 x 6 row-major over x, y, z,
+    alpha, beta, gamma; or 9 values, 3 x 3), or None when the fix carries none."""
+    v = np.asarray(list(values), dtype=float)
+    if v.size == 36:
+        return v.reshape(6, 6)[:3, :3].copy()
+    if v.size == 9:
+        return v.reshape(3, 3).copy()
+    return None
+
+
+def nees_stats(values, n_no_cov: int = 0) -> dict:
+    """Consistency figures of a set of fixes: ``nees_median``, ``inside_95`` (share with NEES below the
+    chi-square 95 % quantile, 7.81 for 3 dof), ``beyond_5sigma`` (share above 25), ``n_nees`` (fixes with a
+    usable covariance), ``no_cov`` (fixes without one: ``n_no_cov`` plus the NaNs of ``values``).
+
+    Examples
+    --------
+    >>> s = nees_stats([1.0, 2.0, 9.0, 30.0, float("nan")], n_no_cov=2)
+    >>> s["nees_median"], s["inside_95"], s["beyond_5sigma"], s["n_nees"], s["no_cov"]
+    (5.5, 0.5, 0.25, 4, 3)
+    """
+    v = np.asarray(values, dtype=float).reshape(-1)
+    good = v[np.isfinite(v)]
+    out = {"n_nees": int(good.size), "no_cov": int(n_no_cov + (v.size - good.size))}
+    if good.size:
+        out.update(nees_median=_r(np.median(good)), inside_95=_r(np.mean(good < NEES_INSIDE_95)),
+                   beyond_5sigma=_r(np.mean(good > NEES_5SIGMA)))
+    else:
+        out.update(nees_median=None, inside_95=None, beyond_5sigma=None)
     return out

@@ -51,7 +51,8 @@ class RunResult:
     """Everything a run produced, indexed [variant, point, rotation, trial(, method)].
 
     ``estimates`` (V, P, Rr, T, M, 6): x, y, z (m), alpha, beta, gamma (rad); NaN where there is no pose.
-    ``truth`` (V, P, Rr, T, 6); ``status`` (V, P, Rr, T, M) int8 of ``STATUS_CODES``; ``messages`` a list of
+    ``position_cov`` (V, P, Rr, T, M, 3, 3): the 3 x 3 position block of each fix's own covariance (m^2);
+    NaN where the fix has no pose or carries no covariance. ``truth`` (V, P, Rr, T, 6); ``status`` (V, P, Rr, T, M) int8 of ``STATUS_CODES``; ``messages`` a list of
     (variant, point, rotation, trial, truth_bytes, [fix_bytes per method]) for the MCAP.
     """
 
@@ -64,6 +65,7 @@ class RunResult:
     status: np.ndarray
     messages: list = field(default_factory=list)
     wall_time_s: float = 0.0
+    position_cov: np.ndarray | None = None
 
     @property
     def has_pose(self) -> np.ndarray:
@@ -190,6 +192,7 @@ def _run_task(task):
     M = len(scn.methods)
     n = t1 - t0
     est = np.full((n, M, 6), np.nan)
+    pcov = np.full((n, M, 3, 3), np.nan)
     status = np.full((n, M), STATUS_CODES["invalid"], dtype=np.int8)
     truth = np.zeros((n, 6))
     msgs = []
@@ -212,11 +215,13 @@ def _run_task(task):
             if res.position_m is not None and res.status in ("ok", "ambiguous"):
                 est[j, m, :3] = res.position_m
                 est[j, m, 3:] = res.rotation_rad
+                if res.covariance is not None:
+                    pcov[j, m] = np.asarray(res.covariance, dtype=float)[:3, :3]
             fix_bytes.append(f.fix.SerializeToString())
         msgs.append((v, p, r, k, truth_to_proto(tr).SerializeToString(), fix_bytes))
     if scn.beacon_sigma_m > 0:
         pose_stage.set_cell(variant.cell)
-    return task, est, status, truth, msgs
+    return task, est, status, truth, msgs, pcov
 
 
 # --- parent side ------------------------------------------------------------------------------------
@@ -273,6 +278,7 @@ def run_scenario(scn: Scenario, trials: int | None = None, seed: int | None = No
         raise ConfigError("--jobs", f"must be >= 1, got {jobs}")
     V, P, Rr, M = len(scn.variants), len(scn.points), len(scn.rotations_deg), len(scn.methods)
     est = np.full((V, P, Rr, trials, M, 6), np.nan)
+    pcov = np.full((V, P, Rr, trials, M, 3, 3), np.nan)
     status = np.full((V, P, Rr, trials, M), STATUS_CODES["invalid"], dtype=np.int8)
     truth = np.zeros((V, P, Rr, trials, 6))
     messages = []
@@ -281,8 +287,9 @@ def run_scenario(scn: Scenario, trials: int | None = None, seed: int | None = No
     t_start = time.perf_counter()
 
     def store(out):
-        (v, p, r, t0, t1), e, s, tr, msgs = out
+        (v, p, r, t0, t1), e, s, tr, msgs, pc = out
         est[v, p, r, t0:t1], status[v, p, r, t0:t1], truth[v, p, r, t0:t1] = e, s, tr
+        pcov[v, p, r, t0:t1] = pc
         if keep_messages:
             messages.extend(msgs)
         bar.update(t1 - t0)
@@ -307,4 +314,4 @@ def run_scenario(scn: Scenario, trials: int | None = None, seed: int | None = No
     bar.close()
     messages.sort(key=lambda m: m[:4])
     return RunResult(scenario=scn, seed=seed, trials=trials, jobs=jobs, estimates=est, truth=truth, status=status,
-                     messages=messages, wall_time_s=time.perf_counter() - t_start)
+                     messages=messages, wall_time_s=time.perf_counter() - t_start, position_cov=pcov)

@@ -4,7 +4,9 @@ Writes to DIR:
 
 * ``metrics.json`` — ``{"scenario", "seed", "results": {SERIES: {"total": STATS, "points": [...]}}}``
   (:mod:`lps.evaluation.metrics`); ``run.json`` — command, trials, jobs, wall time;
-* ``points_<SERIES>.csv`` — one row per (point, rotation); ``estimates.csv`` — every trial;
+* ``points_<SERIES>.csv`` — one row per (point, rotation), with the NEES columns (``nees_median``,
+  ``inside_95``, ``beyond_5sigma``, ``n_nees``, ``no_cov``; :func:`lps.evaluation.metrics.nees_stats`);
+  ``estimates.csv`` — every trial;
 * ``cdf.png``, ``ellipses_<SERIES>.png`` (point lists) and ``error_map_<SERIES>_g<γ>.png`` (grids);
 * ``run.mcap`` — the cell, the ground truth and every fix as ``lps.v1`` messages (``lps view DIR/run.mcap``).
 
@@ -31,6 +33,19 @@ from lps.errors import ConfigError
 __all__ = ["main", "run_coverage", "write_outputs"]
 
 _COLORS = ["tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan"]
+
+
+_NEES_COLUMNS = ("nees_median", "inside_95", "beyond_5sigma", "n_nees", "no_cov")
+
+
+def nees_line(nees: dict | None) -> str:
+    """One line of a series' consistency figures (:func:`lps.evaluation.metrics.nees_stats`)."""
+    if not nees:
+        return "NEES: not computed"
+    if nees.get("nees_median") is None:
+        return f"NEES: no fix with a covariance ({nees.get('no_cov', 0)} without)"
+    return (f"NEES median {nees['nees_median']:.2f}, inside 95 % {100 * nees['inside_95']:.1f} %, beyond 5 sigma "
+            f"{100 * nees['beyond_5sigma']:.1f} % ({nees['n_nees']} fixes, {nees['no_cov']} without covariance)")
 
 
 def _safe(name: str) -> str:
@@ -61,6 +76,7 @@ def write_outputs(result, out_dir: Path, metrics: dict, mcap: bool = True) -> li
                 u = "deg" if k in ANGLES else "cm"
                 head += [f"{k}_{s}_{u}" for s in ("abs_mean_error", "abs_median_error", "std", "mean_abs",
                                                    "p90_abs")]
+            head += list(_NEES_COLUMNS)
             w.writerow(head)
             for p in res["points"] + [dict(res["total"], label="total", truth=[None] * 3,
                                           rotation_deg=[None] * 3)]:
@@ -70,6 +86,8 @@ def write_outputs(result, out_dir: Path, metrics: dict, mcap: bool = True) -> li
                     u = "deg" if k in ANGLES else "cm"
                     row += [_fmt(st.get(f"{s}_{u}")) for s in ("abs_mean_error", "abs_median_error", "std",
                                                                "mean_abs", "p90_abs")]
+                ne = p.get("nees") or {}
+                row += [_fmt(ne.get(c)) for c in _NEES_COLUMNS]
                 w.writerow(row)
         files.append(path)
     # raw estimates
@@ -299,6 +317,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"y {t['y']['abs_mean_error_cm']:.2f} z {t['z']['abs_mean_error_cm']:.2f} cm; std x "
                   f"{t['x']['std_cm']:.2f} y {t['y']['std_cm']:.2f} z {t['z']['std_cm']:.2f} cm; p90 x "
                   f"{t['x']['p90_abs_cm']:.2f} y {t['y']['p90_abs_cm']:.2f} z {t['z']['p90_abs_cm']:.2f} cm")
+            if "nees" in t:
+                print(f"  {'':>18}  p90 3D {t['e3d']['p90_abs_cm']:.2f} cm; {nees_line(t['nees'])}")
         elif "min_height_m" in t:
             print(f"  {series:>18}: height min {t['min_height_m']:.2f} mean {t['mean_height_m']:.2f} "
                   f"max {t['max_height_m']:.2f} m")
