@@ -10,6 +10,11 @@ is at most twice the bound. Otherwise the report gives the reason we found (:dat
 Scenarios run under several noise models (``[receiver] noise_model = ["quadrant", "thesis"]``) give each
 series a ``...@noise-thesis`` twin (:func:`noise_series`): tables show them side by side, figures list the
 twins' claims under the original's; verdict-driven reasons and the code-order checks use the first model only.
+
+Every section ends with the consistency of the series' covariances (median position NEES, share inside the
+95 % ellipsoid, share beyond 5 sigma, fixes without covariance; :func:`lps.evaluation.metrics.nees_stats`) when
+the run's ``metrics.json`` has them; scenarios without thesis values (``deploy/scenarios/beyond-*.toml``) get
+their p90s and that table.
 """
 
 from __future__ import annotations
@@ -396,6 +401,43 @@ def _section_fig(key: str, th: dict, metrics: dict, run: dict, d: Path) -> list[
     return L
 
 
+def _section_nees(metrics: dict) -> list[str]:
+    """Consistency of every series' covariances (lps.evaluation.metrics.nees_stats; REFERENCES.md section 7)."""
+    rows = []
+    for series, r in metrics["results"].items():
+        tot = r.get("total", r)
+        ne = tot.get("nees")
+        if ne is None:
+            continue
+        e3d = _stat(tot, "e3d", "p90_abs_cm")
+        if ne.get("nees_median") is None:
+            rows.append(f"| {series} | {ne['n_nees']} | {ne['no_cov']} | — | — | — | {_f(e3d)} |")
+        else:
+            rows.append(f"| {series} | {ne['n_nees']} | {ne['no_cov']} | {ne['nees_median']:.2f} | "
+                        f"{100 * ne['inside_95']:.1f} | {100 * ne['beyond_5sigma']:.1f} | {_f(e3d)} |")
+    if not rows:
+        return []
+    return ["Consistency of the fixes' own covariances (position NEES eᵀP⁻¹e; χ²(3): median 2.37, 95 % below "
+            "7.81, beyond 5σ = NEES > 25 almost never):", "",
+            "| series | fixes with covariance | without | median NEES | inside 95 % (%) | beyond 5σ (%) | "
+            "p90 3D (cm) |", "|---|---|---|---|---|---|---|", *rows, ""]
+
+
+def _section_other(metrics: dict, run: dict, d: Path) -> list[str]:
+    """A scenario without thesis values (e.g. deploy/scenarios/beyond-*.toml): its p90s and consistency."""
+    L = [f"## {run['scenario']}", "", run.get("description", ""), "",
+         f"Ours: `{_command(run, d)}` ({run['wall_time_s']:.0f} s wall on {run['jobs']} processes).", "",
+         "| series | fix rate | x | y | z | e3d | α | β | γ |", "|---|---|---|---|---|---|---|---|---|"]
+    for series, r in metrics["results"].items():
+        tot = r.get("total", r)
+        if "x" not in tot:
+            continue
+        vals = [_f(_stat(tot, c, "p90_abs_cm")) for c in ("x", "y", "z", "e3d")]
+        angs = [_f(_stat(tot, a, "p90_abs_deg")) for a in ("alpha", "beta", "gamma")]
+        L.append(f"| {series} | {tot['fix_rate']:.3f} | " + " | ".join(vals + angs) + " |")
+    return L + [""] + _section_nees(metrics)
+
+
 def _mean_p90(tot: dict, coords=("x", "y")) -> float:
     return float(sum(tot[c]["p90_abs_cm"] for c in coords) / len(coords))
 
@@ -431,11 +473,13 @@ def render_report(dirs: list[Path]) -> str:
         key = run.get("thesis", "")
         th = THESIS.get(key)
         if th is None:
-            L += [f"## {run['scenario']}", "", f"No thesis values for {key!r}.", ""]
+            L += _section_other(metrics, run, d)
         elif "rows" in th:
             L += _section_table(key, th, metrics, run, d)
+            L += _section_nees(metrics)
         else:
             L += _section_fig(key, th, metrics, run, d)
+            L += _section_nees(metrics)
     return "\n".join(L) + "\n"
 
 

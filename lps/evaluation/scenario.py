@@ -8,7 +8,7 @@ A scenario is a TOML file (see ``deploy/scenarios/thesis-*.toml``)::
     kind = "montecarlo"               # or "coverage" (Fig. 4.6, lps.qada.coverage)
     trials = 100                      # per point and rotation (``--trials`` overrides)
     seed = 1                          # (``--seed`` overrides)
-    methods = ["aoa"]                 # lps.pose.METHODS
+    methods = ["aoa"]                 # lps.pose.METHODS and lps.pipeline.METHOD_VARIANTS (ml-level)
     thesis = "table-3.5"              # key of the thesis' numbers in lps.evaluation.report
 
     [cell]                            # exactly the [cell] table of deploy/default.toml
@@ -315,7 +315,10 @@ def _rotations(d: dict, source) -> list:
 def scenario_from_dict(data: dict, name: str | None = None, source: str | None = None) -> Scenario:
     """Validate a parsed scenario document (module docstring)."""
     from lps.image_points import MODELS
+    from lps.pipeline import METHOD_VARIANTS
     from lps.pose import METHODS
+
+    METHODS = (*METHODS, *METHOD_VARIANTS)     # constrained variants too (ml-level: alpha = beta = 0)
 
     if not isinstance(data, dict):
         raise _err("(file)", "expected a TOML document", source)

@@ -5,7 +5,7 @@ The recording's cell configuration and raw frames go through the same stages the
 inputs (cell configuration, raw frames, truth). Deterministic: headers are stamped from the frame's
 acquisition time, not the wall clock, so two runs write identical messages. With ``--methods`` it compares
 pose methods on the same frames: each method's fixes are scored against the recording's receiver truth
-(:func:`score_fixes`), e.g. ``lps reprocess rec.mcap -o out.mcap --methods aoa ml-level ippe track-level``.
+(:func:`score_fixes`: 3D error and the consistency of each fix's covariance, the position NEES), e.g. ``lps reprocess rec.mcap -o out.mcap --methods aoa ml-level ippe track-level``.
 """
 
 from __future__ import annotations
@@ -116,16 +116,25 @@ def reprocess(path: str | Path, out_path: str | Path, methods=None, intrinsics=N
 
 
 def score_fixes(fixes: dict, truth: dict, methods) -> dict:
-    """Per method: good fixes, no-fixes and, where the recording holds the truth, 3D error median / p90 (m)."""
+    """Per method: good fixes, no-fixes and, where the recording holds the truth, 3D error median / p90 (m)
+    and the consistency of the fixes' covariances (``nees_median``, ``inside_95``, ``beyond_5sigma``,
+    ``n_nees``, ``no_cov``: :func:`lps.evaluation.metrics.nees_stats` of the position NEES)."""
+    from lps.evaluation.metrics import fix_position_covariance, nees, nees_stats
+
     out = {}
     for m in methods:
         good = [(k, f) for k, f in fixes.items() if k[1] == m and f.status in (pb.FIX_OK, pb.FIX_AMBIGUOUS)]
-        errs = np.array([np.linalg.norm(np.array([f.position_m.x, f.position_m.y, f.position_m.z])
-                                        - truth[(k[0], k[2])]) for k, f in good if (k[0], k[2]) in truth])
+        scored = [(k, f) for k, f in good if (k[0], k[2]) in truth]
+        d = np.array([np.array([f.position_m.x, f.position_m.y, f.position_m.z]) - truth[(k[0], k[2])]
+                      for k, f in scored]).reshape(-1, 3)
+        errs = np.linalg.norm(d, axis=1)
+        covs = [fix_position_covariance(f.covariance) for _, f in scored]
+        cov = np.array([np.full((3, 3), np.nan) if c is None else c for c in covs]).reshape(-1, 3, 3)
         out[m] = {"fixes": len(good), "no_fix": sum(1 for k in fixes if k[1] == m) - len(good),
                   "scored": int(errs.size),
                   "e3d_median_m": float(np.median(errs)) if errs.size else None,
-                  "e3d_p90_m": float(np.percentile(errs, 90)) if errs.size else None}
+                  "e3d_p90_m": float(np.percentile(errs, 90)) if errs.size else None,
+                  **nees_stats(nees(d, cov) if errs.size else np.zeros(0))}
     return out
 
 
@@ -148,5 +157,9 @@ def main(argv: list[str]) -> int:
     for m, r in res["summary"].items():
         err = (f"3D error median {r['e3d_median_m'] * 100:.2f} cm  p90 {r['e3d_p90_m'] * 100:.2f} cm"
                if r["scored"] else "no truth in the recording")
+        if r["scored"]:
+            err += "  " + (f"NEES median {r['nees_median']:.2f}, inside 95 % {100 * r['inside_95']:.1f} %, "
+                           f"beyond 5 sigma {100 * r['beyond_5sigma']:.1f} %" if r["n_nees"] else "NEES -")
+            err += f", {r['no_cov']} without covariance"
         print(f"  {m:<{width}} fixes {r['fixes']:>5}  no_fix {r['no_fix']:>4}  {err}", file=sys.stderr)
     return 0
