@@ -113,5 +113,8 @@ def test_reprocess_scores_methods_against_the_recorded_truth(tmp_path):
     for m in ("aoa", "ml-level", "track-level"):
         assert s[m]["scored"] >= 15 and s[m]["e3d_median_m"] < 0.06, (m, s[m])
     assert s["ml"]["e3d_median_m"] > s["ml-level"]["e3d_median_m"]        # 6-DoF from 4 coplanar beacons
+    for m in s:   # every scored fix is either NEES-scored or counted as carrying no covariance
+        assert s[m]["n_nees"] + s[m]["no_cov"] == s[m]["scored"], (m, s[m])
+    assert s["ml-level"]["n_nees"] == s["ml-level"]["scored"] and s["ml-level"]["nees_median"] > 0
     bare = score_fixes(res["fixes"], {}, ["aoa"])["aoa"]
     assert bare["scored"] == 0 and bare["e3d_median_m"] is None and bare["fixes"] == s["aoa"]["fixes"]

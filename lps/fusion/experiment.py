@@ -9,7 +9,9 @@ metric: the horizontal distance to the nearest point of the ground-truth path. A
 epoch in which the filter answered to at least one input (``FIX_STATUSES``); IR and US fixes are
 the epochs in which that system gave a position (outliers included, as in the thesis' CDFs).
 
-The IR input is any callable ``ir_fix(t_s, position_m, rng) -> position (3,) | None``:
+The IR input is any callable ``ir_fix(t_s, position_m, rng) -> position (3,) | None`` (a source with a
+``position_fix`` method of the same signature gives a :class:`~lps.fusion.kalman.PositionFix` with its own
+covariance instead; the US input is the trilateration with its residual-based covariance):
 ``ir_source="model"`` uses :class:`IrErrorModel`, a fast statistical stand-in, and
 ``ir_source="chain"`` the optical receiver chain itself (:class:`OpticalChainIr`): the simulated QADA
 receiver riding the robot (:class:`lps.acquisition.sim_source.SimulatedReceiver`, frame k at
@@ -44,7 +46,7 @@ import numpy as np
 
 from lps import constants as K
 from lps.errors import ConfigError
-from lps.fusion.kalman import FIX_STATUSES, FusionConfig, FusionFilter
+from lps.fusion.kalman import FIX_STATUSES, FusionConfig, FusionFilter, PositionFix
 from lps.fusion.trilateration import Trilateration, range_residuals_m, trilaterate
 from lps.fusion.ultrasonic import UltrasonicSystem, corner_beacons
 from lps.world.robot import thesis_robot
@@ -156,6 +158,7 @@ def default_us_system(seed: int = 0, room_size_m=K.SCENARIO2_ROOM_SIZE_M, **over
 FUSION_PRESETS = ("thesis", "cv")
 _FUSION_FIELDS = ("motion_model", "accel_psd_m2_s3", "q_step_m2", "p0_m2", "p0_velocity_m2_s2", "r_m2",
                   "r_joint_m2", "use_fix_covariance", "gate", "gate_distance_m", "gate_probability",
+                  "adaptive_window", "adaptive_min",
                   "fallback_history", "reinit_after", "init_order")
 
 
@@ -228,7 +231,7 @@ def ultrasonic_fix(us: UltrasonicSystem, position_m, k: int, *, known_z: float |
     ``ultrasonic`` service alike.
     """
     ranges, ok = us.ranges_m(us.acquire(np.asarray(position_m, dtype=float), int(k)))
-    fix = trilaterate(us.beacons_m, np.where(ok, ranges, np.nan), known_z=known_z)
+    fix = trilaterate(us.beacons_m, np.where(ok, ranges, np.nan), known_z=known_z, sigma_floor_m=us.range_sigma_m())
     n_used = int(ok.sum())
     if fix.status == "ok" and max_residual_m is not None and n_used > (2 if known_z is not None else 3):
         res = range_residuals_m(us.beacons_m[ok], ranges[ok], fix.position_m)
@@ -315,16 +318,25 @@ class OpticalChainIr:
         return pos, r, truth
 
     def __call__(self, t_s: float, position_m, rng=None):
+        """The position (3,) of the frame acquired at ``t_s``, or None (see :meth:`position_fix`)."""
+        fix = self.position_fix(t_s, position_m, rng)
+        return None if fix is None else fix.position_m
+
+    def position_fix(self, t_s: float, position_m, rng=None) -> PositionFix | None:
+        """The fix of the frame acquired at ``t_s`` with the pose's own position covariance (3 x 3)."""
         period = self.frame_period_s
         k = round(float(t_s) / period)
         if k < 0 or abs(k * period - float(t_s)) > 1e-6:
             raise ConfigError("epoch_s", f"t = {t_s} s is not a frame time of the optical chain "
                                          f"(frames every {period} s)")
-        pos, _, truth = self.frame_fix(k)
+        pos, res, truth = self.frame_fix(k)
         if np.linalg.norm(truth.position_m - np.asarray(position_m, dtype=float)) > 1e-6:
             raise ConfigError("robot", "the optical chain's receiver is not where the experiment's robot is "
                                        f"(t = {t_s} s: {truth.position_m} vs {position_m})")
-        return pos
+        if pos is None:
+            return None
+        cov = None if res.covariance is None else np.asarray(res.covariance, dtype=float)[:3, :3]
+        return PositionFix(pos, cov)
 
     def reasons(self) -> Counter:
         """How often each kind of failure occurred (the reason with its numbers dropped)."""
@@ -412,6 +424,7 @@ def run_robot_experiment(path: str = "outer", ir_error_model: Callable | None = 
         ir = OpticalChainIr(robot, seed=seed, **(ir_options or {}))
     else:
         ir = IrErrorModel(seed=seed, **(ir_options or {}))
+    ir_call = getattr(ir, "position_fix", ir)      # a source that knows its covariance gives it
     us = default_us_system(seed) if us_system is None else us_system
     filters = {"kf": FusionFilter(FusionConfig.thesis() if fusion_config is None else fusion_config)}
     for name, cfg in (extra_filters or {}).items():
@@ -432,16 +445,16 @@ def run_robot_experiment(path: str = "outer", ir_error_model: Callable | None = 
     z = {k: np.full(t.size, np.nan) for k in names}   # the fused filters are planar: no z
     status = {k: [] for k in filters}
     for k, (tk, p) in enumerate(zip(t, truth)):
-        ir_fix = ir(float(tk), p, rng)
+        ir_fix = ir_call(float(tk), p, rng)
         fix = ultrasonic_fix(us, p, k, known_z=float(p[2]) if us_known_z else None, max_residual_m=us_max_residual_m)
         us_fix = fix.position_m if fix.status == "ok" else None
-        for name, f in filters.items():
-            out = f.step(float(tk), ir_fix=ir_fix, us_fix=us_fix)
+        for name, f in filters.items():   # the fixes with their own covariances (used if use_fix_covariance)
+            out = f.step(float(tk), ir_fix=ir_fix, us_fix=fix if us_fix is not None else None)
             status[name].append(out.status)
             if out.status in FIX_STATUSES:
                 est[name][k] = out.position_m[:2]
         if ir_fix is not None:
-            v = np.asarray(ir_fix, dtype=float).reshape(-1)
+            v = np.asarray(getattr(ir_fix, "position_m", ir_fix), dtype=float).reshape(-1)
             est["ir"][k] = v[:2]
             z["ir"][k] = v[2] if v.size > 2 else np.nan
         if us_fix is not None:

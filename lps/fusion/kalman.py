@@ -23,6 +23,20 @@ Extensions (defaults of :class:`FusionConfig`)
   k = 2 is 9.21), ``"both"`` (rejected by either) or ``"none"``.
 * Measurements are applied one input after the other (sequential updates: identical to the stacked
   update of Eq. 6.7 for a block-diagonal R) with filterpy's ``KalmanFilter.update``.
+* Inputs weighted by their own covariances (``use_fix_covariance=True``): R of an input is the
+  position block of its fix's covariance (the IR pose's, lps.pose; the US trilateration's from its
+  residuals, lps.fusion.trilateration) -- no weights chosen by hand. The Mahalanobis gate is the
+  chi-square quantile ``gate_probability`` for the measurement dimension (9.21 for 99 % and 2 dof).
+* Covariance matching (``adaptive_window=N``, ours): a fix's covariance may be overconfident (a
+  biased estimator, a systematic error no single fix can see). Per input, the filter keeps the last N
+  innovations ``y = z - H x^-`` with their predicted ``H P^- H^T`` and stated ``R``, and finds the scale
+  ``lambda >= 1`` for which the *median* of ``y^T (H P^- H^T + lambda R)^-1 y`` over the window equals the
+  chi-square median for the dimension (1.386 for 2 dof): the innovation sequence of a consistent filter
+  is chi-square (Bar-Shalom et al. 2001, §5.4; innovation-based adaptive estimation, Mehra 1972,
+  Mohamed & Schwarz 1999). The median makes the estimate robust to the outliers the gate rejects (their
+  innovations enter the window too, so an overconfident input is not kept out by its own gate); lambda is
+  never below 1 (an input is never trusted more than it claims) and stays 1 until the window holds
+  ``adaptive_min`` innovations. That input's R is then ``lambda R`` in the gate and in the update.
 * Recovery (ours): the 35 cm gate alone can lock the filter out for good (after a dropout the robot
   is more than 35 cm from the stale solution, every fix is an outlier and the thesis' reset keeps
   the stale mean). After ``reinit_after`` consecutive epochs in which every present input was
@@ -46,6 +60,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import scipy.stats
@@ -55,7 +70,7 @@ from filterpy.kalman import KalmanFilter
 from lps import constants as K
 from lps.errors import ConfigError
 
-__all__ = ["FIX_STATUSES", "FusedEstimate", "FusionConfig", "FusionFilter"]
+__all__ = ["FIX_STATUSES", "FusedEstimate", "FusionConfig", "FusionFilter", "PositionFix"]
 
 # Statuses of an epoch in which the filter answered to at least one input fix (accepted or not):
 # its availability. "predicted" (no input at all: coasting) and "no_fix" are not fixes.
@@ -81,6 +96,8 @@ class FusionConfig:
     r_joint_m2 : the same when several inputs are accepted (thesis: US 100x more weight); None = r_m2.
     use_fix_covariance : take R from a fix's own (dims x dims or 3 x 3) covariance when it has one.
     gate, gate_distance_m, gate_probability : outlier gate (see module docstring).
+    adaptive_window, adaptive_min : covariance matching of each input's R from its last
+        ``adaptive_window`` innovations (0: off), once it has ``adaptive_min`` (module docstring).
     fallback_history : how many previous solutions the both-outliers reset averages (thesis 4).
     reinit_after : consecutive all-rejected epochs before re-initialising (0 disables).
     init_order : which input initialises the filter first (thesis: US).
@@ -99,6 +116,8 @@ class FusionConfig:
     gate: str = "distance"
     gate_distance_m: float = K.FUSION_OUTLIER_DISTANCE_M
     gate_probability: float = 0.99
+    adaptive_window: int = 0
+    adaptive_min: int = 5
     fallback_history: int = K.FUSION_FALLBACK_HISTORY
     reinit_after: int = 3
     init_order: tuple[str, ...] = ("us", "ir")
@@ -139,6 +158,9 @@ class FusionConfig:
                     raise ConfigError(f"fusion.{table_name}.{name}", f"must be positive, got {table[name]!r}")
         if self.fallback_history < 1:
             raise ConfigError("fusion.fallback_history", f"must be >= 1, got {self.fallback_history!r}")
+        if self.adaptive_window < 0 or self.adaptive_min < 1:
+            raise ConfigError("fusion.adaptive_window", f"must be >= 0 (adaptive_min >= 1), got "
+                                                        f"{self.adaptive_window!r} / {self.adaptive_min!r}")
         if self.reinit_after < 0:
             raise ConfigError("fusion.reinit_after", f"must be >= 0, got {self.reinit_after!r}")
         for name in self.init_order:
@@ -150,6 +172,19 @@ class FusionConfig:
     def gate_chi2(self) -> float:
         """Mahalanobis gate on d^2: chi-square quantile (9.21 for 99 % and 2 dof)."""
         return float(scipy.stats.chi2.ppf(self.gate_probability, self.dims))
+
+    @property
+    def nis_median(self) -> float:
+        """Median of the normalised innovation squared of a consistent filter: chi-square median, dims dof."""
+        return float(scipy.stats.chi2.median(self.dims))
+
+
+class PositionFix(NamedTuple):
+    """A position input with its own covariance (3 x 3 or dims x dims, m^2; None: the configured R)."""
+
+    position_m: np.ndarray
+    covariance: np.ndarray | None = None
+    status: str = "ok"
 
 
 @dataclass(frozen=True)
@@ -202,6 +237,9 @@ class FusionFilter:
         self.resets = 0
         self.reinits = 0
         self._all_rejected_run = 0
+        # covariance matching: per input the last innovations (y, H P^- H^T, R) and the current scale
+        self._innovations = {name: deque(maxlen=max(c.adaptive_window, 1)) for name in c.inputs}
+        self.r_scale = {name: 1.0 for name in c.inputs}
 
     # --- helpers ------------------------------------------------------------------------------
     def _parse(self, name, fix):
@@ -232,9 +270,40 @@ class FusionFilter:
 
     def _r(self, name, joint: bool, own):
         if own is not None:
-            return own
-        table = self.config.r_joint_m2 if (joint and self.config.r_joint_m2 is not None) else self.config.r_m2
-        return table[name] * np.eye(self.config.dims)
+            R = own
+        else:
+            table = self.config.r_joint_m2 if (joint and self.config.r_joint_m2 is not None) else self.config.r_m2
+            R = table[name] * np.eye(self.config.dims)
+        return self.r_scale[name] * R
+
+    def _match_covariance(self, name, y, R_stated) -> None:
+        """Covariance matching (module docstring): the scale of ``name``'s R from its last innovations."""
+        c = self.config
+        if not c.adaptive_window:
+            return
+        HPH = self.kf.P[np.ix_(self._pos_idx, self._pos_idx)].copy()
+        win = self._innovations[name]
+        win.append((np.asarray(y, dtype=float).copy(), HPH, np.asarray(R_stated, dtype=float).copy()))
+        if len(win) < c.adaptive_min:
+            return
+        target = c.nis_median
+
+        def median_nis(lam):
+            return float(np.median([yy @ np.linalg.solve(hp + lam * rr, yy) for yy, hp, rr in win]))
+
+        if median_nis(1.0) <= target:
+            self.r_scale[name] = 1.0
+            return
+        lo, hi = 1.0, 2.0
+        while median_nis(hi) > target and hi < 1e8:
+            lo, hi = hi, hi * 2.0
+        for _ in range(40):                    # bisection: median NIS decreases monotonically in lambda
+            mid = np.sqrt(lo * hi)
+            if median_nis(mid) > target:
+                lo = mid
+            else:
+                hi = mid
+        self.r_scale[name] = float(hi)
 
     def _set_state(self, pos):
         c = self.config
@@ -319,6 +388,10 @@ class FusionFilter:
         self.t_s = float(t_s)
         self._predict(dt)
 
+        # Covariance matching on the innovations against this prediction (all of them: the median is robust).
+        for name, (z, own_r) in meas.items():
+            stated = own_r if own_r is not None else self._r(name, len(meas) > 1, None) / self.r_scale[name]
+            self._match_covariance(name, z - self.kf.x.reshape(-1)[self._pos_idx], stated)
         # Gate every input against the same prediction, then update with the accepted ones.
         accepted, rejected = [], []
         for name, (z, own_r) in meas.items():

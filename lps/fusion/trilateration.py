@@ -12,8 +12,12 @@ three ranges suffice, and with more the system is solved over-determined. Here:
   directions it determines, then z on the side of the beacon plane given by ``side`` (a ceiling
   plane gives two mirror solutions; the receiver is below it).
 * ``known_z``: the height is fixed (a robot on the floor) and only (x, y) is solved (2-D).
-* Covariance ``sigma^2 (J^T J)^-1`` at the solution: sigma from ``sigma_m`` if given, else from the
-  residuals when the fix is over-determined (floored at 1 mm), else ``lps.constants.US_RANGE_SIGMA_M``.
+* Covariance ``sigma^2 (J^T J)^-1`` at the solution: sigma from ``sigma_m`` if given, else estimated from
+  the residual sum of squares over the redundant ranges, ``sigma^2 = RSS / (n - dims)``, floored at the
+  range noise model's ``sigma_floor_m`` (the system's own range error budget: quantisation, sync jitter,
+  beacon survey -- :meth:`lps.fusion.ultrasonic.UltrasonicSystem.range_sigma_m`; a one- or two-dof
+  estimate is often far below the true variance), and ``sigma_floor_m`` alone without redundancy
+  (default ``lps.constants.US_RANGE_SIGMA_M``).
 * No fix (``position_m is None``) with a reason for fewer than 3 ranges or a degenerate geometry
   (``cond(J) > max_condition``: collinear beacons, or a receiver in the beacons' plane in 3-D).
 
@@ -88,7 +92,8 @@ def _initial_guess(b, r, known_z, side) -> np.ndarray:
 
 
 def trilaterate(beacons_m, ranges_m, x0=None, known_z=None, sigma_m=None, *, side: str = "below",
-                max_iterations: int = 50, tol_m: float = 1e-12, max_condition: float = 1e8) -> Trilateration:
+                max_iterations: int = 50, tol_m: float = 1e-12, max_condition: float = 1e8,
+                sigma_floor_m: float | None = None) -> Trilateration:
     """Receiver position from ranges to beacons by damped Gauss-Newton (§6.3.1).
 
     Parameters
@@ -105,6 +110,9 @@ def trilaterate(beacons_m, ranges_m, x0=None, known_z=None, sigma_m=None, *, sid
         Range standard deviations (weights and covariance scale).
     side : {"below", "above"}
         Which side of the beacon plane to start on when the beacons are coplanar.
+    sigma_floor_m : float, optional
+        The range noise model's standard deviation: the floor of the residual-based sigma and the sigma
+        without redundancy (default ``lps.constants.US_RANGE_SIGMA_M``).
 
     Returns
     -------
@@ -124,6 +132,9 @@ def trilaterate(beacons_m, ranges_m, x0=None, known_z=None, sigma_m=None, *, sid
         raise ConfigError("ranges_m", f"expected ({b_all.shape[0]},) ranges, got shape {r_all.shape}")
     if np.any(r_all[np.isfinite(r_all)] < 0):
         raise ConfigError("ranges_m", "ranges must be >= 0")
+    floor_m = K.US_RANGE_SIGMA_M if sigma_floor_m is None else float(sigma_floor_m)
+    if not (np.isfinite(floor_m) and floor_m > 0):
+        raise ConfigError("sigma_floor_m", f"must be positive and finite, got {sigma_floor_m!r}")
     if side not in ("below", "above"):
         raise ConfigError("side", f"must be 'below' or 'above', got {side!r}")
     if sigma_m is None:
@@ -186,10 +197,14 @@ def trilaterate(beacons_m, ranges_m, x0=None, known_z=None, sigma_m=None, *, sid
     if sigma_m is not None:
         scale, how = 1.0, "from sigma_m"
     elif redundancy > 0:
-        # floored at (1 mm)^2 so a lucky near-zero residual does not claim a perfect fix
-        scale, how = max(cost / redundancy, 1e-6), f"from the residuals ({redundancy} redundant range(s))"
+        # floored at the range noise model so a lucky near-zero residual does not claim a perfect fix
+        est = cost / redundancy
+        scale = max(est, floor_m**2)
+        how = (f"from the residuals ({redundancy} redundant range(s), sigma {np.sqrt(est):.3g} m)"
+               if est >= floor_m**2 else f"range noise model sigma {floor_m:.3g} m (residual sigma "
+                                         f"{np.sqrt(est):.3g} m below it, {redundancy} redundant range(s))")
     else:
-        scale, how = K.US_RANGE_SIGMA_M**2, f"assumed range sigma {K.US_RANGE_SIGMA_M} m (no redundancy)"
+        scale, how = floor_m**2, f"range noise model sigma {floor_m:.3g} m (no redundancy)"
     cov_d = scale * np.linalg.inv(J.T @ J)
     cov = np.zeros((3, 3))
     cov[:dims, :dims] = cov_d

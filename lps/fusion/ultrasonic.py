@@ -286,6 +286,7 @@ class UltrasonicSystem:
         self.seed = seed
         survey = np.random.default_rng(None if seed is None else [int(seed), 0x5EED])
         self.beacons_true_m = b + float(beacon_position_sigma_m) * survey.standard_normal(b.shape)
+        self.beacon_position_sigma_m = float(beacon_position_sigma_m)
 
         self.chip_s = self.periods_per_chip / self.carrier_hz
         self.emission_s = self.codes.shape[1] * self.chip_s
@@ -465,6 +466,16 @@ class UltrasonicSystem:
         """``(tof_s (N,), detected (N,) bool)``; undetected ToFs are NaN."""
         d = self.detect(samples)
         return d.tof_s, d.detected
+
+    def range_sigma_m(self) -> float:
+        """The range noise model from the system's own specification (metres, one sigma per range):
+        the ToF's sample quantisation ``c / f_s / sqrt(12)`` (the sub-sample interpolation does better at
+        high SNR: this is the bound without it), the sync jitter ``c sigma_sync`` and the beacon survey
+        error ``beacon_position_sigma_m`` (isotropic: the same sigma along any line of sight), added in
+        quadrature. What it leaves out (reflections, temperature) shows in the residuals."""
+        c = self.c_assumed_m_s
+        return float(np.sqrt((c / self.sample_rate_hz) ** 2 / 12.0 + (c * self.sync_jitter_s) ** 2
+                             + self.beacon_position_sigma_m ** 2))
 
     def ranges_m(self, samples) -> tuple[np.ndarray, np.ndarray]:
         """``(ranges_m (N,), detected (N,))``: ToF times the speed of sound the receiver assumes."""
