@@ -158,7 +158,7 @@ def default_us_system(seed: int = 0, room_size_m=K.SCENARIO2_ROOM_SIZE_M, **over
 FUSION_PRESETS = ("thesis", "cv")
 _FUSION_FIELDS = ("motion_model", "accel_psd_m2_s3", "q_step_m2", "p0_m2", "p0_velocity_m2_s2", "r_m2",
                   "r_joint_m2", "use_fix_covariance", "gate", "gate_distance_m", "gate_probability",
-                  "adaptive_window", "adaptive_min",
+                  "adaptive_window", "adaptive_min", "bias_inputs", "bias_tau_s",
                   "fallback_history", "reinit_after", "init_order")
 
 
@@ -178,7 +178,7 @@ def fusion_config_from_dict(d: dict | None, where: str = "fusion") -> FusionConf
             if not isinstance(value, dict):
                 raise ConfigError(f"{where}.{key}", f"expected a table {{ ir = ..., us = ... }}, got {value!r}")
             value = {str(k): float(v) for k, v in value.items()}
-        elif key == "init_order":
+        elif key in ("init_order", "bias_inputs"):
             value = tuple(value)
         kw[key] = value
     try:

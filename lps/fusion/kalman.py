@@ -37,6 +37,16 @@ Extensions (defaults of :class:`FusionConfig`)
   innovations enter the window too, so an overconfident input is not kept out by its own gate); lambda is
   never below 1 (an input is never trusted more than it claims) and stays 1 until the window holds
   ``adaptive_min`` innovations. That input's R is then ``lambda R`` in the gate and in the update.
+* Biased inputs (``bias_inputs``, ours): the US fixes' errors are mostly systematic -- the beacon survey
+  error and the speed-of-sound error map to a position error that changes only as the geometry does
+  (a few centimetres, the same for many epochs) -- so a filter that treats them as white noise averages
+  nothing out and, in the IR's gaps, follows the US bias. Such an input is modelled as
+  ``z = p + b + w`` with ``b`` a first-order Gauss-Markov state (``b_k+1 = psi b_k + u``,
+  ``psi = exp(-dt / bias_tau_s)``, stationary covariance the input's own latest R) and ``w`` white of the
+  same R (the textbook treatment of a coloured measurement error: Gelb, *Applied Optimal Estimation*,
+  §4.6; Bar-Shalom et al. §8.6). The unbiased input (the IR) makes ``b`` observable; where it is missing,
+  the estimated bias is taken off the US fix. The correlation time is the time the geometry takes to
+  change: about the distance to the beacons (~1.5 m) over the robot's speed (0.15 m/s), 10 s.
 * Recovery (ours): the 35 cm gate alone can lock the filter out for good (after a dropout the robot
   is more than 35 cm from the stale solution, every fix is an outlier and the thesis' reset keeps
   the stale mean). After ``reinit_after`` consecutive epochs in which every present input was
@@ -98,6 +108,8 @@ class FusionConfig:
     gate, gate_distance_m, gate_probability : outlier gate (see module docstring).
     adaptive_window, adaptive_min : covariance matching of each input's R from its last
         ``adaptive_window`` innovations (0: off), once it has ``adaptive_min`` (module docstring).
+    bias_inputs, bias_tau_s : inputs whose error has a slowly varying systematic part, estimated as a
+        first-order Gauss-Markov state of correlation time ``bias_tau_s`` (module docstring).
     fallback_history : how many previous solutions the both-outliers reset averages (thesis 4).
     reinit_after : consecutive all-rejected epochs before re-initialising (0 disables).
     init_order : which input initialises the filter first (thesis: US).
@@ -118,6 +130,8 @@ class FusionConfig:
     gate_probability: float = 0.99
     adaptive_window: int = 0
     adaptive_min: int = 5
+    bias_inputs: tuple[str, ...] = ()
+    bias_tau_s: float = 10.0
     fallback_history: int = K.FUSION_FALLBACK_HISTORY
     reinit_after: int = 3
     init_order: tuple[str, ...] = ("us", "ir")
@@ -161,6 +175,14 @@ class FusionConfig:
         if self.adaptive_window < 0 or self.adaptive_min < 1:
             raise ConfigError("fusion.adaptive_window", f"must be >= 0 (adaptive_min >= 1), got "
                                                         f"{self.adaptive_window!r} / {self.adaptive_min!r}")
+        for name in self.bias_inputs:
+            if name not in self.inputs:
+                raise ConfigError("fusion.bias_inputs", f"{name!r} is not an input ({self.inputs})")
+        if len(self.bias_inputs) >= len(self.inputs) and self.bias_inputs:
+            raise ConfigError("fusion.bias_inputs", "at least one input must be unbiased (the reference that "
+                                                    "makes the biases observable)")
+        if not (np.isfinite(self.bias_tau_s) and self.bias_tau_s > 0):
+            raise ConfigError("fusion.bias_tau_s", f"must be positive, got {self.bias_tau_s!r}")
         if self.reinit_after < 0:
             raise ConfigError("fusion.reinit_after", f"must be >= 0, got {self.reinit_after!r}")
         for name in self.init_order:
@@ -223,13 +245,22 @@ class FusionFilter:
     def __init__(self, config: FusionConfig | None = None):
         self.config = (config or FusionConfig()).validate()
         c = self.config
-        self.dim_x = c.dims * (2 if c.motion_model == "constant_velocity" else 1)
+        self.dim_base = c.dims * (2 if c.motion_model == "constant_velocity" else 1)
+        self.dim_x = self.dim_base + c.dims * len(c.bias_inputs)
         self.kf = KalmanFilter(dim_x=self.dim_x, dim_z=c.dims)
         order = 2 if c.motion_model == "constant_velocity" else 1
         self._pos_idx = np.arange(c.dims) * order
+        self._bias_idx = {name: self.dim_base + c.dims * i + np.arange(c.dims) for i, name in enumerate(c.bias_inputs)}
         H = np.zeros((c.dims, self.dim_x))
         H[np.arange(c.dims), self._pos_idx] = 1.0
         self.kf.H = H
+        self._H = {}
+        for name in c.inputs:
+            Hn = H.copy()
+            if name in self._bias_idx:
+                Hn[np.arange(c.dims), self._bias_idx[name]] = 1.0
+            self._H[name] = Hn
+        self._bias_var = {name: None for name in c.bias_inputs}   # stationary variance: the input's stated R
         self.initialised = False
         self.t_s: float | None = None
         self.history: deque = deque(maxlen=c.fallback_history)
@@ -281,7 +312,8 @@ class FusionFilter:
         c = self.config
         if not c.adaptive_window:
             return
-        HPH = self.kf.P[np.ix_(self._pos_idx, self._pos_idx)].copy()
+        Hn = self._H[name]
+        HPH = Hn @ self.kf.P @ Hn.T
         win = self._innovations[name]
         win.append((np.asarray(y, dtype=float).copy(), HPH, np.asarray(R_stated, dtype=float).copy()))
         if len(win) < c.adaptive_min:
@@ -306,11 +338,15 @@ class FusionFilter:
         self.r_scale[name] = float(hi)
 
     def _set_state(self, pos):
+        """Position ``pos``, velocity 0 and biases 0 with their prior covariances."""
         c = self.config
         x = np.zeros(self.dim_x)
         x[self._pos_idx] = pos
         P = np.zeros((self.dim_x, self.dim_x))
         P[self._pos_idx, self._pos_idx] = c.p0_m2
+        for name, idx in self._bias_idx.items():      # biases: zero mean, the input's stated R (else p0)
+            B = self._bias_var.get(name)
+            P[np.ix_(idx, idx)] = c.p0_m2 * np.eye(c.dims) if B is None else B
         if c.motion_model == "constant_velocity":
             v = self._pos_idx + 1
             P[v, v] = c.p0_velocity_m2_s2
@@ -327,6 +363,17 @@ class FusionFilter:
             F[self._pos_idx, self._pos_idx + 1] = dt
             Q = Q_continuous_white_noise(dim=2, dt=max(dt, 1e-9), spectral_density=c.accel_psd_m2_s3,
                                          block_size=c.dims)
+        if self._bias_idx:
+            Fb, Qb = np.eye(self.dim_x), np.zeros((self.dim_x, self.dim_x))
+            Fb[:self.dim_base, :self.dim_base] = F[:self.dim_base, :self.dim_base]
+            Qb[:self.dim_base, :self.dim_base] = Q[:self.dim_base, :self.dim_base]
+            psi = float(np.exp(-max(dt, 0.0) / c.bias_tau_s))
+            for name, idx in self._bias_idx.items():      # first-order Gauss-Markov, stationary variance B
+                B = self._bias_var.get(name)
+                B = c.p0_m2 * np.eye(c.dims) if B is None else B
+                Fb[np.ix_(idx, idx)] = psi * np.eye(c.dims)
+                Qb[np.ix_(idx, idx)] = (1.0 - psi**2) * B
+            F, Q = Fb, Qb
         self.kf.predict(F=F, Q=Q)
 
     def _estimate(self, t_s, used, rejected, status, reason) -> FusedEstimate:
@@ -381,7 +428,7 @@ class FusionFilter:
                 (used if ok else rejected).append(n)
                 self.counters[n]["accepted" if ok else "rejected"] += 1
                 if ok:
-                    self.kf.update(meas[n][0].reshape(-1, 1), R=self._r(n, False, meas[n][1]))
+                    self._update(n, meas[n][0], self._r(n, False, meas[n][1]))
             return self._estimate(t_s, used, rejected, "init", f"initialised on the {first} fix")
 
         dt = float(t_s) - self.t_s
@@ -391,7 +438,7 @@ class FusionFilter:
         # Covariance matching on the innovations against this prediction (all of them: the median is robust).
         for name, (z, own_r) in meas.items():
             stated = own_r if own_r is not None else self._r(name, len(meas) > 1, None) / self.r_scale[name]
-            self._match_covariance(name, z - self.kf.x.reshape(-1)[self._pos_idx], stated)
+            self._match_covariance(name, self._innovation(name, z), stated)
         # Gate every input against the same prediction, then update with the accepted ones.
         accepted, rejected = [], []
         for name, (z, own_r) in meas.items():
@@ -404,7 +451,7 @@ class FusionFilter:
             joint = len(accepted) > 1
             for name in accepted:
                 z, own_r = meas[name]
-                self.kf.update(z.reshape(-1, 1), R=self._r(name, joint, own_r))
+                self._update(name, z, self._r(name, joint, own_r))
             why = "updated with " + " and ".join(accepted)
             if rejected:
                 why += "; outliers: " + ", ".join(rejected)
@@ -434,17 +481,26 @@ class FusionFilter:
         c = self.config
         if c.gate == "none":
             return True
-        x = self.kf.x.reshape(-1)
-        y = z - x[self._pos_idx]
+        y = self._innovation(name, z)
         far = float(np.linalg.norm(y)) > c.gate_distance_m
         if c.gate == "distance":
             return not far
-        S = self.kf.P[np.ix_(self._pos_idx, self._pos_idx)] + self._r(name, joint, own_r)
+        Hn = self._H[name]
+        S = Hn @ self.kf.P @ Hn.T + self._r(name, joint, own_r)
         d2 = float(y @ np.linalg.solve(S, y))
         unlikely = d2 > c.gate_chi2
         if c.gate == "mahalanobis":
             return not unlikely
         return not (far or unlikely)
+
+    def _innovation(self, name, z) -> np.ndarray:
+        """``z - H x`` of input ``name`` (its bias state included)."""
+        return np.asarray(z, dtype=float) - (self._H[name] @ self.kf.x).reshape(-1)
+
+    def _update(self, name, z, R) -> None:
+        if name in self._bias_idx:
+            self._bias_var[name] = np.asarray(R, dtype=float).copy()
+        self.kf.update(np.asarray(z, dtype=float).reshape(-1, 1), R=R, H=self._H[name])
 
     def reset_counters(self):
         for v in self.counters.values():
