@@ -305,11 +305,44 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="seed (default: the scenario's)")
     p.add_argument("--laps", type=float, help="laps (default: the scenario's)")
     p.add_argument("--ir-source", choices=IR_SOURCES, help="override the scenario's IR source")
+    p.add_argument("--seeds", type=int, nargs="+", help="run each seed (OUT/seed-<s>/) and print, per seed, the p90 "
+                                                        "and availability of IR, US and the fusion, and whether "
+                                                        "the fused p90 <= the better single system's and its "
+                                                        "availability >= each system's")
     return p
+
+
+def seeds_table(rows: list[tuple[int, dict]]) -> str:
+    """Markdown table of ``[(seed, metrics)]``: p90 (cm) and availability of ir, us, kf, and the verdict."""
+    L = ["| seed | p90 ir | p90 us | p90 kf | avail ir | avail us | avail kf | kf p90 <= best | kf avail >= each |",
+         "|---|---|---|---|---|---|---|---|---|"]
+    for seed, m in rows:
+        t = {k: m["results"][k]["total"] for k in ("ir", "us", "kf") if k in m["results"]}
+        p90 = {k: (v["e2d"] or {}).get("p90_abs_cm", float("inf")) for k, v in t.items()}
+        av = {k: v["fix_rate"] for k, v in t.items()}
+        ok_p = p90["kf"] <= min(p90["ir"], p90["us"])
+        ok_a = av["kf"] >= max(av["ir"], av["us"])
+        L.append(f"| {seed} | {p90['ir']:.2f} | {p90['us']:.2f} | {p90['kf']:.2f} | {av['ir']:.3f} | {av['us']:.3f} "
+                 f"| {av['kf']:.3f} | {'yes' if ok_p else 'NO'} | {'yes' if ok_a else 'NO'} |")
+    return "\n".join(L)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.seeds:
+        rows = []
+        for seed in args.seeds:
+            sub = [str(args.scenario), "-o", str(args.out / f"seed-{seed}"), "--seed", str(seed)]
+            sub += ["--laps", str(args.laps)] if args.laps is not None else []
+            sub += ["--ir-source", args.ir_source] if args.ir_source is not None else []
+            rc = main(sub)
+            if rc:
+                return rc
+            rows.append((seed, json.loads((args.out / f"seed-{seed}" / "metrics.json").read_text())))
+        text = seeds_table(rows)
+        (args.out / "seeds.md").write_text(text + "\n")
+        print(text)
+        return 0
     try:
         scn = load_robot_scenario(args.scenario)
         if args.ir_source is not None and args.ir_source != scn.ir_source:
