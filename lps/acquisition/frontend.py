@@ -239,7 +239,9 @@ class FrontEnd:
     def digitise(self, volts: np.ndarray, gains: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ADC codes (3, n) int16 and saturation flags (3,) of band-passed volts at the given gains."""
         o = self.options
-        codes = np.rint(o.adc_offset + (np.asarray(gains, dtype=float)[:, None] * o.codes_per_volt) * volts)
+        codes = (np.asarray(gains, dtype=float)[:, None] * o.codes_per_volt) * np.asarray(volts, dtype=float)
+        codes += o.adc_offset
+        np.rint(codes, out=codes)
         np.clip(codes, 0.0, o.adc_full_scale, out=codes)
         codes = codes.astype(np.int16)
         saturated = (codes.max(axis=1) >= o.adc_full_scale) | (codes.min(axis=1) <= 0)
@@ -248,7 +250,7 @@ class FrontEnd:
     def max_value(self, codes: np.ndarray) -> np.ndarray:
         """(3,) the AGC's ``maxValue``: ``adc_offset + max|code - adc_offset|`` per channel."""
         off = self.options.adc_offset
-        return off + np.abs(codes.astype(np.int32) - off).max(axis=1)
+        return off + np.maximum(codes.max(axis=1) - off, off - codes.min(axis=1))
 
     def agc_update(self, max_value: np.ndarray, saturated: np.ndarray) -> np.ndarray:
         """Next steps from this frame's ``maxValue`` and saturation (Fig. 3.8, rules in the module doc)."""
@@ -279,7 +281,15 @@ class FrontEnd:
             raise ConfigError("n_preroll", f"must be in 0..{q.shape[1] - 1}, got {n_preroll}")
         if not np.all(np.isfinite(q)):
             raise ConfigError("quadrant_volts", "non-finite samples")
-        y = self.filter(combine_quadrants(q))[:, int(n_preroll):]
+        return self.acquire_filtered(self.filter(combine_quadrants(q))[:, int(n_preroll):])
+
+    def acquire_filtered(self, channels_v: np.ndarray) -> AcquiredFrame:
+        """The rest of :meth:`acquire` from already band-passed channels ``[v_sum, v_LR, v_BT]`` (3, n) volts
+        (preroll dropped): gains, ADC, AGC. The simulator's fast path filters the emission once and the
+        noise per frame (the filter is linear) and enters here."""
+        y = np.asarray(channels_v)
+        if y.ndim != 2 or y.shape[0] != 3:
+            raise ConfigError("channels_v", f"expected shape (3, n), got {y.shape}")
         gains = self.gains.copy()
         steps = self.steps.copy()
         codes, saturated = self.digitise(y, gains)

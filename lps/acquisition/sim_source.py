@@ -49,6 +49,24 @@ positions, a trajectory: :mod:`lps.centralized.world`) follow that target; ``fro
 world is rebuilt only when they moved).
 
 Unknown keys raise :class:`lps.errors.ConfigError` naming the key.
+
+Fast path (``path="channels"``, the default)
+--------------------------------------------
+Everything between the beacons and the ADC is linear, so a frame is computed in the channel domain:
+``[v_sum, v_LR, v_BT] = A·BP(E) + BP(w)`` with ``A`` (3, K) the beacons' channel amplitudes (the quadrant
+amplitudes of :meth:`OpticalWorld.beacon_signals` combined as in :func:`~lps.acquisition.frontend.combine_quadrants`),
+``BP(E)`` the band-passed unit emissions (computed once per window and cached, with the Gram matrix
+``E·Eᵀ/n`` that gives ``P_sum = a_sumᵀ·G·a_sum`` exactly), and ``w`` the noise (plus the ambient light on
+``v_sum``), band-passed per frame. The band-pass is run from each input's first-sample steady state
+(:meth:`FrontEnd.filter`), which is linear in the input too, so the split is exact. The noise is drawn in
+the channel domain with the same distribution as the quadrant model's: the combination rows are
+orthogonal with squared norm 4, so four iid quadrant noises of σ_q give three iid channel noises of
+2σ_q (``"quadrant"``), and a common-mode sample of σ_c gives ``4σ_c`` on ``v_sum`` and none on the
+differences (``"sum"``, ``"thesis"``). It is drawn in float32 from the same per-frame generator
+(``frame_rng``) and band-passed in float32 (ambient light, a large DC, in float64). Same seed, same
+frames; but not the same draws as the reference path (which draws four float64 quadrant noises).
+:func:`simulate_frames` computes many receivers' frames in one call (the areas in one
+``quadrant_areas`` call, the noise of all of them in one ``sosfilt``).
 """
 
 from __future__ import annotations
@@ -57,6 +75,7 @@ import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import signal
 
 from lps.acquisition.frame import RawFrameData
 from lps.acquisition.frontend import AcquiredFrame, FrontEnd, FrontEndOptions
@@ -66,11 +85,15 @@ from lps.msg import pb
 from lps.qada.geometry import Intrinsics
 from lps.world.channel import Ambient
 from lps.world.room import Room
-from lps.world.simulator import OpticalWorld, Rendered, WorldOptions
+from lps.world.simulator import OpticalWorld, Rendered, WorldOptions, beacon_signals_many
 from lps.world.trajectory import StaticPose, Trajectory, as_trajectory, trajectory_from_dict
 
-__all__ = ["SimulatedReceiver", "Truth", "TruthData", "frame_rng", "receivers_from_config", "target_truth_to_proto",
-           "truth_to_proto"]
+__all__ = ["PATHS", "SimulatedReceiver", "Truth", "TruthData", "frame_rng", "receivers_from_config", "simulate_frames",
+           "target_truth_to_proto", "truth_to_proto"]
+
+PATHS = ("channels", "quadrants")
+# [v_sum, v_LR, v_BT] from quadrants 1..4 (lps.acquisition.frontend.combine_quadrants): orthogonal rows, |row|² = 4
+_COMBINE = np.array([[1.0, 1.0, 1.0, 1.0], [-1.0, 1.0, 1.0, -1.0], [-1.0, -1.0, 1.0, 1.0]])
 
 DEFAULT_PREROLL = 500
 
@@ -152,6 +175,10 @@ class SimulatedReceiver:
     beacon_motion : callable, optional
         ``motion(t_s) -> (positions_m (K, 3), boresights (K, 3))`` of the cell's beacons in the world at time
         ``t_s`` (module docstring); None: the beacons are where the cell puts them.
+    path : {"channels", "quadrants"}
+        How a frame is computed (module docstring, "Fast path"): ``"channels"`` (default) renders the three
+        band-passed channels directly; ``"quadrants"`` is the reference, :meth:`OpticalWorld.render` then
+        :meth:`FrontEnd.acquire`. Same physics; the noise draws differ.
 
     Examples
     --------
@@ -165,7 +192,8 @@ class SimulatedReceiver:
 
     def __init__(self, cell, receiver_id: str, trajectory: Trajectory, intrinsics_true: Intrinsics | None = None,
                  world: WorldOptions | dict | None = None, frontend: FrontEndOptions | dict | None = None,
-                 seed: int = 0, start_time_ns: int = 0, n_preroll: int = DEFAULT_PREROLL, beacon_motion=None):
+                 seed: int = 0, start_time_ns: int = 0, n_preroll: int = DEFAULT_PREROLL, beacon_motion=None,
+                 path: str = "channels"):
         if not isinstance(receiver_id, str) or not receiver_id:
             raise ConfigError("receiver_id", f"must be a non-empty string, got {receiver_id!r}")
         trajectory = as_trajectory(trajectory)
@@ -198,6 +226,10 @@ class SimulatedReceiver:
         self.fixed_gains = frontend.fixed_gains is not None
         self._steps_before: list[np.ndarray] = [self.frontend.steps.copy()]   # steps before frame k
         self.last_render: Rendered | None = None
+        if path not in PATHS:
+            raise ConfigError("path", f"must be one of {', '.join(PATHS)}, got {path!r}")
+        self.path = path
+        self._emission_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
 
     # --- timing -------------------------------------------------------------------------------
     @property
@@ -235,6 +267,12 @@ class SimulatedReceiver:
         return self.world
 
     def _acquire(self, k: int) -> tuple[AcquiredFrame, Rendered, np.ndarray, np.ndarray]:
+        if self.path == "channels":
+            return _acquire_many([(self, k)])[0]
+        return self._acquire_quadrants(k)
+
+    def _acquire_quadrants(self, k: int) -> tuple[AcquiredFrame, Rendered, np.ndarray, np.ndarray]:
+        """The reference path: :meth:`OpticalWorld.render` (four quadrants) then :meth:`FrontEnd.acquire`."""
         t = self.frame_time_s(k)
         pose = self.trajectory.pose(t)
         rendered = self._world_at(t).render(pose.position_m, pose.R, self.cell.frame_samples,
@@ -255,7 +293,9 @@ class SimulatedReceiver:
         if not self.fixed_gains:
             while len(self._steps_before) <= k:          # run the AGC up to frame k
                 self._acquire(len(self._steps_before) - 1)
-        acq, rendered, position, R = self._acquire(k)
+        return self._finish(k, *self._acquire(k))
+
+    def _finish(self, k: int, acq: AcquiredFrame, rendered: Rendered, position, R) -> tuple[RawFrameData, Truth]:
         self.last_render = rendered
         t_ns = self.start_time_ns + round(self.frame_time_s(k) * 1e9)
         raw = acq.to_raw_frame(self.receiver_id, k, t_ns, sample_rate_hz=float(self.cell.carrier.sample_rate_hz),
@@ -268,6 +308,27 @@ class SimulatedReceiver:
                       image_points_mm=np.array(sig.image_points_mm), visible=np.array(sig.visible),
                       snr_db=float(rendered.snr_db), saturated=acq.saturated.copy())
         return raw, truth
+
+    def _filtered_emission(self, world: OpticalWorld, start_sample: int, n_preroll: int, n: int):
+        """Band-passed unit emissions (K, n) of the window (preroll dropped) and the Gram matrix (K, K) of the
+        unfiltered ones over the frame, cached per window (back to back: per repetition phase)."""
+        s0, total = int(start_sample) - int(n_preroll), int(n_preroll) + int(n)
+        if self.cell.sync.back_to_back:          # periodic once every beacon has started: key on the phase
+            first = int(np.max(self.cell.expected_lags()))
+            rep = int(self.cell.repetition_samples)
+            if s0 >= first:
+                s0 = first + (s0 - first) % rep
+        key = (s0, total)
+        hit = self._emission_cache.get(key)
+        if hit is None:
+            E = world.emission(total, s0)
+            tail = E[:, n_preroll:]
+            gram = tail @ tail.T / float(n)
+            ef = np.ascontiguousarray(self.frontend.filter(E)[:, n_preroll:])
+            if len(self._emission_cache) >= 4:
+                self._emission_cache.pop(next(iter(self._emission_cache)))
+            hit = self._emission_cache[key] = (ef, gram)
+        return hit
 
     def target_truth(self, k: int) -> dict:
         """``{target: (position_m (3,), R (3, 3))}`` of the moving targets at frame k's time (the time the
@@ -379,6 +440,106 @@ class SimulatedReceiver:
                  n_preroll=n_pre, beacon_motion=motion)
         rx.targets = tg
         return rx
+
+
+def _acquire_many(items) -> list[tuple[AcquiredFrame, Rendered, np.ndarray, np.ndarray]]:
+    """The channel-domain frames of ``[(receiver, k), ...]`` (module docstring, "Fast path"); each receiver's
+    AGC steps before frame k must be known (``len(rx._steps_before) > k``)."""
+    poses, worlds = [], []
+    for rx, k in items:
+        t = rx.frame_time_s(k)
+        poses.append(rx.trajectory.pose(t))
+        worlds.append(rx._world_at(t))
+    sigs = beacon_signals_many(worlds, [p.position_m for p in poses], [p.R for p in poses])
+    clean, rendered, rows = [], [], []        # rows: (item index, channel rows, input (r, pre + n))
+    for i, ((rx, k), pose, w, sig) in enumerate(zip(items, poses, worlds, sigs)):
+        o = w.options
+        pre, n = rx.n_preroll, int(rx.cell.frame_samples)
+        ef, gram = rx._filtered_emission(w, rx._start_sample(k), pre, n)
+        a = _COMBINE @ sig.total_v.T                                   # (3, K) channel amplitudes
+        clean.append(a @ ef)
+        p_sum = float(a[0] @ gram @ a[0])
+        common = o.noise_model in ("sum", "thesis")
+        k_sum = {"quadrant": 4.0, "sum": 16.0, "thesis": 1.0}[o.noise_model]
+        if not o.noise:
+            sigma = 0.0
+        elif o.snr_db is not None and p_sum > 0:
+            sigma = float(np.sqrt(p_sum / (k_sum * 10.0 ** (o.snr_db / 10.0))))
+        else:
+            sigma = w.noise_sigma_absolute_v(sig) * (0.5 if common else 1.0)
+        snr = (float("-inf") if p_sum <= 0 else float("inf") if sigma <= 0
+               else float(10.0 * np.log10(p_sum / (k_sum * sigma**2))))
+        rendered.append(Rendered(quadrant_volts=None, signals=sig, sigma_q_v=sigma, snr_db=snr,
+                                 signal_power_v2=p_sum, n_preroll=pre, noise_model=o.noise_model))
+        x = None
+        if sigma > 0:
+            gen = frame_rng(rx.seed, rx.receiver_id, k)
+            if common:   # one common sample per step: 4·σ_c on v_sum, nothing on the differences
+                x = gen.standard_normal((1, pre + n), dtype=np.float32)
+                x *= np.float32(4.0 * sigma)
+            else:        # four iid quadrant noises of σ_q: three iid channel noises of 2·σ_q
+                x = gen.standard_normal((3, pre + n), dtype=np.float32)
+                x *= np.float32(2.0 * sigma)
+        amb = o.ambient
+        if amb.steady_w_m2 > 0 or (amb.flicker_depth > 0 and amb.dc_w_m2 > 0):
+            tt = rx.frame_time_s(k) + (np.arange(pre + n) - pre) / w.sample_rate_hz
+            i_amb = amb.photocurrent_a(tt, w.area_m2, float(np.mean(w.resp)))
+            x = np.zeros((1, pre + n)) if x is None else x.astype(np.float64)   # a large DC: float64
+            x[0] += o.transimpedance_v_per_a * i_amb                      # 4 quadrants x G/4: v_sum only
+        if x is not None:
+            rows.append((i, x))
+    # one band-pass per (filter, length, dtype) over every receiver's noise rows
+    groups: dict[tuple, list] = {}
+    for i, x in rows:
+        fe = items[i][0].frontend
+        key = (fe._sos.tobytes() if fe.options.bandpass else None, x.shape[1], x.dtype.str)
+        groups.setdefault(key, []).append((i, x))
+    for key, members in groups.items():
+        X = np.concatenate([x for _, x in members], axis=0)
+        if key[0] is not None:
+            fe = items[members[0][0]][0].frontend
+            sos, zi = fe._sos.astype(X.dtype), fe._zi.astype(X.dtype)
+            X, _ = signal.sosfilt(sos, X, axis=-1, zi=zi[:, None, :] * X[None, :, 0:1])
+        r0 = 0
+        for i, x in members:
+            pre = items[i][0].n_preroll
+            clean[i][: x.shape[0]] += X[r0:r0 + x.shape[0], pre:]
+            r0 += x.shape[0]
+    out = []
+    for i, (rx, k) in enumerate(items):
+        if not rx.fixed_gains:
+            rx.frontend.steps = rx._steps_before[k].copy()
+        acq = rx.frontend.acquire_filtered(clean[i])
+        if not rx.fixed_gains and len(rx._steps_before) == k + 1:
+            rx._steps_before.append(rx.frontend.steps.copy())
+        out.append((acq, rendered[i], poses[i].position_m, poses[i].R))
+    return out
+
+
+def simulate_frames(items) -> list[tuple[RawFrameData, Truth]]:
+    """Frames of many receivers in one call: ``[(receiver, k), ...] -> [(raw, truth), ...]``, the same frames
+    as ``receiver.frame(k)`` one by one (a receiver may appear several times; its frames are taken in the
+    order given). The line-of-sight areas of all of them go through one ``quadrant_areas`` call and their
+    noise through one band-pass (module docstring, "Fast path"); receivers on the reference path, or whose
+    AGC must first run through earlier frames, are computed on their own first.
+    """
+    items = [(rx, int(k)) for rx, k in items]
+    for rx, k in items:
+        if isinstance(k, bool) or k < 0:
+            raise ConfigError("frame_seq", f"must be an integer >= 0, got {k!r}")
+    out: list = [None] * len(items)
+    batch, seen = [], set()
+    for j, (rx, k) in enumerate(items):
+        ready = rx.fixed_gains or len(rx._steps_before) > k
+        if rx.path != "channels" or not ready or id(rx) in seen:
+            out[j] = rx.frame(k)
+        else:
+            batch.append(j)
+            seen.add(id(rx))
+    for j, res in zip(batch, _acquire_many([items[j] for j in batch])):
+        rx, k = items[j]
+        out[j] = rx._finish(k, *res)
+    return out
 
 
 def receivers_from_config(receivers: dict, cell, source: str | None = None,

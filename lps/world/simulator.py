@@ -94,7 +94,8 @@ from lps.world.channel import (
 )
 from lps.world.room import Room
 
-__all__ = ["NOISE_MODELS", "BeaconSignals", "OpticalWorld", "Rendered", "WorldOptions", "responsivity_a_per_w"]
+__all__ = ["NOISE_MODELS", "BeaconSignals", "OpticalWorld", "Rendered", "WorldOptions", "beacon_signals_many",
+           "responsivity_a_per_w"]
 
 NOISE_MODELS = ("quadrant", "sum", "thesis")   # where the noise enters and what it is referred to (module doc, 5.)
 
@@ -279,16 +280,33 @@ class OpticalWorld:
         self._pose_cache = (key, sig)
         return sig
 
-    def _beacon_signals(self, t: np.ndarray, R: np.ndarray) -> BeaconSignals:
+    def _los_spots(self, t: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Image points (K, 2), in-front mask (K,), spot centres (K, 2; 0 where not in front) and the mask of
+        spots that can touch the photodiode (K,): the LOS geometry up to the area integral."""
+        intr = self.intrinsics
+        u = project(self.beacon_m, t, R, intr.h_ap_mm)
+        in_front = np.all(np.isfinite(u), axis=1)
+        s = np.zeros((u.shape[0], 2))
+        if np.any(in_front):
+            s[in_front] = spot_centre_from_image_point(u[in_front], intr)
+        near = in_front & (np.hypot(s[:, 0], s[:, 1]) < intr.radius_mm + intr.side_mm * 0.7072)
+        return u, in_front, s, near
+
+    def _beacon_signals(self, t: np.ndarray, R: np.ndarray, los: tuple | None = None) -> BeaconSignals:
+        """``los``: ``(spot centres (K, 2), fractions A_k / l² (K, 4))`` already computed (the batched path of
+        :func:`beacon_signals_many`); None computes them here."""
         o, intr = self.options, self.intrinsics
         K = self.beacon_m.shape[0]
         u = project(self.beacon_m, t, R, intr.h_ap_mm)
         in_front = np.all(np.isfinite(u), axis=1)
         u0 = np.where(in_front[:, None], u, 0.0)
-        s = np.zeros((K, 2))
-        frac = np.zeros((K, 4))
-        if np.any(in_front):
-            s[in_front], frac[in_front] = self._areas_fraction(u[in_front])
+        if los is not None:
+            s, frac = los
+        else:
+            s = np.zeros((K, 2))
+            frac = np.zeros((K, 4))
+            if np.any(in_front):
+                s[in_front], frac[in_front] = self._areas_fraction(u[in_front])
         H, _, _ = los_gain(self.beacon_m, self.beacon_axis, self.m, t, R[:, 2], self.area_m2, self.beam_deg,
                            o.led_cone)
         scale = self.resp * self.power_w * o.transimpedance_v_per_a           # V per unit gain
@@ -395,3 +413,44 @@ class OpticalWorld:
     def quadrant_signals(self, position_m, R, n_samples: int, **kwargs) -> np.ndarray:
         """(4, n_preroll + n) volts at the transimpedance outputs (see :meth:`render`)."""
         return self.render(position_m, R, n_samples, **kwargs).quadrant_volts
+
+
+def beacon_signals_many(worlds, positions_m, rotations) -> list[BeaconSignals]:
+    """:meth:`OpticalWorld.beacon_signals` of many (world, pose) pairs, the line-of-sight areas of all of
+    them in one :func:`~lps.qada.geometry.quadrant_areas` call per distinct photodiode geometry.
+
+    The same numbers as one call per pair (the area integral is per spot); what is saved is the per-call
+    overhead, which dominates for a handful of beacons (a fleet of receivers in one process). Each world's
+    pose cache is used and filled as by :meth:`OpticalWorld.beacon_signals`.
+    """
+    out: list[BeaconSignals | None] = [None] * len(worlds)
+    todo = []
+    for i, (w, t, R) in enumerate(zip(worlds, positions_m, rotations)):
+        t = np.asarray(t, dtype=float).reshape(3)
+        R = np.asarray(R, dtype=float).reshape(3, 3)
+        key = t.tobytes() + R.tobytes()
+        if w._pose_cache is not None and w._pose_cache[0] == key:
+            out[i] = w._pose_cache[1]
+            continue
+        _, _, s, near = w._los_spots(t, R)
+        intr = w.intrinsics
+        todo.append((i, w, t, R, key, s, near, (intr.side_mm, intr.radius_mm, intr.delta_rad)))
+    groups: dict[tuple, list] = {}
+    for item in todo:
+        groups.setdefault(item[7], []).append(item)
+    for (side, radius, delta), items in groups.items():
+        spots = [it[5][it[6]] for it in items]
+        n_near = [len(x) for x in spots]
+        areas = (quadrant_areas(np.concatenate(spots), side, radius, delta) / side**2 if sum(n_near)
+                 else np.zeros((0, 4)))
+        areas[areas < 1e-12] = 0.0      # as OpticalWorld._areas_fraction
+        start = 0
+        for it, n in zip(items, n_near):
+            i, w, t, R, key, s, near, _ = it
+            frac = np.zeros((s.shape[0], 4))
+            frac[near] = areas[start:start + n]
+            start += n
+            sig = w._beacon_signals(t, R, los=(s, frac))
+            w._pose_cache = (key, sig)
+            out[i] = sig
+    return out
