@@ -28,6 +28,7 @@ import zenoh
 from google.protobuf.message import Message
 
 from lps.bus import keys
+from lps.bus.sequence import SequenceTracker
 from lps.bus.session import open_peer
 from lps.bus.typed import Received, TypedPublisher, decode_sample
 from lps.config import Deployment, load_deployment
@@ -66,7 +67,7 @@ class Service:
         self.errors: dict[str, int] = defaultdict(int)
         self.last_error = ""
         self.gauges: dict[str, float] = {}
-        self._last_seq: dict[tuple[str, str, int], int] = {}
+        self._seq = SequenceTracker(queue_size=self.queue_size)
         self._status_pub: TypedPublisher | None = None
         self._event_pub: TypedPublisher | None = None
         self._token = None
@@ -96,7 +97,9 @@ class Service:
                 self._queue.put_nowait(item)
             except queue.Full:  # keep the newest: drop the oldest waiting sample and count it
                 try:
-                    self._queue.get_nowait()
+                    dropped = self._queue.get_nowait()
+                    if dropped is not _STOP:      # its gap is not counted again as missed
+                        self._seq.note_local_drop(str(dropped[0].key_expr))
                 except queue.Empty:
                     pass
                 self.errors["queue_overflow"] += 1
@@ -188,16 +191,16 @@ class Service:
             log.error("%s: handler failed on %s\n%s", self.source, rec.key, traceback.format_exc())
 
     def _check_sequence(self, rec: Received) -> None:
+        """Losses from ``topic_seq`` gaps, bounded (lps.bus.sequence): a jump beyond the bound is one
+        ``seq_anomaly``, not a loss; what this process dropped itself is ``queue_overflow`` only."""
         if "header" not in rec.msg.DESCRIPTOR.fields_by_name:
             return
         h = rec.msg.header
-        k = (rec.key, h.source, h.epoch)
-        prev = self._last_seq.get(k)
-        if prev is not None and h.topic_seq > prev + 1:
-            self.errors["missed"] += h.topic_seq - prev - 1
-        self._last_seq[k] = h.topic_seq
-        if len(self._last_seq) > 4096:  # bounded memory on long runs with many restarts
-            self._last_seq.clear()
+        missed, anomaly = self._seq.observe(rec.key, h.source, h.epoch, h.topic_seq, time.monotonic())
+        if missed:
+            self.errors["missed"] += missed
+        if anomaly:
+            self.errors["seq_anomaly"] += 1
 
     def _publish_status(self) -> None:
         msg = pb.ServiceStatus(service=self.name, instance=self.instance, pid=os.getpid(),
