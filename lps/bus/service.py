@@ -285,9 +285,26 @@ class Service:
         return 0
 
 
-def install_signal_handlers(service: Service) -> None:
+STOP_GRACE_S = 10.0   # a service still running this long after SIGTERM exits hard (a busy handler)
+
+
+def install_signal_handlers(service: Service, grace_s: float = STOP_GRACE_S) -> None:
+    """SIGINT/SIGTERM stop the loop cleanly; a second signal, or ``grace_s`` without the loop ending (a
+    handler busy in a long computation), ends the process at once (``os._exit``): SIGTERM always works."""
+    state = {"n": 0}
+
+    def hard_exit(signum: int) -> None:
+        log.error("%s: still running %.0f s after signal %d; exiting now", service.source, grace_s, signum)
+        os._exit(128 + signum)
+
     def handler(signum, _frame):
+        state["n"] += 1
+        if state["n"] > 1:
+            os._exit(128 + signum)
         service.stop()
+        timer = threading.Timer(grace_s, hard_exit, args=(signum,))
+        timer.daemon = True
+        timer.start()
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)

@@ -4,7 +4,12 @@ The launcher opens the zenoh router of the deployment (loopback, a free port unl
 ``--listen`` says otherwise) in its own process, then starts the services in the order of
 :func:`lps.config.load_deployment` (subscribers before publishers), each with
 ``python -m lps service NAME --config FILE --instance ID`` and waits for its liveliness token.
-A service that dies is restarted at once and the restart is reported (log line and bus Event).
+A service that dies is restarted after an exponential backoff (``--backoff`` doubling per quick failure,
+up to ``--backoff-cap``) and the restart is reported (log line and bus Event); one whose ServiceStatus
+heartbeat stops for ``--watchdog`` seconds (a hang) is killed and restarted the same way. Every service
+gets a parent-death signal (``prctl(PR_SET_PDEATHSIG, SIGTERM)``), so it stops with the launcher even
+when the launcher is SIGKILLed; a service that does not stop on SIGTERM exits on a second signal or
+after its grace (``lps.bus.service.install_signal_handlers``).
 A status line shows services up, fixes per second and the current error against the simulator's
 truth; on Ctrl-C or after ``--duration`` everything stops cleanly (SIGTERM, then SIGKILL after a
 grace period) and a summary is printed.
@@ -38,8 +43,32 @@ SOURCES = ("acquisition", "ultrasonic")   # publish on their own: start last, st
 SINKS = ("recorder", "viewer")            # record / show everything: stop last
 
 
+PR_SET_PDEATHSIG = 1          # <linux/prctl.h>
+
+
+def _die_with_parent(parent_pid: int, sig: int = signal.SIGTERM):
+    """A ``preexec_fn``: the kernel sends ``sig`` to the child when the launcher dies, SIGKILL included
+    (``prctl(PR_SET_PDEATHSIG)``); if the launcher is already gone when it runs, the child exits at once.
+    Linux only; elsewhere a no-op (the services' own stop then relies on the launcher)."""
+    import ctypes
+
+    def hook() -> None:
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+        except (OSError, AttributeError):
+            return
+        if os.getppid() != parent_pid:      # the launcher died between fork and prctl
+            os._exit(1)
+
+    return hook
+
+
 @dataclass
 class Child:
+    """One supervised service process: started with a parent-death signal, restarted with exponential
+    backoff when it exits, killed and restarted when its ServiceStatus heartbeat stops (a hang)."""
+
     service: str
     instance: str
     cmd: list[str]
@@ -49,23 +78,42 @@ class Child:
     restarts: int = 0
     started_at: float = 0.0
     log_fh: object = None
+    failures: int = 0             # consecutive short-lived runs (the backoff's exponent)
+    restart_at: float | None = None   # when a pending restart is due (monotonic s)
+    last_status_s: float | None = None   # monotonic time of this process' last ServiceStatus
+    hangs: int = 0
 
     @property
     def label(self) -> str:
         return f"{self.service}/{self.instance}"
 
     def start(self) -> None:
+        if self.log_fh is not None:
+            self.log_fh.close()
+            self.log_fh = None
         if self.log_path is not None:
             self.log_fh = open(self.log_path, "ab")
             out = self.log_fh
         else:
             out = None
         self.proc = subprocess.Popen(self.cmd, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None,
-                                     stdin=subprocess.DEVNULL, start_new_session=True)
+                                     stdin=subprocess.DEVNULL, start_new_session=True,
+                                     preexec_fn=_die_with_parent(os.getpid()))
         self.started_at = time.monotonic()
+        self.restart_at = None
+        self.last_status_s = None
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
+
+    def on_status(self, pid: int, now_s: float) -> None:
+        """A ServiceStatus of this service; only the current process' count (not a dead one's last words)."""
+        if self.proc is not None and pid == self.proc.pid:
+            self.last_status_s = now_s
+
+    def backoff_s(self, base_s: float, cap_s: float) -> float:
+        """Delay before the next restart: ``base · 2^(failures − 1)``, at most ``cap``."""
+        return min(cap_s, base_s * 2.0 ** max(0, self.failures - 1))
 
 
 @dataclass
@@ -247,17 +295,66 @@ class Launcher:
                 self._say(f"{child.label} up (pid {child.proc.pid})")
 
     # ---- supervision ---------------------------------------------------------------------------
+    def _warn(self, text: str) -> None:
+        self._say(text)
+        try:
+            self.event_pub.put(pb.Event(source="launcher/main", level=pb.EVENT_WARNING, text=text))
+        except Exception:
+            pass
+
+    def watch_status(self) -> None:
+        """Feed the heartbeat watchdog from every service's 1 Hz ServiceStatus."""
+        def on_sample(sample) -> None:
+            try:
+                msg = decode_sample(sample, pb.ServiceStatus).msg
+            except DecodeError:
+                return
+            label = f"{msg.service}/{msg.instance}"
+            for child in list(self.children):
+                if child.label == label:
+                    child.on_status(int(msg.pid), time.monotonic())
+
+        self._status_sub = self.session.declare_subscriber(keys.status("*", "*"), on_sample)
+
     def supervise_once(self) -> None:
+        """Restart what exited (after its backoff) and what hangs (its heartbeat stopped)."""
+        if self.stop_requested.is_set():
+            return
+        now = time.monotonic()
+        a = self.args
         for child in self.children:
-            if child.proc is not None and child.proc.poll() is not None and not self.stop_requested.is_set():
+            if child.proc is None:
+                continue
+            if child.restart_at is not None:            # a restart is pending
+                if now >= child.restart_at:
+                    child.start()
+                    self._say(f"{child.label} restarted (pid {child.proc.pid})")
+                continue
+            if child.proc.poll() is not None:
                 code = child.proc.returncode
+                ran_s = now - child.started_at
+                # a run that lasted past the cap was healthy: start the backoff over
+                child.failures = 1 if ran_s >= max(a.backoff_cap, 10.0) else child.failures + 1
                 child.restarts += 1
-                text = (f"service {child.label} (pid {child.proc.pid}) exited with code {code}; "
-                        f"restarting (restart #{child.restarts})")
-                self._say(text)
-                self.event_pub.put(pb.Event(source="launcher/main", level=pb.EVENT_WARNING, text=text))
-                child.start()
-                self._say(f"{child.label} restarted (pid {child.proc.pid})")
+                delay = child.backoff_s(a.backoff, a.backoff_cap)
+                child.restart_at = now + delay
+                self._warn(f"service {child.label} (pid {child.proc.pid}) exited with code {code} after {ran_s:.1f} s; "
+                           f"restart #{child.restarts} in {delay:.1f} s (backoff {a.backoff:g} s doubling per quick "
+                           f"failure, cap {a.backoff_cap:g} s)")
+                continue
+            hb = child.last_status_s
+            if a.watchdog > 0 and hb is not None and now - hb > a.watchdog:
+                child.hangs += 1
+                child.restarts += 1
+                self._warn(f"service {child.label} (pid {child.proc.pid}) sent no status for {now - hb:.1f} s "
+                           f"(watchdog {a.watchdog:g} s): hung; killing and restarting it (restart #{child.restarts})")
+                child.proc.kill()                      # SIGKILL: works on a stopped or busy process too
+                try:
+                    child.proc.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    pass
+                child.failures += 1
+                child.restart_at = now + child.backoff_s(a.backoff, a.backoff_cap)
 
     def status_line(self) -> str:
         up = sum(1 for c in self.children if c.alive())
@@ -271,6 +368,9 @@ class Launcher:
         """Stop the sources first, then the chain, then the recorder and viewer, so that what was
         produced drains into the recording."""
         self.stop_requested.set()
+        # a second Ctrl-C / SIGTERM while stopping: no more grace, SIGKILL what is left
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self._kill_all())
         waves = [[c for c in self.children if c.service in SOURCES],
                  [c for c in self.children if c.service not in SOURCES and c.service not in SINKS],
                  [c for c in self.children if c.service in SINKS]]
@@ -290,11 +390,17 @@ class Launcher:
                 if child.log_fh:
                     child.log_fh.close()
 
+    def _kill_all(self) -> None:
+        for child in self.children:
+            if child.alive():
+                child.proc.kill()
+
     def summary(self) -> dict:
         out = {"deployment": self.dep.name, "services": [c.label for c in self.children],
                "primary": self.dep.table("pose").get("primary"),
                "n_processes": len(self.children),
                "restarts": {c.label: c.restarts for c in self.children if c.restarts},
+               "hangs": {c.label: c.hangs for c in self.children if c.hangs},
                "methods": {}, "recordings": [], "rrd": []}
         with self.tally.lock:
             for m in sorted(set(self.tally.fixes) | set(self.tally.no_fix)):
@@ -319,6 +425,7 @@ class Launcher:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self.stop_requested.set())
         try:
+            self.watch_status()
             self.start_all(endpoint)
             t0 = time.monotonic()
             next_line = t0
@@ -378,6 +485,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--router-config", default=None, help="zenoh router config (default deploy/zenoh/router.json5)")
     p.add_argument("--start-timeout", type=float, default=30.0, help="seconds a service may take to come up")
     p.add_argument("--grace", type=float, default=5.0, help="seconds between SIGTERM and SIGKILL at stop")
+    p.add_argument("--watchdog", type=float, default=5.0,
+                   help="restart a service whose ServiceStatus (1 Hz) stopped for this many seconds (0: off)")
+    p.add_argument("--backoff", type=float, default=0.5,
+                   help="first restart delay in seconds; doubles per quick failure (default 0.5)")
+    p.add_argument("--backoff-cap", type=float, default=30.0, help="longest restart delay in seconds (default 30)")
     p.add_argument("--summary-json", default=None, help="also write the summary as JSON to this file")
     return p
 
@@ -386,4 +498,8 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     if args.duration is not None and args.duration <= 0:
         raise LpsError("--duration must be positive")
+    for name in ("watchdog", "backoff", "backoff_cap", "grace"):
+        v = getattr(args, name)
+        if not (v >= 0 and v < float("inf")):
+            raise LpsError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
     return Launcher(args).run()
