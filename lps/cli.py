@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "service": ("lps.launcher.service_cli", "run one service alone (for other hosts)"),
     "replay": ("lps.recording.replay", "publish a recording back onto the bus"),
     "reprocess": ("lps.recording.reprocess", "re-run the processing chain offline on a recording"),
+    "recover": ("lps.recording.recover", "rewrite a damaged (cut) MCAP recording into a readable, indexed one"),
     "codes": ("lps.codes.cli", "write a Kasami or LS code family as JSON"),
     "bench": ("lps.correlation.bench", "per-stage timings of the receiver processing"),
     "solve": ("lps.pose.solve_cli", "image points (JSON lines) to poses"),

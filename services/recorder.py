@@ -1,54 +1,126 @@
 """Recorder: every bus message into MCAP, byte for byte, with its protobuf schema.
 
 Subscribes to ``lps/v1/**``; the message type comes from the zenoh encoding
-(``application/protobuf;<name>``). Configuration: the ``[recorder]`` table (``dir``, ``prefix``,
-``rotate_mb``, ``rotate_s``, ``chunk_kb``) or ``LPS_RECORD_DIR``; default output ``recordings/``.
+(``application/protobuf;<name>``). Configuration: the ``[recorder]`` table
+(:class:`lps.recording.policy.RecorderOptions`: ``dir``, ``prefix``, ``rotate_mb``, ``rotate_s``,
+``chunk_kb``, ``compression``, ``raw_frames``, ``max_message_kb``, ``flush_s``, ``queue_size``) or
+``LPS_RECORD_DIR``; default output ``recordings/``.
+
+Crash safety and fleets: chunks are written by size and at the latest ``flush_s`` after their first
+message (a SIGKILL loses about that much; ``lps recover`` makes the cut file indexed again); raw frames
+at the configured rate (``raw_frames``), everything else whole; a message above ``max_message_kb`` is
+refused and counted; the intake is one queue per topic taken round-robin
+(:class:`lps.recording.policy.FairQueue`), so one flooding topic loses its own messages, not the others'.
+Counters in ``ServiceStatus``: ``error_counts`` ``dropped`` and ``oversize`` (and ``dropped:<topic>``,
+``oversize:<topic>`` for the worst topics), ``missed`` / ``seq_anomaly`` from the recorded headers
+(:mod:`lps.bus.sequence`); gauges ``messages``, ``files``, ``decimated``, ``queue``.
 """
 
 from __future__ import annotations
 
 import os
+import time
 
 from lps.bus import keys
-from lps.bus.service import Service, service_main
-from lps.config import REPO_ROOT, reject_unknown, take
+from lps.bus.sequence import SequenceTracker
+from lps.bus.service import _STOP, Service, service_main
+from lps.config import REPO_ROOT
 from lps.msg import message_class, type_from_encoding
+from lps.recording.policy import FairQueue, RecorderOptions, RecordPolicy
 from lps.recording.writer import McapRecorder
+
+TOP_TOPICS = 8          # per-topic drop counters reported in ServiceStatus (the worst ones)
+
+
+def _key_of(item) -> str:
+    return "" if item is _STOP else str(item[0].key_expr)
+
+
+class RecorderCore:
+    """The recorder's work per message, without zenoh (also what ``lps bench`` times).
+
+    ``record(key, type_name, payload, log_ns)`` -> None when recorded, else the reason
+    (``"decimated"``, ``"oversize"``, ``"decode"``, ``"unknown_type"``).
+    """
+
+    def __init__(self, recorder: McapRecorder, policy: RecordPolicy, queue_size: int = 256):
+        self.recorder = recorder
+        self.policy = policy
+        self.seq = SequenceTracker(queue_size=queue_size)
+        self.last_error = ""
+
+    def record(self, key: str, type_name: str | None, payload: bytes, log_ns: int | None) -> str | None:
+        why = self.policy.admit(key, len(payload))
+        if why is not None:         # not a loss on the way: the gap it leaves is ours
+            self.seq.note_local_drop(key)
+            return why
+        cls = message_class(type_name) if type_name else None
+        if cls is None:
+            self.last_error = f"{key}: encoding names no known protobuf type ({type_name!r}); not recorded"
+            return "unknown_type"
+        try:  # a payload that does not parse as its declared type would poison the file for every reader
+            msg = cls.FromString(payload)
+        except Exception as exc:
+            self.last_error = f"{key}: {len(payload)} bytes do not decode as {type_name} ({exc}); not recorded"
+            return "decode"
+        if "header" in msg.DESCRIPTOR.fields_by_name:
+            h = msg.header
+            self.seq.observe(key, h.source, h.epoch, h.topic_seq, time.monotonic())
+        if not self.recorder.write(key, type_name, payload, log_ns):
+            self.last_error = f"{key}: unknown message type {type_name}; not recorded"
+            return "unknown_type"
+        return None
 
 
 class RecorderService(Service):
     """Record every bus message to MCAP."""
 
     name = "recorder"
+    tick_period_s = 0.1          # time-based chunk flush between messages
 
     def setup(self) -> None:
-        t = self.deployment.table("recorder")
-        reject_unknown(t, {"dir", "prefix", "rotate_mb", "rotate_s", "chunk_kb", "compression"}, "recorder")
-        directory = os.environ.get("LPS_RECORD_DIR") or take(t, "dir", str, None, where="recorder")
+        opts = RecorderOptions.from_table(self.deployment.table("recorder"), str(self.deployment.path))
+        directory = os.environ.get("LPS_RECORD_DIR") or opts.dir
         directory = self.deployment.resolve(directory) if directory else REPO_ROOT / "recordings"
-        rotate_mb = take(t, "rotate_mb", float, None, where="recorder")
-        self.recorder = McapRecorder(
-            directory, prefix=take(t, "prefix", str, self.deployment.name, where="recorder"),
-            rotate_bytes=int(rotate_mb * 1e6) if rotate_mb else None,
-            rotate_s=take(t, "rotate_s", float, None, where="recorder"),
-            chunk_size=int(take(t, "chunk_kb", float, 256.0, where="recorder") * 1024),
-            compression=take(t, "compression", str, "zstd", where="recorder"))
-        # Raw zenoh subscription: the recorder keeps bytes as they are and never decodes them.
+        recorder = McapRecorder(
+            directory, prefix=opts.prefix or self.deployment.name,
+            rotate_bytes=int(opts.rotate_mb * 1e6) if opts.rotate_mb else None, rotate_s=opts.rotate_s,
+            chunk_size=int(opts.chunk_kb * 1024), compression=opts.compression, flush_s=opts.flush_s)
+        self.core = RecorderCore(recorder, RecordPolicy(opts.raw_every, int(opts.max_message_kb * 1024)),
+                                 queue_size=opts.queue_size)
+        self.recorder = recorder
+        self._fair = FairQueue(opts.queue_size, _key_of, on_drop=self.core.seq.note_local_drop)
+        self._queue = self._fair          # the loop takes from the fair queue
+        # Raw zenoh subscription: the recorder keeps bytes as they are.
         self._subs.append(self.session.declare_subscriber(keys.ALL, self._enqueue_raw))
 
     def _enqueue_raw(self, sample) -> None:
-        try:
-            self._queue.put_nowait((sample, None, None))
-        except Exception:
-            self.errors["queue_overflow"] += 1
+        self._fair.put_nowait((sample, None, None))
+
+    def tick(self, now_s: float) -> None:
+        self.recorder.flush_if_due()
+        self._update_counters()
+
+    def _update_counters(self) -> None:
+        pol, fair = self.core.policy, self._fair
+        self.errors["dropped"] = fair.total_dropped
+        self.errors["oversize"] = sum(pol.oversize.values())
+        for prefix, counts in (("dropped", fair.dropped), ("oversize", pol.oversize)):
+            for key, n in sorted(counts.items(), key=lambda kv: -kv[1])[:TOP_TOPICS]:
+                self.errors[f"{prefix}:{key}"] = n
+        if self.core.seq.missed:
+            self.errors["missed"] = self.core.seq.missed
+        if self.core.seq.anomalies:
+            self.errors["seq_anomaly"] = self.core.seq.anomalies
+        self.gauges["decimated"] = sum(pol.decimated.values())
+        self.gauges["queue"] = fair.qsize()
+        self.gauges["messages"] = self.recorder.messages
+        if self.recorder.path is not None:
+            self.gauges["files"] = len(self.recorder.files)
 
     def _dispatch(self, sample, _cls, _handler) -> None:
         self.received += 1
         key = str(sample.key_expr)
-        name = type_from_encoding(str(sample.encoding))
-        if name is None:
-            self.count_error("decode", f"{key}: encoding {str(sample.encoding)!r} names no protobuf type; not recorded")
-            return
         ts = sample.timestamp
         log_ns = None
         if ts is not None:
@@ -56,28 +128,31 @@ class RecorderService(Service):
                 log_ns = int(ts.get_time().timestamp() * 1e9)
             except Exception:
                 log_ns = None
-        payload = sample.payload.to_bytes()
-        cls = message_class(name)
-        if cls is None:
-            self.count_error("decode", f"{key}: unknown message type {name}; not recorded")
-            return
-        try:  # a payload that does not parse as its declared type would poison the file for every reader
-            cls.FromString(payload)
-        except Exception as exc:
-            self.count_error("decode", f"{key}: {len(payload)} bytes do not decode as {name} ({exc}); not recorded")
-            return
-        if not self.recorder.write(key, name, payload, log_ns):
-            self.count_error("decode", f"{key}: unknown message type {name}; not recorded")
-            return
-        self.published += 1
-        self.gauges["messages"] = self.recorder.messages
-        if self.recorder.path is not None:
-            self.gauges["files"] = len(self.recorder.files)
+        why = self.core.record(key, type_from_encoding(str(sample.encoding)), sample.payload.to_bytes(), log_ns)
+        if why is None:
+            self.published += 1
+        elif why in ("decode", "unknown_type"):
+            self.count_error("decode", self.core.last_error)
+        elif why == "oversize" and self.core.policy.oversize[key] == 1:
+            self.event(f"{key}: a message above max_message_kb was refused (counted as oversize:{key})")
 
     def teardown(self) -> None:
+        # drain what is still queued (bounded: a flood must not hold the stop)
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            try:
+                item = self._fair.get_nowait()
+            except Exception:
+                break
+            if item is not _STOP:
+                self._dispatch(*item)
+        self._update_counters()
         self.recorder.close()
         if self.recorder.files:
-            self.event(f"recorded {self.recorder.messages} messages to {self.recorder.path}")
+            extra = ""
+            if self.errors.get("dropped") or self.errors.get("oversize"):
+                extra = f" (dropped {self.errors['dropped']}, oversize {self.errors['oversize']})"
+            self.event(f"recorded {self.recorder.messages} messages to {self.recorder.path}{extra}")
 
 
 def main(argv=None) -> int:

@@ -2,8 +2,11 @@
 
 Schema encoding ``protobuf`` (a serialized FileDescriptorSet named by the full message name) and
 message encoding ``protobuf``, so Foxglove, rerun and the mcap CLI decode the file without this
-project. Chunked and compressed (zstd); the file object is flushed after every chunk so that a
-file cut by SIGKILL stays readable up to its last complete chunk. Rotation by size or age.
+project. Chunked and compressed (zstd); a chunk is written when it reaches ``chunk_size`` bytes or when
+its first message is ``flush_s`` old (time-based, so that a SIGKILL loses at most about ``flush_s`` of a
+slow stream), and the file object is flushed after every chunk, so that a file cut by SIGKILL is
+readable front to back up to its last complete chunk (``lps recover`` rewrites it indexed). Rotation by
+size or age.
 """
 
 from __future__ import annotations
@@ -29,11 +32,13 @@ class McapRecorder:
     rotate_bytes, rotate_s : start a new file past this size or age (None: never).
     chunk_size : bytes per chunk; smaller loses less on a crash.
     path : write exactly this file instead (no rotation).
+    flush_s : write the chunk in progress once its first message is this old (None: by size only);
+        :meth:`flush_if_due` does it between messages too.
     """
 
     def __init__(self, directory: str | Path = "recordings", prefix: str = "lps", *, rotate_bytes: int | None = None,
                  rotate_s: float | None = None, chunk_size: int = 256 * 1024, compression: str = "zstd",
-                 path: str | Path | None = None):
+                 path: str | Path | None = None, flush_s: float | None = None):
         self.directory = Path(directory)
         self.prefix = prefix
         self.rotate_bytes = rotate_bytes
@@ -51,6 +56,9 @@ class McapRecorder:
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple[str, str], int] = {}
         self._seq = 0
+        self.flush_s = flush_s
+        self._pending_since: float | None = None   # monotonic time of the oldest message not yet on disk
+        self.chunks_by_time = 0
 
     @property
     def path(self) -> Path | None:
@@ -115,8 +123,24 @@ class McapRecorder:
                                  sequence=self._seq & 0xFFFFFFFF)
         self._seq += 1
         self.messages += 1
-        if self._fh.tell() != before:  # a chunk was written: push it to the OS now
+        if self._fh.tell() != before:  # a chunk was written (this message closed it): push it to the OS now
             self._fh.flush()
+            self._pending_since = None
+            return True
+        if self._pending_since is None:
+            self._pending_since = time.monotonic()
+        self.flush_if_due()
+        return True
+
+    def flush_if_due(self, now_s: float | None = None) -> bool:
+        """Write the chunk in progress if its oldest message waited ``flush_s``; True when it did."""
+        if self.flush_s is None or self._writer is None or self._pending_since is None:
+            return False
+        if (time.monotonic() if now_s is None else now_s) - self._pending_since < self.flush_s:
+            return False
+        self._writer.flush()            # finishes the chunk and flushes the stream (mcap >= 1.2)
+        self._pending_since = None
+        self.chunks_by_time += 1
         return True
 
     def close(self) -> None:
@@ -125,6 +149,7 @@ class McapRecorder:
             self._fh.close()
             self._writer = None
             self._fh = None
+            self._pending_since = None
 
     def __enter__(self):
         return self

@@ -1,0 +1,197 @@
+"""What the recorder keeps, and in which order it takes messages in: pure parts of ``services/recorder.py``.
+
+* :class:`RecorderOptions` — the ``[recorder]`` table, checked (``ConfigError`` with the dotted key).
+* :class:`RecordPolicy` — per message, before any decoding: raw frames at the configured rate
+  (``raw_frames = "all" | "every:N" | "none"``: every Nth message of each receiver's ``.../raw`` topic,
+  counted per topic), a size cap (``max_message_kb``; larger messages are refused and counted per topic).
+  Everything else is recorded whole.
+* :class:`FairQueue` — the recorder's intake: one FIFO per topic, taken round-robin, bounded in total;
+  when full, the oldest message of the *longest* queue goes (counted per topic). A topic that floods
+  fills its own queue and loses its own messages; the others, each a few messages deep, are not
+  touched while the flood is the longest queue.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict, defaultdict, deque
+from dataclasses import dataclass, field
+
+from lps.errors import ConfigError
+
+__all__ = ["FairQueue", "RecordPolicy", "RecorderOptions", "parse_raw_frames"]
+
+RAW_SUFFIX = "/raw"
+OPTION_KEYS = ("dir", "prefix", "rotate_mb", "rotate_s", "chunk_kb", "compression", "raw_frames", "max_message_kb",
+               "flush_s", "queue_size")
+COMPRESSIONS = ("zstd", "lz4", "none")
+
+
+def parse_raw_frames(value, where: str = "recorder.raw_frames", source: str | None = None) -> int:
+    """``"all"`` → 1, ``"every:N"`` → N (N ≥ 1), ``"none"`` → 0 (keep every Nth raw frame; 0: none)."""
+    if isinstance(value, str):
+        v = value.strip().lower()
+        if v == "all":
+            return 1
+        if v == "none":
+            return 0
+        if v.startswith("every:"):
+            try:
+                n = int(v.split(":", 1)[1])
+            except ValueError:
+                n = 0
+            if n >= 1:
+                return n
+    raise ConfigError(where, f'must be "all", "every:N" (N >= 1) or "none", got {value!r}', source)
+
+
+@dataclass(frozen=True)
+class RecorderOptions:
+    """The ``[recorder]`` table (docs/configuration.md)."""
+
+    dir: str | None = None
+    prefix: str | None = None
+    rotate_mb: float | None = None
+    rotate_s: float | None = None
+    chunk_kb: float = 256.0
+    compression: str = "zstd"
+    raw_every: int = 1
+    max_message_kb: float = 4096.0
+    flush_s: float = 0.5
+    queue_size: int = 4096
+
+    @classmethod
+    def from_table(cls, t: dict | None, source: str | None = None) -> RecorderOptions:
+        t = dict(t or {})
+        for key in t:
+            if key not in OPTION_KEYS:
+                raise ConfigError(f"recorder.{key}", f"unknown key; expected one of {', '.join(OPTION_KEYS)}", source)
+
+        def num(key, default, *, positive=True, integer=False):
+            v = t.get(key, default)
+            if v is None:
+                return None
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not isinstance(v, int)):
+                raise ConfigError(f"recorder.{key}", f"must be {'an integer' if integer else 'a number'}, got {v!r}",
+                                  source)
+            if not (v == v and abs(v) != float("inf")) or (positive and v <= 0):
+                raise ConfigError(f"recorder.{key}", f"must be a finite number > 0, got {v!r}", source)
+            return v
+
+        for key in ("dir", "prefix"):
+            if key in t and not isinstance(t[key], str):
+                raise ConfigError(f"recorder.{key}", f"must be a string, got {t[key]!r}", source)
+        comp = t.get("compression", "zstd")
+        if comp not in COMPRESSIONS:
+            raise ConfigError("recorder.compression", f"must be one of {', '.join(COMPRESSIONS)}, got {comp!r}", source)
+        raw_every = parse_raw_frames(t.get("raw_frames", "all"), source=source)
+        return cls(dir=t.get("dir"), prefix=t.get("prefix"), rotate_mb=num("rotate_mb", None),
+                   rotate_s=num("rotate_s", None), chunk_kb=float(num("chunk_kb", 256.0)), compression=comp,
+                   raw_every=raw_every, max_message_kb=float(num("max_message_kb", 4096.0)),
+                   flush_s=float(num("flush_s", 0.5)), queue_size=int(num("queue_size", 4096, integer=True)))
+
+
+@dataclass
+class RecordPolicy:
+    """Decide per message, from its key and size only (no decoding): keep it or say why not."""
+
+    raw_every: int = 1
+    max_message_bytes: int = 4096 * 1024
+    decimated: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    oversize: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+
+    def __post_init__(self):
+        self._raw_seen: dict[str, int] = defaultdict(int)
+
+    def admit(self, key: str, n_bytes: int) -> str | None:
+        """None to record; else the reason (``"oversize"``, ``"decimated"``), counted per topic."""
+        if n_bytes > self.max_message_bytes:
+            self.oversize[key] += 1
+            return "oversize"
+        if key.endswith(RAW_SUFFIX):
+            i = self._raw_seen[key]
+            self._raw_seen[key] = i + 1
+            if self.raw_every == 0 or i % self.raw_every:
+                self.decimated[key] += 1
+                return "decimated"
+        return None
+
+
+class FairQueue:
+    """Per-key FIFOs taken round-robin, at most ``capacity`` items in all (module docstring).
+
+    The interface the service loop uses of ``queue.Queue``: ``put_nowait``, ``get(timeout)``,
+    ``get_nowait``, ``qsize``, ``empty``; ``put_nowait`` never blocks and never raises (an overflow
+    drops the oldest item of the longest queue and counts it in ``dropped[key]``).
+    """
+
+    def __init__(self, capacity: int, key_of, on_drop=None):
+        if int(capacity) < 1:
+            raise ConfigError("recorder.queue_size", f"must be >= 1, got {capacity}")
+        self.capacity = int(capacity)
+        self._key_of = key_of
+        self._queues: OrderedDict[str, deque] = OrderedDict()
+        self._n = 0
+        self._cv = threading.Condition()
+        self.dropped: dict[str, int] = defaultdict(int)
+        self._on_drop = on_drop          # on_drop(key): e.g. the loss accounting's local drops
+
+    def put_nowait(self, item) -> None:
+        key = self._key_of(item)
+        with self._cv:
+            if self._n >= self.capacity:
+                victim = max(self._queues, key=lambda k: len(self._queues[k]))
+                self._queues[victim].popleft()
+                self.dropped[victim] += 1
+                if self._on_drop is not None:
+                    self._on_drop(victim)
+                self._n -= 1
+                if not self._queues[victim]:
+                    del self._queues[victim]
+            q = self._queues.get(key)
+            if q is None:
+                q = self._queues[key] = deque()
+            q.append(item)
+            self._n += 1
+            self._cv.notify()
+
+    put = put_nowait
+
+    def _pop(self):
+        key, q = next(iter(self._queues.items()))
+        item = q.popleft()
+        self._n -= 1
+        if q:
+            self._queues.move_to_end(key)     # round-robin: this key waits for every other one
+        else:
+            del self._queues[key]
+        return item
+
+    def get(self, block: bool = True, timeout: float | None = None):
+        import queue
+
+        with self._cv:
+            if not self._n:
+                if not block:
+                    raise queue.Empty
+                deadline = None if timeout is None else time.monotonic() + timeout
+                while not self._n:
+                    left = None if deadline is None else deadline - time.monotonic()
+                    if left is not None and left <= 0:
+                        raise queue.Empty
+                    self._cv.wait(left)
+            return self._pop()
+
+    def get_nowait(self):
+        return self.get(block=False)
+
+    def qsize(self) -> int:
+        return self._n
+
+    def empty(self) -> bool:
+        return self._n == 0
+
+    @property
+    def total_dropped(self) -> int:
+        return sum(self.dropped.values())
