@@ -110,3 +110,14 @@ def test_batch_equals_one_by_one(cell):
     batch2 = simulate_frames([(rx, k + 1) for rx, k in zip(many, ks)])
     for rx, k, (rb, _) in zip(one, ks, batch2):
         np.testing.assert_array_equal(rx.frame(k + 1)[0].samples, rb.samples)
+
+
+@pytest.mark.parametrize("model", ["sum", "thesis"])
+def test_common_mode_models_draw_the_reference_noise(cell, model):
+    """The common-mode models use the reference path's own draws: the same frames to float rounding."""
+    fast, ref = _pair(cell, {"multipath": False, "noise_model": model})
+    for k in range(4):
+        a, b = fast.frame(k)[0], ref.frame(k)[0]
+        assert np.abs(a.samples.astype(int) - b.samples.astype(int)).max() <= 1
+        assert np.mean(a.samples != b.samples) < 1e-3
+        np.testing.assert_array_equal(a.gains, b.gains)

@@ -62,9 +62,11 @@ amplitudes of :meth:`OpticalWorld.beacon_signals` combined as in :func:`~lps.acq
 the channel domain with the same distribution as the quadrant model's: the combination rows are
 orthogonal with squared norm 4, so four iid quadrant noises of σ_q give three iid channel noises of
 2σ_q (``"quadrant"``), and a common-mode sample of σ_c gives ``4σ_c`` on ``v_sum`` and none on the
-differences (``"sum"``, ``"thesis"``). It is drawn in float32 from the same per-frame generator
-(``frame_rng``) and band-passed in float32 (ambient light, a large DC, in float64). Same seed, same
-frames; but not the same draws as the reference path (which draws four float64 quadrant noises).
+differences (``"sum"``, ``"thesis"``). The quadrant model's three rows are drawn in float32 from the
+per-frame generator (``frame_rng``) and band-passed in float32 (ambient light, a large DC, in float64):
+same seed, same frames, but not the reference path's draws (four float64 quadrant noises). The common
+models draw the reference path's very row (one float64 row per frame), so their frames are the
+reference's to float rounding.
 :func:`simulate_frames` computes many receivers' frames in one call (the areas in one
 ``quadrant_areas`` call, the noise of all of them in one ``sosfilt``).
 """
@@ -474,9 +476,10 @@ def _acquire_many(items) -> list[tuple[AcquiredFrame, Rendered, np.ndarray, np.n
         x = None
         if sigma > 0:
             gen = frame_rng(rx.seed, rx.receiver_id, k)
-            if common:   # one common sample per step: 4·σ_c on v_sum, nothing on the differences
-                x = gen.standard_normal((1, pre + n), dtype=np.float32)
-                x *= np.float32(4.0 * sigma)
+            if common:   # one common sample per step: 4·σ_c on v_sum, nothing on the differences; the
+                # reference path's very draws (one float64 row: cheap, and the same frames)
+                x = gen.standard_normal(pre + n)[None, :]
+                x *= 4.0 * sigma
             else:        # four iid quadrant noises of σ_q: three iid channel noises of 2·σ_q
                 x = gen.standard_normal((3, pre + n), dtype=np.float32)
                 x *= np.float32(2.0 * sigma)
