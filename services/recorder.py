@@ -22,11 +22,10 @@ import os
 import time
 
 from lps.bus import keys
-from lps.bus.sequence import SequenceTracker
 from lps.bus.service import _STOP, Service, service_main
 from lps.config import REPO_ROOT
-from lps.msg import message_class, type_from_encoding
-from lps.recording.policy import FairQueue, RecorderOptions, RecordPolicy
+from lps.msg import type_from_encoding
+from lps.recording.policy import FairQueue, RecorderCore, RecorderOptions, RecordPolicy
 from lps.recording.writer import McapRecorder
 
 TOP_TOPICS = 8          # per-topic drop counters reported in ServiceStatus (the worst ones)
@@ -34,42 +33,6 @@ TOP_TOPICS = 8          # per-topic drop counters reported in ServiceStatus (the
 
 def _key_of(item) -> str:
     return "" if item is _STOP else str(item[0].key_expr)
-
-
-class RecorderCore:
-    """The recorder's work per message, without zenoh (also what ``lps bench`` times).
-
-    ``record(key, type_name, payload, log_ns)`` -> None when recorded, else the reason
-    (``"decimated"``, ``"oversize"``, ``"decode"``, ``"unknown_type"``).
-    """
-
-    def __init__(self, recorder: McapRecorder, policy: RecordPolicy, queue_size: int = 256):
-        self.recorder = recorder
-        self.policy = policy
-        self.seq = SequenceTracker(queue_size=queue_size)
-        self.last_error = ""
-
-    def record(self, key: str, type_name: str | None, payload: bytes, log_ns: int | None) -> str | None:
-        why = self.policy.admit(key, len(payload))
-        if why is not None:         # not a loss on the way: the gap it leaves is ours
-            self.seq.note_local_drop(key)
-            return why
-        cls = message_class(type_name) if type_name else None
-        if cls is None:
-            self.last_error = f"{key}: encoding names no known protobuf type ({type_name!r}); not recorded"
-            return "unknown_type"
-        try:  # a payload that does not parse as its declared type would poison the file for every reader
-            msg = cls.FromString(payload)
-        except Exception as exc:
-            self.last_error = f"{key}: {len(payload)} bytes do not decode as {type_name} ({exc}); not recorded"
-            return "decode"
-        if "header" in msg.DESCRIPTOR.fields_by_name:
-            h = msg.header
-            self.seq.observe(key, h.source, h.epoch, h.topic_seq, time.monotonic())
-        if not self.recorder.write(key, type_name, payload, log_ns):
-            self.last_error = f"{key}: unknown message type {type_name}; not recorded"
-            return "unknown_type"
-        return None
 
 
 class RecorderService(Service):

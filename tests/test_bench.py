@@ -23,3 +23,12 @@ def test_bench_text(capsys):
     assert bench.main(["--frames", "2"]) == 0
     text = capsys.readouterr().out
     assert "per frame" in text and "baseline" in text and "speedup" in text
+
+
+def test_bench_reports_simulator_and_recorder_costs(capsys):
+    assert bench.main(["--json", "--frames", "3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("simulator_ms", "simulator_batch_ms", "simulator_reference_ms", "simulator_speedup"):
+        assert out[key] > 0
+    assert set(out["recorder_us_per_message"]) == {"fix", "raw_frame", "raw_frame_every_10"}
+    assert all(v > 0 for v in out["recorder_us_per_message"].values())

@@ -249,6 +249,13 @@ def run(n_frames: int = 50, seed: int = 0) -> dict:
     }
     if ip_errors:
         out["image_points_error"] = ip_errors[0]
+    # the simulator's and the recorder's costs (lps.acquisition.sim_bench, lps.recording.bench), same run
+    from lps.acquisition.sim_bench import simulator_costs
+    from lps.recording.bench import recorder_costs
+
+    with _thread_limit()[0]:
+        out.update(simulator_costs(n_frames, seed=seed))
+        out["recorder_us_per_message"] = recorder_costs(max(50, 10 * n_frames), seed=seed)
     return out
 
 
@@ -264,6 +271,13 @@ def _text(r: dict) -> str:
     lines.append(f"  baseline      {r['baseline_ms']:8.3f} ms  (scipy.signal.correlate, 3 channels x "
                  f"{r['n_beacons']} waveforms, mode='full')")
     lines.append(f"  speedup       {r['speedup']:8.1f} x")
+    if "simulator_ms" in r:
+        lines.append(f"  simulator     {r['simulator_ms']:8.3f} ms per receiver frame  (batch of "
+                     f"{r['simulator_batch_receivers']}: {r['simulator_batch_ms']:.3f} ms; reference path "
+                     f"{r['simulator_reference_ms']:.3f} ms)")
+        rc = r["recorder_us_per_message"]
+        lines.append(f"  recorder      {rc['fix']:8.1f} us per Fix, {rc['raw_frame']:.1f} us per raw frame "
+                     f"({rc['raw_frame_every_10']:.1f} us at raw_frames = \"every:10\")")
     if "image_points_error" in r:
         lines.append(f"  note: image points failed: {r['image_points_error']}")
     return "\n".join(lines)

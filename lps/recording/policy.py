@@ -5,6 +5,8 @@
   (``raw_frames = "all" | "every:N" | "none"``: every Nth message of each receiver's ``.../raw`` topic,
   counted per topic), a size cap (``max_message_kb``; larger messages are refused and counted per topic).
   Everything else is recorded whole.
+* :class:`RecorderCore` — the recorder's work per message (policy, parse check, loss accounting, MCAP),
+  without zenoh: what the service runs and what ``lps bench`` times.
 * :class:`FairQueue` — the recorder's intake: one FIFO per topic, taken round-robin, bounded in total;
   when full, the oldest message of the *longest* queue goes (counted per topic). A topic that floods
   fills its own queue and loses its own messages; the others, each a few messages deep, are not
@@ -18,9 +20,11 @@ import time
 from collections import OrderedDict, defaultdict, deque
 from dataclasses import dataclass, field
 
+from lps.bus.sequence import SequenceTracker
 from lps.errors import ConfigError
+from lps.msg import message_class
 
-__all__ = ["FairQueue", "RecordPolicy", "RecorderOptions", "parse_raw_frames"]
+__all__ = ["FairQueue", "RecordPolicy", "RecorderCore", "RecorderOptions", "parse_raw_frames"]
 
 RAW_SUFFIX = "/raw"
 OPTION_KEYS = ("dir", "prefix", "rotate_mb", "rotate_s", "chunk_kb", "compression", "raw_frames", "max_message_kb",
@@ -195,3 +199,39 @@ class FairQueue:
     @property
     def total_dropped(self) -> int:
         return sum(self.dropped.values())
+
+
+class RecorderCore:
+    """The recorder's work per message, without zenoh (also what ``lps bench`` times).
+
+    ``record(key, type_name, payload, log_ns)`` -> None when recorded, else the reason
+    (``"decimated"``, ``"oversize"``, ``"decode"``, ``"unknown_type"``).
+    """
+
+    def __init__(self, recorder: McapRecorder, policy: RecordPolicy, queue_size: int = 256):
+        self.recorder = recorder
+        self.policy = policy
+        self.seq = SequenceTracker(queue_size=queue_size)
+        self.last_error = ""
+
+    def record(self, key: str, type_name: str | None, payload: bytes, log_ns: int | None) -> str | None:
+        why = self.policy.admit(key, len(payload))
+        if why is not None:         # not a loss on the way: the gap it leaves is ours
+            self.seq.note_local_drop(key)
+            return why
+        cls = message_class(type_name) if type_name else None
+        if cls is None:
+            self.last_error = f"{key}: encoding names no known protobuf type ({type_name!r}); not recorded"
+            return "unknown_type"
+        try:  # a payload that does not parse as its declared type would poison the file for every reader
+            msg = cls.FromString(payload)
+        except Exception as exc:
+            self.last_error = f"{key}: {len(payload)} bytes do not decode as {type_name} ({exc}); not recorded"
+            return "decode"
+        if "header" in msg.DESCRIPTOR.fields_by_name:
+            h = msg.header
+            self.seq.observe(key, h.source, h.epoch, h.topic_seq, time.monotonic())
+        if not self.recorder.write(key, type_name, payload, log_ns):
+            self.last_error = f"{key}: unknown message type {type_name}; not recorded"
+            return "unknown_type"
+        return None
