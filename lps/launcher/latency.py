@@ -1,0 +1,106 @@
+"""Fix latency and completeness from a recording: did every frame get a fix, and how late?
+
+The latency of a fix is ``Fix.header.stamp_ns − Fix.frame.acq_time_ns``: from the acquisition time
+of the frame (the sync pulse that started it) to the fix's publication by the pose stage. A frame
+"gets a fix from a method" when the recording holds a ``Fix`` of that method for that
+``(receiver, frame_seq)``, whatever its status (``no_fix`` with its reason is an answer too); frames
+are the ``RawFrame`` records (when raw frames are decimated in the recording, the ``GroundTruth``
+records, one per frame in simulation, are counted instead).
+
+``python -m lps.launcher.latency FILE.mcap [--json]`` prints the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from lps.recording.reader import RecordReader
+
+
+def percentiles_ms(latencies_ns) -> dict:
+    """p50 / p99 / max of latencies in ns, as ms (None when there are none)."""
+    a = np.asarray(list(latencies_ns), dtype=float) * 1e-6
+    if a.size == 0:
+        return {"n": 0, "p50_ms": None, "p99_ms": None, "max_ms": None}
+    return {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(a.max())}
+
+
+def analyse(path: str | Path, warmup_s: float = 0.0) -> dict:
+    """Per-method fix latency and per-receiver completeness of one MCAP recording.
+
+    ``warmup_s``: frames acquired in the first seconds after the first frame are left out of both
+    (start-up, e.g. a pose method's first call, is not the steady state being judged).
+    """
+    frames_raw: dict[str, set[int]] = defaultdict(set)
+    frames_truth: dict[str, set[int]] = defaultdict(set)
+    acq: dict[tuple[str, int], int] = {}
+    fixes: dict[str, dict[str, set[int]]] = defaultdict(lambda: defaultdict(set))
+    lat: dict[str, list[tuple[int, int]]] = defaultdict(list)
+    for rec, msg in RecordReader(path).messages():
+        parts = rec.topic.split("/")
+        if len(parts) < 4 or parts[2] != "rx":
+            continue
+        rx, kind = parts[3], parts[4] if len(parts) > 4 else ""
+        if kind == "raw" and rec.type_name == "lps.v1.RawFrame":
+            frames_raw[rx].add(msg.frame.frame_seq)
+            acq[(rx, msg.frame.frame_seq)] = msg.frame.acq_time_ns
+        elif kind == "truth" and rec.type_name == "lps.v1.GroundTruth":
+            frames_truth[rx].add(msg.frame.frame_seq)
+            acq.setdefault((rx, msg.frame.frame_seq), msg.frame.acq_time_ns)
+        elif kind == "fix" and rec.type_name == "lps.v1.Fix" and len(parts) > 5 and parts[5] != "us":
+            fixes[parts[5]][rx].add(msg.frame.frame_seq)
+            lat[parts[5]].append((msg.frame.acq_time_ns, msg.header.stamp_ns - msg.frame.acq_time_ns))
+    t_first = min(acq.values()) if acq else 0
+    t_cut = t_first + int(warmup_s * 1e9)
+    receivers = sorted(set(frames_raw) | set(frames_truth))
+    out = {"path": str(path), "warmup_s": warmup_s, "receivers": len(receivers), "methods": {}, "per_receiver": {}}
+    t_last = max(acq.values()) if acq else 0
+    for rx in receivers:
+        seqs = frames_truth[rx] if len(frames_truth[rx]) > len(frames_raw[rx]) else frames_raw[rx]
+        seqs = {s for s in seqs if acq.get((rx, s), 0) >= t_cut}
+        span_s = (max(acq[(rx, s)] for s in seqs) - min(acq[(rx, s)] for s in seqs)) * 1e-9 if len(seqs) > 1 else 0.0
+        out["per_receiver"][rx] = {"frames": len(seqs), "rate_hz": (len(seqs) - 1) / span_s if span_s > 0 else None,
+                                   "missing": {m: len(seqs - fixes[m][rx]) for m in sorted(fixes)}}
+    for m in sorted(fixes):
+        total = sum(r["frames"] for r in out["per_receiver"].values())
+        missing = sum(r["missing"][m] for r in out["per_receiver"].values())
+        # the last frames may still be in flight when the recording stops: not a miss
+        tail = sum(1 for rx in receivers for s in (frames_truth[rx] | frames_raw[rx]) - fixes[m][rx]
+                   if acq.get((rx, s), 0) > t_last - int(0.5e9))
+        out["methods"][m] = {"frames": total, "with_fix": total - missing, "missing": missing,
+                             "missing_in_last_0.5_s": tail,
+                             **percentiles_ms(d for t, d in lat[m] if t >= t_cut)}
+    all_lat = [d for m in lat for t, d in lat[m] if t >= t_cut]
+    out["all_methods"] = percentiles_ms(all_lat)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m lps.launcher.latency", description=__doc__.splitlines()[0])
+    p.add_argument("mcap", nargs="+")
+    p.add_argument("--warmup", type=float, default=2.0, help="seconds of frames left out at the start (default 2)")
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    for path in a.mcap:
+        r = analyse(path, a.warmup)
+        if a.json:
+            print(json.dumps(r, indent=2))
+            continue
+        print(f"{path}: {r['receivers']} receivers")
+        for m, f in r["methods"].items():
+            p50 = f"{f['p50_ms']:.1f}" if f["p50_ms"] is not None else "n/a"
+            p99 = f"{f['p99_ms']:.1f}" if f["p99_ms"] is not None else "n/a"
+            print(f"  {m:<12} frames {f['frames']:>6}  with fix {f['with_fix']:>6}  missing {f['missing']:>5} "
+                  f"(of which in the last 0.5 s {f['missing_in_last_0.5_s']})  latency p50 {p50} ms  p99 {p99} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
