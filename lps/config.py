@@ -111,6 +111,33 @@ configuration is a queryable, so beacon control can start before its users."""
         return out
     rxs = dep.receivers
     out = [("recorder", "main"), ("viewer", "main"), ("beacon_control", str(dep.table("cell").get("id", "cell0")))]
-    for svc in ("pose", "image_points", "correlation", "acquisition"):
-        out += [(svc, rx) for rx in rxs]
+    for svc in RECEIVER_STAGES:
+        out += [(svc, inst) for inst in stage_instances(dep, svc)]
     return out
+
+
+RECEIVER_STAGES = ("pose", "image_points", "correlation", "acquisition")   # start order: sinks first
+LAYOUTS = ("stage", "per-receiver")
+
+
+def stage_instances(dep: Deployment, service: str) -> list[str]:
+    """Instances of a receiver stage. ``[deployment] layout = "stage"`` (default): ``replicas.<stage>``
+    processes (default 1: ``main``; more: ``r0``, ``r1``, …) that share every receiver between them;
+    ``"per-receiver"``: one process per receiver, named after it. A serial acquisition source is one
+    board per process, so it is always per receiver."""
+    table = dep.table("deployment")
+    layout = take(table, "layout", str, "stage", where="deployment")
+    if layout not in LAYOUTS:
+        raise ConfigError("deployment.layout", f"expected one of {', '.join(LAYOUTS)}, got {layout!r}", str(dep.path))
+    replicas = take(table, "replicas", dict, {}, where="deployment")
+    for k, v in replicas.items():
+        if k not in RECEIVER_STAGES:
+            raise ConfigError(f"deployment.replicas.{k}", f"not a receiver stage ({', '.join(RECEIVER_STAGES)})",
+                              str(dep.path))
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ConfigError(f"deployment.replicas.{k}", f"expected a count >= 1, got {v!r}", str(dep.path))
+    serial = service == "acquisition" and dep.table("acquisition").get("source", "sim") != "sim"
+    if layout == "per-receiver" or serial:
+        return list(dep.receivers)
+    n = replicas.get(service, 1)
+    return ["main"] if n == 1 else [f"r{i}" for i in range(n)]

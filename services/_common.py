@@ -8,6 +8,14 @@ from lps.errors import LpsError
 from lps.msg import pb
 
 
+def default_stage_instance(dep, service: str) -> str:
+    """Instance of a receiver stage when ``--instance`` is not given: the first the launcher would start."""
+    from lps.config import stage_instances
+
+    insts = stage_instances(dep, service)
+    return insts[0] if insts else "main"
+
+
 def cell_id(service) -> str:
     return str(service.deployment.table("cell").get("id", "cell0"))
 

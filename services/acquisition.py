@@ -1,7 +1,11 @@
-"""Acquisition: one process per receiver, publishing raw frames (and, in simulation, the truth).
+"""Acquisition: raw frames (and, in simulation, the truth) of the receivers.
 
 Source ``sim`` (default): the optical world simulator and front end run here, one frame per sync
-period (or per emission in back-to-back mode). Source ``serial``: a real STM32-style board, or
+period (or per emission in back-to-back mode), for every simulated receiver this process is given:
+the one named by its instance (one process per receiver), or, for ``main`` / ``r<i>`` of
+``[deployment] replicas.acquisition = N``, every N-th receiver of the deployment in name order
+starting at the i-th (a fixed share: the frames of a receiver come from one process, so its
+``frame_seq`` and AGC state never restart). Source ``serial``: a real STM32-style board, or
 the pty emulator, over pyserial (``[acquisition] source = "serial"``, ``port = "/dev/ttyACM0"``).
 """
 
@@ -14,7 +18,7 @@ from lps.bus.service import Service, service_main
 from lps.config import reject_unknown, take
 from lps.errors import ConfigError
 from lps.msg import pb
-from services._common import fetch_cell
+from services._common import default_stage_instance, fetch_cell
 
 
 class AcquisitionService(Service):
@@ -24,7 +28,21 @@ class AcquisitionService(Service):
 
     @classmethod
     def default_instance(cls, dep) -> str:
-        return dep.receivers[0] if dep.receivers else "rx0"
+        return default_stage_instance(dep, cls.name)
+
+    def receivers_served(self) -> list[str]:
+        """The simulated receivers of this process (see the module docstring)."""
+        rxs = sorted(self.deployment.receivers)
+        if self.instance in rxs:
+            return [self.instance]
+        from lps.config import stage_instances
+
+        insts = stage_instances(self.deployment, self.name)
+        if self.instance not in insts:
+            raise ConfigError("--instance", f"acquisition instance {self.instance!r} is neither a receiver nor one of "
+                              f"the replicas {insts} of the deployment")
+        i, n = insts.index(self.instance), len(insts)
+        return rxs[i::n]
 
     def setup(self) -> None:
         t = self.deployment.table("acquisition")
@@ -32,7 +50,6 @@ class AcquisitionService(Service):
         self.source_kind = take(t, "source", str, "sim", where="acquisition")
         self.max_frames = take(t, "max_frames", int, None, where="acquisition")
         self.cell = fetch_cell(self)
-        self.raw_pub = self.publisher(keys.raw(self.instance), pb.RawFrame)
         self.k = 0
         if self.source_kind == "sim":
             from lps.acquisition.sim_source import SimulatedReceiver, target_truth_to_proto, truth_to_proto
@@ -41,20 +58,35 @@ class AcquisitionService(Service):
             self._target_truth_to_proto = target_truth_to_proto
 
             receivers = self.deployment.table("receivers")
-            if self.instance not in receivers:
-                raise ConfigError(f"receivers.{self.instance}", "no such simulated receiver in the deployment")
-            self.sim = SimulatedReceiver.from_config(receivers[self.instance], self.cell, receiver_id=self.instance,
-                                                     source=str(self.deployment.path),
-                                                     targets=self.deployment.table("targets"))
-            self.truth_pub = self.publisher(keys.truth(self.instance), pb.GroundTruth)
+            served = self.receivers_served()
+            if not served:
+                raise ConfigError("receivers", f"acquisition/{self.instance} has no simulated receiver to serve")
+            for rx in served:
+                if rx not in receivers:
+                    raise ConfigError(f"receivers.{rx}", "no such simulated receiver in the deployment")
             # a moving target's truth (centralized LPS) comes from one receiver only: the first, in name
             # order, whose table lists it (every receiver simulates the same target motion)
             listing = {rid: tb.get("targets", []) for rid, tb in receivers.items() if isinstance(tb, dict)}
-            self.target_truth_pubs = {
-                tid: self.publisher(keys.target_truth(tid), pb.GroundTruth) for tid in self.sim.targets
-                if min(rid for rid, ts in listing.items() if isinstance(ts, list) and tid in ts) == self.instance}
+            self.sims = []
+            for rx in served:
+                sim = SimulatedReceiver.from_config(receivers[rx], self.cell, receiver_id=rx,
+                                                    source=str(self.deployment.path),
+                                                    targets=self.deployment.table("targets"))
+                target_pubs = {
+                    tid: self.publisher(keys.target_truth(tid), pb.GroundTruth) for tid in sim.targets
+                    if min(rid for rid, ts in listing.items() if isinstance(ts, list) and tid in ts) == rx}
+                self.sims.append((rx, sim, self.publisher(keys.raw(rx), pb.RawFrame),
+                                  self.publisher(keys.truth(rx), pb.GroundTruth), target_pubs))
+            periods = {sim.frame_period_s for _rx, sim, *_ in self.sims}
+            if len(periods) > 1:
+                raise ConfigError("receivers", f"receivers of one acquisition process must share the frame period, "
+                                  f"got {sorted(periods)}")
+            self.sim = self.sims[0][1]
+            self.raw_pub = self.sims[0][2]
             self.tick_period_s = self.sim.frame_period_s
+            self.gauges["receivers"] = float(len(self.sims))
         elif self.source_kind == "serial":
+            self.raw_pub = self.publisher(keys.raw(self.instance), pb.RawFrame)
             from lps.acquisition.serial_source import SerialReceiver
 
             port = take(t, "port", str, None, where="acquisition", required=True)
@@ -66,25 +98,40 @@ class AcquisitionService(Service):
         # Nothing is lost at start-up: the chain's subscribers start first; wait until one matches.
         self.raw_pub.wait_for_subscribers(take(t, "start_wait_s", float, 10.0, where="acquisition"))
         if self.source_kind == "sim":
-            self.sim.start_time_ns = time.time_ns()  # frame k is acquired at start + k * period
+            for _rx, _sim, raw_pub, *_ in self.sims[1:]:
+                raw_pub.wait_for_subscribers(take(t, "start_wait_s", float, 10.0, where="acquisition"))
+            t0 = time.time_ns()
+            for _rx, sim, *_ in self.sims:  # frame k is acquired at start + k * period (one sync for the cell)
+                sim.start_time_ns = t0
 
     def tick(self, now_s: float) -> None:
         if self.max_frames is not None and self.k >= self.max_frames:
             return
         if self.source_kind == "sim":
-            frame, truth = self.sim.frame(self.k)
+            # frame k is due at start + k * period: a simulator that fell behind the clock skips the frames
+            # it missed (as a board would: the sync does not wait) and counts them
+            due = int((time.time_ns() - self.sim.start_time_ns) // round(self.sim.frame_period_s * 1e9))
+            if due > self.k:
+                self.late_dropped += (due - self.k) * len(self.sims)
+                self.k = due
+            k = self.k
             self.k += 1
-            frame.cell_version = self.cell.version
-            self.publish(self.raw_pub, frame.to_proto())
-            self.publish(self.truth_pub, self._truth_to_proto(truth))
-            if self.target_truth_pubs:
-                for tid, (position, R) in self.sim.target_truth(frame.frame_seq).items():
-                    if tid in self.target_truth_pubs:
-                        self.publish(self.target_truth_pubs[tid], self._target_truth_to_proto(truth, position, R))
-            self.gauges.update({f"gain_{i}": float(g) for i, g in enumerate(frame.gains)})
+            for rx, sim, raw_pub, truth_pub, target_pubs in self.sims:
+                frame, truth = sim.frame(k)
+                frame.cell_version = self.cell.version
+                self.publish(raw_pub, frame.to_proto())
+                self.publish(truth_pub, self._truth_to_proto(truth))
+                if target_pubs:
+                    for tid, (position, R) in sim.target_truth(frame.frame_seq).items():
+                        if tid in target_pubs:
+                            self.publish(target_pubs[tid], self._target_truth_to_proto(truth, position, R))
+                self.frames_out += 1
+                if len(self.sims) == 1:
+                    self.gauges.update({f"gain_{i}": float(g) for i, g in enumerate(frame.gains)})
         else:
             for frame in self.serial.poll(timeout=0.005):
                 self.k += 1
+                self.frames_out += 1
                 self.publish(self.raw_pub, frame.to_proto())
             for k, v in self.serial.stats.items():
                 self.gauges[k] = float(v)

@@ -1,7 +1,9 @@
 """Correlation: raw frames → correlation peaks and ratios per beacon (thesis §4.1, Eqs. 4.3-4.4).
 
-One process per receiver. The bank is built from the cell configuration (codes, shifts, carrier)
-and rebuilt when beacon control publishes a new version. Correlation functions are published,
+One process serves many receivers (every receiver of the deployment, or its share among the
+replicas of the stage: ``Service.serve_receivers``); the bank, the same for every receiver of the cell,
+is built once from the cell configuration (codes, shifts, carrier) and rebuilt when beacon control
+publishes a new version. Correlation functions are published,
 decimated, for the viewer (``[correlation] trace_rate_hz``).
 """
 
@@ -15,7 +17,7 @@ from lps.bus.service import Service, service_main
 from lps.config import reject_unknown, take
 from lps.msg import pb
 from lps.pipeline import CorrelationStage, copy_frame
-from services._common import cell_id, fetch_cell
+from services._common import cell_id, default_stage_instance, fetch_cell
 
 
 class CorrelationService(Service):
@@ -25,7 +27,7 @@ class CorrelationService(Service):
 
     @classmethod
     def default_instance(cls, dep) -> str:
-        return dep.receivers[0] if dep.receivers else "rx0"
+        return default_stage_instance(dep, cls.name)
 
     def setup(self) -> None:
         t = self.deployment.table("correlation")
@@ -41,33 +43,41 @@ class CorrelationService(Service):
         self.options["ratio"] = check_ratio(take(t, "ratio", str, "peak", where="correlation"))
         self.options["lobe_halfwidth"] = take(t, "lobe_halfwidth", int, 2, where="correlation")
         self.stage = CorrelationStage(fetch_cell(self), **self.options)
-        self.subscribe(keys.raw(self.instance), pb.RawFrame, self.on_raw)
         self.subscribe(keys.cell_config(cell_id(self)), pb.CellConfig, self.on_cell)
-        self.peaks_pub = self.publisher(keys.peaks(self.instance), pb.CorrelationPeaks)
-        self.traces_pub = self.publisher(keys.traces(self.instance), pb.CorrelationTraces)
-        self.next_trace = 0.0
-        self.detected: dict[str, bool] = {}
+        self.rx_subs: dict = {}
+        self.next_trace: dict[str, float] = {}
+        self.detected: dict[tuple[str, str], bool] = {}
+        self.serve_receivers(self.assign, self.release)
+
+    def assign(self, rx: str) -> None:
+        self.rx_subs[rx] = self.subscribe(keys.raw(rx), pb.RawFrame, self.on_raw, realtime=True)
+        self.next_trace[rx] = 0.0
+
+    def release(self, rx: str) -> None:
+        self.unsubscribe(self.rx_subs.pop(rx))
 
     def on_cell(self, msg: pb.CellConfig, _rec) -> None:
         if msg.version != self.stage.cell.version:
             self.stage = CorrelationStage(CellConfig.from_proto(msg), **self.options)
             self.event(f"cell configuration version {msg.version} loaded")
 
-    def on_raw(self, msg: pb.RawFrame, _rec) -> None:
+    def on_raw(self, msg: pb.RawFrame, rec) -> None:
+        rx = rec.key.split("/")[3]        # lps/v1/rx/<rx>/raw: the key, not the payload, names the receiver
         out, result, peaks = self.stage.process(msg)
         self.gauges["correlation_ms"] = self.stage.last_ms
-        self.publish(self.peaks_pub, out)
+        self.publish(self.pub_for(keys.peaks(rx), pb.CorrelationPeaks), out)
+        self.frames_out += 1
         for p in peaks:  # a beacon lost or back is a status change worth a log line
-            if self.detected.get(p.beacon_id, True) != p.detected:
-                self.event(f"beacon {p.beacon_id} " + ("back" if p.detected else f"lost: {p.reason}"),
+            if self.detected.get((rx, p.beacon_id), True) != p.detected:
+                self.event(f"{rx}: beacon {p.beacon_id} " + ("back" if p.detected else f"lost: {p.reason}"),
                            pb.EVENT_INFO if p.detected else pb.EVENT_WARNING)
-            self.detected[p.beacon_id] = p.detected
+            self.detected[(rx, p.beacon_id)] = p.detected
         now = time.monotonic()
-        if now >= self.next_trace:
-            self.next_trace = now + self.trace_period_s
+        if now >= self.next_trace.get(rx, 0.0):
+            self.next_trace[rx] = now + self.trace_period_s
             traces = result.to_traces_proto(self.stage.cell.beacon_ids())
             copy_frame(traces.frame, msg.frame)
-            self.publish(self.traces_pub, traces)
+            self.publish(self.pub_for(keys.traces(rx), pb.CorrelationTraces), traces)
 
 
 def main(argv=None) -> int:

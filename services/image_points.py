@@ -18,6 +18,7 @@ from lps.errors import ConfigError
 from lps.msg import pb
 from lps.pipeline import ImagePointStage
 from lps.qada.geometry import Intrinsics, intrinsics_from_file
+from services._common import default_stage_instance
 
 
 def load_calibration(path: Path, receiver_id: str) -> tuple[Intrinsics, str]:
@@ -33,7 +34,7 @@ class ImagePointsService(Service):
 
     @classmethod
     def default_instance(cls, dep) -> str:
-        return dep.receivers[0] if dep.receivers else "rx0"
+        return default_stage_instance(dep, cls.name)
 
     def setup(self) -> None:
         t = self.deployment.table("image_points")
@@ -41,29 +42,54 @@ class ImagePointsService(Service):
         self.model = take(t, "model", str, "auto", where="image_points")
         if self.model not in ("auto", "linear", "nonlinear"):
             raise ConfigError("image_points.model", f"expected auto, linear or nonlinear, got {self.model!r}")
-        method = "nominal"
-        if "calibration" in t:
-            self.intr, method = load_calibration(self.deployment.resolve(take(t, "calibration", str, where="image_points")),
-                                                 self.instance)
-        elif "intrinsics" in t:
-            self.intr = Intrinsics.from_dict(take(t, "intrinsics", dict, where="image_points"),
-                                             source=str(self.deployment.path))
-            method = "config"
-        else:
-            self.intr = Intrinsics()
-        self.stage = ImagePointStage(self.intr, self.model, method)
-        self.stage.warm()      # the first frame of a non-linear aperture would otherwise wait for its tables
-        self.calibration = pb.Calibration(receiver_id=self.instance, method=method)
-        self.calibration.intrinsics.CopyFrom(self.intr.to_proto())
-        self.queryable(keys.calibration(self.instance), lambda _q: self.calibration)
-        self.subscribe(keys.peaks(self.instance), pb.CorrelationPeaks, self.on_peaks)
-        self.pub = self.publisher(keys.image_points(self.instance), pb.ImagePoints)
+        self.stages: dict[str, ImagePointStage] = {}
+        self.calibrations: dict[str, pb.Calibration] = {}
+        self.rx_subs: dict = {}
+        self.serve_receivers(self.assign, self.release)
+
+    def stage_for(self, rx: str) -> tuple[ImagePointStage, pb.Calibration]:
+        """The receiver's stage and calibration (its intrinsics: per receiver from a calibration file)."""
+        if rx not in self.stages:
+            t = self.deployment.table("image_points")
+            method = "nominal"
+            if "calibration" in t:
+                intr, method = load_calibration(self.deployment.resolve(take(t, "calibration", str, where="image_points")),
+                                                rx)
+            elif "intrinsics" in t:
+                intr = Intrinsics.from_dict(take(t, "intrinsics", dict, where="image_points"),
+                                            source=str(self.deployment.path))
+                method = "config"
+            else:
+                intr = Intrinsics()
+            stage = ImagePointStage(intr, self.model, method)
+            stage.warm()      # the first frame of a non-linear aperture would otherwise wait for its tables
+            cal = pb.Calibration(receiver_id=rx, method=method)
+            cal.intrinsics.CopyFrom(intr.to_proto())
+            self.stages[rx], self.calibrations[rx] = stage, cal
+        return self.stages[rx], self.calibrations[rx]
+
+    def assign(self, rx: str) -> None:
+        _stage, cal = self.stage_for(rx)
+        q = self.queryable(keys.calibration(rx), lambda _q, _c=cal: _c)
+        self.rx_subs[rx] = (self.subscribe(keys.peaks(rx), pb.CorrelationPeaks, self.on_peaks, realtime=True), q)
+
+    def release(self, rx: str) -> None:
+        sub, q = self.rx_subs.pop(rx)
+        self.unsubscribe(sub)
+        if q is not None:
+            try:
+                self._queryables.remove(q)
+                q.undeclare()
+            except Exception:
+                pass
 
     def on_peaks(self, msg: pb.CorrelationPeaks, rec) -> None:
+        rx = rec.key.split("/")[3]        # lps/v1/rx/<rx>/peaks
         bad = [pk.beacon_id for pk in msg.peaks if pk.detected and not (math.isfinite(pk.p_x) and math.isfinite(pk.p_y))]
         if bad:  # still published: those beacons come out invalid, the others are used
             self.count_error("invalid", f"{rec.key}: detected beacons with non-finite ratios: {', '.join(bad)}")
-        self.publish(self.pub, self.stage.process(msg))
+        self.publish(self.pub_for(keys.image_points(rx), pb.ImagePoints), self.stage_for(rx)[0].process(msg))
+        self.frames_out += 1
 
 
 def main(argv=None) -> int:

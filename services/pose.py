@@ -1,7 +1,9 @@
 """Pose: image points → the receiver's position and rotation (thesis §4.3), several methods side
 by side (``[pose] methods``), each published as ``lps.v1.Fix`` and as ``foxglove.PoseInFrame``.
 
-A method's previous fix is its prior (it picks between the two IPPE solutions). Fewer than three
+A method's previous fix is its prior (it picks between the two IPPE solutions); the state (priors,
+trackers) is per receiver, and one process serves many receivers (``Service.serve_receivers``). The
+image points waiting when the loop wakes are taken as one batch: each receiver's frames in order. Fewer than three
 usable beacons or a degenerate geometry give a ``no_fix`` with the reason — never a NaN.
 """
 
@@ -18,7 +20,7 @@ from lps.config import reject_unknown, take
 from lps.errors import ConfigError
 from lps.msg import pb
 from lps.pipeline import PoseStage, method_spec
-from services._common import cell_id, fetch_cell
+from services._common import cell_id, default_stage_instance, fetch_cell
 
 
 def pose_in_frame(fix: pb.Fix, R: np.ndarray) -> PoseInFrame:
@@ -38,7 +40,7 @@ class PoseService(Service):
 
     @classmethod
     def default_instance(cls, dep) -> str:
-        return dep.receivers[0] if dep.receivers else "rx0"
+        return default_stage_instance(dep, cls.name)
 
     def setup(self) -> None:
         t = self.deployment.table("pose")
@@ -51,27 +53,56 @@ class PoseService(Service):
         primary = take(t, "primary", str, None, where="pose")
         if primary is not None and primary not in methods:
             raise ConfigError("pose.primary", f"{primary!r} is not one of pose.methods {methods}")
-        self.stage = PoseStage(fetch_cell(self), methods, take(t, "h_ap_mm", float, None, where="pose"))
-        self.subscribe(keys.image_points(self.instance), pb.ImagePoints, self.on_image_points)
+        self.methods = methods
+        self.h_ap_mm = take(t, "h_ap_mm", float, None, where="pose")
+        self.cell = fetch_cell(self)
+        self.stages: dict[str, PoseStage] = {}
+        self.rx_subs: dict = {}
         self.subscribe(keys.cell_config(cell_id(self)), pb.CellConfig, self.on_cell)
-        self.fix_pubs = {m: self.publisher(keys.fix(self.instance, m), pb.Fix) for m in methods}
-        self.pose_pubs = {m: self.publisher(keys.pose(self.instance, m), PoseInFrame) for m in methods}
-        self.last_status: dict[str, int] = {}
+        self.last_status: dict[tuple[str, str], int] = {}
+        self.serve_receivers(self.assign, self.release)
+
+    def assign(self, rx: str) -> None:
+        # a receiver taken over starts afresh: its priors and tracks were the previous replica's
+        self.stages[rx] = PoseStage(self.cell, self.methods, self.h_ap_mm)
+        self.rx_subs[rx] = self.subscribe(keys.image_points(rx), pb.ImagePoints, self.on_batch, realtime=True,
+                                          batch=True)
+
+    def release(self, rx: str) -> None:
+        self.unsubscribe(self.rx_subs.pop(rx))
+        self.stages.pop(rx, None)
 
     def on_cell(self, msg: pb.CellConfig, _rec) -> None:
-        if msg.version != self.stage.cell.version:
-            self.stage.set_cell(CellConfig.from_proto(msg))
+        if msg.version != self.cell.version:
+            self.cell = CellConfig.from_proto(msg)
+            for stage in self.stages.values():
+                stage.set_cell(self.cell)
 
-    def on_image_points(self, msg: pb.ImagePoints, _rec) -> None:
-        for mf in self.stage.process(msg):
-            self.publish(self.fix_pubs[mf.method], mf.fix)
+    def on_batch(self, items) -> None:
+        for msg, rec in items:
+            rx = rec.key.split("/")[3]        # lps/v1/rx/<rx>/image_points
+            stage = self.stages.get(rx)
+            if stage is None:                 # handed over while it waited
+                continue
+            try:
+                self.on_image_points(rx, stage, msg)
+            except Exception as exc:          # one bad frame must not lose the rest of the batch
+                from lps.errors import LpsError
+
+                self.count_error("invalid" if isinstance(exc, LpsError) else "core",
+                                 f"{rec.key}: {type(exc).__name__}: {exc}")
+
+    def on_image_points(self, rx: str, stage: PoseStage, msg: pb.ImagePoints) -> None:
+        for mf in stage.process(msg):
+            self.publish(self.pub_for(keys.fix(rx, mf.method), pb.Fix), mf.fix)
             if mf.result.status in ("ok", "ambiguous"):
-                self.publish(self.pose_pubs[mf.method], pose_in_frame(mf.fix, mf.result.R))
-            if self.last_status.get(mf.method) != mf.fix.status:
+                self.publish(self.pub_for(keys.pose(rx, mf.method), PoseInFrame), pose_in_frame(mf.fix, mf.result.R))
+            if self.last_status.get((rx, mf.method)) != mf.fix.status:
                 ok = mf.fix.status == pb.FIX_OK
-                self.event(f"{mf.method}: {mf.result.status}" + (f" ({mf.result.reason})" if mf.result.reason else ""),
+                self.event(f"{rx} {mf.method}: {mf.result.status}" + (f" ({mf.result.reason})" if mf.result.reason else ""),
                            pb.EVENT_INFO if ok else pb.EVENT_WARNING)
-            self.last_status[mf.method] = mf.fix.status
+            self.last_status[(rx, mf.method)] = mf.fix.status
+        self.frames_out += 1
 
 
 def main(argv=None) -> int:

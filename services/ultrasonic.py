@@ -118,7 +118,7 @@ class UltrasonicService(Service):
             raise ConfigError("ultrasonic.time_base", f"expected one of {TIME_BASES}, got {base!r}")
         if base == "auto":
             acq = self.deployment.table("acquisition")
-            simulated = ("acquisition", self.instance) in self.deployment.services and acq.get("source", "sim") == "sim"
+            simulated = any(svc == "acquisition" for svc, _inst in self.deployment.services) and acq.get("source", "sim") == "sim"
             base = "acquisition" if simulated else "own"
         self.time_base = base
         self.known_z = take(own, "known_z", bool, False, where="ultrasonic")

@@ -8,6 +8,20 @@ clear errors, per-kind error counters, loss detection from ``topic_seq`` gaps, a
 
 Handlers run one at a time on the main thread (zenoh callbacks only enqueue), so cores need no
 locks. A handler that raises never stops the service: the error is logged, counted and published.
+
+Queueing (bounded latency). The loop takes every waiting sample at once (one wake-up, one lock, for
+the whole backlog) and decodes each once. A **real-time** subscription (``realtime=True``: raw frames,
+peaks, image points) keeps at most ``[deployment] realtime_depth`` samples (default 2) waiting per key,
+i.e. per receiver: when a newer frame of a receiver arrives and that many are already waiting, the
+oldest is dropped and counted (``ServiceStatus.late_dropped``, and an ``Event`` at the first drop and
+then at most every 5 s): a stage that falls behind skips frames instead of queueing them for seconds.
+Other subscriptions (configuration, commands) are never dropped below ``queue_size``. A ``batch``
+handler gets every decoded message of one wake-up in one call (``handler(list[(msg, received)])``),
+so a core can vectorise across the frames and receivers that were waiting.
+
+Receivers. A stage process serves many receivers (:meth:`Service.serve_receivers`): the one whose id
+is its instance (one process per receiver), or, for a replica instance (``main``, ``r0``, ``r1``, …),
+those that rendezvous hashing over the live replicas of the stage gives it (:mod:`lps.bus.replicas`).
 """
 
 from __future__ import annotations
@@ -15,13 +29,12 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import queue
 import signal
 import sys
 import threading
 import time
 import traceback
-from collections import defaultdict
+from collections import defaultdict, deque
 from collections.abc import Callable
 
 import zenoh
@@ -30,7 +43,7 @@ from google.protobuf.message import Message
 from lps.bus import keys
 from lps.bus.session import open_peer
 from lps.bus.typed import Received, TypedPublisher, decode_sample
-from lps.config import Deployment, load_deployment
+from lps.config import Deployment, load_deployment, take
 from lps.errors import DecodeError, LpsError
 from lps.msg import encoding_of, pb
 
@@ -39,6 +52,24 @@ log = logging.getLogger("lps.service")
 Handler = Callable[[Message, Received], None]
 
 _STOP = object()
+_CALL = object()          # a control item: call handler() on the loop
+EVENT_EVERY_S = 5.0       # at most one "falling behind" Event per this many seconds
+
+
+class _QueueView:
+    """``put_nowait((sample, msg_cls, handler))`` onto the loop, for a subclass that declares its own zenoh
+    subscriber (the recorder); the loop hands the item to ``Service._dispatch``."""
+
+    def __init__(self, service: "Service"):
+        self._svc = service
+
+    def put_nowait(self, item) -> None:
+        svc = self._svc
+        with svc._cv:
+            if len(svc._fifo) >= svc.queue_size:
+                raise queue.Full
+            svc._fifo.append([item[0], item[1], item[2], True, False])
+            svc._cv.notify()
 
 
 class Service:
@@ -55,7 +86,26 @@ class Service:
         self.source = f"{self.name}/{self.instance}"
         self.session = session
         self._own_session = session is None
-        self._queue: queue.Queue = queue.Queue(maxsize=self.queue_size)
+        self._cv = threading.Condition(threading.Lock())
+        self._fifo: deque = deque()                 # items [sample, msg_cls, handler, live, batch]
+        self._waiting: dict[str, deque] = {}        # real-time key -> its waiting items, oldest first
+        self.realtime_depth = take(deployment.table("deployment"), "realtime_depth", int, 2, where="deployment")
+        if self.realtime_depth < 1:
+            from lps.errors import ConfigError
+
+            raise ConfigError("deployment.realtime_depth", f"must be at least 1, got {self.realtime_depth}")
+        self.late_dropped = 0
+        self._late_reported = 0
+        self._late_reported_at = -1e9
+        self._late_by_key: dict[str, int] = defaultdict(int)
+        self.frames_in = 0      # real-time samples received (taken or dropped)
+        self.frames_out = 0     # frames fully processed (set by the service)
+        self.batches = 0
+        self.assigned: list[str] = []
+        self._replicas = None
+        self._pubs: dict[str, TypedPublisher] = {}
+        self._queue = _QueueView(self)
+        self._local_drops: dict[str, int] = defaultdict(int)
         self._subs: list = []
         self._queryables: list = []
         self._publishers: list[TypedPublisher] = []
@@ -86,23 +136,118 @@ class Service:
     def teardown(self) -> None:
         """Release resources (files, devices). Override when needed."""
 
-    def subscribe(self, key: str, msg_cls: type[Message] | None, handler: Handler) -> None:
+    def subscribe(self, key: str, msg_cls: type[Message] | None, handler, *, realtime: bool = False,
+                  batch: bool = False):
         """Call ``handler(msg, received)`` on the loop for each message on ``key`` of type ``msg_cls``
-        (``None``: any registered type)."""
+        (``None``: any registered type); returns the subscriber (``unsubscribe`` takes it back).
 
-        def on_sample(sample: zenoh.Sample, _cls=msg_cls, _h=handler) -> None:
-            item = (sample, _cls, _h)
-            try:
-                self._queue.put_nowait(item)
-            except queue.Full:  # keep the newest: drop the oldest waiting sample and count it
-                try:
-                    self._queue.get_nowait()
-                except queue.Empty:
-                    pass
-                self.errors["queue_overflow"] += 1
-                self._queue.put_nowait(item)
+        ``realtime``: at most ``realtime_depth`` samples wait per key, older ones are dropped and
+        counted as ``late_dropped``. ``batch``: ``handler(list[(msg, received)])`` once per wake-up
+        with every message of this subscription that was waiting, in arrival order.
+        """
 
-        self._subs.append(self.session.declare_subscriber(key, on_sample))
+        def on_sample(sample: zenoh.Sample, _cls=msg_cls, _h=handler, _rt=realtime, _b=batch) -> None:
+            item = [sample, _cls, _h, True, _b]
+            with self._cv:
+                if _rt:
+                    self.frames_in += 1
+                    k = str(sample.key_expr)
+                    w = self._waiting.get(k)
+                    if w is None:
+                        w = self._waiting[k] = deque()
+                    w.append(item)
+                    while len(w) > self.realtime_depth:   # latest-frame semantics: skip the oldest
+                        w.popleft()[3] = False
+                        self.late_dropped += 1
+                        self._late_by_key[k] += 1
+                        self._note_local_drop(k)
+                self._fifo.append(item)
+                if len(self._fifo) > self.queue_size:    # keep the newest: drop the oldest waiting sample
+                    old = self._fifo.popleft()
+                    if old[3] and old[0] is not _CALL and old[0] is not _STOP:
+                        old[3] = False
+                        self.errors["queue_overflow"] += 1
+                        self._note_local_drop(str(old[0].key_expr))
+                    elif not old[3]:
+                        pass
+                    else:                                 # never lose a control item
+                        self._fifo.appendleft(old)
+                self._cv.notify()
+
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._subs.append(sub)
+        return sub
+
+    def _note_local_drop(self, key: str) -> None:
+        """A sample of ``key`` this process dropped itself (its topic_seq gap is not a loss on the bus)."""
+        seq = getattr(self, "_seq", None)
+        if seq is not None and hasattr(seq, "note_local_drop"):
+            seq.note_local_drop(key)
+        else:
+            self._local_drops[key] += 1
+
+    def unsubscribe(self, sub) -> None:
+        try:
+            self._subs.remove(sub)
+        except ValueError:
+            pass
+        try:
+            sub.undeclare()
+        except Exception:
+            pass
+
+    def call_soon(self, fn: Callable[[], None]) -> None:
+        """Run ``fn()`` on the loop (from any thread), in order with the samples."""
+        with self._cv:
+            self._fifo.append([_CALL, None, fn, True, False])
+            self._cv.notify()
+
+    def pub_for(self, key: str, msg_cls: type[Message]) -> TypedPublisher:
+        """The publisher of ``key`` (declared at first use, then kept: topic_seq stays contiguous)."""
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.publisher(key, msg_cls)
+        return pub
+
+    # ---- receivers served by this process --------------------------------------------------------
+    def serve_receivers(self, assign: Callable[[str], None], release: Callable[[str], None]) -> None:
+        """Serve receivers: ``assign(rx)`` when this process takes one (subscribe, build its state),
+        ``release(rx)`` when it hands one over. An instance named after a receiver serves that one
+        receiver; any other instance is a replica of the stage and serves the receivers of the
+        deployment that rendezvous hashing over the live replicas gives it, following the replicas'
+        liveliness tokens (lps.bus.replicas)."""
+        self._assign, self._release = assign, release
+        receivers = self.deployment.receivers
+        if self.instance in receivers or not receivers:
+            self._set_assigned([self.instance] if self.instance in receivers else [])
+            return
+        from lps.bus.replicas import ReplicaSet
+
+        rx_ids = set(receivers)
+        self._replicas = ReplicaSet(self.session, self.name, self.instance,
+                                    lambda live: self.call_soon(lambda: self._reassign(live)),
+                                    exclude=lambda inst: inst in rx_ids)
+        self._reassign(self._replicas.live)
+
+    def _reassign(self, live) -> None:
+        from lps.bus.replicas import owner
+
+        live = self._replicas.live if self._replicas is not None else live   # the newest view
+        mine = [rx for rx in self.deployment.receivers if owner(rx, live) == self.instance]
+        if mine != self.assigned:
+            gone = [rx for rx in self.assigned if rx not in mine]
+            new = [rx for rx in mine if rx not in self.assigned]
+            self._set_assigned(mine)
+            self.event(f"replicas {sorted(live)}: serving {len(mine)} receivers"
+                       + (f", took {', '.join(new)}" if new else "") + (f", handed over {', '.join(gone)}" if gone else ""))
+
+    def _set_assigned(self, mine: list[str]) -> None:
+        for rx in [r for r in self.assigned if r not in mine]:
+            self._release(rx)
+        for rx in [r for r in mine if r not in self.assigned]:
+            self._assign(rx)
+        self.assigned = list(mine)
+        self.gauges["receivers"] = float(len(mine))
 
     def publisher(self, key: str, msg_cls: type[Message]) -> TypedPublisher:
         pub = TypedPublisher(self.session, key, msg_cls, self.source)
@@ -113,7 +258,7 @@ class Service:
         pub.put(msg)
         self.published += 1
 
-    def queryable(self, key: str, answer: Callable[[zenoh.Query], Message | None]) -> None:
+    def queryable(self, key: str, answer: Callable[[zenoh.Query], Message | None]):
         """Answer queries on ``key`` with the message ``answer(query)`` returns (None: no reply)."""
 
         def on_query(query: zenoh.Query) -> None:
@@ -124,7 +269,9 @@ class Service:
             except Exception as exc:  # a bad query must not kill the queryable
                 self.count_error("query", f"{key}: {exc}")
 
-        self._queryables.append(self.session.declare_queryable(key, on_query))
+        q = self.session.declare_queryable(key, on_query)
+        self._queryables.append(q)
+        return q
 
     def request(self, key: str, msg_cls: type[Message], timeout_s: float = 5.0, retry_s: float = 0.2) -> Message | None:
         """Ask a queryable for one message, retrying until ``timeout_s``; None if nobody answered."""
@@ -160,32 +307,88 @@ class Service:
 
     def stop(self) -> None:
         self._stop.set()
-        try:
-            self._queue.put_nowait(_STOP)
-        except queue.Full:
-            pass
+        with self._cv:
+            self._fifo.append([_STOP, None, None, True, False])
+            self._cv.notify()
 
     @property
     def stopping(self) -> bool:
         return self._stop.is_set()
 
     # ---- the loop ------------------------------------------------------------------------------
-    def _dispatch(self, sample: zenoh.Sample, msg_cls, handler: Handler) -> None:
+    def _take(self, timeout_s: float) -> list:
+        """Every waiting item (after waiting up to ``timeout_s`` for the first)."""
+        with self._cv:
+            if not self._fifo:
+                self._cv.wait(timeout_s)
+            items = list(self._fifo)
+            self._fifo.clear()
+            for w in self._waiting.values():
+                w.clear()
+        return items
+
+    def _decode(self, sample: zenoh.Sample, msg_cls) -> Received | None:
         self.received += 1
         try:
             rec = decode_sample(sample, msg_cls)
         except DecodeError as exc:
             self.count_error("decode", str(exc))
-            return
+            return None
         self._check_sequence(rec)
+        return rec
+
+    def _guarded(self, what: str, fn, *args) -> None:
         try:
-            handler(rec.msg, rec)
+            fn(*args)
         except LpsError as exc:
-            self.count_error("invalid", f"{rec.key}: {exc}")
+            self.count_error("invalid", f"{what}: {exc}")
         except Exception as exc:  # a core bug: log it fully, count it, keep serving
-            self.count_error("core", f"{rec.key}: {type(exc).__name__}: {exc}")
-            log.debug("%s", traceback.format_exc())
-            log.error("%s: handler failed on %s\n%s", self.source, rec.key, traceback.format_exc())
+            self.count_error("core", f"{what}: {type(exc).__name__}: {exc}")
+            log.error("%s: handler failed on %s\n%s", self.source, what, traceback.format_exc())
+
+    def _dispatch(self, sample: zenoh.Sample, msg_cls, handler: Handler) -> None:
+        rec = self._decode(sample, msg_cls)
+        if rec is not None:
+            self._guarded(rec.key, handler, rec.msg, rec)
+
+    def _dispatch_all(self, items: list) -> bool:
+        """Handle one wake-up's items in arrival order; batch handlers once, at their first item's
+        place. Returns False when a stop item was among them."""
+        batches: dict = {}
+        order: list = []
+        for sample, msg_cls, handler, live, batch in items:
+            if sample is _STOP:
+                return False
+            if not live:
+                continue
+            if sample is _CALL:
+                self._guarded("call", handler)
+            elif batch:
+                rec = self._decode(sample, msg_cls)
+                if rec is None:
+                    continue
+                if handler not in batches:
+                    batches[handler] = []
+                    order.append(handler)
+                batches[handler].append((rec.msg, rec))
+            else:
+                self._dispatch(sample, msg_cls, handler)
+        for handler in order:
+            self._guarded(f"batch of {len(batches[handler])}", handler, batches[handler])
+        if order:
+            self.batches += 1
+        return True
+
+    def _report_late(self) -> None:
+        """An Event when frames were dropped for lateness (the first time, then every 5 s at most)."""
+        now = time.monotonic()
+        if self.late_dropped > self._late_reported and now - self._late_reported_at >= EVENT_EVERY_S:
+            with self._cv:
+                worst = sorted(self._late_by_key.items(), key=lambda kv: -kv[1])[:3]
+            n = self.late_dropped - self._late_reported
+            self.event(f"falling behind: dropped {n} late frames (total {self.late_dropped}; most on "
+                       + ", ".join(f"{k} x{v}" for k, v in worst) + ")", pb.EVENT_WARNING)
+            self._late_reported, self._late_reported_at = self.late_dropped, now
 
     def _check_sequence(self, rec: Received) -> None:
         if "header" not in rec.msg.DESCRIPTOR.fields_by_name:
@@ -194,7 +397,9 @@ class Service:
         k = (rec.key, h.source, h.epoch)
         prev = self._last_seq.get(k)
         if prev is not None and h.topic_seq > prev + 1:
-            self.errors["missed"] += h.topic_seq - prev - 1
+            gap = h.topic_seq - prev - 1 - self._local_drops.pop(rec.key, 0)   # what we dropped is not missed
+            if gap > 0:
+                self.errors["missed"] += gap
         self._last_seq[k] = h.topic_seq
         if len(self._last_seq) > 4096:  # bounded memory on long runs with many restarts
             self._last_seq.clear()
@@ -203,7 +408,8 @@ class Service:
         msg = pb.ServiceStatus(service=self.name, instance=self.instance, pid=os.getpid(),
                                uptime_s=time.monotonic() - self.started, received=self.received,
                                published=self.published, errors=sum(self.errors.values()),
-                               last_error=self.last_error)
+                               last_error=self.last_error, late_dropped=self.late_dropped)
+        self.gauges.update(frames_in=self.frames_in, frames_out=self.frames_out, batches=self.batches)
         for k, v in self.errors.items():
             msg.error_counts[k] = v
         for k, v in self.gauges.items():
@@ -230,6 +436,8 @@ class Service:
         try:
             self.teardown()
         finally:
+            if self._replicas is not None:
+                self._replicas.close()
             for obj in [*self._subs, *self._queryables]:
                 try:
                     obj.undeclare()
@@ -268,13 +476,10 @@ class Service:
                         log.error("%s: tick failed\n%s", self.source, traceback.format_exc())
                     next_tick = max(next_tick + self.tick_period_s, time.monotonic() - self.tick_period_s)
                 deadline = min(next_status, next_tick if self.tick_period_s is not None else next_status)
-                try:
-                    item = self._queue.get(timeout=max(0.0, deadline - time.monotonic()))
-                except queue.Empty:
-                    continue
-                if item is _STOP:
+                items = self._take(max(0.0, deadline - time.monotonic()))
+                if items and not self._dispatch_all(items):
                     break
-                self._dispatch(*item)
+                self._report_late()
         finally:
             self._publish_status()
             self.event("stopping")

@@ -79,6 +79,10 @@ class Tally:
     pending: dict[tuple[str, int], list[tuple[str, np.ndarray]]] = field(default_factory=lambda: defaultdict(list))
     fix_times: deque = field(default_factory=lambda: deque(maxlen=2000))
     last_error: dict[str, float] = field(default_factory=dict)
+    # fix latency, acquisition time -> fix publication (Fix.header.stamp_ns - frame.acq_time_ns), per method
+    latency_ns: dict[str, deque] = field(default_factory=lambda: defaultdict(lambda: deque(maxlen=200_000)))
+    # the newest ServiceStatus of each service instance
+    statuses: dict[tuple[str, str], pb.ServiceStatus] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     # Truth and fixes meet on a key: (receiver_id, frame_seq) for receivers, ("target:<t>", frame_seq) for
@@ -95,6 +99,8 @@ class Tally:
 
     def _add_fix(self, name: str, k, msg: pb.Fix) -> None:
         with self.lock:
+            if msg.header.stamp_ns and msg.frame.acq_time_ns:
+                self.latency_ns[name].append(msg.header.stamp_ns - msg.frame.acq_time_ns)
             if msg.status not in (pb.FIX_OK, pb.FIX_AMBIGUOUS):
                 self.no_fix[name] += 1
                 return
@@ -126,6 +132,27 @@ class Tally:
         fix.frame.CopyFrom(msg.frame)
         fix.position_m.CopyFrom(msg.position_m)
         self.on_fix(fix)
+
+    def on_status(self, msg: pb.ServiceStatus) -> None:
+        with self.lock:
+            self.statuses[(msg.service, msg.instance)] = msg
+
+    def stages(self) -> dict[str, dict]:
+        """Per receiver stage (every instance summed): frames in / out / late-dropped, and instances."""
+        out: dict[str, dict] = {}
+        with self.lock:
+            for (svc, inst), st in sorted(self.statuses.items()):
+                if "frames_out" not in st.gauges or not (st.gauges.get("frames_in") or st.gauges.get("frames_out")
+                                                          or st.late_dropped):
+                    continue
+                d = out.setdefault(svc, {"instances": 0, "frames_in": 0, "frames_out": 0, "late_dropped": 0,
+                                         "queue_overflow": 0})
+                d["instances"] += 1
+                d["frames_in"] += int(st.gauges.get("frames_in", 0))
+                d["frames_out"] += int(st.gauges.get("frames_out", 0))
+                d["late_dropped"] += int(st.late_dropped)
+                d["queue_overflow"] += int(st.error_counts.get("queue_overflow", 0))
+        return out
 
     def _score(self, method: str, pos: np.ndarray, truth: np.ndarray) -> None:
         e = float(np.linalg.norm(pos - truth))
@@ -182,6 +209,7 @@ class Launcher:
                                  (keys.target_fix("*", "*"), pb.Fix, self.tally.on_target_fix)):
             self.session.declare_subscriber(key, self._tally_callback(cls, handle))
         self.session.declare_subscriber(keys.target_truth("*"), self._target_truth_callback())
+        self.session.declare_subscriber(keys.status("*", "*"), self._tally_callback(pb.ServiceStatus, self.tally.on_status))
         return endpoint
 
     def _target_truth_callback(self):
@@ -267,10 +295,36 @@ class Launcher:
                 parts.append(f"{m} err {e * 100:.1f} cm")
         return " | ".join(parts)
 
+    def sample_processes(self) -> None:
+        """CPU seconds and peak RSS of every child (from /proc; taken before they stop) and of the
+        launcher itself (which hosts the router)."""
+        self.proc_stats = {}
+        tick = os.sysconf("SC_CLK_TCK")
+        for c in self.children:
+            if not c.alive():
+                continue
+            try:
+                stat = Path(f"/proc/{c.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                hwm = [ln for ln in Path(f"/proc/{c.proc.pid}/status").read_text().splitlines()
+                       if ln.startswith("VmHWM:")]
+            except OSError:
+                continue
+            self.proc_stats[c.label] = {"pid": c.proc.pid, "cpu_s": (int(stat[11]) + int(stat[12])) / tick,
+                                        "peak_rss_mb": int(hwm[0].split()[1]) / 1024 if hwm else None}
+        import resource
+
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        self.proc_stats["launcher+router"] = {"pid": os.getpid(), "cpu_s": ru.ru_utime + ru.ru_stime,
+                                              "peak_rss_mb": ru.ru_maxrss / 1024}
+
     def stop_all(self) -> None:
         """Stop the sources first, then the chain, then the recorder and viewer, so that what was
         produced drains into the recording."""
         self.stop_requested.set()
+        try:
+            self.sample_processes()
+        except Exception as exc:  # figures only: never in the way of stopping
+            self._say(f"cannot sample the processes: {exc}")
         waves = [[c for c in self.children if c.service in SOURCES],
                  [c for c in self.children if c.service not in SOURCES and c.service not in SINKS],
                  [c for c in self.children if c.service in SINKS]]
@@ -305,6 +359,15 @@ class Launcher:
                     "e3d_median_m": float(np.median(errs)) if errs.size else None,
                     "e3d_p90_m": float(np.percentile(errs, 90)) if errs.size else None,
                 }
+        out["stages"] = self.tally.stages()
+        with self.tally.lock:
+            lat = {m: np.asarray(v, dtype=float) * 1e-6 for m, v in self.tally.latency_ns.items() if v}
+        out["latency_ms"] = {m: {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
+                             for m, a in sorted(lat.items())}
+        out["processes"] = getattr(self, "proc_stats", {})
+        rss = [p["peak_rss_mb"] for p in out["processes"].values() if p.get("peak_rss_mb")]
+        out["peak_rss_sum_mb"] = float(sum(rss)) if rss else None
+        out["warnings"] = self.keep_up_warnings(out)
         if self.record_dir is not None:
             out["recordings"] = sorted(str(p) for p in self.record_dir.glob("*.mcap"))
             out["rrd"] = sorted(str(p) for p in self.record_dir.glob("*.rrd"))
@@ -347,6 +410,22 @@ class Launcher:
             Path(self.args.summary_json).write_text(json.dumps(summary, indent=2))
         return 0
 
+    def keep_up_warnings(self, s: dict) -> list[str]:
+        """Why the deployment did not keep up, if it did not: frames dropped for lateness or overflow, or
+        a fix latency p99 above one frame period (then frames pile up faster than they are served)."""
+        out = []
+        for svc, d in s["stages"].items():
+            if d["late_dropped"] or d["queue_overflow"]:
+                out.append(f"{svc} dropped {d['late_dropped']} late frames"
+                           + (f" and {d['queue_overflow']} on queue overflow" if d["queue_overflow"] else "")
+                           + " (it does not keep up)")
+        period = (self.dep.table("cell").get("sync") or {}).get("period_s")
+        if isinstance(period, (int, float)) and period > 0:
+            slow = [m for m, r in s["latency_ms"].items() if r["p99"] > period * 1e3]
+            if slow:
+                out.append(f"fix latency p99 above the {period * 1e3:.0f} ms frame period for {', '.join(slow)}")
+        return out
+
     @staticmethod
     def print_summary(s: dict) -> None:
         print(f"\n== lps up summary: {s['deployment']} ({s['n_processes']} service processes) ==")
@@ -358,6 +437,16 @@ class Launcher:
             print(f"  {m:<{width}} fixes {r['fixes']:>5}  no_fix {r['no_fix']:>4}  3D error median {med}  p90 {p90}{mark}")
         if not s["methods"]:
             print("  no fixes were published")
+        for m, r in s.get("latency_ms", {}).items():
+            print(f"  latency {m:<{width}} p50 {r['p50']:8.1f} ms  p99 {r['p99']:8.1f} ms  (acquisition -> fix, n={r['n']})")
+        for svc, d in s.get("stages", {}).items():
+            print(f"  stage {svc:<13} x{d['instances']}  frames in {d['frames_in']:>7}  out {d['frames_out']:>7}  "
+                  f"dropped {d['late_dropped'] + d['queue_overflow']:>5}")
+        if s.get("peak_rss_sum_mb"):
+            cpu = sum(p["cpu_s"] for p in s["processes"].values())
+            print(f"  processes: {len(s['processes'])}, CPU {cpu:.1f} s, peak RSS (sum) {s['peak_rss_sum_mb']:.0f} MB")
+        for w in s.get("warnings", []):
+            print(f"  WARNING: {w}")
         for label, n in s["restarts"].items():
             print(f"  restarted: {label} x{n}")
         for p in s["recordings"]:
