@@ -108,16 +108,18 @@ class AcquisitionService(Service):
         if self.max_frames is not None and self.k >= self.max_frames:
             return
         if self.source_kind == "sim":
-            # frame k is due at start + k * period: a simulator that fell behind the clock skips the frames
-            # it missed (as a board would: the sync does not wait) and counts them
-            due = int((time.time_ns() - self.sim.start_time_ns) // round(self.sim.frame_period_s * 1e9))
-            if due > self.k:
-                self.late_dropped += (due - self.k) * len(self.sims)
-                self.k = due
+            # Every frame, in order (the simulated AGC runs frame after frame: skipping ahead would cost every
+            # skipped frame anyway). A simulator slower than the sync falls behind the clock: ``lag_ms`` says
+            # by how much (it is in the fix latency too, which starts at the frame's acquisition time).
             k = self.k
             self.k += 1
-            for rx, sim, raw_pub, truth_pub, target_pubs in self.sims:
-                frame, truth = sim.frame(k)
+            try:      # the simulator's batch API: every receiver's frame k in one vectorised call
+                from lps.acquisition.sim_source import simulate_frames
+            except ImportError:
+                frames = [sim.frame(k) for _rx, sim, *_ in self.sims]
+            else:
+                frames = simulate_frames([(sim, k) for _rx, sim, *_ in self.sims])
+            for (rx, sim, raw_pub, truth_pub, target_pubs), (frame, truth) in zip(self.sims, frames):
                 frame.cell_version = self.cell.version
                 self.publish(raw_pub, frame.to_proto())
                 self.publish(truth_pub, self._truth_to_proto(truth))
@@ -126,6 +128,7 @@ class AcquisitionService(Service):
                         if tid in target_pubs:
                             self.publish(target_pubs[tid], self._target_truth_to_proto(truth, position, R))
                 self.frames_out += 1
+                self.gauges["lag_ms"] = (time.time_ns() - frame.acq_time_ns) * 1e-6
                 if len(self.sims) == 1:
                     self.gauges.update({f"gain_{i}": float(g) for i, g in enumerate(frame.gains)})
         else:

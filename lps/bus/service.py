@@ -512,6 +512,9 @@ def service_main(cls: type[Service], argv: list[str] | None = None) -> int:
         print(f"lps service {cls.name}: error: {exc}", file=sys.stderr)
         return 2
     install_signal_handlers(svc)
+    import faulthandler
+
+    faulthandler.register(signal.SIGUSR1, all_threads=True)   # `kill -USR1 PID`: every thread's stack in the log
     try:
         return svc.run()
     except LpsError as exc:

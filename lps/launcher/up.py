@@ -152,6 +152,8 @@ class Tally:
                 d["frames_out"] += int(st.gauges.get("frames_out", 0))
                 d["late_dropped"] += int(st.late_dropped)
                 d["queue_overflow"] += int(st.error_counts.get("queue_overflow", 0))
+                if "lag_ms" in st.gauges:        # a source behind the clock (simulated acquisition)
+                    d["lag_ms"] = max(d.get("lag_ms", 0.0), float(st.gauges["lag_ms"]))
         return out
 
     def _score(self, method: str, pos: np.ndarray, truth: np.ndarray) -> None:
@@ -421,6 +423,10 @@ class Launcher:
                            + " (it does not keep up)")
         period = (self.dep.table("cell").get("sync") or {}).get("period_s")
         if isinstance(period, (int, float)) and period > 0:
+            for svc, d in s["stages"].items():
+                if d.get("lag_ms", 0.0) > 2e3 * period:
+                    out.append(f"{svc} ended {d['lag_ms']:.0f} ms behind the {period * 1e3:.0f} ms sync "
+                               "(it does not produce frames as fast as the sync)")
             slow = [m for m, r in s["latency_ms"].items() if r["p99"] > period * 1e3]
             if slow:
                 out.append(f"fix latency p99 above the {period * 1e3:.0f} ms frame period for {', '.join(slow)}")
