@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("lps.recording.replay", "publish a recording back onto the bus"),
     "reprocess": ("lps.recording.reprocess", "re-run the processing chain offline on a recording"),
     "codes": ("lps.codes.cli", "write a Kasami or LS code family as JSON"),
-    "bench": ("lps.correlation.bench", "per-stage timings of the receiver processing"),
+    "bench": ("lps.correlation.bench", "per-stage timings of the receiver processing (--fleet N: the deployment)"),
     "solve": ("lps.pose.solve_cli", "image points (JSON lines) to poses"),
     "simulate": ("lps.evaluation.simulate", "run a scenario file as a Monte Carlo simulation"),
     "report": ("lps.evaluation.report", "reproduction report: the thesis' numbers beside ours"),
@@ -61,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lps: unknown command {name!r}\n\n{_usage(cmds)}", file=sys.stderr)
         return 2
     module = importlib.import_module(cmds[name][0])
+    if name == "bench" and any(a == "--fleet" or a.startswith("--fleet=") for a in rest):
+        module = importlib.import_module("lps.launcher.fleet_bench")   # the multi-process deployment, measured
     try:
         return int(module.main(rest) or 0)
     except LpsError as exc:
