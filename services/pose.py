@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
-from scipy.spatial.transform import Rotation
 
 from lps.beacons.cell import CellConfig
 from lps.bus import keys
@@ -23,13 +22,35 @@ from lps.pipeline import PoseStage, method_spec
 from services._common import cell_id, default_stage_instance, fetch_cell
 
 
+def quaternion_xyzw(R) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix, without building a scipy object
+    (Shepperd's method: the largest of the four diagonal combinations picks the stable branch)."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = (tuple(map(float, row)) for row in R)
+    tr = m00 + m11 + m22
+    if tr >= max(m00, m11, m22):
+        s = 2.0 * (1.0 + tr) ** 0.5
+        x, y, z, w = (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s
+    elif m00 >= m11 and m00 >= m22:
+        s = 2.0 * max(1e-300, 1.0 + m00 - m11 - m22) ** 0.5
+        x, y, z, w = 0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s
+    elif m11 >= m22:
+        s = 2.0 * max(1e-300, 1.0 + m11 - m00 - m22) ** 0.5
+        x, y, z, w = (m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s
+    else:
+        s = 2.0 * max(1e-300, 1.0 + m22 - m00 - m11) ** 0.5
+        x, y, z, w = (m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s
+    n = (x * x + y * y + z * z + w * w) ** 0.5
+    sign = -1.0 if w < 0 else 1.0
+    return sign * x / n, sign * y / n, sign * z / n, sign * w / n
+
+
 def pose_in_frame(fix: pb.Fix, R: np.ndarray) -> PoseInFrame:
     """The fix as a foxglove pose in the world frame (quaternion of the receiver-to-world R)."""
     out = PoseInFrame(frame_id="world")
     out.timestamp.FromNanoseconds(int(fix.frame.acq_time_ns))
     out.pose.position.x, out.pose.position.y, out.pose.position.z = fix.position_m.x, fix.position_m.y, fix.position_m.z
-    q = Rotation.from_matrix(R).as_quat()  # (x, y, z, w)
-    out.pose.orientation.x, out.pose.orientation.y, out.pose.orientation.z, out.pose.orientation.w = map(float, q)
+    q = quaternion_xyzw(R)
+    out.pose.orientation.x, out.pose.orientation.y, out.pose.orientation.z, out.pose.orientation.w = q
     return out
 
 

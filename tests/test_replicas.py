@@ -176,3 +176,4 @@ def test_two_pose_replicas_kill_one_the_other_takes_over(tmp_path):
             fh.close()
         session.close()
         router.close()
+

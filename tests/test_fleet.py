@@ -1,0 +1,118 @@
+"""Fleet plumbing without processes: stage layouts from [deployment], the shell's latest-frame queue on a
+real zenoh session, the fleet deployment file, and the pose shell's quaternion."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lps.bus import keys
+from lps.bus.service import Service
+from lps.bus.session import free_tcp_port, loopback_endpoint, open_peer, open_router
+from lps.bus.typed import TypedPublisher
+from lps.config import load_deployment, stage_instances
+from lps.errors import ConfigError
+from lps.msg import pb
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _dep(tmp_path, deployment: str, extra: str = "") -> object:
+    p = tmp_path / "d.toml"
+    p.write_text(f"[deployment]\n{deployment}\n[receivers.a]\nposition_m = [1, 1, 0]\n[receivers.b]\n"
+                 f"position_m = [1, 1, 0]\n{extra}")
+    return load_deployment(p)
+
+
+def test_stage_layouts(tmp_path):
+    d = _dep(tmp_path, 'name = "x"')
+    assert [s for s in d.services if s[0] == "pose"] == [("pose", "main")]
+    assert ("acquisition", "main") in d.services
+    d = _dep(tmp_path, 'replicas = { pose = 3, correlation = 2 }')
+    assert stage_instances(d, "pose") == ["r0", "r1", "r2"] and stage_instances(d, "correlation") == ["r0", "r1"]
+    assert stage_instances(d, "image_points") == ["main"]
+    d = _dep(tmp_path, 'layout = "per-receiver"')
+    assert [s for s in d.services if s[0] == "correlation"] == [("correlation", "a"), ("correlation", "b")]
+    d = _dep(tmp_path, "", '[acquisition]\nsource = "serial"\nport = "/dev/null"\n')
+    assert stage_instances(d, "acquisition") == ["a", "b"] and stage_instances(d, "pose") == ["main"]
+    for bad, key in (('layout = "mesh"', "deployment.layout"), ("replicas = { pose = 0 }", "deployment.replicas.pose"),
+                     ("replicas = { viewer = 2 }", "deployment.replicas.viewer")):
+        with pytest.raises(ConfigError) as e:
+            _dep(tmp_path, bad)
+        assert key in str(e.value)
+
+
+def test_fleet_file_has_20_receivers_at_the_emission_rate():
+    d = load_deployment(ROOT / "deploy" / "fleet.toml")
+    assert len(d.receivers) >= 20
+    period = d.table("cell")["sync"]["period_s"]
+    assert 0.046 <= period <= 0.050
+    assert len({str(d.table("receivers")[r]["trajectory"]) for r in d.receivers}) == len(d.receivers)
+    assert [s for s in d.services if s[0] in ("pose", "acquisition")] == [("pose", "main"), ("acquisition", "main")]
+
+
+class _Probe(Service):
+    name = "probe"
+
+    def setup(self) -> None:
+        self.got = []
+        self.subscribe("lps/v1/rx/*/peaks", pb.CorrelationPeaks, lambda m, r: self.got.append((r.key, m.frame.frame_seq)),
+                       realtime=True)
+        self.subscribe("lps/v1/test/cfg", pb.CellConfig, lambda m, r: self.got.append(("cfg", m.version)))
+
+
+def test_latest_frame_semantics_on_a_real_session(tmp_path):
+    """10 frames of one receiver and 2 of another wait while the loop is busy: only the newest
+    realtime_depth of each are handled, the others are counted late_dropped (not 'missed'); a
+    configuration message is never dropped."""
+    ep = loopback_endpoint(free_tcp_port())
+    router = open_router(listen=[ep])
+    s_pub, s_svc = open_peer(connect=[ep]), open_peer(connect=[ep])
+    try:
+        d = _dep(tmp_path, "realtime_depth = 2")
+        svc = _Probe(d, "main", session=s_svc)
+        svc.setup()
+        pa = TypedPublisher(s_pub, keys.peaks("a"), pb.CorrelationPeaks, "test")
+        pb_ = TypedPublisher(s_pub, keys.peaks("b"), pb.CorrelationPeaks, "test")
+        cfg = TypedPublisher(s_pub, "lps/v1/test/cfg", pb.CellConfig, "test")
+        assert pa.wait_for_subscribers(5) and pb_.wait_for_subscribers(5) and cfg.wait_for_subscribers(5)
+        cfg.put(pb.CellConfig(version=1))
+        for k in range(10):
+            m = pb.CorrelationPeaks()
+            m.frame.frame_seq = k
+            pa.put(m)
+        for k in range(2):
+            m = pb.CorrelationPeaks()
+            m.frame.frame_seq = k
+            pb_.put(m)
+        deadline = time.monotonic() + 5
+        while svc.frames_in < 12 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert svc.frames_in == 12
+        items = svc._take(0.1)
+        assert svc._dispatch_all(items)
+        assert ("cfg", 1) in svc.got
+        assert [seq for k, seq in svc.got if k == keys.peaks("a")] == [8, 9]
+        assert [seq for k, seq in svc.got if k == keys.peaks("b")] == [0, 1]
+        assert svc.late_dropped == 8 and svc.errors.get("missed", 0) == 0
+        svc._report_late()
+    finally:
+        for s in (s_pub, s_svc, router):
+            s.close()
+
+
+def test_pose_quaternion_matches_scipy():
+    from scipy.spatial.transform import Rotation
+
+    from services.pose import quaternion_xyzw
+
+    rots = Rotation.random(2000, random_state=7)
+    special = Rotation.from_rotvec([[np.pi, 0, 0], [0, np.pi, 0], [0, 0, np.pi], [0, 0, 0], [np.pi / 2, 0, 0]])
+    for r in [*rots, *special]:
+        q = np.array(quaternion_xyzw(r.as_matrix()))
+        ref = r.as_quat()
+        assert min(np.abs(q - ref).max(), np.abs(q + ref).max()) < 1e-12
+        assert abs(np.linalg.norm(q) - 1.0) < 1e-12
