@@ -107,8 +107,9 @@ def deployment(tmp_path_factory):
                 session = open_peer(connect=[endpoint])
             except Exception:
                 time.sleep(0.5)
-        services = [("recorder", "main"), ("viewer", "main"), ("beacon_control", "cell0"), ("pose", "rx0"),
-                    ("image_points", "rx0"), ("correlation", "rx0"), ("acquisition", "rx0")]
+        # one process per stage (instance "main") serving the receiver (issue 15: no longer one per receiver)
+        services = [("recorder", "main"), ("viewer", "main"), ("beacon_control", "cell0"), ("pose", "main"),
+                    ("image_points", "main"), ("correlation", "main"), ("acquisition", "main")]
         deadline = time.monotonic() + 120
         while not all(_alive(session, *s) for s in services):
             assert time.monotonic() < deadline, (out_dir / "launcher.log").read_text()
@@ -118,27 +119,27 @@ def deployment(tmp_path_factory):
         session.declare_subscriber("lps/v1/rx/rx0/fix/*", lambda s: fixes.append((time.monotonic(), decode_sample(s, pb.Fix).msg)))
         time.sleep(4.0)
         # 1. malformed payloads on every subscribed topic
-        before = {s: _status(session, s, "rx0") for s in ("correlation", "image_points", "pose")}
+        before = {s: _status(session, s, "main") for s in ("correlation", "image_points", "pose")}
         for key, payload, encoding in _malformed(session):
             session.put(key, payload, encoding=zenoh.Encoding(encoding))
             time.sleep(0.02)
         t_bad = time.monotonic()
         time.sleep(3.0)
         facts["errors_before"] = {s: dict(m.error_counts) for s, m in before.items()}
-        facts["errors_after"] = {s: dict(_status(session, s, "rx0").error_counts) for s in before}
+        facts["errors_after"] = {s: dict(_status(session, s, "main").error_counts) for s in before}
         facts["fixes_after_bad"] = sum(1 for t, _ in fixes if t > t_bad)
         # 2. kill one service
-        st = _status(session, "pose", "rx0")
+        st = _status(session, "pose", "main")
         facts["killed_pid"] = st.pid
         facts["t_kill_ns"] = time.time_ns()
         t_kill = time.monotonic()
         os.kill(st.pid, signal.SIGKILL)
-        while _alive(session, "pose", "rx0") and time.monotonic() - t_kill < 5:
+        while _alive(session, "pose", "main") and time.monotonic() - t_kill < 5:
             time.sleep(0.05)
-        while not _alive(session, "pose", "rx0") and time.monotonic() - t_kill < 30:
+        while not _alive(session, "pose", "main") and time.monotonic() - t_kill < 30:
             time.sleep(0.05)
         facts["back_after_s"] = time.monotonic() - t_kill
-        new = _status(session, "pose", "rx0")
+        new = _status(session, "pose", "main")
         facts["new_pid"] = new.pid if new else None
         time.sleep(3.0)
         facts["fixes_after_kill"] = sum(1 for t, _ in fixes if t > t_kill + facts["back_after_s"])
@@ -199,17 +200,17 @@ def test_a_killed_service_is_restarted_and_reported(deployment):
     assert deployment["back_after_s"] < 15.0
     assert deployment["fixes_after_kill"] > 0
     log = deployment["log"]
-    assert f"service pose/rx0 (pid {deployment['killed_pid']}) exited with code -9; restarting" in log
-    restarted = [ln for ln in log.splitlines() if "pose/rx0 restarted" in ln]
+    assert f"service pose/main (pid {deployment['killed_pid']}) exited with code -9; restarting" in log
+    restarted = [ln for ln in log.splitlines() if "pose/main restarted" in ln]
     assert restarted
-    assert deployment["summary"]["restarts"] == {"pose/rx0": 1}
+    assert deployment["summary"]["restarts"] == {"pose/main": 1}
 
 
 def test_launcher_respawns_within_two_seconds(deployment):
     # the launcher notices and respawns within its 0.1 s poll; the service's own start-up
     # (imports, session, cell query) comes on top and is measured in back_after_s
     log = deployment["log"].splitlines()
-    t = [ln.split("]")[0].split()[-1] for ln in log if "exited with code -9" in ln or "pose/rx0 restarted" in ln]
+    t = [ln.split("]")[0].split()[-1] for ln in log if "exited with code -9" in ln or "pose/main restarted" in ln]
     h = [int(x[:2]) * 3600 + int(x[3:5]) * 60 + int(x[6:8]) for x in t]
     assert len(h) == 2 and h[1] - h[0] <= 2
 
