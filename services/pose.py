@@ -1,7 +1,9 @@
 """Pose: image points → the receiver's position and rotation (thesis §4.3), several methods side
 by side (``[pose] methods``), each published as ``lps.v1.Fix`` and as ``foxglove.PoseInFrame``.
 
-A method's previous fix is its prior (it picks between the two IPPE solutions). Fewer than three
+A method's previous fix is its prior (it picks between the two IPPE solutions); the state (priors,
+trackers) is per receiver, and one process serves many receivers (``Service.serve_receivers``). The
+image points waiting when the loop wakes are taken as one batch: each receiver's frames in order. Fewer than three
 usable beacons or a degenerate geometry give a ``no_fix`` with the reason — never a NaN.
 """
 
@@ -9,7 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
-from scipy.spatial.transform import Rotation
 
 from lps.beacons.cell import CellConfig
 from lps.bus import keys
@@ -18,7 +19,29 @@ from lps.config import reject_unknown, take
 from lps.errors import ConfigError
 from lps.msg import pb
 from lps.pipeline import PoseStage, method_spec
-from services._common import cell_id, fetch_cell
+from services._common import cell_id, default_stage_instance, fetch_cell
+
+
+def quaternion_xyzw(R) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix, without building a scipy object
+    (Shepperd's method: the largest of the four diagonal combinations picks the stable branch)."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = (tuple(map(float, row)) for row in R)
+    tr = m00 + m11 + m22
+    if tr >= max(m00, m11, m22):
+        s = 2.0 * (1.0 + tr) ** 0.5
+        x, y, z, w = (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s
+    elif m00 >= m11 and m00 >= m22:
+        s = 2.0 * max(1e-300, 1.0 + m00 - m11 - m22) ** 0.5
+        x, y, z, w = 0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s
+    elif m11 >= m22:
+        s = 2.0 * max(1e-300, 1.0 + m11 - m00 - m22) ** 0.5
+        x, y, z, w = (m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s
+    else:
+        s = 2.0 * max(1e-300, 1.0 + m22 - m00 - m11) ** 0.5
+        x, y, z, w = (m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s
+    n = (x * x + y * y + z * z + w * w) ** 0.5
+    sign = -1.0 if w < 0 else 1.0
+    return sign * x / n, sign * y / n, sign * z / n, sign * w / n
 
 
 def pose_in_frame(fix: pb.Fix, R: np.ndarray) -> PoseInFrame:
@@ -26,8 +49,8 @@ def pose_in_frame(fix: pb.Fix, R: np.ndarray) -> PoseInFrame:
     out = PoseInFrame(frame_id="world")
     out.timestamp.FromNanoseconds(int(fix.frame.acq_time_ns))
     out.pose.position.x, out.pose.position.y, out.pose.position.z = fix.position_m.x, fix.position_m.y, fix.position_m.z
-    q = Rotation.from_matrix(R).as_quat()  # (x, y, z, w)
-    out.pose.orientation.x, out.pose.orientation.y, out.pose.orientation.z, out.pose.orientation.w = map(float, q)
+    q = quaternion_xyzw(R)
+    out.pose.orientation.x, out.pose.orientation.y, out.pose.orientation.z, out.pose.orientation.w = q
     return out
 
 
@@ -38,7 +61,7 @@ class PoseService(Service):
 
     @classmethod
     def default_instance(cls, dep) -> str:
-        return dep.receivers[0] if dep.receivers else "rx0"
+        return default_stage_instance(dep, cls.name)
 
     def setup(self) -> None:
         t = self.deployment.table("pose")
@@ -51,27 +74,56 @@ class PoseService(Service):
         primary = take(t, "primary", str, None, where="pose")
         if primary is not None and primary not in methods:
             raise ConfigError("pose.primary", f"{primary!r} is not one of pose.methods {methods}")
-        self.stage = PoseStage(fetch_cell(self), methods, take(t, "h_ap_mm", float, None, where="pose"))
-        self.subscribe(keys.image_points(self.instance), pb.ImagePoints, self.on_image_points)
+        self.methods = methods
+        self.h_ap_mm = take(t, "h_ap_mm", float, None, where="pose")
+        self.cell = fetch_cell(self)
+        self.stages: dict[str, PoseStage] = {}
+        self.rx_subs: dict = {}
         self.subscribe(keys.cell_config(cell_id(self)), pb.CellConfig, self.on_cell)
-        self.fix_pubs = {m: self.publisher(keys.fix(self.instance, m), pb.Fix) for m in methods}
-        self.pose_pubs = {m: self.publisher(keys.pose(self.instance, m), PoseInFrame) for m in methods}
-        self.last_status: dict[str, int] = {}
+        self.last_status: dict[tuple[str, str], int] = {}
+        self.serve_receivers(self.assign, self.release)
+
+    def assign(self, rx: str) -> None:
+        # a receiver taken over starts afresh: its priors and tracks were the previous replica's
+        self.stages[rx] = PoseStage(self.cell, self.methods, self.h_ap_mm)
+        self.rx_subs[rx] = self.subscribe(keys.image_points(rx), pb.ImagePoints, self.on_batch, realtime=True,
+                                          batch=True)
+
+    def release(self, rx: str) -> None:
+        self.unsubscribe(self.rx_subs.pop(rx))
+        self.stages.pop(rx, None)
 
     def on_cell(self, msg: pb.CellConfig, _rec) -> None:
-        if msg.version != self.stage.cell.version:
-            self.stage.set_cell(CellConfig.from_proto(msg))
+        if msg.version != self.cell.version:
+            self.cell = CellConfig.from_proto(msg)
+            for stage in self.stages.values():
+                stage.set_cell(self.cell)
 
-    def on_image_points(self, msg: pb.ImagePoints, _rec) -> None:
-        for mf in self.stage.process(msg):
-            self.publish(self.fix_pubs[mf.method], mf.fix)
+    def on_batch(self, items) -> None:
+        for msg, rec in items:
+            rx = rec.key.split("/")[3]        # lps/v1/rx/<rx>/image_points
+            stage = self.stages.get(rx)
+            if stage is None:                 # handed over while it waited
+                continue
+            try:
+                self.on_image_points(rx, stage, msg)
+            except Exception as exc:          # one bad frame must not lose the rest of the batch
+                from lps.errors import LpsError
+
+                self.count_error("invalid" if isinstance(exc, LpsError) else "core",
+                                 f"{rec.key}: {type(exc).__name__}: {exc}")
+
+    def on_image_points(self, rx: str, stage: PoseStage, msg: pb.ImagePoints) -> None:
+        for mf in stage.process(msg):
+            self.publish(self.pub_for(keys.fix(rx, mf.method), pb.Fix), mf.fix)
             if mf.result.status in ("ok", "ambiguous"):
-                self.publish(self.pose_pubs[mf.method], pose_in_frame(mf.fix, mf.result.R))
-            if self.last_status.get(mf.method) != mf.fix.status:
+                self.publish(self.pub_for(keys.pose(rx, mf.method), PoseInFrame), pose_in_frame(mf.fix, mf.result.R))
+            if self.last_status.get((rx, mf.method)) != mf.fix.status:
                 ok = mf.fix.status == pb.FIX_OK
-                self.event(f"{mf.method}: {mf.result.status}" + (f" ({mf.result.reason})" if mf.result.reason else ""),
+                self.event(f"{rx} {mf.method}: {mf.result.status}" + (f" ({mf.result.reason})" if mf.result.reason else ""),
                            pb.EVENT_INFO if ok else pb.EVENT_WARNING)
-            self.last_status[mf.method] = mf.fix.status
+            self.last_status[(rx, mf.method)] = mf.fix.status
+        self.frames_out += 1
 
 
 def main(argv=None) -> int:
