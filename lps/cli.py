@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "view": ("lps.viewer.view_cli", "show a recording in rerun"),
     "calibrate": ("lps.calibration.cli", "estimate a receiver's intrinsics from recordings"),
     "emulate": ("lps.acquisition.emulator", "run the serial device emulator on a pseudo-terminal"),
+    "secure": ("lps.security.cli", "create the bus' credentials (CA, one certificate per service)"),
 }
 
 

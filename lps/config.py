@@ -22,6 +22,7 @@ DEFAULT_CONFIG = REPO_ROOT / "deploy" / "default.toml"
 TOP_LEVEL = {
     "deployment", "bus", "cell", "receivers", "acquisition", "correlation", "image_points", "pose",
     "recorder", "viewer", "fusion", "ultrasonic", "centralized", "calibration", "targets", "beacon_control",
+    "privacy",
 }
 
 

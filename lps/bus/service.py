@@ -28,7 +28,7 @@ import zenoh
 from google.protobuf.message import Message
 
 from lps.bus import keys
-from lps.bus.session import open_peer
+from lps.bus.session import open_service_session
 from lps.bus.typed import Received, TypedPublisher, decode_sample
 from lps.config import Deployment, load_deployment
 from lps.errors import DecodeError, LpsError
@@ -215,8 +215,7 @@ class Service:
 
     def open(self) -> None:
         if self.session is None:
-            self.session = open_peer(self.deployment.table("bus").get("zenoh_config") and
-                                     self.deployment.resolve(self.deployment.table("bus")["zenoh_config"]))
+            self.session = open_service_session(self.deployment, self.name, self.instance)  # own identity
         self._status_pub = TypedPublisher(self.session, keys.status(self.name, self.instance), pb.ServiceStatus, self.source)
         self._event_pub = TypedPublisher(self.session, keys.events(self.name, self.instance), pb.Event, self.source)
         # A recorder already on the bus must get this service's first status and event: give the

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from lps.bus import keys
-from lps.bus.session import free_tcp_port, loopback_endpoint, open_router
+from lps.bus.session import bus_security, free_tcp_port, loopback_endpoint, open_deployment_router
 from lps.bus.typed import TypedPublisher, decode_sample
 from lps.config import REPO_ROOT, load_deployment
 from lps.errors import DecodeError, LpsError
@@ -173,8 +173,19 @@ class Launcher:
         print(line, file=sys.stderr, flush=True)
 
     def open_bus(self) -> str:
-        endpoint = self.args.listen or loopback_endpoint(free_tcp_port())
-        self.session = open_router(self.args.router_config, listen=[endpoint])
+        sec = bus_security(self.dep)
+        if sec.enabled:  # credentials on first run (README's one command); children find them by env
+            from lps.security import ensure_credentials
+
+            folder, created = ensure_credentials(self.dep)
+            os.environ["LPS_CREDENTIALS"] = str(folder)
+            self._say(f"bus secured: mTLS + access control, one identity per service (credentials {folder}"
+                      + (f"; created {len(created)}" if created else "") + ")")
+        else:
+            self._say("WARNING: bus security is OFF ([bus] security = \"none\"): any local process can read "
+                      "and forge every message")
+        endpoint = self.args.listen or (sec.listen[0] if sec.listen else loopback_endpoint(free_tcp_port(), sec.enabled))
+        self.session = open_deployment_router(self.dep, [endpoint], self.args.router_config)
         self.event_pub = TypedPublisher(self.session, keys.events("launcher", "main"), pb.Event, "launcher/main")
         for key, cls, handle in (("lps/v1/rx/*/truth", pb.GroundTruth, self.tally.on_truth),
                                  ("lps/v1/rx/*/fix/*", pb.Fix, self.tally.on_fix),
