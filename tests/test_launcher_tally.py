@@ -38,3 +38,30 @@ def test_target_fixes_scored_whichever_arrives_first():
     t.on_fix(_fix(4, (9.0, 9.0, 9.1), "aoa"))
     assert t.errors_3d["aoa"] == pytest.approx([0.1]) and len(t.errors_3d["T1:ekf"]) == 2
     assert np.isfinite(t.errors_3d["aoa"]).all()
+
+
+def test_empty_nan_and_foreign_fixes_are_not_counted_ok():
+    """FixStatus 0 is FIX_STATUS_UNSPECIFIED: an empty Fix is no fix; a NaN position or a fix from a
+    publisher that is not the deployment's (or on another receiver's key) is rejected, never scored."""
+    from lps.bus import keys
+
+    t = Tally(sources={"pose/rx0"})
+    t.on_truth(_truth(1, (1.0, 1.0, 0.0)))
+    empty = pb.Fix(method="aoa")
+    empty.header.source = "pose/rx0"
+    assert empty.status == pb.FIX_STATUS_UNSPECIFIED
+    t.on_fix(empty, keys.fix("", "aoa"))
+    nan = _fix(1, (float("nan"), 1.0, 0.0), "aoa")
+    nan.header.source = "pose/rx0"
+    t.on_fix(nan, keys.fix("rx0", "aoa"))
+    foreign = _fix(1, (5.0, 5.0, 5.0), "aoa")
+    foreign.header.source = "attacker/x"
+    t.on_fix(foreign, keys.fix("rx0", "aoa"))
+    misrouted = _fix(1, (5.0, 5.0, 5.0), "aoa", rx="rx0")
+    misrouted.header.source = "pose/rx0"
+    t.on_fix(misrouted, keys.fix("rx1", "aoa"))
+    good = _fix(1, (1.0, 1.0, 0.02), "aoa")
+    good.header.source = "pose/rx0"
+    t.on_fix(good, keys.fix("rx0", "aoa"))
+    assert t.no_fix["aoa"] == 1 and t.rejected["aoa"] == 3 and t.fixes["aoa"] == 1
+    assert t.errors_3d["aoa"] == pytest.approx([0.02])

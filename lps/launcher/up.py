@@ -80,6 +80,14 @@ class Tally:
     fix_times: deque = field(default_factory=lambda: deque(maxlen=2000))
     last_error: dict[str, float] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    rejected: dict[str, int] = field(default_factory=lambda: defaultdict(int))   # NaN, foreign or misrouted
+    sources: set[str] | None = None   # header.source of the deployment's fix publishers (None: not checked)
+
+    def accepts(self, msg, key: str | None, expect_key: str | None) -> bool:
+        """A fix from one of this deployment's publishers, on the key it names; else it is rejected."""
+        if self.sources is not None and msg.header.source not in self.sources:
+            return False
+        return key is None or expect_key is None or key == expect_key
 
     # Truth and fixes meet on a key: (receiver_id, frame_seq) for receivers, ("target:<t>", frame_seq) for
     # centralized targets; whichever arrives second scores the pair.
@@ -93,14 +101,17 @@ class Tally:
                 for old in sorted(self.truth)[:1000]:
                     self.truth.pop(old, None)
 
-    def _add_fix(self, name: str, k, msg: pb.Fix) -> None:
+    def _add_fix(self, name: str, k, msg: pb.Fix, accepted: bool = True) -> None:
         with self.lock:
-            if msg.status not in (pb.FIX_OK, pb.FIX_AMBIGUOUS):
+            pos = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
+            if not accepted or (msg.status in (pb.FIX_OK, pb.FIX_AMBIGUOUS) and not np.all(np.isfinite(pos))):
+                self.rejected[name] += 1
+                return
+            if msg.status not in (pb.FIX_OK, pb.FIX_AMBIGUOUS):   # FIX_STATUS_UNSPECIFIED (an empty Fix) too
                 self.no_fix[name] += 1
                 return
             self.fixes[name] += 1
             self.fix_times.append(time.monotonic())
-            pos = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
             if k in self.truth:
                 self._score(name, pos, self.truth[k])
             elif len(self.pending) < 5000:        # a source without truth (hardware) never scores
@@ -109,23 +120,27 @@ class Tally:
     def on_truth(self, msg: pb.GroundTruth) -> None:
         self._add_truth((msg.frame.receiver_id, msg.frame.frame_seq), msg)
 
-    def on_fix(self, msg: pb.Fix) -> None:
-        self._add_fix(msg.method, (msg.frame.receiver_id, msg.frame.frame_seq), msg)
+    def on_fix(self, msg: pb.Fix, key: str | None = None) -> None:
+        ok = self.accepts(msg, key, keys.fix(msg.frame.receiver_id, msg.method) if key else None)
+        self._add_fix(msg.method, (msg.frame.receiver_id, msg.frame.frame_seq), msg, ok)
 
     def on_target_truth(self, target: str, msg: pb.GroundTruth) -> None:
         self._add_truth((f"target:{target}", msg.frame.frame_seq), msg)
 
-    def on_target_fix(self, msg: pb.Fix) -> None:
+    def on_target_fix(self, msg: pb.Fix, key: str | None = None) -> None:
         """A centralized target fix: counted, and scored against the target's truth, as ``<target>:<method>``."""
         target = msg.target_id or "target"
-        self._add_fix(f"{target}:{msg.method}", (f"target:{target}", msg.frame.frame_seq), msg)
+        ok = self.accepts(msg, key, keys.target_fix(target, msg.method) if key else None)
+        self._add_fix(f"{target}:{msg.method}", (f"target:{target}", msg.frame.frame_seq), msg, ok)
 
-    def on_fused(self, msg: pb.FusedFix) -> None:
+    def on_fused(self, msg: pb.FusedFix, key: str | None = None) -> None:
         """A fused fix counts as method ``fused`` (scored against its receiver's truth like a Fix)."""
         fix = pb.Fix(method="fused", status=msg.status)
         fix.frame.CopyFrom(msg.frame)
         fix.position_m.CopyFrom(msg.position_m)
-        self.on_fix(fix)
+        fix.header.source = msg.header.source
+        ok = self.accepts(fix, key, None)
+        self._add_fix("fused", (fix.frame.receiver_id, fix.frame.frame_seq), fix, ok)
 
     def _score(self, method: str, pos: np.ndarray, truth: np.ndarray) -> None:
         e = float(np.linalg.norm(pos - truth))
@@ -150,6 +165,8 @@ class Launcher:
         self.events: list[str] = []
         self.record_dir: Path | None = None
         self.session = None
+        self.tally.sources = {f"{s}/{i}" for s, i in self.dep.services
+                              if s in ("pose", "ultrasonic", "fusion", "centralized")}
 
     # ---- set-up --------------------------------------------------------------------------------
     def _env(self, endpoint: str) -> dict[str, str]:
@@ -212,9 +229,10 @@ class Launcher:
         """A zenoh callback feeding the tally; what does not decode is not the launcher's to count."""
         def on_sample(sample) -> None:
             try:
-                handle(decode_sample(sample, cls).msg)
+                rec = decode_sample(sample, cls)
             except DecodeError:
-                pass
+                return
+            handle(rec.msg, rec.key)
         return on_sample
 
     def _wait_alive(self, child: Child, timeout_s: float) -> bool:
@@ -308,10 +326,11 @@ class Launcher:
                "restarts": {c.label: c.restarts for c in self.children if c.restarts},
                "methods": {}, "recordings": [], "rrd": []}
         with self.tally.lock:
-            for m in sorted(set(self.tally.fixes) | set(self.tally.no_fix)):
+            for m in sorted(set(self.tally.fixes) | set(self.tally.no_fix) | set(self.tally.rejected)):
                 errs = np.array(self.tally.errors_3d.get(m, []))
                 out["methods"][m] = {
                     "fixes": self.tally.fixes.get(m, 0), "no_fix": self.tally.no_fix.get(m, 0),
+                    "rejected": self.tally.rejected.get(m, 0),
                     "scored": int(errs.size),
                     "e3d_median_m": float(np.median(errs)) if errs.size else None,
                     "e3d_p90_m": float(np.percentile(errs, 90)) if errs.size else None,
@@ -366,7 +385,8 @@ class Launcher:
             med = f"{r['e3d_median_m'] * 100:.2f} cm" if r["e3d_median_m"] is not None else "n/a"
             p90 = f"{r['e3d_p90_m'] * 100:.2f} cm" if r["e3d_p90_m"] is not None else "n/a"
             mark = "  (primary)" if m == s.get("primary") else ""
-            print(f"  {m:<{width}} fixes {r['fixes']:>5}  no_fix {r['no_fix']:>4}  3D error median {med}  p90 {p90}{mark}")
+            rej = f"  rejected {r['rejected']}" if r.get("rejected") else ""
+            print(f"  {m:<{width}} fixes {r['fixes']:>5}  no_fix {r['no_fix']:>4}  3D error median {med}  p90 {p90}{mark}{rej}")
         if not s["methods"]:
             print("  no fixes were published")
         for label, n in s["restarts"].items():

@@ -58,7 +58,7 @@ __all__ = [
 CHANNELS = ("v_sum", "v_LR", "v_BT")
 DEFAULT_SIDE_MM = math.sqrt(QADA_RADIUS_MM**2 / 2.0)  # linear aperture, as in lps.constants
 _LIGHT_VISIBLE = 1  # lps.v1.Light.LIGHT_VISIBLE
-_FIX_OK, _FIX_NO_FIX, _FIX_AMBIGUOUS, _FIX_INVALID = 0, 1, 2, 3
+_FIX_OK, _FIX_NO_FIX, _FIX_AMBIGUOUS, _FIX_INVALID = 4, 1, 2, 3   # lps.v1.FixStatus (0: unspecified)
 _EVENT_LEVELS = {0: rr.TextLogLevel.INFO, 1: rr.TextLogLevel.WARN, 2: rr.TextLogLevel.ERROR}
 
 _PALETTE = np.array(
