@@ -513,6 +513,9 @@ class CellConfig:
 
         A message without codes gets the family's codes; an unset boresight means straight down.
         """
+        from lps.bus import limits
+
+        limits.check(msg)   # LimitError (a DecodeError) before any work: beacons, codes, chips bounded
         light = {v: k for k, v in _LIGHT_TO_PB.items()}
         shape = {v: k for k, v in _SHAPE_TO_PB.items()}
         try:

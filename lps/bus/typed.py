@@ -14,6 +14,7 @@ import zenoh
 from google.protobuf.message import DecodeError as PbDecodeError
 from google.protobuf.message import Message
 
+from lps.bus import limits
 from lps.errors import DecodeError
 from lps.msg import encoding_of, message_class, type_from_encoding
 
@@ -94,6 +95,9 @@ def decode_sample(sample: zenoh.Sample, expected: type[Message] | None) -> Recei
     name = type_from_encoding(enc)
     if name is None:
         raise DecodeError(f"{key}: encoding {enc!r} names no protobuf message type")
+    if len(payload) > limits.max_payload_bytes(name):
+        raise limits.LimitError(f"{key}: {name} of {len(payload)} bytes exceeds {limits.max_payload_bytes(name)} "
+                                "(lps.bus.limits)")
     if expected is not None and name != expected.DESCRIPTOR.full_name:
         raise DecodeError(f"{key}: message type {name}, expected {expected.DESCRIPTOR.full_name}")
     cls = expected or message_class(name)
@@ -104,4 +108,8 @@ def decode_sample(sample: zenoh.Sample, expected: type[Message] | None) -> Recei
         msg.ParseFromString(payload)
     except (PbDecodeError, RuntimeError, ValueError) as exc:
         raise DecodeError(f"{key}: {len(payload)} bytes do not decode as {name}: {exc}") from exc
+    try:
+        limits.check(msg)   # bounded work: sizes checked before any handler sees the message
+    except limits.LimitError as exc:
+        raise limits.LimitError(f"{key}: {exc}") from None
     return Received(key, msg, payload, enc)

@@ -1,0 +1,121 @@
+"""Bounds on every decoded bus message, checked before any work is done with it.
+
+One message must not buy unbounded work: a CellConfig with 1000 beacons would make the correlation
+service build a 1000-code bank (minutes, gigabytes). :func:`check` walks a decoded message (only
+its set fields; counts are read with ``len`` before anything is iterated) and raises
+:class:`LimitError` naming the field, its size and the limit. ``decode_sample`` calls it for every
+sample, ``CellConfig.from_proto`` for every configuration, whatever path it came by.
+
+The limits follow from the system, not from one run:
+
+- ``MAX_CODES`` / ``MAX_BEACONS``: the largest code family of :mod:`lps.codes` (Kasami, 4095 chips,
+  64 codes); a cell's beacons need separable codes, so no cell has more beacons than that.
+- ``MAX_CODE_LENGTH``: the longest code of any family (4095 chips).
+- ``MAX_SAMPLES_PER_CHANNEL``: a frame holds one code period; the longest code at 64 samples per
+  chip is 262,080 samples — 2^20 leaves a factor 4 of room.
+- ``MAX_CHANNELS``: the QADA front end has 3 outputs (4 quadrants raw): 8.
+- ids (beacon, receiver, method, source...) at most 128 characters; free text (reasons, events,
+  errors, notes) at most 4096; maps (status counters, gauges) at most 256 entries; payloads at most
+  1 MiB, raw frames and traces at most 2 bytes × ``MAX_CHANNELS`` × ``MAX_SAMPLES_PER_CHANNEL`` (16 MiB).
+"""
+
+from __future__ import annotations
+
+from google.protobuf.descriptor import FieldDescriptor
+from google.protobuf.message import Message
+
+from lps.errors import DecodeError
+
+MAX_CODES = 64
+MAX_BEACONS = 64
+MAX_CODE_LENGTH = 4095
+MAX_SAMPLES_PER_CHANNEL = 1 << 20
+MAX_CHANNELS = 8
+MAX_ID_CHARS = 128
+MAX_TEXT_CHARS = 4096
+MAX_MAP_ENTRIES = 256
+MAX_REPEATED = 4096             # any other repeated field
+MAX_PAYLOAD_BYTES = 1 << 20
+MAX_BULK_BYTES = 2 * MAX_CHANNELS * MAX_SAMPLES_PER_CHANNEL
+
+# (message full name, field) -> limit; fields not listed get the defaults by kind
+_FIELDS: dict[tuple[str, str], int] = {
+    ("lps.v1.CellConfig", "beacons"): MAX_BEACONS,
+    ("lps.v1.CellConfig", "codes"): MAX_CODES,
+    ("lps.v1.Code", "chips"): MAX_CODE_LENGTH,
+    ("lps.v1.RawFrame", "gains"): MAX_CHANNELS,
+    ("lps.v1.RawFrame", "samples"): MAX_BULK_BYTES,
+    ("lps.v1.GroundTruth", "image_points"): MAX_BEACONS,
+    ("lps.v1.CorrelationPeaks", "peaks"): MAX_BEACONS,
+    ("lps.v1.CorrelationTraces", "beacon_ids"): MAX_BEACONS,
+    ("lps.v1.CorrelationTraces", "s"): MAX_BULK_BYTES,
+    ("lps.v1.CorrelationTraces", "r"): MAX_BULK_BYTES,
+    ("lps.v1.CorrelationTraces", "t"): MAX_BULK_BYTES,
+    ("lps.v1.ImagePoints", "points"): MAX_BEACONS,
+    ("lps.v1.Fix", "covariance"): 36,
+    ("lps.v1.Fix", "beacons_used"): MAX_BEACONS,
+    ("lps.v1.FusedFix", "covariance"): 9,
+}
+_TEXT_FIELDS = {"reason", "text", "last_error", "note", "description"}
+_BULK_TYPES = {"lps.v1.RawFrame", "lps.v1.CorrelationTraces"}
+# integer fields that size work to come (checked as values)
+_SIZES: dict[tuple[str, str], int] = {
+    ("lps.v1.RawFrame", "n_samples"): MAX_SAMPLES_PER_CHANNEL,
+    ("lps.v1.RawFrame", "n_channels"): MAX_CHANNELS,
+    ("lps.v1.CellConfig", "code_length"): MAX_CODE_LENGTH,
+}
+
+
+class LimitError(DecodeError):
+    """A decoded message exceeds a bound of :mod:`lps.bus.limits`."""
+
+
+def max_payload_bytes(type_name: str) -> int:
+    return MAX_BULK_BYTES + MAX_PAYLOAD_BYTES if type_name in _BULK_TYPES else MAX_PAYLOAD_BYTES
+
+
+def _limit(msg_name: str, fd: FieldDescriptor) -> int:
+    lim = _FIELDS.get((msg_name, fd.name))
+    if lim is not None:
+        return lim
+    if fd.type == FieldDescriptor.TYPE_MESSAGE and fd.message_type.GetOptions().map_entry:
+        return MAX_MAP_ENTRIES
+    if fd.is_repeated:
+        return MAX_REPEATED
+    if fd.type == FieldDescriptor.TYPE_STRING:
+        return MAX_TEXT_CHARS if fd.name in _TEXT_FIELDS else MAX_ID_CHARS
+    if fd.type == FieldDescriptor.TYPE_BYTES:
+        return MAX_PAYLOAD_BYTES
+    return 0
+
+
+def check(msg: Message, where: str = "") -> Message:
+    """Raise :class:`LimitError` if ``msg`` (recursively) exceeds a limit; return it otherwise."""
+    name = msg.DESCRIPTOR.full_name
+    where = where or name.rsplit(".", 1)[-1]
+    for fd, value in msg.ListFields():
+        path = f"{where}.{fd.name}"
+        lim = _limit(name, fd)
+        if fd.is_repeated or (fd.type == FieldDescriptor.TYPE_MESSAGE and fd.message_type.GetOptions().map_entry):
+            n = len(value)
+            if n > lim:
+                raise LimitError(f"{path} has {n} entries, more than the limit {lim} (lps.bus.limits)")
+            if fd.type == FieldDescriptor.TYPE_MESSAGE and not fd.message_type.GetOptions().map_entry:
+                for i, item in enumerate(value):
+                    check(item, f"{path}[{i}]")
+            elif fd.type == FieldDescriptor.TYPE_STRING:
+                smax = MAX_TEXT_CHARS if fd.name in _TEXT_FIELDS else MAX_ID_CHARS
+                for i, s in enumerate(value):
+                    if len(s) > smax:
+                        raise LimitError(f"{path}[{i}] has {len(s)} characters, more than the limit {smax}")
+        elif fd.type == FieldDescriptor.TYPE_MESSAGE:
+            check(value, path)
+        elif fd.type in (FieldDescriptor.TYPE_STRING, FieldDescriptor.TYPE_BYTES):
+            if len(value) > lim:
+                unit = "characters" if fd.type == FieldDescriptor.TYPE_STRING else "bytes"
+                raise LimitError(f"{path} has {len(value)} {unit}, more than the limit {lim} (lps.bus.limits)")
+        else:
+            smax = _SIZES.get((name, fd.name))
+            if smax is not None and not 0 <= value <= smax:
+                raise LimitError(f"{path} = {value} is outside [0, {smax}] (lps.bus.limits)")
+    return msg
