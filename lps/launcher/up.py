@@ -30,6 +30,7 @@ from lps.bus import keys
 from lps.bus.session import bus_security, free_tcp_port, loopback_endpoint, open_deployment_router
 from lps.bus.typed import TypedPublisher, decode_sample
 from lps.config import REPO_ROOT, load_deployment
+from lps.config_schema import require_valid
 from lps.errors import DecodeError, LpsError
 from lps.msg import pb
 
@@ -159,6 +160,7 @@ class Launcher:
         self.args = args
         self.config_path = Path(args.config).resolve() if args.config else None
         self.dep = load_deployment(self.config_path)
+        require_valid(self.dep)   # every table checked before anything starts (exit 2, one line per mistake)
         self.children: list[Child] = []
         self.tally = Tally()
         self.stop_requested = threading.Event()
