@@ -11,21 +11,24 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture
 def router():
-    """A zenoh router on a free loopback port; yields (session, endpoint). Subprocesses reach it
-    through LPS_ZENOH_CONNECT."""
+    """A plain zenoh router (no TLS, no access control) on a free loopback port; yields (session,
+    endpoint). Subprocesses reach it through LPS_ZENOH_CONNECT, with LPS_BUS_SECURITY=none (the
+    secured bus has its own tests: test_security.py, test_two_hosts.py)."""
     from lps.bus.session import free_tcp_port, loopback_endpoint, open_router
 
     endpoint = loopback_endpoint(free_tcp_port())
     session = open_router(listen=[endpoint])
-    old = os.environ.get("LPS_ZENOH_CONNECT")
+    old = {k: os.environ.get(k) for k in ("LPS_ZENOH_CONNECT", "LPS_BUS_SECURITY")}
     os.environ["LPS_ZENOH_CONNECT"] = endpoint
+    os.environ["LPS_BUS_SECURITY"] = "none"
     try:
         yield session, endpoint
     finally:
-        if old is None:
-            os.environ.pop("LPS_ZENOH_CONNECT", None)
-        else:
-            os.environ["LPS_ZENOH_CONNECT"] = old
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
         session.close()
 
 

@@ -93,18 +93,20 @@ def _malformed(session) -> list[tuple[str, bytes, str]]:
 @pytest.fixture(scope="module")
 def deployment(tmp_path_factory):
     out_dir = tmp_path_factory.mktemp("up")
-    endpoint = loopback_endpoint(free_tcp_port())
+    endpoint = loopback_endpoint(free_tcp_port(), tls=True)   # the bus is secured by default
+    creds = out_dir / "credentials"                            # lps up creates them on its first run
     log = open(out_dir / "launcher.log", "wb")
     proc = subprocess.Popen([sys.executable, "-m", "lps", "up", "--duration", str(DURATION_S), "--record",
                              str(out_dir), "--view", "save", "--listen", endpoint, "--summary-json",
-                             str(out_dir / "summary.json")], stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+                             str(out_dir / "summary.json")], stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
+                            env={**os.environ, "LPS_CREDENTIALS": str(creds)})
     facts: dict = {"dir": out_dir, "endpoint": endpoint}
     session = None
     try:
         deadline = time.monotonic() + 30
         while session is None and time.monotonic() < deadline:
             try:
-                session = open_peer(connect=[endpoint])
+                session = open_peer(connect=[endpoint], identity="operator.main", credentials=creds)
             except Exception:
                 time.sleep(0.5)
         services = [("recorder", "main"), ("viewer", "main"), ("beacon_control", "cell0"), ("pose", "rx0"),

@@ -182,7 +182,7 @@ def web_run(tmp_path_factory):
     log_path = tmp / "launcher.log"
     with open(log_path, "wb") as log:
         proc = subprocess.Popen([sys.executable, "-m", "lps", "up", "--config", str(config), "--duration",
-                                 str(DURATION_S), "--view", "web", "--listen", loopback_endpoint(bus_port),
+                                 str(DURATION_S), "--view", "web", "--listen", loopback_endpoint(bus_port, tls=True),
                                  "--record", str(tmp / "rec")],   # the MCAP and service logs into tmp
                                 stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
     facts: dict = {"web_port": web_port, "grpc_port": grpc_port, "bus_port": bus_port, "log_path": log_path}

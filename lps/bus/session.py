@@ -10,7 +10,8 @@ Security (on by default, ``[bus] security = "mtls"``): a service opens a zenoh *
 :mod:`lps.security.acl`) over TLS with its own certificate (:mod:`lps.security.pki`), the
 identity ``<service>.<instance>``; :func:`open_service_session` does it from the deployment. The
 credentials folder is ``$LPS_CREDENTIALS``, else ``[bus] credentials``, else ``credentials/`` at
-the repository root. ``[bus] security = "none"`` keeps the open, peer-to-peer bus.
+the repository root. ``[bus] security = "none"`` (or ``LPS_BUS_SECURITY=none`` in the environment, as
+the tests' plain router sets) keeps the open, peer-to-peer bus.
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ def bus_security(dep) -> BusSecurity:
     privacy = dep.table("privacy")
     env = os.environ.get("LPS_CREDENTIALS")
     cred = Path(env) if env else (dep.resolve(bus["credentials"]) if "credentials" in bus else DEFAULT_CREDENTIALS)
-    mode = str(bus.get("security", "mtls"))
+    mode = os.environ.get("LPS_BUS_SECURITY") or str(bus.get("security", "mtls"))   # env: test harnesses
     if mode not in SECURITY_MODES:
         raise ConfigError("bus.security", f"expected one of {', '.join(SECURITY_MODES)}, got {mode!r}")
     return BusSecurity(mode=mode, credentials=cred, host=str(bus.get("host", "main")),
@@ -167,6 +168,10 @@ def open_service_session(dep, service: str, instance: str) -> zenoh.Session:
     zc = dep.resolve(bus["zenoh_config"]) if bus.get("zenoh_config") else None
     sec = bus_security(dep)
     if not sec.enabled:
+        import logging
+
+        logging.getLogger("lps.bus").warning("%s/%s: bus security is off ([bus] security = \"none\"): no "
+                                             "authentication, no access control", service, instance)
         return open_peer(zc)
     from lps.security.pki import identity_name
 

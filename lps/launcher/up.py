@@ -118,7 +118,7 @@ class Tally:
             elif len(self.pending) < 5000:        # a source without truth (hardware) never scores
                 self.pending[k].append((name, pos))
 
-    def on_truth(self, msg: pb.GroundTruth) -> None:
+    def on_truth(self, msg: pb.GroundTruth, key: str | None = None) -> None:
         self._add_truth((msg.frame.receiver_id, msg.frame.frame_seq), msg)
 
     def on_fix(self, msg: pb.Fix, key: str | None = None) -> None:
