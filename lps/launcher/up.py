@@ -32,9 +32,10 @@ from pathlib import Path
 import numpy as np
 
 from lps.bus import keys
-from lps.bus.session import free_tcp_port, loopback_endpoint, open_router
+from lps.bus.session import bus_security, free_tcp_port, loopback_endpoint, open_deployment_router
 from lps.bus.typed import TypedPublisher, decode_sample
 from lps.config import REPO_ROOT, load_deployment
+from lps.config_schema import require_valid
 from lps.errors import DecodeError, LpsError
 from lps.msg import pb
 
@@ -132,6 +133,14 @@ class Tally:
     # the newest ServiceStatus of each service instance
     statuses: dict[tuple[str, str], pb.ServiceStatus] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    rejected: dict[str, int] = field(default_factory=lambda: defaultdict(int))   # NaN, foreign or misrouted
+    sources: set[str] | None = None   # header.source of the deployment's fix publishers (None: not checked)
+
+    def accepts(self, msg, key: str | None, expect_key: str | None) -> bool:
+        """A fix from one of this deployment's publishers, on the key it names; else it is rejected."""
+        if self.sources is not None and msg.header.source not in self.sources:
+            return False
+        return key is None or expect_key is None or key == expect_key
 
     # Truth and fixes meet on a key: (receiver_id, frame_seq) for receivers, ("target:<t>", frame_seq) for
     # centralized targets; whichever arrives second scores the pair.
@@ -145,41 +154,48 @@ class Tally:
                 for old in sorted(self.truth)[:1000]:
                     self.truth.pop(old, None)
 
-    def _add_fix(self, name: str, k, msg: pb.Fix) -> None:
+    def _add_fix(self, name: str, k, msg: pb.Fix, accepted: bool = True) -> None:
         with self.lock:
+            pos = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
+            if not accepted or (msg.status in (pb.FIX_OK, pb.FIX_AMBIGUOUS) and not np.all(np.isfinite(pos))):
+                self.rejected[name] += 1
+                return
             if msg.header.stamp_ns and msg.frame.acq_time_ns:
                 self.latency_ns[name].append(msg.header.stamp_ns - msg.frame.acq_time_ns)
-            if msg.status not in (pb.FIX_OK, pb.FIX_AMBIGUOUS):
+            if msg.status not in (pb.FIX_OK, pb.FIX_AMBIGUOUS):   # FIX_STATUS_UNSPECIFIED (an empty Fix) too
                 self.no_fix[name] += 1
                 return
             self.fixes[name] += 1
             self.fix_times.append(time.monotonic())
-            pos = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
             if k in self.truth:
                 self._score(name, pos, self.truth[k])
             elif len(self.pending) < 5000:        # a source without truth (hardware) never scores
                 self.pending[k].append((name, pos))
 
-    def on_truth(self, msg: pb.GroundTruth) -> None:
+    def on_truth(self, msg: pb.GroundTruth, key: str | None = None) -> None:
         self._add_truth((msg.frame.receiver_id, msg.frame.frame_seq), msg)
 
-    def on_fix(self, msg: pb.Fix) -> None:
-        self._add_fix(msg.method, (msg.frame.receiver_id, msg.frame.frame_seq), msg)
+    def on_fix(self, msg: pb.Fix, key: str | None = None) -> None:
+        ok = self.accepts(msg, key, keys.fix(msg.frame.receiver_id, msg.method) if key else None)
+        self._add_fix(msg.method, (msg.frame.receiver_id, msg.frame.frame_seq), msg, ok)
 
     def on_target_truth(self, target: str, msg: pb.GroundTruth) -> None:
         self._add_truth((f"target:{target}", msg.frame.frame_seq), msg)
 
-    def on_target_fix(self, msg: pb.Fix) -> None:
+    def on_target_fix(self, msg: pb.Fix, key: str | None = None) -> None:
         """A centralized target fix: counted, and scored against the target's truth, as ``<target>:<method>``."""
         target = msg.target_id or "target"
-        self._add_fix(f"{target}:{msg.method}", (f"target:{target}", msg.frame.frame_seq), msg)
+        ok = self.accepts(msg, key, keys.target_fix(target, msg.method) if key else None)
+        self._add_fix(f"{target}:{msg.method}", (f"target:{target}", msg.frame.frame_seq), msg, ok)
 
-    def on_fused(self, msg: pb.FusedFix) -> None:
+    def on_fused(self, msg: pb.FusedFix, key: str | None = None) -> None:
         """A fused fix counts as method ``fused`` (scored against its receiver's truth like a Fix)."""
         fix = pb.Fix(method="fused", status=msg.status)
         fix.frame.CopyFrom(msg.frame)
         fix.position_m.CopyFrom(msg.position_m)
-        self.on_fix(fix)
+        fix.header.source = msg.header.source
+        ok = self.accepts(fix, key, None)
+        self._add_fix("fused", (fix.frame.receiver_id, fix.frame.frame_seq), fix, ok)
 
     def on_status(self, msg: pb.ServiceStatus) -> None:
         with self.lock:
@@ -221,12 +237,15 @@ class Launcher:
         self.args = args
         self.config_path = Path(args.config).resolve() if args.config else None
         self.dep = load_deployment(self.config_path)
+        require_valid(self.dep)   # every table checked before anything starts (exit 2, one line per mistake)
         self.children: list[Child] = []
         self.tally = Tally()
         self.stop_requested = threading.Event()
         self.events: list[str] = []
         self.record_dir: Path | None = None
         self.session = None
+        self.tally.sources = {f"{s}/{i}" for s, i in self.dep.services
+                              if s in ("pose", "ultrasonic", "fusion", "centralized")}
 
     # ---- set-up --------------------------------------------------------------------------------
     def _env(self, endpoint: str) -> dict[str, str]:
@@ -250,8 +269,19 @@ class Launcher:
         print(line, file=sys.stderr, flush=True)
 
     def open_bus(self) -> str:
-        endpoint = self.args.listen or loopback_endpoint(free_tcp_port())
-        self.session = open_router(self.args.router_config, listen=[endpoint])
+        sec = bus_security(self.dep)
+        if sec.enabled:  # credentials on first run (README's one command); children find them by env
+            from lps.security import ensure_credentials
+
+            folder, created = ensure_credentials(self.dep)
+            os.environ["LPS_CREDENTIALS"] = str(folder)
+            self._say(f"bus secured: mTLS + access control, one identity per service (credentials {folder}"
+                      + (f"; created {len(created)}" if created else "") + ")")
+        else:
+            self._say("WARNING: bus security is OFF ([bus] security = \"none\"): any local process can read "
+                      "and forge every message")
+        endpoint = self.args.listen or (sec.listen[0] if sec.listen else loopback_endpoint(free_tcp_port(), sec.enabled))
+        self.session = open_deployment_router(self.dep, [endpoint], self.args.router_config)
         self.event_pub = TypedPublisher(self.session, keys.events("launcher", "main"), pb.Event, "launcher/main")
         for key, cls, handle in (("lps/v1/rx/*/truth", pb.GroundTruth, self.tally.on_truth),
                                  ("lps/v1/rx/*/fix/*", pb.Fix, self.tally.on_fix),
@@ -279,9 +309,10 @@ class Launcher:
         """A zenoh callback feeding the tally; what does not decode is not the launcher's to count."""
         def on_sample(sample) -> None:
             try:
-                handle(decode_sample(sample, cls).msg)
+                rec = decode_sample(sample, cls)
             except DecodeError:
-                pass
+                return
+            handle(rec.msg, rec.key)
         return on_sample
 
     def _wait_alive(self, child: Child, timeout_s: float) -> bool:
@@ -459,10 +490,11 @@ class Launcher:
                "hangs": {c.label: c.hangs for c in self.children if c.hangs},
                "methods": {}, "recordings": [], "rrd": []}
         with self.tally.lock:
-            for m in sorted(set(self.tally.fixes) | set(self.tally.no_fix)):
+            for m in sorted(set(self.tally.fixes) | set(self.tally.no_fix) | set(self.tally.rejected)):
                 errs = np.array(self.tally.errors_3d.get(m, []))
                 out["methods"][m] = {
                     "fixes": self.tally.fixes.get(m, 0), "no_fix": self.tally.no_fix.get(m, 0),
+                    "rejected": self.tally.rejected.get(m, 0),
                     "scored": int(errs.size),
                     "e3d_median_m": float(np.median(errs)) if errs.size else None,
                     "e3d_p90_m": float(np.percentile(errs, 90)) if errs.size else None,
@@ -547,7 +579,8 @@ class Launcher:
             med = f"{r['e3d_median_m'] * 100:.2f} cm" if r["e3d_median_m"] is not None else "n/a"
             p90 = f"{r['e3d_p90_m'] * 100:.2f} cm" if r["e3d_p90_m"] is not None else "n/a"
             mark = "  (primary)" if m == s.get("primary") else ""
-            print(f"  {m:<{width}} fixes {r['fixes']:>5}  no_fix {r['no_fix']:>4}  3D error median {med}  p90 {p90}{mark}")
+            rej = f"  rejected {r['rejected']}" if r.get("rejected") else ""
+            print(f"  {m:<{width}} fixes {r['fixes']:>5}  no_fix {r['no_fix']:>4}  3D error median {med}  p90 {p90}{mark}{rej}")
         if not s["methods"]:
             print("  no fixes were published")
         for m, r in s.get("latency_ms", {}).items():
