@@ -54,7 +54,9 @@ _POS = Field(float, gt=0.0)
 _NONNEG = Field(float, ge=0.0)
 
 SCHEMA: dict[str, dict[str, Field]] = {
-    "deployment": {"name": _S, "services": Field(list, items=str, nonempty=True, unique=True)},
+    "deployment": {"name": _S, "services": Field(list, items=str, nonempty=True, unique=True),
+                   "layout": Field(str, choices=("stage", "per-receiver")), "replicas": Field(dict),
+                   "realtime_depth": Field(int, ge=1)},
     "bus": {"zenoh_config": _S, "security": Field(str, choices=("mtls", "none")), "credentials": _S,
             "host": _S, "listen": Field(list, items=str, nonempty=True), "connect": Field(list, items=str),
             "remote_hosts": Field(list, items=str, unique=True)},
@@ -62,12 +64,14 @@ SCHEMA: dict[str, dict[str, Field]] = {
     "acquisition": {"source": Field(str, choices=("sim", "serial")), "port": _S, "baudrate": Field(int, gt=0),
                     "start_wait_s": _NONNEG, "max_frames": Field(int, gt=0)},
     "correlation": {"trace_rate_hz": _POS, "search_halfwidth": Field(int, gt=0), "min_snr_db": Field(float),
-                    "min_psr_db": Field(float), "ratio": Field(str), "lobe_halfwidth": Field(int, ge=0)},
+                    "min_psr_db": Field(float), "ratio": Field(str), "lobe_halfwidth": Field(int, ge=0),
+                    "mai": Field(str, choices=("joint", "none"))},
     "image_points": {"model": Field(str, choices=("auto", "linear", "nonlinear")), "calibration": _S,
                      "intrinsics": Field(dict)},
     "pose": {"methods": Field(list, items=str, nonempty=True, unique=True), "primary": _S, "h_ap_mm": _POS},
     "recorder": {"dir": _S, "prefix": _S, "rotate_mb": _POS, "rotate_s": _POS, "chunk_kb": Field(float, gt=0.0, le=1 << 20),
-                 "compression": Field(str, choices=("zstd", "lz4", "none"))},
+                 "compression": Field(str, choices=("zstd", "lz4", "none")), "raw_frames": _S,
+                 "max_message_kb": _POS, "flush_s": _POS, "queue_size": Field(int, gt=0)},
     "viewer": {"trace_rate_hz": _POS, "web_port": _port(), "grpc_port": _port(),
                "mode": Field(str, choices=("none", "save", "web", "spawn"))},
     "beacon_control": {"mode": Field(str, choices=("sim", "serial")), "controllers": Field(dict), "timeout_s": _POS},
@@ -195,7 +199,7 @@ def validate_deployment(dep) -> list[str]:
                                "(lps.config_schema.SNR_DB_RANGE)")
     for i, (svc, inst) in enumerate(services):
         if svc in RECEIVER_SERVICES and svc != "ultrasonic" and isinstance(receivers, dict) and receivers \
-                and inst not in receivers:
+                and inst not in receivers and not _is_stage_instance(dep, svc, inst):
             out.append(f"deployment.services[{i}]: {svc}/{inst}: no [receivers.{inst}] table")
     for table, key in (("bus", "zenoh_config"), ("image_points", "calibration")):
         t = data.get(table)
@@ -242,10 +246,20 @@ def validate_deployment(dep) -> list[str]:
     if cell is not None and simulated and isinstance(receivers, dict):
         from lps.acquisition.sim_source import SimulatedReceiver
 
-        for rid in [i for s, i in services if s == "acquisition" and i in receivers]:
+        served = [i for s, i in services if s == "acquisition"]
+        for rid in [r for r in receivers if r in served or any(_is_stage_instance(dep, "acquisition", i) for i in served)]:
             if isinstance(receivers[rid], dict):
                 out += _catch(lambda rid=rid: SimulatedReceiver.from_config(
                     receivers[rid], cell, receiver_id=rid, source=str(dep.path), targets=dep.table("targets")))
+    rec = data.get("recorder")
+    if isinstance(rec, dict) and "raw_frames" in rec:
+        from lps.recording.policy import parse_raw_frames
+
+        out += _catch(lambda: parse_raw_frames(rec["raw_frames"], source=str(dep.path)))
+    if isinstance(data.get("deployment"), dict):
+        from lps.config import RECEIVER_STAGES, stage_instances
+
+        out += _catch(lambda: [stage_instances(dep, st) for st in RECEIVER_STAGES])
     return list(dict.fromkeys(out))   # one line per mistake, in file order
 
 
@@ -264,3 +278,15 @@ def require_valid(dep) -> None:
     lines = validate_deployment(dep)
     if lines:
         raise DeploymentInvalid(dep.path, lines)
+
+
+def _is_stage_instance(dep, service: str, instance: str) -> bool:
+    """True for the instance of a stage process serving many receivers (``main``, ``r0``, ...)."""
+    from lps.config import RECEIVER_STAGES, stage_instances
+
+    if service not in RECEIVER_STAGES:
+        return False
+    try:
+        return instance in stage_instances(dep, service)
+    except Exception:   # a bad [deployment] table is reported on its own key
+        return False

@@ -197,7 +197,7 @@ class Tally:
         ok = self.accepts(fix, key, None)
         self._add_fix("fused", (fix.frame.receiver_id, fix.frame.frame_seq), fix, ok)
 
-    def on_status(self, msg: pb.ServiceStatus) -> None:
+    def on_status(self, msg: pb.ServiceStatus, key: str | None = None) -> None:
         with self.lock:
             self.statuses[(msg.service, msg.instance)] = msg
 

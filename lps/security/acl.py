@@ -42,17 +42,39 @@ class Grants:
     subscribe: set[str] = field(default_factory=set)
     answer: set[str] = field(default_factory=set)     # queryables it declares
     ask: set[str] = field(default_factory=set)        # keys it queries
+    watch: set[str] = field(default_factory=set)      # liveliness tokens it subscribes to / queries
 
 
 def _cell(dep) -> str:
     return str(dep.table("cell").get("id", "cell0"))
 
 
+# Stages that serve receivers: an instance named after a receiver serves that one; any other instance
+# (``main``, ``r0``, ...: the stage processes of lps.bus.service.Service.serve_receivers) is a replica that
+# rendezvous hashing may hand any receiver of the deployment, so it holds the grants of all of them.
+RECEIVER_STAGES = ("acquisition", "correlation", "image_points", "pose", "ultrasonic")
+
+
+def served_receivers(dep, service: str, instance: str) -> list[str]:
+    """The receivers whose keys ``service/instance`` may use."""
+    if service not in RECEIVER_STAGES:
+        return [instance]
+    receivers = list(dep.receivers)
+    return [instance] if instance in receivers or not receivers else receivers
+
+
 def service_grants(dep, service: str, instance: str) -> Grants:
     """The keys ``service/instance`` needs in deployment ``dep`` (beyond its status, events, token)."""
     g = Grants()
+    for rx in served_receivers(dep, service, instance):
+        _grants_for(g, dep, service, instance, rx)
+    if service in RECEIVER_STAGES:   # replicas watch each other's liveliness tokens (lps.bus.replicas)
+        g.watch.add(keys.alive(service, "*"))
+    return g
+
+
+def _grants_for(g: Grants, dep, service: str, instance: str, rx: str) -> None:
     cell = keys.cell_config(_cell(dep))
-    rx = instance
     if service in ("recorder", "viewer"):
         g.subscribe.add(ALL)
     elif service == "beacon_control":
@@ -91,7 +113,8 @@ def service_grants(dep, service: str, instance: str) -> Grants:
         raise ConfigError(f"deployment.services ({service})",
                           f"no access rules for service {service!r}: add them in lps/security/acl.py "
                           "(or run the bus without security: [bus] security = \"none\")")
-    return g
+
+
 
 
 def _rule(rid: str, messages: list[str], flows: list[str], key_exprs) -> dict:
@@ -127,6 +150,9 @@ def build_acl(dep, services: list[tuple[str, str]] | None = None, remote_hosts: 
         if g.answer:
             rs += [_rule(f"{ident}/answer-decl", ["declare_queryable", "reply"], ["ingress"], g.answer),
                    _rule(f"{ident}/answer-query", ["query"], ["egress"], g.answer)]
+        if g.watch:
+            rs += [_rule(f"{ident}/watch", ["declare_liveliness_subscriber", "liveliness_query"], ["ingress"],
+                         g.watch)]
         if g.ask:
             rs += [_rule(f"{ident}/ask", ["query"], ["ingress"], g.ask),
                    _rule(f"{ident}/ask-reply", ["reply"], ["egress"], g.ask)]
