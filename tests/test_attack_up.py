@@ -91,9 +91,9 @@ def attacked_run(tmp_path_factory):
         assert _wait(_open_observer, 60)
         sessions.append(observer)
         assert _wait(lambda: any(r.ok is not None for r in observer.liveliness().get(
-            keys.alive("acquisition", "rx0"), timeout=0.5)), 90), (out / "launcher.log").read_text()
+            keys.alive("acquisition", "main"), timeout=0.5)), 90), (out / "launcher.log").read_text()
         statuses = []
-        observer.declare_subscriber(keys.status("correlation", "rx0"),
+        observer.declare_subscriber(keys.status("correlation", "main"),
                                     lambda s: statuses.append((time.monotonic(), decode_sample(s, pb.ServiceStatus).msg)))
         time.sleep(2.0)
         # 1. no credentials
