@@ -207,11 +207,17 @@ def test_table_3_5_x_spread_within_factor_2(tables_3_3_3_5):
 
 
 @pytest.mark.slow
-def test_table_3_3_kasami_z_bias_5x_ls(tables_3_3_3_5):
-    k = tables_3_3_3_5["thesis-table-3.3"]["z"]["abs_mean_error_cm"]
-    ls = tables_3_3_3_5["thesis-table-3.5"]["z"]["abs_mean_error_cm"]
-    print(f"z |mean|: Kasami-1023 {k:.2f} cm, LS-1151 {ls:.2f} cm")
-    assert k >= 5 * ls
+def test_table_3_3_kasami_within_1_5x_of_ls_with_mai_cancelled(tables_3_3_3_5):
+    """The thesis' single-code reading left Kasami-1023's AoA z biased >= 5x LS-1151's (MAI; on main 9.8 vs
+    0.8 cm, reproduced with mai="none" in tests/test_mai.py). With the joint reading (the default) Kasami is
+    within 1.5x of LS: spreads and p90s directly, |mean| up to its Monte Carlo scatter (std / sqrt(n))."""
+    for noise in ("", "@noise-thesis"):
+        ka, ls = tables_3_3_3_5["thesis-table-3.3" + noise], tables_3_3_3_5["thesis-table-3.5" + noise]
+        print(noise or "quadrant", {c: (ka[c]["abs_mean_error_cm"], ls[c]["abs_mean_error_cm"]) for c in "xyz"})
+        for c in "xyz":
+            assert ka[c]["std_cm"] <= 1.5 * ls[c]["std_cm"] and ka[c]["p90_abs_cm"] <= 1.5 * ls[c]["p90_abs_cm"], c
+            scatter = 2 * ka[c]["std_cm"] / np.sqrt(40)           # the fixture's 40 trials per point
+            assert ka[c]["abs_mean_error_cm"] <= 1.5 * ls[c]["abs_mean_error_cm"] + scatter, c
 
 
 # --- Table 3.5 under the "sum" noise model (noise on v_sum only, lps.world.simulator) -------------------
@@ -266,10 +272,12 @@ def test_table_3_5_thesis_noise_spreads_within_factor_2(tables_3_3_3_5):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known deviation: under the thesis noise reading our AoA z is biased ~2 cm "
-                                       "(|mean| > 2 x 0.77 cm): the single-lag peak ratio of section 4.1 picks the lag "
-                                       "of largest |s_i|, noise included (ratio=\"lobe\" fixes it, lps.correlation.peaks); "
-                                       "see docs/reproduction.md")
+@pytest.mark.xfail(strict=False, reason="borderline: under the thesis noise reading our AoA z is biased ~1.4 cm "
+                                        "(bound 2 x 0.77 cm): the single-lag peak ratio of section 4.1 picks the lag of "
+                                        "largest |s_i|, noise included (ratio=\"lobe\" fixes it, lps.correlation.peaks). "
+                                        "With the single-code reading (mai=\"none\") it was ~2 cm: the LS beacons 1 chip "
+                                        "apart also leak their band-passed main lobes into each other, which the joint "
+                                        "reading cancels; see docs/reproduction.md")
 def test_table_3_5_thesis_noise_z_bias_within_factor_2(tables_3_3_3_5):
     tot = tables_3_3_3_5["thesis-table-3.5@noise-thesis"]
     assert tot["z"]["abs_mean_error_cm"] <= 2 * THESIS["table-3.5"]["total"][2]

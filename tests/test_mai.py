@@ -204,3 +204,24 @@ def test_kasami_at_50db_aoa_z_within_1_5x_of_ls():
           f"LS-1151 {z_ls.mean() * 100:.3f} cm")
     assert z_none.mean() > 0.02
     assert z_joint.mean() <= 1.5 * z_ls.mean() + 1e-4
+
+
+def test_scenario_estimator_mai_copies_every_variant_on_the_same_frames():
+    import tomllib
+    from pathlib import Path
+
+    from lps.evaluation.scenario import scenario_from_dict
+
+    raw = tomllib.loads((Path(__file__).resolve().parents[1] / "deploy/scenarios/thesis-table-3.5.toml").read_text())
+    raw["estimator"]["mai"] = ["joint", "none"]
+    s = scenario_from_dict(raw, name="t")
+    names = [v.name for v in s.variants]
+    assert s.mai == "joint" and names == ["", "noise-thesis", "ratio-lobe", "noise-thesis+ratio-lobe", "mai-none",
+                                          "noise-thesis+mai-none", "ratio-lobe+mai-none",
+                                          "noise-thesis+ratio-lobe+mai-none"]
+    assert [v.seed_of for v in s.variants[4:]] == [0, 1, 0, 1]        # the frames of the base noise variants
+    assert all(v.mai == "none" for v in s.variants[4:])
+    raw["estimator"]["mai"] = "sic"
+    with pytest.raises(ConfigError) as exc:
+        scenario_from_dict(raw, name="t")
+    assert exc.value.key == "estimator.mai"

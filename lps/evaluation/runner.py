@@ -113,7 +113,7 @@ def _stages(v: int):
         cell = scn.variants[v].cell
         intr_est = scn.receiver.estimator_intrinsics
         ratio = scn.variants[v].ratio or scn.ratio
-        st = (CorrelationStage(cell, ratio=ratio), ImagePointStage(intr_est, scn.receiver.image_model),
+        st = (CorrelationStage(cell, ratio=ratio, mai=scn.variants[v].mai or scn.mai), ImagePointStage(intr_est, scn.receiver.image_model),
               PoseStage(cell, scn.methods, h_ap_mm=intr_est.h_ap_mm))
         _STATE["stages"][v] = st
     return st

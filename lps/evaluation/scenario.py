@@ -58,6 +58,8 @@ A scenario is a TOML file (see ``deploy/scenarios/thesis-*.toml``)::
     ratio = "peak"                    # correlation ratios at the peak lag (thesis) or "lobe" (least squares
                                       # over the main lobe, lps.correlation.peaks); a list, e.g.
                                       # ["peak", "lobe"], copies every variant as "<variant>+ratio-lobe"
+    mai = "joint"                     # multiple-access interference cancelled (lps.correlation.peaks) or
+                                      # "none" (the thesis' single-code reading); a list copies as "+mai-none"
 
     [coverage]                        # kind = "coverage" only (lps.qada.coverage.max_receiver_height)
     cases = [{ name = "a", side_mm = 7.8, criterion = "centre_ray" }, ...]
@@ -121,6 +123,7 @@ class Variant:
     noise_model: str | None = None    # lps.world.simulator noise model; None: the receiver's first one
     snr_db: float | None = None       # None: the receiver's snr_db
     ratio: str | None = None          # lps.correlation.peaks ratio reading; None: the scenario's
+    mai: str | None = None            # lps.correlation.peaks MAI reading; None: the scenario's
     seed_of: int | None = None        # index of the variant whose seeds (frames) it reuses; None: its own
 
 
@@ -162,6 +165,7 @@ class Scenario:
     coverage: dict | None = None
     raw: dict = field(default_factory=dict)
     ratio: str = "peak"               # lps.correlation.peaks ratio reading ([estimator] ratio)
+    mai: str = "joint"                # lps.correlation.peaks MAI reading ([estimator] mai)
 
     def series(self, method: str, variant: Variant) -> str:
         """Result key of a method on a variant: ``aoa`` or ``aoa@kasami-255``."""
@@ -418,7 +422,7 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
         room=room, intrinsics=intr, assumed_intrinsics=assumed, frontend=frontend, patch_size_m=patch)
 
     est = _table(data, "estimator", source)
-    _unknown(est, {"beacon_sigma_m", "beacon_index", "ratio"}, "estimator", source)
+    _unknown(est, {"beacon_sigma_m", "beacon_index", "ratio", "mai"}, "estimator", source)
     from lps.correlation.peaks import RATIOS
 
     ratios = _choice_list(est.get("ratio", "peak"), "estimator.ratio", source, RATIOS, index_single=False)
@@ -430,6 +434,16 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
                                                 ratio=r, seed_of=i))
     if len({v.name for v in variants}) != len(variants):
         raise _err("estimator.ratio", "a variant name collides with a ratio variant name", source)
+    from lps.correlation.peaks import MAI
+
+    mais = _choice_list(est.get("mai", "joint"), "estimator.mai", source, MAI, index_single=False)
+    base = list(variants)
+    for m in mais[1:]:          # every variant again with the other MAI reading, on the same frames
+        for i, v in enumerate(base):
+            variants.append(dataclasses.replace(v, name=f"{v.name}+mai-{m}" if v.name else f"mai-{m}", mai=m,
+                                                seed_of=i if v.seed_of is None else v.seed_of))
+    if len({v.name for v in variants}) != len(variants):
+        raise _err("estimator.mai", "a variant name collides with an MAI variant name", source)
     sigma = float(_num(est.get("beacon_sigma_m", 0.0), "estimator.beacon_sigma_m", source, minimum=0.0))
     n_b = len(variants[0].cell.beacons)
     b_idx = int(_num(est.get("beacon_index", 0), "estimator.beacon_index", source, integer=True, minimum=0))
@@ -483,6 +497,7 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
     return Scenario(name=name, source=source or "", kind=kind, description=description, trials=trials, seed=seed,
                     methods=list(methods), thesis=thesis, variants=variants, receiver=receiver, points=points,
                     grid_shape=grid_shape, rotations_deg=rotations, beacon_sigma_m=sigma, beacon_index=b_idx, ratio=ratio,
+                    mai=mais[0],
                     coverage=coverage, raw=data)
 
 
