@@ -41,6 +41,7 @@ class CorrelationService(Service):
         self.options["ratio"] = check_ratio(take(t, "ratio", str, "peak", where="correlation"))
         self.options["lobe_halfwidth"] = take(t, "lobe_halfwidth", int, 2, where="correlation")
         self.options["mai"] = take(t, "mai", str, "joint", where="correlation")
+        self.options["frontend"] = (self.deployment.table("receivers").get(self.instance) or {}).get("frontend")
         self.stage = CorrelationStage(fetch_cell(self), **self.options)
         self.subscribe(keys.raw(self.instance), pb.RawFrame, self.on_raw)
         self.subscribe(keys.cell_config(cell_id(self)), pb.CellConfig, self.on_cell)
