@@ -483,7 +483,7 @@ class Crosstalk:
     def index(self, delta) -> np.ndarray:
         """Column of ``delta`` (array of ints) in ``X``/``W``; raises if outside the table."""
         j = np.asarray(delta, dtype=np.int64) - self._d0
-        if np.any(j < 0) or np.any(j >= self.delta.size):
+        if j.size and (j.min() < 0 or j.max() >= self.delta.size):
             raise ConfigError("crosstalk", f"lag difference outside the table [{self.delta[0]}, {self.delta[-1]}]")
         return j
 

@@ -245,33 +245,36 @@ def _joint_amplitudes(result: CorrelationResult, ct, idx: np.ndarray, present: n
     spc = result.samples_per_chip
     # emission lag of each present beacon: its peak minus the band-pass delay, refined to the integer
     # shift whose template shape fits s around the peak best (adjacent lags can nearly tie)
-    tau = np.empty(P.size, dtype=np.int64)
-    for j, k in enumerate(P):
-        cols = np.arange(max(idx[k] - (spc - 1), 0), min(idx[k] + spc, n))
-        sw = corr[0, k, cols]
-        base = int(lags[idx[k]]) - int(ct.peak_offset[k])
-        best = None
-        for c in (base - 1, base, base + 1):
-            x = ct.at(k, k, lags[cols] - c)
-            xx = float(x @ x)
-            res = float(sw @ sw) - (float(x @ sw) ** 2 / xx if xx > 0 else 0.0)
-            if best is None or res < best[0]:
-                best = (res, c)
-        tau[j] = best[1]
+    off = np.arange(-(spc - 1), spc)                                                   # the main lobe
+    cols = idx[P][:, None] + off[None, :]                                              # (P, 2 spc - 1)
+    inside = (cols >= 0) & (cols < n)
+    cols = np.clip(cols, 0, n - 1)
+    sw = np.where(inside, corr[0, P[:, None], cols], 0.0)
+    base = lags[idx[P]] - ct.peak_offset[P]
+    cand = base[:, None] + np.array([-1, 0, 1])[None, :]                               # (P, 3)
+    x = ct.at(P[:, None, None], P[:, None, None], lags[cols][:, None, :] - cand[:, :, None])   # (P, 3, lobe)
+    x = np.where(inside[:, None, :], x, 0.0)
+    xx = np.einsum("pcl,pcl->pc", x, x)
+    xs = np.einsum("pcl,pl->pc", x, sw)
+    fit = np.where(xx > 0.0, xs * xs / np.where(xx > 0.0, xx, 1.0), 0.0)                # residual = |s|² − fit
+    tau = cand[np.arange(P.size), np.argmax(fit, axis=1)]
     # one row per present beacon, at its detected peak: G a = z, per channel (a square system)
     G = ct.at(P[:, None], P[None, :], lags[idx[P]][:, None] - tau[None, :])            # (P, P)
     Z = corr[:, P, idx[P]].T                                                           # (P, 3)
     failed = {}
-    sv = np.linalg.svd(G, compute_uv=False)
-    if not sv[-1] > 1e-9 * sv[0]:
+    try:
+        B = np.linalg.inv(G)
+        separable = np.linalg.norm(G, 1) * np.linalg.norm(B, 1) < 1e9          # condition number (1-norm)
+    except np.linalg.LinAlgError:
+        separable = False
+    if not separable:
         for k in P:
             failed[k] = "MAI: the templates are not separable at these lags (singular cross-correlation matrix)"
         return _Joint({}, corr, np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((0, 3)),
                       np.zeros((3, 3)), failed)
-    A = np.linalg.solve(G, Z)                                                          # (P, 3)
+    A = B @ Z                                                                          # (P, 3)
     # covariance: a = B z with B = G^-1 and cov(z_i, z_j) = σ² W[i, j](τ̂_i − τ̂_j) / E_j (white-equivalent);
     # the cleaned peak of beacon k is G_kk a_k, so its variance over the single-code one is E_k G_kk² V_kk
-    B = np.linalg.inv(G)
     tl = lags[idx[P]]
     C = ct.at(P[:, None], P[None, :], tl[:, None] - tl[None, :], "W") / result.energy[P][None, :]
     C = 0.5 * (C + C.T)
@@ -287,16 +290,18 @@ def _joint_amplitudes(result: CorrelationResult, ct, idx: np.ndarray, present: n
     wgt = np.zeros(noise_lags.shape)
     np.divide(1.0, result.coverage, out=wgt, where=noise_lags)
     cnt = np.maximum(noise_lags.sum(axis=1), 1)
-    moments = np.zeros((P.size, 3))
-    for j, k in enumerate(P):
-        s_pk = clean[0, k, idx[k]]
-        px, py = (clean[1, k, idx[k]] / s_pk, clean[2, k, idx[k]] / s_pk) if s_pk > 0 else (0.0, 0.0)
-        er = e[1, k] - px * e[0, k]
-        et = e[2, k] - py * e[0, k]
-        moments[j] = [np.sum(wgt[k] * er * er) / cnt[k], np.sum(wgt[k] * et * et) / cnt[k],
-                      np.sum(wgt[k] * er * et) / cnt[k]]
-        if not s_pk > 0.0:
-            failed[k] = f"MAI: s of the beacon alone is not positive ({s_pk:.3g})"
+    s_pk = clean[0, P, idx[P]]
+    ok = s_pk > 0.0
+    safe = np.where(ok, s_pk, 1.0)
+    px = np.where(ok, clean[1, P, idx[P]] / safe, 0.0)
+    py = np.where(ok, clean[2, P, idx[P]] / safe, 0.0)
+    er = e[1, P] - px[:, None] * e[0, P]
+    et = e[2, P] - py[:, None] * e[0, P]
+    wp, cp = wgt[P], cnt[P]
+    moments = np.stack([np.sum(wp * er * er, axis=1) / cp, np.sum(wp * et * et, axis=1) / cp,
+                        np.sum(wp * er * et, axis=1) / cp], axis=1)
+    for j in np.flatnonzero(~ok):
+        failed[int(P[j])] = f"MAI: s of the beacon alone is not positive ({s_pk[j]:.3g})"
     scale = np.zeros(noise_lags.shape)
     np.sqrt(result.energy[:, None] / result.coverage, out=scale, where=noise_lags)
     z = (e * scale[None]).reshape(3, -1)
