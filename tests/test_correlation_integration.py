@@ -55,7 +55,8 @@ def _noise_free_errors(cell: CellConfig):
         acq = FrontEnd(fixed_gains=(gain, gain, gain)).acquire(q, n_preroll=PREROLL)
         raw = acq.to_raw_frame("rx", 0, 0)
         assert not raw.saturated.any()
-        peaks = detect(bank.correlate(raw.volts()), ids, saturated=raw.saturated)
+        # the thesis' single-code reading (Figs. 3.15-3.16); the joint reading is tests/test_mai.py's
+        peaks = detect(bank.correlate(raw.volts()), ids, saturated=raw.saturated, mai="none")
         assert all(p.detected for p in peaks), [p.reason for p in peaks]
         # the causal band-pass delays every channel alike by ~1 sample: same lag, same ratios
         assert np.all(np.abs(np.array([p.lag_samples for p in peaks]) - cell.expected_lags()) <= 2)

@@ -25,6 +25,7 @@ from lps.correlation import CorrelationBank, detect
 from lps.correlation.peaks import joint_amplitudes
 from lps.errors import ConfigError
 from lps.image_points import estimate_image_points
+from lps.msg import pb
 from lps.qada.geometry import Intrinsics
 from lps.world.simulator import OpticalWorld
 
@@ -190,7 +191,7 @@ def _aoa_z_errors(cell, mai, snr_db=50.0, points=((1.0, 1.0), (1.5, 1.5), (2.0, 
         for k in range(trials):
             raw, _ = rx.frame(k)
             (fix,) = pose.process(ips.process(corr.process(raw.to_proto())[0]))
-            assert fix.fix.status == 0, fix.fix.reason
+            assert fix.fix.status == pb.FIX_OK, fix.fix.reason
             dz.append(fix.fix.position_m.z - pos[2])
     return np.abs(np.array(dz))
 
