@@ -209,21 +209,38 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--full", action="store_true", help="the centralized scenarios with their own grids and trials")
     p.add_argument("--only", help="comma-separated step names (default: all)")
     p.add_argument("--heartbeat", type=float, default=30.0, help="seconds between progress lines while a step runs")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: write the report again from OUT/reproduce.json and the step folders")
     args = p.parse_args(argv)
     if args.jobs < 1:
         raise ConfigError("--jobs", f"must be >= 1, got {args.jobs}")
-    todo = steps(args.full, [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None)
     out = args.out.resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.monotonic()
-    rows = run_steps(todo, out, args.jobs, args.heartbeat)
-    total = time.monotonic() - t0
-    (out / "reproduce.json").write_text(json.dumps({"jobs": args.jobs, "wall_s": round(total, 1), "steps": rows},
-                                                   indent=1) + "\n")
+    if args.report_only:
+        try:
+            saved = json.loads((out / "reproduce.json").read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ConfigError(str(out / "reproduce.json"), f"no earlier run to report on ({exc})") from None
+        rows, total, load = saved["steps"], float(saved["wall_s"]), saved.get("load")
+        args.jobs = int(saved.get("jobs", args.jobs))
+    else:
+        todo = steps(args.full, [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None)
+        out.mkdir(parents=True, exist_ok=True)
+        t0 = time.monotonic()
+        rows = run_steps(todo, out, args.jobs, args.heartbeat)
+        total = time.monotonic() - t0
+        load = list(os.getloadavg())
+        (out / "reproduce.json").write_text(json.dumps({"jobs": args.jobs, "wall_s": round(total, 1), "load": load,
+                                                       "steps": rows}, indent=1) + "\n")
     from lps.evaluation.report import render_report
 
     dirs = [out / r["step"] for r in rows if r["rc"] == 0]
-    text = render_report(dirs) + "\n" + timing_section(rows, args.jobs, total, os.getloadavg())
+    head, _, body = render_report(dirs).partition("\n")
+    over = ", ".join(f"{k} {' '.join(v)}" for k, v in OVERRIDES.items())
+    text = (f"{head}\n\nRegenerate with `bash deploy/reproduce.sh OUT --update-docs` (lps/evaluation/reproduce.py): every "
+            f"deploy/scenarios/thesis-*.toml of chapters 3-6 with its own trial count, except {over} (the thesis' "
+            "10 cm grids cost an hour of CPU: ours carry the bootstrap standard error of each p90); what the run cost "
+            "is in the last section.\n" + body + "\n"
+            + timing_section(rows, args.jobs, total, tuple(load) if load else None))
     (out / "reproduction.md").write_text(text)
     print(f"wrote {out / 'reproduction.md'} ({len(dirs)} of {len(rows)} steps; {total:.0f} s wall)", file=sys.stderr)
     if args.update_docs:
