@@ -63,8 +63,9 @@ WHY_CH56 = {
         "thesis' '10 dB in the output signals of each QADA' with our SNR definition gives about 9 um of image-point "
         "noise per LED and centimetres of error at 3.4 m over a 20 cm baseline, while its millimetre figures imply "
         "0.05-0.1 um. The thesis starts the NLSE and the EKF from a random point in the area; ours start from the "
-        "LSE / ray triangulation (lps.centralized.nlse.initial_positions), so a wrong local minimum - probably the "
-        "thesis' decimetre NLSE tail of Fig. 5.9 - does not occur here."),
+        "LSE / ray triangulation (lps.centralized.nlse.initial_positions), so they do not start in a wrong basin; a "
+        "random start can, which is one possible source (not verified) of the thesis' centimetre NLSE errors of "
+        "Fig. 5.9 against its sub-millimetre EKF."),
     "fusion": (
         "The thesis' values are experimental (a robot in the room, a total station as ground truth); ours simulate "
         "the chain with the error budget its scenario file explains: a bound we meet says the fusion is no worse "
