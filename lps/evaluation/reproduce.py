@@ -186,7 +186,8 @@ def run_steps(todo: list[Step], out: Path, jobs: int, heartbeat_s: float = 30.0,
     return rows
 
 
-def timing_section(rows: list[dict], jobs: int, total_wall_s: float, load: tuple | None = None) -> str:
+def timing_section(rows: list[dict], jobs: int, total_wall_s: float, load: tuple | None = None,
+                   note: str = "") -> str:
     """Markdown: what the set cost, per step (appended to the report)."""
     cpu = sum(r["cpu_s"] for r in rows)
     L = ["## This reproduction's run", "",
@@ -194,7 +195,7 @@ def timing_section(rows: list[dict], jobs: int, total_wall_s: float, load: tuple
          f"CPU (every process, workers included)" + (f"; load average at the end {load[0]:.1f} / {load[1]:.1f} / "
                                                        f"{load[2]:.1f} (1 / 5 / 15 min)" if load else "") + ". "
          "CPU seconds do not depend on what else the machine runs; on an idle machine with N cores the wall time is "
-         "about CPU / N plus a few seconds per step.", "",
+         "about CPU / N plus a few seconds per step." + (f" {note}" if note else ""), "",
          "| step | wall (s) | CPU (s) | exit |", "|---|---|---|---|"]
     L += [f"| {r['step']} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} | {r['rc']} |" for r in rows]
     L += [f"| **all** | **{total_wall_s:.0f}** | **{cpu:.0f}** | |", ""]
@@ -220,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
             saved = json.loads((out / "reproduce.json").read_text())
         except (OSError, json.JSONDecodeError) as exc:
             raise ConfigError(str(out / "reproduce.json"), f"no earlier run to report on ({exc})") from None
-        rows, total, load = saved["steps"], float(saved["wall_s"]), saved.get("load")
+        rows, total, load, note = saved["steps"], float(saved["wall_s"]), saved.get("load"), saved.get("note", "")
         args.jobs = int(saved.get("jobs", args.jobs))
     else:
         todo = steps(args.full, [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None)
@@ -228,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.monotonic()
         rows = run_steps(todo, out, args.jobs, args.heartbeat)
         total = time.monotonic() - t0
-        load = list(os.getloadavg())
+        load, note = list(os.getloadavg()), ""
         (out / "reproduce.json").write_text(json.dumps({"jobs": args.jobs, "wall_s": round(total, 1), "load": load,
                                                        "steps": rows}, indent=1) + "\n")
     from lps.evaluation.report import render_report
@@ -240,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
             f"deploy/scenarios/thesis-*.toml of chapters 3-6 with its own trial count, except {over} (the thesis' "
             "10 cm grids cost an hour of CPU: ours carry the bootstrap standard error of each p90); what the run cost "
             "is in the last section.\n" + body + "\n"
-            + timing_section(rows, args.jobs, total, tuple(load) if load else None))
+            + timing_section(rows, args.jobs, total, tuple(load) if load else None, note))
     (out / "reproduction.md").write_text(text)
     print(f"wrote {out / 'reproduction.md'} ({len(dirs)} of {len(rows)} steps; {total:.0f} s wall)", file=sys.stderr)
     if args.update_docs:
