@@ -143,7 +143,10 @@ def _children_cpu_s() -> float:
 
 def run_steps(todo: list[Step], out: Path, jobs: int, heartbeat_s: float = 30.0, stream=None,
               default_pace: float | None = None) -> list[dict]:
-    """Run the steps in order (each a subprocess); returns per step its command, wall and CPU seconds, status."""
+    """Run the steps in order (each a subprocess); returns per step its command, wall and CPU seconds, status.
+
+    ``OUT/reproduce.json`` is rewritten after every step (``"complete": false`` until the end), so an
+    interrupted set keeps the record of what it ran."""
     stream = stream or sys.stderr
     # before anything finished: reference costs are CPU seconds, the machine runs `jobs` of them at a time
     pace0 = default_pace if default_pace is not None else 1.0 / max(1, min(jobs, os.cpu_count() or 1))
@@ -180,6 +183,8 @@ def run_steps(todo: list[Step], out: Path, jobs: int, heartbeat_s: float = 30.0,
         eta.finish(k, wall)
         rows.append({"step": step.name, "scenario": step.scenario, "command": " ".join(argv[1:]), "rc": rc,
                      "wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "reference_cpu_s": step.cost_s})
+        (out / "reproduce.json").write_text(json.dumps({"jobs": jobs, "wall_s": round(time.monotonic() - t_start, 1),
+                                                       "complete": False, "steps": rows}, indent=1) + "\n")
         say(f"[{k + 1}/{n}] {step.name}: {'done' if rc == 0 else f'FAILED (exit {rc}, see {log})'} in "
             f"{wall:.0f} s wall, {cpu:.0f} s CPU; elapsed {_fmt_s(time.monotonic() - t_start)}, "
             f"ETA {_fmt_s(eta.remaining_s(k + 1, 0.0, pace0) if k + 1 < n else 0.0)}")
@@ -231,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
         total = time.monotonic() - t0
         load, note = list(os.getloadavg()), ""
         (out / "reproduce.json").write_text(json.dumps({"jobs": args.jobs, "wall_s": round(total, 1), "load": load,
-                                                       "steps": rows}, indent=1) + "\n")
+                                                       "complete": True, "steps": rows}, indent=1) + "\n")
     from lps.evaluation.report import render_report
 
     dirs = [out / r["step"] for r in rows if r["rc"] == 0]
