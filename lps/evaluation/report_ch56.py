@@ -156,12 +156,23 @@ def _section_centralized(key: str, th: dict, metrics: dict, run: dict, d: Path) 
         L += [f"Thesis: {text}. Ours: largest p90 {_mm(worst)} mm — {'reproduced' if ok else 'not reproduced'}.", ""]
     if "best" in th:
         text, best = th["best"]
-        score = {s: max(_p90(r, c) or float("inf") for c in "xyz") for s, r in results.items()}
+        score, err = {}, {}
+        for s, r in results.items():
+            c = max("xyz", key=lambda c: _p90(r, c) or float("inf"))
+            score[s], err[s] = _p90(r, c) or float("inf"), (r.get("p90_se_cm") or {}).get(c) or 0.0
         winner = min(score, key=score.get)
-        ok = winner == best
-        diffs.append(not ok)
-        L += [f"Thesis: {text}. Ours (largest of the x/y/z p90s): best {winner} — "
-              f"{'reproduced' if ok else 'not reproduced'}.", ""]
+        ties = [s for s in score if s != best and abs(score[s] - score.get(best, float("inf")))
+                <= 2.0 * (err[s] ** 2 + err.get(best, 0.0) ** 2) ** 0.5]
+        if winner == best:
+            verdict = "reproduced"
+        elif winner in ties:
+            verdict = f"partly: {best} ties with {', '.join(ties)} (within two standard errors)"
+        else:
+            verdict = "not reproduced"
+        diffs.append(winner != best)
+        L += [f"Thesis: {text}. Ours (largest of the x/y/z p90s): "
+              + ", ".join(f"{s} {_mm(v)} mm" for s, v in sorted(score.items(), key=lambda x: x[1]))
+              + f" — {verdict}.", ""]
     if key == "fig-5.6":
         L += _fig_5_6_checks(results, diffs)
     L += ["Why: " + (WHY_CH56["centralized"] if any(diffs) else "within tolerance."), ""]
