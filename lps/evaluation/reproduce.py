@@ -60,24 +60,24 @@ OVERRIDES = {
 
 # short ones first: the ETA is calibrated on them
 STEPS = [
-    Step("thesis-fig-4.6", "thesis-fig-4.6.toml", cost_s=4),
-    Step("thesis-table-3.2", "thesis-table-3.2.toml", cost_s=12),
-    Step("thesis-table-3.4", "thesis-table-3.4.toml", cost_s=12),
-    Step("thesis-table-3.3", "thesis-table-3.3.toml", cost_s=20),
-    Step("thesis-table-3.5", "thesis-table-3.5.toml", cost_s=40),
-    Step("thesis-fig-3.10", "thesis-fig-3.10.toml", cost_s=22),
-    Step("thesis-fig-3.13", "thesis-fig-3.13.toml", cost_s=15),
-    Step("thesis-fig-3.14", "thesis-fig-3.14.toml", cost_s=17),
-    Step("thesis-fig-4.20", "thesis-fig-4.20.toml", cost_s=27),
-    Step("thesis-fig-4.22", "thesis-fig-4.22.toml", cost_s=19),
-    Step("thesis-sec-6.2.2", "thesis-sec-6.2.2.toml", cost_s=20),
-    Step("thesis-sec-6.2.2-calibration", "thesis-sec-6.2.2.toml", command="calibrate", cost_s=12),
-    Step("thesis-fig-6.27", "thesis-fig-6.27.toml", cost_s=14),
-    Step("thesis-fig-6.26", "thesis-fig-6.26.toml", cost_s=20),
-    Step("thesis-fig-4.31", "thesis-fig-4.31.toml", cost_s=55),
-    Step("thesis-fig-4.26-snr", "thesis-fig-4.26-snr.toml", cost_s=75),
+    Step("thesis-fig-4.6", "thesis-fig-4.6.toml", cost_s=10),
+    Step("thesis-table-3.2", "thesis-table-3.2.toml", cost_s=26),
+    Step("thesis-table-3.4", "thesis-table-3.4.toml", cost_s=26),
+    Step("thesis-table-3.3", "thesis-table-3.3.toml", cost_s=43),
+    Step("thesis-table-3.5", "thesis-table-3.5.toml", cost_s=80),
+    Step("thesis-fig-3.10", "thesis-fig-3.10.toml", cost_s=41),
+    Step("thesis-fig-3.13", "thesis-fig-3.13.toml", cost_s=28),
+    Step("thesis-fig-3.14", "thesis-fig-3.14.toml", cost_s=28),
+    Step("thesis-fig-4.20", "thesis-fig-4.20.toml", cost_s=38),
+    Step("thesis-fig-4.22", "thesis-fig-4.22.toml", cost_s=31),
+    Step("thesis-sec-6.2.2", "thesis-sec-6.2.2.toml", cost_s=13),
+    Step("thesis-sec-6.2.2-calibration", "thesis-sec-6.2.2.toml", command="calibrate", cost_s=15),
+    Step("thesis-fig-6.27", "thesis-fig-6.27.toml", cost_s=20),
+    Step("thesis-fig-6.26", "thesis-fig-6.26.toml", cost_s=22),
+    Step("thesis-fig-4.31", "thesis-fig-4.31.toml", cost_s=85),
+    Step("thesis-fig-4.26-snr", "thesis-fig-4.26-snr.toml", cost_s=104),
     Step("thesis-fig-4.26", "thesis-fig-4.26.toml", cost_s=150),
-    Step("thesis-fig-5.9", "thesis-fig-5.9.toml", cost_s=200),
+    Step("thesis-fig-5.9", "thesis-fig-5.9.toml", cost_s=197),
     Step("thesis-fig-5.8", "thesis-fig-5.8.toml", cost_s=320),
     Step("thesis-fig-5.6", "thesis-fig-5.6.toml", cost_s=480),
 ]
@@ -143,7 +143,10 @@ def _children_cpu_s() -> float:
 
 def run_steps(todo: list[Step], out: Path, jobs: int, heartbeat_s: float = 30.0, stream=None,
               default_pace: float | None = None) -> list[dict]:
-    """Run the steps in order (each a subprocess); returns per step its command, wall and CPU seconds, status."""
+    """Run the steps in order (each a subprocess); returns per step its command, wall and CPU seconds, status.
+
+    ``OUT/reproduce.json`` is rewritten after every step (``"complete": false`` until the end), so an
+    interrupted set keeps the record of what it ran."""
     stream = stream or sys.stderr
     # before anything finished: reference costs are CPU seconds, the machine runs `jobs` of them at a time
     pace0 = default_pace if default_pace is not None else 1.0 / max(1, min(jobs, os.cpu_count() or 1))
@@ -180,13 +183,16 @@ def run_steps(todo: list[Step], out: Path, jobs: int, heartbeat_s: float = 30.0,
         eta.finish(k, wall)
         rows.append({"step": step.name, "scenario": step.scenario, "command": " ".join(argv[1:]), "rc": rc,
                      "wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "reference_cpu_s": step.cost_s})
+        (out / "reproduce.json").write_text(json.dumps({"jobs": jobs, "wall_s": round(time.monotonic() - t_start, 1),
+                                                       "complete": False, "steps": rows}, indent=1) + "\n")
         say(f"[{k + 1}/{n}] {step.name}: {'done' if rc == 0 else f'FAILED (exit {rc}, see {log})'} in "
             f"{wall:.0f} s wall, {cpu:.0f} s CPU; elapsed {_fmt_s(time.monotonic() - t_start)}, "
             f"ETA {_fmt_s(eta.remaining_s(k + 1, 0.0, pace0) if k + 1 < n else 0.0)}")
     return rows
 
 
-def timing_section(rows: list[dict], jobs: int, total_wall_s: float, load: tuple | None = None) -> str:
+def timing_section(rows: list[dict], jobs: int, total_wall_s: float, load: tuple | None = None,
+                   note: str = "") -> str:
     """Markdown: what the set cost, per step (appended to the report)."""
     cpu = sum(r["cpu_s"] for r in rows)
     L = ["## This reproduction's run", "",
@@ -194,7 +200,7 @@ def timing_section(rows: list[dict], jobs: int, total_wall_s: float, load: tuple
          f"CPU (every process, workers included)" + (f"; load average at the end {load[0]:.1f} / {load[1]:.1f} / "
                                                        f"{load[2]:.1f} (1 / 5 / 15 min)" if load else "") + ". "
          "CPU seconds do not depend on what else the machine runs; on an idle machine with N cores the wall time is "
-         "about CPU / N plus a few seconds per step.", "",
+         "about CPU / N plus a few seconds per step." + (f" {note}" if note else ""), "",
          "| step | wall (s) | CPU (s) | exit |", "|---|---|---|---|"]
     L += [f"| {r['step']} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} | {r['rc']} |" for r in rows]
     L += [f"| **all** | **{total_wall_s:.0f}** | **{cpu:.0f}** | |", ""]
@@ -209,21 +215,38 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--full", action="store_true", help="the centralized scenarios with their own grids and trials")
     p.add_argument("--only", help="comma-separated step names (default: all)")
     p.add_argument("--heartbeat", type=float, default=30.0, help="seconds between progress lines while a step runs")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: write the report again from OUT/reproduce.json and the step folders")
     args = p.parse_args(argv)
     if args.jobs < 1:
         raise ConfigError("--jobs", f"must be >= 1, got {args.jobs}")
-    todo = steps(args.full, [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None)
     out = args.out.resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.monotonic()
-    rows = run_steps(todo, out, args.jobs, args.heartbeat)
-    total = time.monotonic() - t0
-    (out / "reproduce.json").write_text(json.dumps({"jobs": args.jobs, "wall_s": round(total, 1), "steps": rows},
-                                                   indent=1) + "\n")
+    if args.report_only:
+        try:
+            saved = json.loads((out / "reproduce.json").read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ConfigError(str(out / "reproduce.json"), f"no earlier run to report on ({exc})") from None
+        rows, total, load, note = saved["steps"], float(saved["wall_s"]), saved.get("load"), saved.get("note", "")
+        args.jobs = int(saved.get("jobs", args.jobs))
+    else:
+        todo = steps(args.full, [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None)
+        out.mkdir(parents=True, exist_ok=True)
+        t0 = time.monotonic()
+        rows = run_steps(todo, out, args.jobs, args.heartbeat)
+        total = time.monotonic() - t0
+        load, note = list(os.getloadavg()), ""
+        (out / "reproduce.json").write_text(json.dumps({"jobs": args.jobs, "wall_s": round(total, 1), "load": load,
+                                                       "complete": True, "steps": rows}, indent=1) + "\n")
     from lps.evaluation.report import render_report
 
     dirs = [out / r["step"] for r in rows if r["rc"] == 0]
-    text = render_report(dirs) + "\n" + timing_section(rows, args.jobs, total, os.getloadavg())
+    head, _, body = render_report(dirs).partition("\n")
+    over = ", ".join(f"{k} {' '.join(v)}" for k, v in OVERRIDES.items())
+    text = (f"{head}\n\nRegenerate with `bash deploy/reproduce.sh OUT --update-docs` (lps/evaluation/reproduce.py): every "
+            f"deploy/scenarios/thesis-*.toml of chapters 3-6 with its own trial count, except {over} (the thesis' "
+            "10 cm grids cost an hour of CPU: ours carry the bootstrap standard error of each p90); what the run cost "
+            "is in the last section.\n" + body + "\n"
+            + timing_section(rows, args.jobs, total, tuple(load) if load else None, note))
     (out / "reproduction.md").write_text(text)
     print(f"wrote {out / 'reproduction.md'} ({len(dirs)} of {len(rows)} steps; {total:.0f} s wall)", file=sys.stderr)
     if args.update_docs:
