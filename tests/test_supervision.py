@@ -158,7 +158,9 @@ def test_restart_backoff_is_exponential_with_a_cap(router, tmp_path):
     assert all(g >= 0.5 for g in gaps)
     assert gaps[1] > 1.6 * gaps[0] - 0.2                   # doubling (process start time adds to each)
     assert max(gaps) < 2.0 + 1.5                           # capped at 2 s (+ the run of the process)
-    assert re.search(r"restart #1 in 0\.5 s \(backoff 0\.5 s doubling per quick failure, cap 2 s\)", lines[0])
+    assert re.search(r"exited with code 3; restarting in 0\.5 s \(restart #1, after [\d.]+ s up; backoff 0\.5 s "
+                     r"doubling per quick failure, cap 2 s\)", lines[0]), lines[0]
+    assert "restarting in 1.0 s (restart #2" in lines[1] and "restarting in 2.0 s (restart #3" in lines[2]
 
 
 def test_sigterm_ends_a_service_whose_handler_is_busy(router, tmp_path):

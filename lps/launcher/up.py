@@ -338,9 +338,9 @@ class Launcher:
                 child.restarts += 1
                 delay = child.backoff_s(a.backoff, a.backoff_cap)
                 child.restart_at = now + delay
-                self._warn(f"service {child.label} (pid {child.proc.pid}) exited with code {code} after {ran_s:.1f} s; "
-                           f"restart #{child.restarts} in {delay:.1f} s (backoff {a.backoff:g} s doubling per quick "
-                           f"failure, cap {a.backoff_cap:g} s)")
+                self._warn(f"service {child.label} (pid {child.proc.pid}) exited with code {code}; restarting in "
+                           f"{delay:.1f} s (restart #{child.restarts}, after {ran_s:.1f} s up; backoff {a.backoff:g} s "
+                           f"doubling per quick failure, cap {a.backoff_cap:g} s)")
                 continue
             hb = child.last_status_s
             if a.watchdog > 0 and hb is not None and now - hb > a.watchdog:
