@@ -19,6 +19,7 @@ Counters in ``ServiceStatus``: ``error_counts`` ``dropped`` and ``oversize`` (an
 from __future__ import annotations
 
 import os
+import queue
 import time
 
 from lps.bus import keys
@@ -59,6 +60,30 @@ class RecorderService(Service):
 
     def _enqueue_raw(self, sample) -> None:
         self._fair.put_nowait((sample, None, None))
+
+    TAKE_MAX = 256                # items per wake-up of a batch-taking loop (status and ticks stay regular)
+
+    def _take(self, timeout_s: float) -> list:
+        """For a service loop that takes its items in batches (``items = self._take(timeout)``, items
+        ``[sample, msg_cls, handler, live, batch]``, a ``_STOP`` sample ends the loop): up to ``TAKE_MAX``
+        items from the fair queue, in its round-robin order. A loop that takes ``self._queue.get`` one at
+        a time gets the same queue through ``self._queue``."""
+        out = []
+        try:
+            item = self._fair.get(timeout=max(0.0, timeout_s))
+        except queue.Empty:
+            item = None
+        while item is not None:
+            out.append([item, None, None, True, False] if item is _STOP else [item[0], None, None, True, False])
+            if item is _STOP or len(out) >= self.TAKE_MAX:
+                break
+            try:
+                item = self._fair.get_nowait()
+            except queue.Empty:
+                item = None
+        if self._stop.is_set() and not (out and out[-1][0] is _STOP):
+            out.append([_STOP, None, None, True, False])
+        return out
 
     def tick(self, now_s: float) -> None:
         self.recorder.flush_if_due()

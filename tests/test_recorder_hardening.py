@@ -221,3 +221,27 @@ def test_fair_queue_takes_topics_round_robin_and_drops_from_the_longest():
     out = [q.get_nowait() for _ in range(q.qsize())]
     assert out[:3] == [("flood", 1), ("a", 0), ("b", 0)]
     assert out[3:] == [("flood", 2), ("flood", 3), ("flood", 4)]
+
+
+def test_recorder_take_serves_a_batch_taking_loop(tmp_path):
+    """The recorder's intake also feeds a loop that takes items in batches (Service._take): fair order,
+    at most TAKE_MAX per wake-up, and a stop request ends it."""
+    from lps.bus.service import _STOP
+    from lps.config import load_deployment
+    from services.recorder import RecorderService
+
+    class _Key:
+        def __init__(self, k):
+            self.key_expr = k
+
+    svc = RecorderService(load_deployment(_config(tmp_path)), "main")
+    svc._fair = FairQueue(1000, lambda it: "" if it is _STOP else it[0].key_expr)
+    for i in range(300):
+        svc._fair.put_nowait((_Key("flood"), None, None))
+    svc._fair.put_nowait((_Key("genuine"), None, None))
+    first = svc._take(0.1)
+    assert len(first) == RecorderService.TAKE_MAX and all(len(it) == 5 for it in first)
+    assert [it[0].key_expr for it in first[:2]] == ["flood", "genuine"]     # round-robin: not behind the flood
+    svc.stop()
+    rest = svc._take(0.1)
+    assert rest[-1][0] is _STOP and len(rest) == 300 + 1 - RecorderService.TAKE_MAX + 1
