@@ -41,7 +41,7 @@ def test_noise_free_frames_equal_the_reference_path(cell, world):
         assert np.mean(ra.samples != rb.samples) < 1e-4
         np.testing.assert_array_equal(ra.gains, rb.gains)
         np.testing.assert_array_equal(ta.visible, tb.visible)
-        np.testing.assert_allclose(ta.image_points_mm, tb.image_points_mm)
+        np.testing.assert_allclose(ta.image_points_mm, tb.image_points_mm, rtol=1e-12, atol=1e-12)
 
 
 def test_back_to_back_noise_free_frames_equal_the_reference_path():
@@ -121,3 +121,28 @@ def test_common_mode_models_draw_the_reference_noise(cell, model):
         assert np.abs(a.samples.astype(int) - b.samples.astype(int)).max() <= 1
         assert np.mean(a.samples != b.samples) < 1e-3
         np.testing.assert_array_equal(a.gains, b.gains)
+
+
+@pytest.mark.parametrize("led_cone", ["hemisphere", "beam"])
+def test_vectorised_geometry_equals_the_per_receiver_one(cell, led_cone):
+    """beacon_signals_many (line of sight: one vectorised pass over the receivers) gives each receiver's
+    OpticalWorld._beacon_signals, tilted, off the photodiode and upside down included."""
+    from lps.conventions import rotation_from_euler
+    from lps.world.simulator import OpticalWorld, beacon_signals_many
+
+    rng = np.random.default_rng(4)
+    n = 40
+    worlds = [OpticalWorld(cell, reflections=False, led_cone=led_cone) for _ in range(n)]
+    t = np.column_stack([rng.uniform(-1, 3, n), rng.uniform(-1, 3, n), rng.uniform(0, 2, n)])
+    R = [rotation_from_euler(*rng.normal(0, 0.6, 3)) for _ in range(n)]
+    R[0] = rotation_from_euler(np.pi, 0.0, 0.0)                          # looking down: nothing in front
+    many = beacon_signals_many(worlds, t, R)
+    ref = OpticalWorld(cell, reflections=False, led_cone=led_cone)
+    n_vis = 0
+    for sig, ti, Ri in zip(many, t, R):
+        one = ref._beacon_signals(ti, Ri)
+        for f in ("los_v", "reflected_v", "image_points_mm", "in_front", "visible", "los_gain", "spot_centres_mm"):
+            np.testing.assert_allclose(getattr(sig, f), getattr(one, f), rtol=1e-12, atol=1e-15, err_msg=f)
+        assert sig.dc_current_a == pytest.approx(one.dc_current_a, rel=1e-12)
+        n_vis += int(one.visible.sum())
+    assert 0 < n_vis < 4 * n                                             # both cases occur

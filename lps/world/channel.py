@@ -92,7 +92,7 @@ def los_gain(led_m, led_axis, m, rx_m, rx_axis, area_m2: float, beam_angle_deg=N
         LED positions (m) and boresights (world).
     m : (K,)
         Lambertian orders.
-    rx_m, rx_axis : (3,)
+    rx_m, rx_axis : (3,), or (R, 3) for R receivers at once
         Receiver position and boresight Z_r (world).
     area_m2 : float
         Collecting area (the QADA aperture, l²).
@@ -101,17 +101,20 @@ def los_gain(led_m, led_axis, m, rx_m, rx_axis, area_m2: float, beam_angle_deg=N
 
     Returns
     -------
-    H, cos_phi, cos_psi : (K,) each
+    H, cos_phi, cos_psi : (K,) each, or (R, K) for R receivers
         Gains (zero outside the LED cone or behind the receiver), and the two cosines.
     """
     led = np.atleast_2d(np.asarray(led_m, dtype=float))
-    d_vec = np.asarray(rx_m, dtype=float)[None, :] - led              # LED -> receiver
-    d2 = np.einsum("ij,ij->i", d_vec, d_vec)
+    rx = np.asarray(rx_m, dtype=float)
+    axis = _unit(rx_axis)                                              # (1 or R, 3)
+    d_vec = rx[..., None, :] - led                                     # LED -> receiver, ([R,] K, 3)
+    d2 = np.einsum("...j,...j->...", d_vec, d_vec)
     d = np.sqrt(d2)
-    cos_phi = np.einsum("ij,ij->i", d_vec, _unit(led_axis)) / d
-    cos_psi = -(d_vec @ _unit(rx_axis)[0]) / d
+    cos_phi = np.einsum("...j,...j->...", d_vec, _unit(led_axis)) / d
+    cos_psi = -np.einsum("...kj,...j->...k", d_vec, axis if rx.ndim > 1 else axis[0]) / d
     m = np.broadcast_to(np.asarray(m, dtype=float), cos_phi.shape)
-    cut = _cone_cos(m, beam_angle_deg if beam_angle_deg is not None else np.full(m.shape, 179.0), led_cone)
+    beam = beam_angle_deg if beam_angle_deg is not None else np.full(np.shape(led)[0], 179.0)
+    cut = np.broadcast_to(_cone_cos(m, beam, led_cone), cos_phi.shape)
     ok = (cos_phi > cut) & (cos_psi > 0)
     H = np.zeros_like(cos_phi)
     H[ok] = (m[ok] + 1.0) * area_m2 / (2.0 * np.pi * d2[ok]) * cos_phi[ok] ** m[ok] * cos_psi[ok]

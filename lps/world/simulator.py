@@ -325,12 +325,26 @@ class OpticalWorld:
                                                p.normals[idx], p.areas_m2[idx], p.reflectance[idx], t, R[:, 2],
                                                self.area_m2, self.beam_deg, o.led_cone)
                     refl = scale[:, None] * (dH @ pf[lit])
-        visible = in_front & (H > 0) & (frac.sum(axis=1) > 0)
+        visible = self._visibility(in_front, H, frac)
         dc = float((self.resp * self.power_w * H * frac.sum(axis=1)).sum() / 4.0)
         for a in (los, refl, u0, in_front, visible, H, s):
             a.setflags(write=False)        # shared through the pose cache
         return BeaconSignals(los_v=los, reflected_v=refl, image_points_mm=u0, in_front=in_front, visible=visible,
                              los_gain=H, spot_centres_mm=s, dc_current_a=dc)
+
+    @staticmethod
+    def _visibility(in_front: np.ndarray, H: np.ndarray, frac: np.ndarray) -> np.ndarray:
+        """A beacon is visible when in front of the aperture, inside its LED's cone and its spot lights the
+        photodiode (``[..., K]`` masks; ``frac`` ``[..., K, 4]``): the one definition, single or batched."""
+        return in_front & (H > 0) & (frac.sum(axis=-1) > 0)
+
+    def _batch_key(self):
+        """Worlds with the same key share beacons, photodiode and LOS options (one vectorised geometry)."""
+        if self.patches is not None:
+            return None
+        o = self.options
+        return (self.beacon_m.tobytes(), self.beacon_axis.tobytes(), self.m.tobytes(), self.beam_deg.tobytes(),
+                (self.resp * self.power_w).tobytes(), self.intrinsics, o.transimpedance_v_per_a, o.led_cone)
 
     def truth(self, position_m, R) -> tuple[np.ndarray, np.ndarray]:
         """Ideal image points (K, 2) mm (0 where behind) and the ``visible`` mask (K,)."""
@@ -425,12 +439,17 @@ def beacon_signals_many(worlds, positions_m, rotations) -> list[BeaconSignals]:
     """
     out: list[BeaconSignals | None] = [None] * len(worlds)
     todo = []
+    los_groups: dict[tuple, list] = {}
     for i, (w, t, R) in enumerate(zip(worlds, positions_m, rotations)):
         t = np.asarray(t, dtype=float).reshape(3)
         R = np.asarray(R, dtype=float).reshape(3, 3)
         key = t.tobytes() + R.tobytes()
         if w._pose_cache is not None and w._pose_cache[0] == key:
             out[i] = w._pose_cache[1]
+            continue
+        bk = w._batch_key()
+        if bk is not None:                 # line of sight only: vectorised over the receivers below
+            los_groups.setdefault(bk, []).append((i, w, t, R, key))
             continue
         _, _, s, near = w._los_spots(t, R)
         intr = w.intrinsics
@@ -453,4 +472,47 @@ def beacon_signals_many(worlds, positions_m, rotations) -> list[BeaconSignals]:
             sig = w._beacon_signals(t, R, los=(s, frac))
             w._pose_cache = (key, sig)
             out[i] = sig
+    for items in los_groups.values():
+        for (i, w, _, _, key), sig in zip(items, _los_signals_many([it[1] for it in items], np.stack([it[2] for it in items]),
+                                                                   np.stack([it[3] for it in items]))):
+            w._pose_cache = (key, sig)
+            out[i] = sig
+    return out
+
+
+def _los_signals_many(worlds, t: np.ndarray, R: np.ndarray) -> list[BeaconSignals]:
+    """:meth:`OpticalWorld._beacon_signals` without reflections for R receivers of worlds sharing one
+    ``_batch_key``, vectorised: positions ``t`` (R, 3), rotations ``R`` (R, 3, 3). The same formulas —
+    the projection of :func:`lps.conventions.project` (``-h_ap·(X/Z, Y/Z)`` with ``(X, Y, Z) = Rᵀ(b − t)``),
+    spot centres and areas of :mod:`lps.qada.geometry`, :func:`los_gain` with (R, 3) receivers — on
+    (R, K) arrays instead of a loop."""
+    w0 = worlds[0]
+    o, intr = w0.options, w0.intrinsics
+    q = np.einsum("rkj,rji->rki", w0.beacon_m[None, :, :] - t[:, None, :], R)     # receiver frame, (R, K, 3)
+    in_front = q[..., 2] > 0
+    u = np.full(q.shape[:2] + (2,), np.nan)
+    u[in_front] = -intr.h_ap_mm * q[in_front][:, :2] / q[in_front][:, 2:3]
+    s = np.zeros(u.shape)
+    frac = np.zeros(q.shape[:2] + (4,))
+    if np.any(in_front):
+        s[in_front] = spot_centre_from_image_point(u[in_front], intr)
+        near = in_front & (np.hypot(s[..., 0], s[..., 1]) < intr.radius_mm + intr.side_mm * 0.7072)
+        if np.any(near):
+            frac[near] = quadrant_areas(s[near], intr.side_mm, intr.radius_mm, intr.delta_rad) / intr.side_mm**2
+        frac[frac < 1e-12] = 0.0      # as _areas_fraction
+    H = los_gain(w0.beacon_m, w0.beacon_axis, w0.m, t, R[:, :, 2], w0.area_m2, w0.beam_deg, o.led_cone)[0]
+    scale = w0.resp * w0.power_w * o.transimpedance_v_per_a
+    los = (scale * H)[..., None] * frac
+    lit = frac.sum(axis=-1)
+    visible = OpticalWorld._visibility(in_front, H, frac)
+    dc = (w0.resp * w0.power_w * H * lit).sum(axis=-1) / 4.0
+    u0 = np.where(in_front[..., None], u, 0.0)
+    refl = np.zeros(los.shape[1:])
+    out = []
+    for r in range(t.shape[0]):
+        parts = (los[r].copy(), refl, u0[r].copy(), in_front[r].copy(), visible[r].copy(), H[r].copy(), s[r].copy())
+        for a in parts:
+            a.setflags(write=False)
+        out.append(BeaconSignals(los_v=parts[0], reflected_v=refl, image_points_mm=parts[2], in_front=parts[3],
+                                 visible=parts[4], los_gain=parts[5], spot_centres_mm=parts[6], dc_current_a=float(dc[r])))
     return out
