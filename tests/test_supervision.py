@@ -193,3 +193,37 @@ def test_sigterm_ends_a_service_whose_handler_is_busy(router, tmp_path):
     p.send_signal(signal.SIGTERM)
     assert p.wait(timeout=10) == 128 + signal.SIGTERM
     assert time.monotonic() - t0 < 5.0
+
+
+def test_watchdog_tells_a_hang_from_a_slow_handler():
+    """Late heartbeat: a process asleep without CPU (deadlock) or stopped is hung after the watchdog; one
+    computing gets 3x the watchdog (a slow first frame on a loaded host is not a hang)."""
+    wd = 1.0
+    cmds = {"busy": "while True: pass", "asleep": "import time; time.sleep(60)"}
+    kids = {k: Child(k, "main", [sys.executable, "-c", c], dict(os.environ), None) for k, c in cmds.items()}
+    try:
+        for c in kids.values():
+            c.start()
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        for c in kids.values():
+            c.on_status(c.proc.pid, t0)                 # the last heartbeat
+        verdicts = {k: [] for k in kids}
+        while time.monotonic() - t0 < 3.0 * wd + 0.6:
+            for k, c in kids.items():
+                why = c.hung(time.monotonic(), wd)
+                verdicts[k].append((time.monotonic() - t0, why))
+            time.sleep(0.1)
+        first = {k: next((t for t, why in v if why), None) for k, v in verdicts.items()}
+        assert first["asleep"] is not None and first["asleep"] < 2.5 * wd, verdicts["asleep"]
+        assert "no CPU" in next(w for _, w in verdicts["asleep"] if w)
+        assert first["busy"] is not None and first["busy"] > 3.0 * wd, verdicts["busy"]
+        stopped = kids["busy"]
+        os.kill(stopped.proc.pid, signal.SIGSTOP)
+        time.sleep(0.2)
+        stopped.on_status(stopped.proc.pid, time.monotonic() - 1.5 * wd)
+        assert "stopped" in stopped.hung(time.monotonic(), wd)
+    finally:
+        for c in kids.values():
+            c.proc.kill()
+            c.proc.wait()

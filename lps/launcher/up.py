@@ -6,7 +6,8 @@ The launcher opens the zenoh router of the deployment (loopback, a free port unl
 ``python -m lps service NAME --config FILE --instance ID`` and waits for its liveliness token.
 A service that dies is restarted after an exponential backoff (``--backoff`` doubling per quick failure,
 up to ``--backoff-cap``) and the restart is reported (log line and bus Event); one whose ServiceStatus
-heartbeat stops for ``--watchdog`` seconds (a hang) is killed and restarted the same way. Every service
+heartbeat stops for ``--watchdog`` seconds while it is stopped or idle without CPU (a hang), or for three
+times that whatever it does (a handler busy that long), is killed and restarted the same way. Every service
 gets a parent-death signal (``prctl(PR_SET_PDEATHSIG, SIGTERM)``), so it stops with the launcher even
 when the launcher is SIGKILLed; a service that does not stop on SIGTERM exits on a second signal or
 after its grace (``lps.bus.service.install_signal_handlers``).
@@ -81,6 +82,7 @@ class Child:
     failures: int = 0             # consecutive short-lived runs (the backoff's exponent)
     restart_at: float | None = None   # when a pending restart is due (monotonic s)
     last_status_s: float | None = None   # monotonic time of this process' last ServiceStatus
+    cpu_at_status: tuple | None = None    # (CPU ticks, when) once the heartbeat is late
     hangs: int = 0
 
     @property
@@ -110,6 +112,44 @@ class Child:
         """A ServiceStatus of this service; only the current process' count (not a dead one's last words)."""
         if self.proc is not None and pid == self.proc.pid:
             self.last_status_s = now_s
+            self.cpu_at_status = None          # read lazily, only once the heartbeat is late
+
+    def proc_state(self) -> tuple[str, int] | None:
+        """(state letter, CPU ticks used) of the process from /proc (Linux), None when unknown."""
+        try:
+            with open(f"/proc/{self.proc.pid}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+            return fields[0], int(fields[11]) + int(fields[12])
+        except (OSError, IndexError, ValueError, AttributeError):
+            return None
+
+    def hung(self, now_s: float, watchdog_s: float) -> str | None:
+        """Why the heartbeat's silence means a hang, or None. Late by ``watchdog_s``: hung if the process is
+        stopped, or sleeping without using any CPU since it became late (a deadlock); late by
+        3 × ``watchdog_s``: hung whatever it does (a handler busy for that long, e.g. an unbounded rebuild).
+        A process that is late but computing gets the longer bound (a slow first frame on a loaded host)."""
+        if self.last_status_s is None or watchdog_s <= 0:
+            return None
+        late = now_s - self.last_status_s
+        if late <= watchdog_s:
+            return None
+        if late > 3.0 * watchdog_s:
+            return f"no status for {late:.1f} s (3 x watchdog {watchdog_s:g} s)"
+        st = self.proc_state()
+        if st is None:
+            return None
+        state, cpu = st
+        if state in ("T", "t"):
+            return f"no status for {late:.1f} s and stopped (state {state})"
+        if self.cpu_at_status is None:
+            self.cpu_at_status = (cpu, now_s)
+            return None
+        cpu0, t0 = self.cpu_at_status
+        if cpu == cpu0 and state != "R" and now_s - t0 >= 1.0:
+            return f"no status for {late:.1f} s and no CPU used for {now_s - t0:.1f} s (state {state})"
+        if cpu != cpu0:
+            self.cpu_at_status = (cpu, now_s)
+        return None
 
     def backoff_s(self, base_s: float, cap_s: float) -> float:
         """Delay before the next restart: ``base · 2^(failures − 1)``, at most ``cap``."""
@@ -342,12 +382,12 @@ class Launcher:
                            f"{delay:.1f} s (restart #{child.restarts}, after {ran_s:.1f} s up; backoff {a.backoff:g} s "
                            f"doubling per quick failure, cap {a.backoff_cap:g} s)")
                 continue
-            hb = child.last_status_s
-            if a.watchdog > 0 and hb is not None and now - hb > a.watchdog:
+            why = child.hung(now, a.watchdog)
+            if why is not None:
                 child.hangs += 1
                 child.restarts += 1
-                self._warn(f"service {child.label} (pid {child.proc.pid}) sent no status for {now - hb:.1f} s "
-                           f"(watchdog {a.watchdog:g} s): hung; killing and restarting it (restart #{child.restarts})")
+                self._warn(f"service {child.label} (pid {child.proc.pid}) {why} (watchdog {a.watchdog:g} s): "
+                           f"hung; killing and restarting it (restart #{child.restarts})")
                 child.proc.kill()                      # SIGKILL: works on a stopped or busy process too
                 try:
                     child.proc.wait(timeout=5)
@@ -486,7 +526,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-timeout", type=float, default=30.0, help="seconds a service may take to come up")
     p.add_argument("--grace", type=float, default=5.0, help="seconds between SIGTERM and SIGKILL at stop")
     p.add_argument("--watchdog", type=float, default=5.0,
-                   help="restart a service whose ServiceStatus (1 Hz) stopped for this many seconds (0: off)")
+                   help="restart a service whose ServiceStatus (1 Hz) stopped for this many seconds while it is stopped "
+                        "or uses no CPU, or for 3x this whatever it does (0: off)")
     p.add_argument("--backoff", type=float, default=0.5,
                    help="first restart delay in seconds; doubles per quick failure (default 0.5)")
     p.add_argument("--backoff-cap", type=float, default=30.0, help="longest restart delay in seconds (default 30)")
