@@ -208,7 +208,7 @@ class RecorderCore:
     (``"decimated"``, ``"oversize"``, ``"decode"``, ``"unknown_type"``).
     """
 
-    def __init__(self, recorder: McapRecorder, policy: RecordPolicy, queue_size: int = 256):
+    def __init__(self, recorder, policy: RecordPolicy, queue_size: int = 256):
         self.recorder = recorder
         self.policy = policy
         self.seq = SequenceTracker(queue_size=queue_size)
