@@ -20,7 +20,7 @@ def cell_id(service) -> str:
     return str(service.deployment.table("cell").get("id", "cell0"))
 
 
-def fetch_cell(service, timeout_s: float = 20.0) -> CellConfig:
+def fetch_cell(service, timeout_s: float = 60.0) -> CellConfig:
     """Ask beacon control for the cell configuration (its queryable), waiting for it to come up."""
     key = keys.cell_config(cell_id(service))
     msg = service.request(key, pb.CellConfig, timeout_s=timeout_s)
