@@ -105,6 +105,7 @@ class PoseService(Service):
             stage = self.stages.get(rx)
             if stage is None:                 # handed over while it waited
                 continue
+            self.heartbeat()                  # a long batch must not look like a hung process
             try:
                 self.on_image_points(rx, stage, msg)
             except Exception as exc:          # one bad frame must not lose the rest of the batch

@@ -361,6 +361,7 @@ class Service:
                 return False
             if not live:
                 continue
+            self.heartbeat()
             if sample is _CALL:
                 self._guarded("call", handler)
             elif batch:
@@ -403,6 +404,14 @@ class Service:
         self._last_seq[k] = h.topic_seq
         if len(self._last_seq) > 4096:  # bounded memory on long runs with many restarts
             self._last_seq.clear()
+
+    def heartbeat(self) -> None:
+        """Publish the status when it is due: the loop does between wake-ups; a handler working through a
+        long batch calls it between items, so a watchdog on the status never takes it for hung."""
+        now = time.monotonic()
+        if now >= getattr(self, "_next_status", 0.0) and self._status_pub is not None:
+            self._publish_status()
+            self._next_status = now + self.status_period_s
 
     def _publish_status(self) -> None:
         msg = pb.ServiceStatus(service=self.name, instance=self.instance, pid=os.getpid(),
@@ -458,14 +467,13 @@ class Service:
         """Open, loop until stopped, close. Returns the process exit code."""
         self.open()
         self.event(f"started (pid {os.getpid()})")
-        next_status = time.monotonic()
+        self._next_status = time.monotonic()
         next_tick = time.monotonic()
         try:
             while not self._stop.is_set():
                 now = time.monotonic()
-                if now >= next_status:
-                    self._publish_status()
-                    next_status = now + self.status_period_s
+                self.heartbeat()
+                next_status = self._next_status
                 if self.tick_period_s is not None and now >= next_tick:
                     try:
                         self.tick(now)
