@@ -116,3 +116,22 @@ def test_pose_quaternion_matches_scipy():
         ref = r.as_quat()
         assert min(np.abs(q - ref).max(), np.abs(q + ref).max()) < 1e-12
         assert abs(np.linalg.norm(q) - 1.0) < 1e-12
+
+
+def test_tally_latency_and_stage_counts():
+    from lps.launcher.up import Tally
+
+    t = Tally()
+    for k, lat_ms in enumerate((10.0, 20.0, 30.0)):
+        f = pb.Fix(method="aoa", status=pb.FIX_OK)
+        f.frame.receiver_id, f.frame.frame_seq, f.frame.acq_time_ns = "rx0", k, 1_000_000_000
+        f.header.stamp_ns = 1_000_000_000 + int(lat_ms * 1e6)
+        t.on_fix(f)
+    assert [v * 1e-6 for v in t.latency_ns["aoa"]] == pytest.approx([10.0, 20.0, 30.0])
+    for inst, fin, fout, late in (("r0", 100, 90, 10), ("r1", 50, 50, 0)):
+        st = pb.ServiceStatus(service="pose", instance=inst, late_dropped=late)
+        st.gauges["frames_in"], st.gauges["frames_out"] = fin, fout
+        t.on_status(st)
+    t.on_status(pb.ServiceStatus(service="viewer", instance="main"))        # not a frame stage: left out
+    assert t.stages() == {"pose": {"instances": 2, "frames_in": 150, "frames_out": 140, "late_dropped": 10,
+                                   "queue_overflow": 0}}
