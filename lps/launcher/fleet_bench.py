@@ -167,7 +167,8 @@ def run_layout(n: int, rate_hz: float, layout: str, duration_s: float, warmup_s:
         deadline = time.monotonic() + start_timeout_s * 4 + 60
         while acquired() == 0:
             if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"lps up ({layout}) did not start producing frames; see {log_path}")
+                tail = log_path.read_text(errors="replace").strip().splitlines()[-1:] if log_path.exists() else []
+                raise RuntimeError(f"lps up ({layout}) did not start producing frames ({' '.join(tail)}); see {log_path}")
             time.sleep(0.2)
         time.sleep(warmup_s)
         a, fa, ta = _sample(proc.pid), acquired(), time.monotonic()
@@ -236,7 +237,12 @@ def main(argv: list[str]) -> int:
     out["stage"] = run_layout(a.fleet, a.rate, "stage", a.duration, a.warmup, methods, work, a.start_timeout)
     m = a.fleet if a.compare_receivers is None else a.compare_receivers
     if m > 0:
-        out["per_receiver"] = run_layout(m, a.rate, "per-receiver", a.duration, a.warmup, methods, work, a.start_timeout)
+        try:
+            out["per_receiver"] = run_layout(m, a.rate, "per-receiver", a.duration, a.warmup, methods, work,
+                                             a.start_timeout)
+        except (RuntimeError, subprocess.TimeoutExpired, OSError) as exc:   # e.g. 4N+3 processes did not come up
+            out["per_receiver_error"] = f"{m} receivers, one process per receiver: {exc}"
+    if "per_receiver" in out:
         s, r = out["stage"], out["per_receiver"]
         out["ratio_per_receiver_over_stage"] = {
             "cpu_ms_per_frame": r["cpu_ms_per_frame_total"] / s["cpu_ms_per_frame_total"],
