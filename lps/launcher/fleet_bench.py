@@ -191,6 +191,9 @@ def run_layout(n: int, rate_hz: float, layout: str, duration_s: float, warmup_s:
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     mcaps = sorted(rec.glob("*.mcap"))
     lat = analyse(mcaps[-1], warmup_s=warmup_s + 2.0) if mcaps else {}
+    if mcaps and not any(r["frames"] for r in lat.get("methods", {}).values()):
+        # a source far behind the clock acquired less than the warm-up's worth of frame time: take every frame
+        lat = analyse(mcaps[-1], warmup_s=0.0)
     total_cpu = sum(p["cpu_ms_per_frame"] for p in per_proc.values())
     total_rss = sum(p["peak_rss_mb"] or 0.0 for p in per_proc.values())
     return {
