@@ -142,8 +142,7 @@ class Tally:
         out: dict[str, dict] = {}
         with self.lock:
             for (svc, inst), st in sorted(self.statuses.items()):
-                if "frames_out" not in st.gauges or not (st.gauges.get("frames_in") or st.gauges.get("frames_out")
-                                                          or st.late_dropped):
+                if "frames_out" not in st.gauges:
                     continue
                 d = out.setdefault(svc, {"instances": 0, "frames_in": 0, "frames_out": 0, "late_dropped": 0,
                                          "queue_overflow": 0})
@@ -154,7 +153,8 @@ class Tally:
                 d["queue_overflow"] += int(st.error_counts.get("queue_overflow", 0))
                 if "lag_ms" in st.gauges:        # a source behind the clock (simulated acquisition)
                     d["lag_ms"] = max(d.get("lag_ms", 0.0), float(st.gauges["lag_ms"]))
-        return out
+        # services that handle no frames (beacon control, recorder, viewer) are not stages
+        return {svc: d for svc, d in out.items() if d["frames_in"] or d["frames_out"] or d["late_dropped"]}
 
     def _score(self, method: str, pos: np.ndarray, truth: np.ndarray) -> None:
         e = float(np.linalg.norm(pos - truth))
