@@ -41,7 +41,8 @@ import zenoh
 from google.protobuf.message import Message
 
 from lps.bus import keys
-from lps.bus.session import open_peer
+from lps.bus.sequence import SequenceTracker
+from lps.bus.session import open_service_session
 from lps.bus.typed import Received, TypedPublisher, decode_sample
 from lps.config import Deployment, load_deployment, take
 from lps.errors import DecodeError, LpsError
@@ -116,7 +117,7 @@ class Service:
         self.errors: dict[str, int] = defaultdict(int)
         self.last_error = ""
         self.gauges: dict[str, float] = {}
-        self._last_seq: dict[tuple[str, str, int], int] = {}
+        self._seq = SequenceTracker(queue_size=self.queue_size)
         self._status_pub: TypedPublisher | None = None
         self._event_pub: TypedPublisher | None = None
         self._token = None
@@ -392,18 +393,16 @@ class Service:
             self._late_reported, self._late_reported_at = self.late_dropped, now
 
     def _check_sequence(self, rec: Received) -> None:
+        """Losses from ``topic_seq`` gaps, bounded (lps.bus.sequence): a jump beyond the bound is one
+        ``seq_anomaly``, not a loss; what this process dropped itself is ``queue_overflow`` only."""
         if "header" not in rec.msg.DESCRIPTOR.fields_by_name:
             return
         h = rec.msg.header
-        k = (rec.key, h.source, h.epoch)
-        prev = self._last_seq.get(k)
-        if prev is not None and h.topic_seq > prev + 1:
-            gap = h.topic_seq - prev - 1 - self._local_drops.pop(rec.key, 0)   # what we dropped is not missed
-            if gap > 0:
-                self.errors["missed"] += gap
-        self._last_seq[k] = h.topic_seq
-        if len(self._last_seq) > 4096:  # bounded memory on long runs with many restarts
-            self._last_seq.clear()
+        missed, anomaly = self._seq.observe(rec.key, h.source, h.epoch, h.topic_seq, time.monotonic())
+        if missed:
+            self.errors["missed"] += missed
+        if anomaly:
+            self.errors["seq_anomaly"] += 1
 
     def heartbeat(self) -> None:
         """Publish the status when it is due: the loop does between wake-ups; a handler working through a
@@ -430,8 +429,7 @@ class Service:
 
     def open(self) -> None:
         if self.session is None:
-            self.session = open_peer(self.deployment.table("bus").get("zenoh_config") and
-                                     self.deployment.resolve(self.deployment.table("bus")["zenoh_config"]))
+            self.session = open_service_session(self.deployment, self.name, self.instance)  # own identity
         self._status_pub = TypedPublisher(self.session, keys.status(self.name, self.instance), pb.ServiceStatus, self.source)
         self._event_pub = TypedPublisher(self.session, keys.events(self.name, self.instance), pb.Event, self.source)
         # A recorder already on the bus must get this service's first status and event: give the
@@ -495,9 +493,26 @@ class Service:
         return 0
 
 
-def install_signal_handlers(service: Service) -> None:
+STOP_GRACE_S = 10.0   # a service still running this long after SIGTERM exits hard (a busy handler)
+
+
+def install_signal_handlers(service: Service, grace_s: float = STOP_GRACE_S) -> None:
+    """SIGINT/SIGTERM stop the loop cleanly; a second signal, or ``grace_s`` without the loop ending (a
+    handler busy in a long computation), ends the process at once (``os._exit``): SIGTERM always works."""
+    state = {"n": 0}
+
+    def hard_exit(signum: int) -> None:
+        log.error("%s: still running %.0f s after signal %d; exiting now", service.source, grace_s, signum)
+        os._exit(128 + signum)
+
     def handler(signum, _frame):
+        state["n"] += 1
+        if state["n"] > 1:
+            os._exit(128 + signum)
         service.stop()
+        timer = threading.Timer(grace_s, hard_exit, args=(signum,))
+        timer.daemon = True
+        timer.start()
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)

@@ -167,7 +167,7 @@ def load_robot_scenario(path: str | Path) -> RobotScenario:
                          expected=dict(expected))
 
 
-def run(scn: RobotScenario, seed: int | None = None, laps: float | None = None) -> ExperimentResult:
+def run(scn: RobotScenario, seed: int | None = None, laps: float | None = None, jobs: int = 1) -> ExperimentResult:
     """Run the experiment of a scenario (every series, even those not in ``methods``)."""
     from lps.world.robot import thesis_robot
 
@@ -180,7 +180,7 @@ def run(scn: RobotScenario, seed: int | None = None, laps: float | None = None) 
     return run_robot_experiment(scn.path, n_laps=scn.laps if laps is None else laps, seed=seed, robot=robot,
                                 us_system=us_system_from_dict(scn.us_table, seed), fusion_config=scn.fusion,
                                 us_known_z=scn.us_known_z, us_max_residual_m=scn.us_max_residual_m,
-                                ir_source=scn.ir_source, ir_options=scn.ir_options, extra_filters=extra)
+                                ir_source=scn.ir_source, ir_options=scn.ir_options, extra_filters=extra, jobs=jobs)
 
 
 def _r(v: float):
@@ -305,11 +305,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="seed (default: the scenario's)")
     p.add_argument("--laps", type=float, help="laps (default: the scenario's)")
     p.add_argument("--ir-source", choices=IR_SOURCES, help="override the scenario's IR source")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes for the optical chain (same results)")
+    p.add_argument("--seeds", type=int, nargs="+", help="run each seed (OUT/seed-<s>/) and print, per seed, the p90 "
+                                                        "and availability of IR, US and the fusion, and whether "
+                                                        "the fused p90 <= the better single system's and its "
+                                                        "availability >= each system's")
     return p
+
+
+def seeds_table(rows: list[tuple[int, dict]]) -> str:
+    """Markdown table of ``[(seed, metrics)]``: p90 (cm) and availability of ir, us, kf, and the verdict."""
+    L = ["| seed | p90 ir | p90 us | p90 kf | avail ir | avail us | avail kf | kf p90 <= best | kf avail >= each |",
+         "|---|---|---|---|---|---|---|---|---|"]
+    for seed, m in rows:
+        t = {k: m["results"][k]["total"] for k in ("ir", "us", "kf") if k in m["results"]}
+        p90 = {k: (v["e2d"] or {}).get("p90_abs_cm", float("inf")) for k, v in t.items()}
+        av = {k: v["fix_rate"] for k, v in t.items()}
+        ok_p = p90["kf"] <= min(p90["ir"], p90["us"])
+        ok_a = av["kf"] >= max(av["ir"], av["us"])
+        L.append(f"| {seed} | {p90['ir']:.2f} | {p90['us']:.2f} | {p90['kf']:.2f} | {av['ir']:.3f} | {av['us']:.3f} "
+                 f"| {av['kf']:.3f} | {'yes' if ok_p else 'NO'} | {'yes' if ok_a else 'NO'} |")
+    return "\n".join(L)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.seeds:
+        rows = []
+        for seed in args.seeds:
+            sub = [str(args.scenario), "-o", str(args.out / f"seed-{seed}"), "--seed", str(seed)]
+            sub += ["--laps", str(args.laps)] if args.laps is not None else []
+            sub += ["--ir-source", args.ir_source] if args.ir_source is not None else []
+            sub += ["--jobs", str(args.jobs)]
+            rc = main(sub)
+            if rc:
+                return rc
+            rows.append((seed, json.loads((args.out / f"seed-{seed}" / "metrics.json").read_text())))
+        text = seeds_table(rows)
+        (args.out / "seeds.md").write_text(text + "\n")
+        print(text)
+        return 0
     try:
         scn = load_robot_scenario(args.scenario)
         if args.ir_source is not None and args.ir_source != scn.ir_source:
@@ -318,9 +353,11 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("--seed", f"must be >= 0, got {args.seed}")
         if args.laps is not None and not args.laps > 0:
             raise ConfigError("--laps", f"must be positive, got {args.laps}")
+        if args.jobs < 1:
+            raise ConfigError("--jobs", f"must be >= 1, got {args.jobs}")
         seed = scn.seed if args.seed is None else args.seed
         t0 = time.perf_counter()
-        res = run(scn, seed=seed, laps=args.laps)
+        res = run(scn, seed=seed, laps=args.laps, jobs=args.jobs)
         metrics = compute_metrics(res, scn, seed)
     except LpsError as exc:
         print(f"lps.fusion.evaluate: error: {exc}", file=sys.stderr)
@@ -335,7 +372,7 @@ def main(argv: list[str] | None = None) -> int:
     (out / "run.json").write_text(json.dumps({
         "scenario": scn.name, "file": str(args.scenario), "kind": KIND, "thesis": scn.thesis,
         "description": scn.description, "command": command, "seed": seed, "laps": args.laps or scn.laps,
-        "epochs": res.n_epochs, "ir_source": res.ir_source, "methods": scn.methods,
+        "epochs": res.n_epochs, "ir_source": res.ir_source, "methods": scn.methods, "jobs": args.jobs,
         "wall_time_s": round(wall, 2)}, indent=1) + "\n")
     print(f"{scn.name}: {res.n_epochs} epochs ({scn.path}, IR from the {res.ir_source}), {wall:.1f} s, "
           f"results in {out}")

@@ -4,7 +4,12 @@ The launcher opens the zenoh router of the deployment (loopback, a free port unl
 ``--listen`` says otherwise) in its own process, then starts the services in the order of
 :func:`lps.config.load_deployment` (subscribers before publishers), each with
 ``python -m lps service NAME --config FILE --instance ID`` and waits for its liveliness token.
-A service that dies is restarted at once and the restart is reported (log line and bus Event).
+A service that dies is restarted after an exponential backoff (``--backoff`` doubling per quick failure,
+up to ``--backoff-cap``) and the restart is reported (log line and bus Event); one whose ServiceStatus
+heartbeat stops for ``--watchdog`` seconds (a hang) is killed and restarted the same way. Every service
+gets a parent-death signal (``prctl(PR_SET_PDEATHSIG, SIGTERM)``), so it stops with the launcher even
+when the launcher is SIGKILLed; a service that does not stop on SIGTERM exits on a second signal or
+after its grace (``lps.bus.service.install_signal_handlers``).
 A status line shows services up, fixes per second and the current error against the simulator's
 truth; on Ctrl-C or after ``--duration`` everything stops cleanly (SIGTERM, then SIGKILL after a
 grace period) and a summary is printed.
@@ -27,9 +32,10 @@ from pathlib import Path
 import numpy as np
 
 from lps.bus import keys
-from lps.bus.session import free_tcp_port, loopback_endpoint, open_router
+from lps.bus.session import bus_security, free_tcp_port, loopback_endpoint, open_deployment_router
 from lps.bus.typed import TypedPublisher, decode_sample
 from lps.config import REPO_ROOT, load_deployment
+from lps.config_schema import require_valid
 from lps.errors import DecodeError, LpsError
 from lps.msg import pb
 
@@ -38,8 +44,32 @@ SOURCES = ("acquisition", "ultrasonic")   # publish on their own: start last, st
 SINKS = ("recorder", "viewer")            # record / show everything: stop last
 
 
+PR_SET_PDEATHSIG = 1          # <linux/prctl.h>
+
+
+def _die_with_parent(parent_pid: int, sig: int = signal.SIGTERM):
+    """A ``preexec_fn``: the kernel sends ``sig`` to the child when the launcher dies, SIGKILL included
+    (``prctl(PR_SET_PDEATHSIG)``); if the launcher is already gone when it runs, the child exits at once.
+    Linux only; elsewhere a no-op (the services' own stop then relies on the launcher)."""
+    import ctypes
+
+    def hook() -> None:
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+        except (OSError, AttributeError):
+            return
+        if os.getppid() != parent_pid:      # the launcher died between fork and prctl
+            os._exit(1)
+
+    return hook
+
+
 @dataclass
 class Child:
+    """One supervised service process: started with a parent-death signal, restarted with exponential
+    backoff when it exits, killed and restarted when its ServiceStatus heartbeat stops (a hang)."""
+
     service: str
     instance: str
     cmd: list[str]
@@ -49,23 +79,42 @@ class Child:
     restarts: int = 0
     started_at: float = 0.0
     log_fh: object = None
+    failures: int = 0             # consecutive short-lived runs (the backoff's exponent)
+    restart_at: float | None = None   # when a pending restart is due (monotonic s)
+    last_status_s: float | None = None   # monotonic time of this process' last ServiceStatus
+    hangs: int = 0
 
     @property
     def label(self) -> str:
         return f"{self.service}/{self.instance}"
 
     def start(self) -> None:
+        if self.log_fh is not None:
+            self.log_fh.close()
+            self.log_fh = None
         if self.log_path is not None:
             self.log_fh = open(self.log_path, "ab")
             out = self.log_fh
         else:
             out = None
         self.proc = subprocess.Popen(self.cmd, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None,
-                                     stdin=subprocess.DEVNULL, start_new_session=True)
+                                     stdin=subprocess.DEVNULL, start_new_session=True,
+                                     preexec_fn=_die_with_parent(os.getpid()))
         self.started_at = time.monotonic()
+        self.restart_at = None
+        self.last_status_s = None
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
+
+    def on_status(self, pid: int, now_s: float) -> None:
+        """A ServiceStatus of this service; only the current process' count (not a dead one's last words)."""
+        if self.proc is not None and pid == self.proc.pid:
+            self.last_status_s = now_s
+
+    def backoff_s(self, base_s: float, cap_s: float) -> float:
+        """Delay before the next restart: ``base · 2^(failures − 1)``, at most ``cap``."""
+        return min(cap_s, base_s * 2.0 ** max(0, self.failures - 1))
 
 
 @dataclass
@@ -84,6 +133,14 @@ class Tally:
     # the newest ServiceStatus of each service instance
     statuses: dict[tuple[str, str], pb.ServiceStatus] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    rejected: dict[str, int] = field(default_factory=lambda: defaultdict(int))   # NaN, foreign or misrouted
+    sources: set[str] | None = None   # header.source of the deployment's fix publishers (None: not checked)
+
+    def accepts(self, msg, key: str | None, expect_key: str | None) -> bool:
+        """A fix from one of this deployment's publishers, on the key it names; else it is rejected."""
+        if self.sources is not None and msg.header.source not in self.sources:
+            return False
+        return key is None or expect_key is None or key == expect_key
 
     # Truth and fixes meet on a key: (receiver_id, frame_seq) for receivers, ("target:<t>", frame_seq) for
     # centralized targets; whichever arrives second scores the pair.
@@ -97,43 +154,50 @@ class Tally:
                 for old in sorted(self.truth)[:1000]:
                     self.truth.pop(old, None)
 
-    def _add_fix(self, name: str, k, msg: pb.Fix) -> None:
+    def _add_fix(self, name: str, k, msg: pb.Fix, accepted: bool = True) -> None:
         with self.lock:
+            pos = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
+            if not accepted or (msg.status in (pb.FIX_OK, pb.FIX_AMBIGUOUS) and not np.all(np.isfinite(pos))):
+                self.rejected[name] += 1
+                return
             if msg.header.stamp_ns and msg.frame.acq_time_ns:
                 self.latency_ns[name].append(msg.header.stamp_ns - msg.frame.acq_time_ns)
-            if msg.status not in (pb.FIX_OK, pb.FIX_AMBIGUOUS):
+            if msg.status not in (pb.FIX_OK, pb.FIX_AMBIGUOUS):   # FIX_STATUS_UNSPECIFIED (an empty Fix) too
                 self.no_fix[name] += 1
                 return
             self.fixes[name] += 1
             self.fix_times.append(time.monotonic())
-            pos = np.array([msg.position_m.x, msg.position_m.y, msg.position_m.z])
             if k in self.truth:
                 self._score(name, pos, self.truth[k])
             elif len(self.pending) < 5000:        # a source without truth (hardware) never scores
                 self.pending[k].append((name, pos))
 
-    def on_truth(self, msg: pb.GroundTruth) -> None:
+    def on_truth(self, msg: pb.GroundTruth, key: str | None = None) -> None:
         self._add_truth((msg.frame.receiver_id, msg.frame.frame_seq), msg)
 
-    def on_fix(self, msg: pb.Fix) -> None:
-        self._add_fix(msg.method, (msg.frame.receiver_id, msg.frame.frame_seq), msg)
+    def on_fix(self, msg: pb.Fix, key: str | None = None) -> None:
+        ok = self.accepts(msg, key, keys.fix(msg.frame.receiver_id, msg.method) if key else None)
+        self._add_fix(msg.method, (msg.frame.receiver_id, msg.frame.frame_seq), msg, ok)
 
     def on_target_truth(self, target: str, msg: pb.GroundTruth) -> None:
         self._add_truth((f"target:{target}", msg.frame.frame_seq), msg)
 
-    def on_target_fix(self, msg: pb.Fix) -> None:
+    def on_target_fix(self, msg: pb.Fix, key: str | None = None) -> None:
         """A centralized target fix: counted, and scored against the target's truth, as ``<target>:<method>``."""
         target = msg.target_id or "target"
-        self._add_fix(f"{target}:{msg.method}", (f"target:{target}", msg.frame.frame_seq), msg)
+        ok = self.accepts(msg, key, keys.target_fix(target, msg.method) if key else None)
+        self._add_fix(f"{target}:{msg.method}", (f"target:{target}", msg.frame.frame_seq), msg, ok)
 
-    def on_fused(self, msg: pb.FusedFix) -> None:
+    def on_fused(self, msg: pb.FusedFix, key: str | None = None) -> None:
         """A fused fix counts as method ``fused`` (scored against its receiver's truth like a Fix)."""
         fix = pb.Fix(method="fused", status=msg.status)
         fix.frame.CopyFrom(msg.frame)
         fix.position_m.CopyFrom(msg.position_m)
-        self.on_fix(fix)
+        fix.header.source = msg.header.source
+        ok = self.accepts(fix, key, None)
+        self._add_fix("fused", (fix.frame.receiver_id, fix.frame.frame_seq), fix, ok)
 
-    def on_status(self, msg: pb.ServiceStatus) -> None:
+    def on_status(self, msg: pb.ServiceStatus, key: str | None = None) -> None:
         with self.lock:
             self.statuses[(msg.service, msg.instance)] = msg
 
@@ -173,12 +237,15 @@ class Launcher:
         self.args = args
         self.config_path = Path(args.config).resolve() if args.config else None
         self.dep = load_deployment(self.config_path)
+        require_valid(self.dep)   # every table checked before anything starts (exit 2, one line per mistake)
         self.children: list[Child] = []
         self.tally = Tally()
         self.stop_requested = threading.Event()
         self.events: list[str] = []
         self.record_dir: Path | None = None
         self.session = None
+        self.tally.sources = {f"{s}/{i}" for s, i in self.dep.services
+                              if s in ("pose", "ultrasonic", "fusion", "centralized")}
 
     # ---- set-up --------------------------------------------------------------------------------
     def _env(self, endpoint: str) -> dict[str, str]:
@@ -202,8 +269,19 @@ class Launcher:
         print(line, file=sys.stderr, flush=True)
 
     def open_bus(self) -> str:
-        endpoint = self.args.listen or loopback_endpoint(free_tcp_port())
-        self.session = open_router(self.args.router_config, listen=[endpoint])
+        sec = bus_security(self.dep)
+        if sec.enabled:  # credentials on first run (README's one command); children find them by env
+            from lps.security import ensure_credentials
+
+            folder, created = ensure_credentials(self.dep)
+            os.environ["LPS_CREDENTIALS"] = str(folder)
+            self._say(f"bus secured: mTLS + access control, one identity per service (credentials {folder}"
+                      + (f"; created {len(created)}" if created else "") + ")")
+        else:
+            self._say("WARNING: bus security is OFF ([bus] security = \"none\"): any local process can read "
+                      "and forge every message")
+        endpoint = self.args.listen or (sec.listen[0] if sec.listen else loopback_endpoint(free_tcp_port(), sec.enabled))
+        self.session = open_deployment_router(self.dep, [endpoint], self.args.router_config)
         self.event_pub = TypedPublisher(self.session, keys.events("launcher", "main"), pb.Event, "launcher/main")
         for key, cls, handle in (("lps/v1/rx/*/truth", pb.GroundTruth, self.tally.on_truth),
                                  ("lps/v1/rx/*/fix/*", pb.Fix, self.tally.on_fix),
@@ -231,9 +309,10 @@ class Launcher:
         """A zenoh callback feeding the tally; what does not decode is not the launcher's to count."""
         def on_sample(sample) -> None:
             try:
-                handle(decode_sample(sample, cls).msg)
+                rec = decode_sample(sample, cls)
             except DecodeError:
-                pass
+                return
+            handle(rec.msg, rec.key)
         return on_sample
 
     def _wait_alive(self, child: Child, timeout_s: float) -> bool:
@@ -277,17 +356,66 @@ class Launcher:
                 self._say(f"{child.label} up (pid {child.proc.pid})")
 
     # ---- supervision ---------------------------------------------------------------------------
+    def _warn(self, text: str) -> None:
+        self._say(text)
+        try:
+            self.event_pub.put(pb.Event(source="launcher/main", level=pb.EVENT_WARNING, text=text))
+        except Exception:
+            pass
+
+    def watch_status(self) -> None:
+        """Feed the heartbeat watchdog from every service's 1 Hz ServiceStatus."""
+        def on_sample(sample) -> None:
+            try:
+                msg = decode_sample(sample, pb.ServiceStatus).msg
+            except DecodeError:
+                return
+            label = f"{msg.service}/{msg.instance}"
+            for child in list(self.children):
+                if child.label == label:
+                    child.on_status(int(msg.pid), time.monotonic())
+
+        self._status_sub = self.session.declare_subscriber(keys.status("*", "*"), on_sample)
+
     def supervise_once(self) -> None:
+        """Restart what exited (after its backoff) and what hangs (its heartbeat stopped)."""
+        if self.stop_requested.is_set():
+            return
+        now = time.monotonic()
+        a = self.args
         for child in self.children:
-            if child.proc is not None and child.proc.poll() is not None and not self.stop_requested.is_set():
+            if child.proc is None:
+                continue
+            if child.restart_at is not None:            # a restart is pending
+                if now >= child.restart_at:
+                    child.start()
+                    self._say(f"{child.label} restarted (pid {child.proc.pid})")
+                continue
+            if child.proc.poll() is not None:
                 code = child.proc.returncode
+                ran_s = now - child.started_at
+                # a run that lasted past the cap was healthy: start the backoff over
+                child.failures = 1 if ran_s >= max(a.backoff_cap, 10.0) else child.failures + 1
                 child.restarts += 1
-                text = (f"service {child.label} (pid {child.proc.pid}) exited with code {code}; "
-                        f"restarting (restart #{child.restarts})")
-                self._say(text)
-                self.event_pub.put(pb.Event(source="launcher/main", level=pb.EVENT_WARNING, text=text))
-                child.start()
-                self._say(f"{child.label} restarted (pid {child.proc.pid})")
+                delay = child.backoff_s(a.backoff, a.backoff_cap)
+                child.restart_at = now + delay
+                self._warn(f"service {child.label} (pid {child.proc.pid}) exited with code {code} after {ran_s:.1f} s; "
+                           f"restart #{child.restarts} in {delay:.1f} s (backoff {a.backoff:g} s doubling per quick "
+                           f"failure, cap {a.backoff_cap:g} s)")
+                continue
+            hb = child.last_status_s
+            if a.watchdog > 0 and hb is not None and now - hb > a.watchdog:
+                child.hangs += 1
+                child.restarts += 1
+                self._warn(f"service {child.label} (pid {child.proc.pid}) sent no status for {now - hb:.1f} s "
+                           f"(watchdog {a.watchdog:g} s): hung; killing and restarting it (restart #{child.restarts})")
+                child.proc.kill()                      # SIGKILL: works on a stopped or busy process too
+                try:
+                    child.proc.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    pass
+                child.failures += 1
+                child.restart_at = now + child.backoff_s(a.backoff, a.backoff_cap)
 
     def status_line(self) -> str:
         up = sum(1 for c in self.children if c.alive())
@@ -323,6 +451,9 @@ class Launcher:
         """Stop the sources first, then the chain, then the recorder and viewer, so that what was
         produced drains into the recording."""
         self.stop_requested.set()
+        # a second Ctrl-C / SIGTERM while stopping: no more grace, SIGKILL what is left
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self._kill_all())
         try:
             self.sample_processes()
         except Exception as exc:  # figures only: never in the way of stopping
@@ -346,17 +477,24 @@ class Launcher:
                 if child.log_fh:
                     child.log_fh.close()
 
+    def _kill_all(self) -> None:
+        for child in self.children:
+            if child.alive():
+                child.proc.kill()
+
     def summary(self) -> dict:
         out = {"deployment": self.dep.name, "services": [c.label for c in self.children],
                "primary": self.dep.table("pose").get("primary"),
                "n_processes": len(self.children),
                "restarts": {c.label: c.restarts for c in self.children if c.restarts},
+               "hangs": {c.label: c.hangs for c in self.children if c.hangs},
                "methods": {}, "recordings": [], "rrd": []}
         with self.tally.lock:
-            for m in sorted(set(self.tally.fixes) | set(self.tally.no_fix)):
+            for m in sorted(set(self.tally.fixes) | set(self.tally.no_fix) | set(self.tally.rejected)):
                 errs = np.array(self.tally.errors_3d.get(m, []))
                 out["methods"][m] = {
                     "fixes": self.tally.fixes.get(m, 0), "no_fix": self.tally.no_fix.get(m, 0),
+                    "rejected": self.tally.rejected.get(m, 0),
                     "scored": int(errs.size),
                     "e3d_median_m": float(np.median(errs)) if errs.size else None,
                     "e3d_p90_m": float(np.percentile(errs, 90)) if errs.size else None,
@@ -384,6 +522,7 @@ class Launcher:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self.stop_requested.set())
         try:
+            self.watch_status()
             self.start_all(endpoint)
             t0 = time.monotonic()
             next_line = t0
@@ -440,7 +579,8 @@ class Launcher:
             med = f"{r['e3d_median_m'] * 100:.2f} cm" if r["e3d_median_m"] is not None else "n/a"
             p90 = f"{r['e3d_p90_m'] * 100:.2f} cm" if r["e3d_p90_m"] is not None else "n/a"
             mark = "  (primary)" if m == s.get("primary") else ""
-            print(f"  {m:<{width}} fixes {r['fixes']:>5}  no_fix {r['no_fix']:>4}  3D error median {med}  p90 {p90}{mark}")
+            rej = f"  rejected {r['rejected']}" if r.get("rejected") else ""
+            print(f"  {m:<{width}} fixes {r['fixes']:>5}  no_fix {r['no_fix']:>4}  3D error median {med}  p90 {p90}{mark}{rej}")
         if not s["methods"]:
             print("  no fixes were published")
         for m, r in s.get("latency_ms", {}).items():
@@ -473,6 +613,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--router-config", default=None, help="zenoh router config (default deploy/zenoh/router.json5)")
     p.add_argument("--start-timeout", type=float, default=30.0, help="seconds a service may take to come up")
     p.add_argument("--grace", type=float, default=5.0, help="seconds between SIGTERM and SIGKILL at stop")
+    p.add_argument("--watchdog", type=float, default=5.0,
+                   help="restart a service whose ServiceStatus (1 Hz) stopped for this many seconds (0: off)")
+    p.add_argument("--backoff", type=float, default=0.5,
+                   help="first restart delay in seconds; doubles per quick failure (default 0.5)")
+    p.add_argument("--backoff-cap", type=float, default=30.0, help="longest restart delay in seconds (default 30)")
     p.add_argument("--summary-json", default=None, help="also write the summary as JSON to this file")
     return p
 
@@ -481,4 +626,8 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     if args.duration is not None and args.duration <= 0:
         raise LpsError("--duration must be positive")
+    for name in ("watchdog", "backoff", "backoff_cap", "grace"):
+        v = getattr(args, name)
+        if not (v >= 0 and v < float("inf")):
+            raise LpsError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
     return Launcher(args).run()
