@@ -75,7 +75,9 @@ def test_two_pose_replicas_kill_one_the_other_takes_over(tmp_path):
     beacons = cell.beacon_positions_m()
     endpoint = loopback_endpoint(free_tcp_port())
     router = open_router(listen=[endpoint])
-    env = dict(os.environ, LPS_ZENOH_CONNECT=endpoint, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+    # a plain router (no TLS, no access control: the secured bus has its own tests)
+    env = dict(os.environ, LPS_ZENOH_CONNECT=endpoint, LPS_BUS_SECURITY="none", PYTHONUNBUFFERED="1",
+               OMP_NUM_THREADS="1")
     logs = {}
     procs = {}
 
