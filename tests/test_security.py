@@ -217,3 +217,35 @@ def test_decode_of_delivered_fix(secured, creds):
     assert len(got) == 1 and got[0].position_m.x == 1.25
     for s in (rec, pose):
         s.close()
+
+
+def test_secure_client_never_plain_tcp(creds):
+    cfg = zenoh.Config()
+    cfg.insert_json5("connect/endpoints", json.dumps(["tcp/127.0.0.1:7447", "tls/127.0.0.1:7448"]))
+    secure_client(cfg, "viewer.main", creds)
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tls/127.0.0.1:7447", "tls/127.0.0.1:7448"]
+
+
+@pytest.mark.parametrize("mode", ["mtls", "none"])
+def test_launcher_says_how_the_bus_is_secured(mode, tmp_path, monkeypatch, capsys):
+    """`lps up` announces the security at start; "none" only by explicit choice, with a warning."""
+    from lps.launcher.up import Launcher, build_parser
+
+    monkeypatch.setenv("LPS_CREDENTIALS", str(tmp_path / "creds"))
+    monkeypatch.delenv("LPS_BUS_SECURITY", raising=False)
+    cfg = tmp_path / "dep.toml"
+    text = DEFAULT_CONFIG.read_text().replace('zenoh_config = "zenoh/peer.json5"',
+                                              f'zenoh_config = "{DEFAULT_CONFIG.parent / "zenoh" / "peer.json5"}"')
+    if mode == "none":
+        text = text.replace("[bus]", '[bus]\nsecurity = "none"')
+    cfg.write_text(text)
+    launcher = Launcher(build_parser().parse_args(["--config", str(cfg)]))
+    endpoint = launcher.open_bus()
+    launcher.session.close()
+    err = capsys.readouterr().err
+    if mode == "mtls":
+        assert endpoint.startswith("tls/") and "bus secured: mTLS + access control" in err
+        assert (tmp_path / "creds" / "pose.rx0.pem").exists()
+    else:
+        assert endpoint.startswith("tcp/") and "WARNING: bus security is OFF" in err
+        assert not (tmp_path / "creds").exists()

@@ -128,6 +128,12 @@ def secure_client(cfg: zenoh.Config, identity: str, credentials: str | Path | No
     """Turn a session config into a TLS *client* authenticated as ``identity`` (no listening, no
     gossip: everything it sends and receives passes the router's access control)."""
     cfg.insert_json5("mode", json.dumps("client"))
+    try:   # a client holding a certificate never talks plain TCP: tcp/H:P becomes tls/H:P
+        eps = json.loads(cfg.get_json("connect/endpoints"))
+    except Exception:
+        eps = []
+    if isinstance(eps, list) and any(isinstance(e, str) and e.startswith("tcp/") for e in eps):
+        cfg.insert_json5("connect/endpoints", json.dumps(["tls/" + e[4:] if e.startswith("tcp/") else e for e in eps]))
     cfg.insert_json5("listen/endpoints", "[]")
     cfg.insert_json5("scouting/gossip/enabled", "false")
     cfg.insert_json5("scouting/multicast/enabled", "false")
