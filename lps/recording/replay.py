@@ -57,10 +57,12 @@ def main(argv: list[str]) -> int:
     g.add_argument("--fast", action="store_true", help="as fast as possible")
     p.add_argument("--topics", nargs="*", help="only these keys")
     p.add_argument("--connect", default=None, help="zenoh endpoint (default LPS_ZENOH_CONNECT or the peer config)")
+    p.add_argument("--identity", default=None, help="on a secured bus (tls/ endpoint): the identity whose "
+                   "certificate to present, e.g. operator.main (LPS_CREDENTIALS or credentials/)")
     args = p.parse_args(argv)
     if not args.fast and args.speed <= 0:
         raise LpsError("--speed must be positive")
-    session = open_peer(connect=[args.connect] if args.connect else None)
+    session = open_peer(connect=[args.connect] if args.connect else None, identity=args.identity)
     try:
         n = replay(args.recording, session, None if args.fast else args.speed, args.topics)
     finally:
