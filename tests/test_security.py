@@ -65,7 +65,7 @@ def test_credentials_are_private(creds):
 
 
 def test_unauthenticated_clients_cannot_connect(secured, creds, tmp_path):
-    router, endpoint, _ = secured
+    _, endpoint, _ = secured
     port = endpoint.rsplit(":", 1)[1]
     other_ca = tmp_path / "other"
     pki.ensure_ca(other_ca)
@@ -92,7 +92,7 @@ def test_unauthenticated_clients_cannot_connect(secured, creds, tmp_path):
 
 
 def test_viewer_credentials_cannot_forge(secured, creds):
-    router, endpoint, dep = secured
+    router, endpoint, _ = secured
     # the genuine services' side: a recorder and the router's own subscriber (the launcher's tally)
     recorder = _client(endpoint, "recorder.main", creds)
     at_recorder = _collect(recorder, keys.ALL)
@@ -203,7 +203,7 @@ def test_plain_endpoint_refused_when_secured(creds, monkeypatch):
 
 def test_decode_of_delivered_fix(secured, creds):
     """The recorder's identity gets well-formed messages through intact (bytes unchanged by TLS)."""
-    router, endpoint, _ = secured
+    _, endpoint, _ = secured
     rec = _client(endpoint, "recorder.main", creds)
     got = []
     rec.declare_subscriber(keys.fix("rx0", "aoa"), lambda s: got.append(decode_sample(s, pb.Fix).msg))
