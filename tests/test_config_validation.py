@@ -131,3 +131,19 @@ def test_shipped_deployments_are_valid():
              *sorted((REPO_ROOT / "deploy" / "two-hosts").glob("*.toml"))]
     for f in files:
         assert validate_deployment(load_deployment(f)) == [], f
+
+
+def test_schema_keys_match_what_the_services_accept():
+    """The up-front schema and each service's own `reject_unknown` list name the same keys (a key
+    added to a service must be added to lps/config_schema.py too)."""
+    from lps.config_schema import SCHEMA
+
+    pattern = re.compile(r'reject_unknown\(\s*\w+,\s*\{([^}]*)\},\s*"(\w+)"', re.S)
+    found = {}
+    for f in sorted((REPO_ROOT / "services").glob("*.py")):
+        for keys_src, table in pattern.findall(f.read_text()):
+            found[table] = {k.strip().strip('"') for k in keys_src.split(",") if k.strip()}
+    assert found, "no reject_unknown calls found in services/"
+    for table, service_keys in found.items():
+        assert table in SCHEMA, table
+        assert set(SCHEMA[table]) == service_keys, (table, set(SCHEMA[table]) ^ service_keys)
