@@ -65,7 +65,7 @@ def test_credentials_are_private(creds):
 
 
 def test_unauthenticated_clients_cannot_connect(secured, creds, tmp_path):
-    router, endpoint, _ = secured
+    _, endpoint, _ = secured
     port = endpoint.rsplit(":", 1)[1]
     other_ca = tmp_path / "other"
     pki.ensure_ca(other_ca)
@@ -92,7 +92,7 @@ def test_unauthenticated_clients_cannot_connect(secured, creds, tmp_path):
 
 
 def test_viewer_credentials_cannot_forge(secured, creds):
-    router, endpoint, dep = secured
+    router, endpoint, _ = secured
     # the genuine services' side: a recorder and the router's own subscriber (the launcher's tally)
     recorder = _client(endpoint, "recorder.main", creds)
     at_recorder = _collect(recorder, keys.ALL)
@@ -203,7 +203,7 @@ def test_plain_endpoint_refused_when_secured(creds, monkeypatch):
 
 def test_decode_of_delivered_fix(secured, creds):
     """The recorder's identity gets well-formed messages through intact (bytes unchanged by TLS)."""
-    router, endpoint, _ = secured
+    _, endpoint, _ = secured
     rec = _client(endpoint, "recorder.main", creds)
     got = []
     rec.declare_subscriber(keys.fix("rx0", "aoa"), lambda s: got.append(decode_sample(s, pb.Fix).msg))
@@ -217,3 +217,35 @@ def test_decode_of_delivered_fix(secured, creds):
     assert len(got) == 1 and got[0].position_m.x == 1.25
     for s in (rec, pose):
         s.close()
+
+
+def test_secure_client_never_plain_tcp(creds):
+    cfg = zenoh.Config()
+    cfg.insert_json5("connect/endpoints", json.dumps(["tcp/127.0.0.1:7447", "tls/127.0.0.1:7448"]))
+    secure_client(cfg, "viewer.main", creds)
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tls/127.0.0.1:7447", "tls/127.0.0.1:7448"]
+
+
+@pytest.mark.parametrize("mode", ["mtls", "none"])
+def test_launcher_says_how_the_bus_is_secured(mode, tmp_path, monkeypatch, capsys):
+    """`lps up` announces the security at start; "none" only by explicit choice, with a warning."""
+    from lps.launcher.up import Launcher, build_parser
+
+    monkeypatch.setenv("LPS_CREDENTIALS", str(tmp_path / "creds"))
+    monkeypatch.delenv("LPS_BUS_SECURITY", raising=False)
+    cfg = tmp_path / "dep.toml"
+    text = DEFAULT_CONFIG.read_text().replace('zenoh_config = "zenoh/peer.json5"',
+                                              f'zenoh_config = "{DEFAULT_CONFIG.parent / "zenoh" / "peer.json5"}"')
+    if mode == "none":
+        text = text.replace("[bus]", '[bus]\nsecurity = "none"')
+    cfg.write_text(text)
+    launcher = Launcher(build_parser().parse_args(["--config", str(cfg)]))
+    endpoint = launcher.open_bus()
+    launcher.session.close()
+    err = capsys.readouterr().err
+    if mode == "mtls":
+        assert endpoint.startswith("tls/") and "bus secured: mTLS + access control" in err
+        assert (tmp_path / "creds" / "pose.rx0.pem").exists()
+    else:
+        assert endpoint.startswith("tcp/") and "WARNING: bus security is OFF" in err
+        assert not (tmp_path / "creds").exists()
