@@ -1,0 +1,220 @@
+"""Fast maximum-likelihood pose: vectorised Levenberg-Marquardt with analytic Jacobians (thesis §4.3.2).
+
+Minimises, for every frame f of a stack at once, the Mahalanobis reprojection cost
+
+    c_f(t, R) = sum_i e_fi.T W_fi e_fi,    e_fi = p_fi - p_hat_i(t, R),    p_hat = -h_ap (X/Z, Y/Z),
+    (X, Y, Z) = R.T (b_i - t)                                                     (lps.conventions)
+
+over the pose increment ``delta = (dt, dw)``: ``t <- t + dt``, ``R <- R Exp(dw)`` (a rotation-vector
+increment in the receiver frame, so there is no gimbal lock). The Jacobian is analytic:
+``de/dq = h_ap / Z [[1, 0, -X/Z], [0, 1, -Y/Z]]``, ``dq/dt = -R.T``, ``dq/dw = [q]x``.
+
+Constraints and profiles are a basis of the allowed increments, ``delta = A a`` (``A``: 6 x k): a level
+receiver (alpha = beta = 0, ``R = Rz(gamma)``) allows ``dw`` about body z only, a known height drops ``dt_z``,
+and a profile (:mod:`lps.pose.uncertainty`) keeps a position subspace fixed.
+
+Each frame keeps its own damping ``lambda`` (accepted step: lambda / 10, rejected: x 10 and the step is
+retried next iteration) and stops when its step is below ``tol`` (1e-10 m / rad by default); the budget is
+``max_iter`` iterations (a start in the right basin converges quadratically in 4-8). Missing beacons are
+rows with zero weight (``W = 0``) — so frames with different beacon counts share one stack.
+
+The answers equal those of the reference solver :func:`lps.pose.ml.refine` (``scipy.optimize.least_squares``
+to 1e-15) to ~1e-9 m (tests/test_pose_fast.py); it costs tens of microseconds per frame when batched.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["BASIS_6DOF", "basis_for", "batch_cost", "exp_so3", "lm_refine"]
+
+BASIS_6DOF = np.eye(6)
+_Z_MIN = 1e-9
+
+
+def basis_for(level: bool = False, z_fixed: bool = False) -> np.ndarray:
+    """(6, k) basis of the allowed increments (dt_x, dt_y, dt_z, dw_x, dw_y, dw_z)."""
+    keep = [0, 1] + ([] if z_fixed else [2]) + ([5] if level else [3, 4, 5])
+    return np.eye(6)[:, keep]
+
+
+def exp_so3(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula for a stack of rotation vectors (..., 3) -> (..., 3, 3)."""
+    w = np.asarray(w, float)
+    th2 = np.sum(w * w, axis=-1)
+    th = np.sqrt(th2)
+    small = th < 1e-6
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ths)) / (ths * ths))
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def _residuals(b, p, t, R, h):
+    """q (F, N, 3), e (F, N, 2) and the front mask (F, N) for poses t (F, 3), R (F, 3, 3)."""
+    q = np.einsum("fnk,fkj->fnj", b - t[:, None, :], R)  # rows R.T (b - t)
+    Z = q[..., 2]
+    front = Z > _Z_MIN
+    Zs = np.where(front, Z, _Z_MIN)
+    e = p + h * q[..., :2] / Zs[..., None]
+    return q, Zs, e, front
+
+
+def batch_cost(b, p, W, t, R, h):
+    """Cost (F,) of poses t (F, 3), R (F, 3, 3); inf where a weighted beacon is behind the receiver."""
+    _, _, e, front = _residuals(b, p, t, R, h)
+    c = np.einsum("fna,fnab,fnb->f", e, W, e)
+    used = np.any(W.reshape(W.shape[:2] + (4,)) != 0, axis=-1)
+    return np.where(np.all(front | ~used, axis=1), c, np.inf)
+
+
+def jacobian(b, p, t, R, h, We=None):
+    """Residuals e (F, N, 2) and their Jacobian de/d(dt, dw) (F, N, 2, 6) at (t, R).
+
+    With ``We`` (F, N, 2) = W e given, also the residual-curvature term of the Hessian (F, 6, 6),
+    ``sum_i sum_a We_ia d2e_ia`` in the local chart ``q(dt, w) = Exp(-w) (q0 - R.T dt)``, with
+    ``d2e_a = Jq.T d2e_a/dq2 Jq + sum_m de_a/dq_m d2q_m`` (tests/test_pose_fast.py checks it).
+    """
+    q, Z, e, _ = _residuals(b, p, t, R, h)
+    F, N = q.shape[:2]
+    X, Y = q[..., 0], q[..., 1]
+    dedq = np.zeros((F, N, 2, 3))
+    g = h / Z
+    dedq[..., 0, 0] = g
+    dedq[..., 1, 1] = g
+    dedq[..., 0, 2] = -g * X / Z
+    dedq[..., 1, 2] = -g * Y / Z
+    dq = np.zeros((F, N, 3, 6))
+    dq[..., :3] = -np.swapaxes(R, 1, 2)[:, None]
+    # [q]x = [[0, -Z, Y], [Z, 0, -X], [-Y, X, 0]]
+    dq[..., 0, 4], dq[..., 0, 5] = -Z, Y
+    dq[..., 1, 3], dq[..., 1, 5] = Z, -X
+    dq[..., 2, 3], dq[..., 2, 4] = -Y, X
+    J = dedq @ dq
+    if We is None:
+        return e, J
+    # d2/dq2 of e_a = h q_a / Z, contracted with We: only the (a, Z) and (Z, Z) entries
+    wa = We / Z[..., None] ** 2                                   # (F, N, 2)
+    M = np.zeros((F, N, 3, 3))
+    M[..., 0, 2] = M[..., 2, 0] = -h * wa[..., 0]
+    M[..., 1, 2] = M[..., 2, 1] = -h * wa[..., 1]
+    M[..., 2, 2] = 2.0 * h * (wa[..., 0] * X + wa[..., 1] * Y) / Z
+    C = np.sum(np.swapaxes(dq, 2, 3) @ M @ dq, axis=1)
+    # second derivatives of q contracted with v = We . de/dq: t-w block v . (e_j x R.T e_k),
+    # w-w block v . sym(e_i x (e_j x q)) = sym(q v.T) - (q . v) I ... written out below
+    v = np.einsum("fna,fnam->fnm", We, dedq)                      # (F, N, 3)
+    vs = np.sum(v, axis=1)                                        # (F, 3)
+    # v . (e_j x r_k) = e_j . (r_k x v): with r_k = R.T e_k, sum over points first
+    Rt = np.swapaxes(R, 1, 2)
+    tw = np.cross(np.swapaxes(Rt, 1, 2), vs[:, None, :])          # (F, k, j) = r_k x v
+    # v . (e_i x (e_j x q)) = v . (e_j (e_i . q) - q (e_i . e_j)) = v_j q_i - (v . q) delta_ij
+    qv = np.einsum("fni,fnj->fij", q, v)                          # sum_n q_i v_j
+    ww = qv - np.einsum("fii->f", qv)[:, None, None] * np.eye(3)
+    ww = 0.5 * (ww + np.swapaxes(ww, 1, 2))
+    C[:, :3, 3:] += tw
+    C[:, 3:, :3] += np.swapaxes(tw, 1, 2)
+    C[:, 3:, 3:] += ww
+    return e, J, C
+
+
+def _broadcast(b, p, W, t0, R0):
+    p = np.asarray(p, float)
+    if p.ndim == 2:
+        p = p[None]
+    F, N = p.shape[:2]
+    b = np.broadcast_to(np.asarray(b, float), (F, N, 3))
+    W = np.broadcast_to(np.asarray(W, float), (F, N, 2, 2))
+    t0 = np.broadcast_to(np.asarray(t0, float), (F, 3)).copy()
+    R0 = np.broadcast_to(np.asarray(R0, float), (F, 3, 3)).copy()
+    return b, p, W, t0, R0
+
+
+def lm_refine(beacons_m, image_points_mm, W, t0, R0, h_ap_mm: float, basis=None, max_iter: int = 30,
+              tol: float = 1e-10, newton: bool = True):
+    """Levenberg-Marquardt of a stack of frames (module doc).
+
+    Parameters
+    ----------
+    beacons_m : (N, 3) or (F, N, 3).
+    image_points_mm : (F, N, 2) (or (N, 2)); rows with zero weight are ignored (put 0, not NaN, there).
+    W : (F, N, 2, 2) or (N, 2, 2) inverse image-point covariances (mm^-2); zero for missing points.
+    t0, R0 : (F, 3), (F, 3, 3) starting poses.
+    basis : (6, k) or (F, 6, k) basis of the allowed increments (:func:`basis_for`); default 6-DoF.
+    max_iter, tol : iteration budget and step tolerance (m, rad).
+
+    Returns
+    -------
+    t (F, 3), R (F, 3, 3), cost (F,), converged (F,) bool.
+    """
+    b, p, W, t, R = _broadcast(beacons_m, image_points_mm, W, t0, R0)
+    p = np.where(np.isfinite(p), p, 0.0)
+    F = p.shape[0]
+    A = np.broadcast_to(BASIS_6DOF if basis is None else np.asarray(basis, float),
+                        (F, 6, (6 if basis is None else np.asarray(basis).shape[-1])))
+    k = A.shape[2]
+    h = float(h_ap_mm)
+    cost = batch_cost(b, p, W, t, R, h)
+    lam = np.full(F, 1e-3)
+    done = ~np.isfinite(cost)
+    conv = np.zeros(F, bool)
+    eye = np.eye(k)
+    for _ in range(int(max_iter)):
+        act = np.flatnonzero(~done)
+        if len(act) == 0:
+            break
+        ba, pa, Wa, ta, Ra, Aa = b[act], p[act], W[act], t[act], R[act], A[act]
+        e, Je = jacobian(ba, pa, ta, Ra, h)
+        We = np.einsum("fnab,fnb->fna", Wa, e)
+        J = Je @ Aa[:, None]                      # (f, N, 2, k)
+        WJ = Wa @ J
+        H = np.einsum("fnai,fnaj->fij", J, WJ)
+        g = np.einsum("fnaj,fna->fj", WJ, e)
+        if newton:
+            # add the residual-curvature term where the Hessian stays positive definite (the flat
+            # tilt/position valley makes plain Gauss-Newton converge only linearly there)
+            Cc = jacobian(ba, pa, ta, Ra, h, We=We)[2]
+            Hn = H + np.swapaxes(Aa, 1, 2) @ Cc @ Aa
+            sc = np.max(np.abs(np.einsum("fii->fi", H)), axis=1)
+            pd = np.linalg.eigvalsh(Hn)[:, 0] > 1e-12 * sc
+            H = np.where(pd[:, None, None], Hn, H)
+        D = np.einsum("fii->fi", H)
+        Hd = H + (lam[act, None] * np.maximum(D, 1e-12 * np.max(D, axis=1, keepdims=True)))[:, :, None] * eye
+        try:
+            da = -np.linalg.solve(Hd, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            da = -np.stack([np.linalg.lstsq(M, v, rcond=None)[0] for M, v in zip(Hd, g)])
+        d = np.einsum("fij,fj->fi", Aa, da)
+        t_new = ta + d[:, :3]
+        R_new = Ra @ exp_so3(d[:, 3:])
+        c_new = batch_cost(ba, pa, Wa, t_new, R_new, h)
+        better = np.isfinite(c_new) & (c_new <= cost[act])
+        ia = act[better]
+        t[ia], R[ia], cost[ia] = t_new[better], R_new[better], c_new[better]
+        lam[ia] = np.maximum(lam[ia] / 10.0, 1e-12)
+        lam[act[~better]] *= 10.0
+        step = np.max(np.abs(d), axis=1)
+        fin = better & (step <= tol)
+        # a rejected step that is already below tolerance: the minimum is reached to round-off
+        fin |= ~better & (step <= tol)
+        fin |= lam[act] > 1e12
+        conv[act[fin & (lam[act] <= 1e12)]] = True
+        done[act[fin]] = True
+    return t, R, cost, conv
+
+
+def information(beacons_m, W, t, R, h_ap_mm: float, basis=None) -> np.ndarray:
+    """Gauss-Newton information ``J.T W J`` over the increments (F, k, k) at poses t (F, 3), R (F, 3, 3)."""
+    t = np.atleast_2d(np.asarray(t, float))
+    F = t.shape[0]
+    R = np.broadcast_to(np.asarray(R, float), (F, 3, 3))
+    W = np.asarray(W, float)
+    N = W.shape[-3]
+    b = np.broadcast_to(np.asarray(beacons_m, float), (F, N, 3))
+    W = np.broadcast_to(W, (F, N, 2, 2))
+    _, Je = jacobian(b, np.zeros((F, N, 2)), t, R, float(h_ap_mm))
+    if basis is not None:
+        Je = Je @ np.broadcast_to(np.asarray(basis, float), (F, 6, np.asarray(basis).shape[-1]))[:, None]
+    return np.einsum("fnai,fnab,fnbj->fij", Je, W, Je)
