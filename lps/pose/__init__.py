@@ -38,6 +38,7 @@ from lps.pose.crb import information_matrices, pose_crb
 from lps.pose.ml import check_constraints, ml_candidates, ml_covariance
 from lps.pose.pnp import MIN_POINTS, solve_epnp, solve_ippe, solve_sqpnp
 from lps.pose.rpnp import solve_rpnp
+from lps.pose.uncertainty import fix_covariance
 
 __all__ = ["AMBIGUITY_RATIO", "METHODS", "PoseCandidate", "PoseResult", "pose_crb", "solve"]
 
@@ -249,10 +250,12 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
                       f"more than {FIT_FAIL_RATIO:g} of the image-point spread ({spread:.3g} mm){hint}",
                       used, method)
     cov = None
-    if method == "ml":
+    if sigma_used is not None:  # every method: an honest covariance (lps.pose.uncertainty)
+        cov = fix_covariance(method, b, p, f, best, others, sigma_used, constraints)
+    elif method == "ml":        # unknown noise: scaled by the residual variance
         cov = ml_covariance(b, p, f, best, sigma_used, constraints)
-        if cov is not None and not np.all(np.isfinite(cov)):
-            cov = None
+    if cov is not None and not np.all(np.isfinite(cov)):
+        cov = None
     reason = "; ".join(x for x in (reason, note) if x)
     return PoseResult(status=status, position_m=best.position_m, R=best.R, rotation_rad=best.rotation_rad,
                       covariance=cov, reason=reason, used=used, residual_rms_mm=best.residual_rms_mm,
