@@ -157,8 +157,12 @@ def method_spec(name: str) -> tuple[str, dict | None]:
 class PoseStage:
     """ImagePoints → one Fix per method (thesis §4.3). A method's last good fix is its prior."""
 
-    def __init__(self, cell: CellConfig, methods=("ippe", "ml"), h_ap_mm: float | None = None):
+    def __init__(self, cell: CellConfig, methods=("ippe", "ml"), h_ap_mm: float | None = None,
+                 tracker_options: dict | None = None):
         self.cell = cell
+        self.tracker_options = dict(tracker_options or {})   # e.g. {"max_coast_s": 1.0}
+        self._last_seq: int | None = None
+        self.source_restarts = 0
         self.methods = list(methods)
         self.specs = {m: method_spec(m) for m in self.methods}
         self.h_ap_override = h_ap_mm
@@ -187,13 +191,23 @@ class PoseStage:
                 cov[i] = c
         h_ap = self.h_ap_override or msg.intrinsics.h_ap_mm or 2.6
         beacons = self.cell.beacon_positions_m()
+        seq = int(msg.frame.frame_seq)
+        if self._last_seq is not None and seq < self._last_seq:
+            # the source restarted (its frame counter went back): old tracks and priors are not this run's
+            self.source_restarts += 1
+            self.priors.clear()
+            for trk in self.trackers.values():
+                trk.reset()
+        self._last_seq = seq
         out = []
         for m in self.methods:
             solver, constraints = self.specs[m]
             if solver in TRACKERS:
                 from lps.pose.tracking import PoseTracker
 
-                trk = self.trackers.setdefault(m, PoseTracker(h_ap, level=(m == "track-level")))
+                trk = self.trackers.get(m)
+                if trk is None:
+                    trk = self.trackers[m] = PoseTracker(h_ap, level=(m == "track-level"), **self.tracker_options)
                 result = trk.update(msg.frame.acq_time_ns * 1e-9, beacons, pts, cov)
             else:
                 result = solve(beacons, pts, h_ap, method=solver, sigma_mm=cov, prior=self.priors.get(m),

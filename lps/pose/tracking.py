@@ -15,6 +15,16 @@ Per-point gating: a beacon whose innovation ``nu_i`` has ``nu_i.T inv(S_i) nu_i`
 method ``ml``), and re-initialised (with the current pose as the prior) after ``max_rejected_updates``
 consecutive updates in which every beacon was rejected.
 
+Time and coasting (issue 14 item 5). A measurement whose time is before the filter's (``dt < 0``) or more
+than ``max_coast_s`` after it is not applied: it is answered ``invalid`` ("time jump"), counted in
+``time_rejections`` and kept as a candidate new epoch; the state is untouched, so one far-future or
+backwards stamp costs that message only. When ``restart_after`` consecutive rejected measurements agree with
+each other (increasing, spaced by at most ``max_coast_s``) the source has restarted or resumed after a long
+gap: the filter re-initialises from the latest one (``restarts``). :meth:`reset` does it at once (a
+``frame_seq`` that restarts, a new epoch known to the caller). Without an accepted beacon the filter only
+predicts — its covariance grows with the process noise — and ``max_coast_s`` (default 1 s) after the last
+accepted measurement it answers ``no_fix`` and drops the state: the next measurement initialises it again.
+
 ``level=True`` is the thesis' robot case (a receiver kept level, alpha = beta = 0): the body-x and body-y
 parts of ``dtheta`` and of the rate hold zero variance and no process noise (``R_ref = Rz(gamma)``, so
 body z is world z), and the filter tracks (x, y, z, gamma) only — the
@@ -117,7 +127,8 @@ class PoseTracker:
 
     def __init__(self, h_ap_mm: float, accel_std_m_s2: float = 0.5, ang_accel_std_rad_s2: float = 0.5,
                  init_velocity_std_m_s: float = 0.5, init_rate_std_rad_s: float = 0.5,
-                 max_rejected_updates: int = 3, level: bool = False):
+                 max_rejected_updates: int = 3, level: bool = False, max_coast_s: float = 1.0,
+                 restart_after: int = 2):
         self.h_ap_mm = float(h_ap_mm)
         self.level = bool(level)
         self.accel_var = float(accel_std_m_s2) ** 2
@@ -130,6 +141,22 @@ class PoseTracker:
         self.t_s: float | None = None
         self.rejections = 0           # beacons rejected by the gate, in total
         self.last_rejected: list[int] = []
+        self._all_rejected_run = 0
+        if not (np.isfinite(max_coast_s) and max_coast_s > 0):
+            raise ValueError(f"max_coast_s must be finite and > 0, got {max_coast_s!r}")
+        self.max_coast_s = float(max_coast_s)
+        self.restart_after = max(1, int(restart_after))
+        self.t_meas_s: float | None = None   # time of the last accepted measurement
+        self.time_rejections = 0          # measurements refused for their time stamp
+        self.restarts = 0                 # re-initialisations on a new epoch
+        self.coast_expiries = 0           # states dropped after max_coast_s without a measurement
+        self._pending: list[float] = []   # times of the rejected measurements (a candidate new epoch)
+
+    def reset(self) -> None:
+        """Forget the state (a restarted source); the next measurement initialises the filter."""
+        self.ekf = None
+        self.t_s = self.t_meas_s = None
+        self._pending = []
         self._all_rejected_run = 0
 
     @property
@@ -198,6 +225,8 @@ class PoseTracker:
             P[:, _TILT] = 0.0
         ekf.P = P
         self.ekf, self.t_s = ekf, float(t_s)
+        self.t_meas_s = float(t_s)
+        self._pending = []
         self._all_rejected_run = 0
         self.last_rejected = []
         if self.level:
@@ -207,6 +236,33 @@ class PoseTracker:
                           reason=("initialised from an ml fix" + (f"; {fix.reason}" if fix.reason else "")),
                           used=fix.used, residual_rms_mm=fix.residual_rms_mm, method="ekf",
                           alternatives=fix.alternatives)
+
+    def _honest(self, b, p, used, sigma_mm, t, R, cov):
+        """The 6-DoF filter's covariance with this frame's non-Gaussian widening applied.
+
+        The EKF linearises in the tilt/position valley (lps.pose.uncertainty) and was overconfident there
+        (default deployment: 66 % of fixes inside the 95 % ellipsoid). The frame's ML fix gives both its
+        Laplace (curvature) covariance ``L`` and its honest one ``H``; ``M = chol(H) chol(L)^-1`` maps one onto
+        the other, and the filter's position block is mapped the same way (``M P M.T``): the likelihood's
+        extent beyond its curvature, measured on this frame, is carried to the filter.
+        """
+        from lps.pose import solve
+        from lps.pose.crb import fisher_information, invert_free
+        from lps.pose.uncertainty import with_position_block
+
+        pp = np.where(used[:, None], p, np.nan)
+        s = np.asarray(sigma_mm, float)
+        fix = solve(b, pp, self.h_ap_mm, method="ml", sigma_mm=s, prior=(t, R))
+        if not fix.has_pose or fix.covariance is None:
+            return cov
+        try:
+            ss = s[used] if s.shape[:1] == (len(b),) else s
+            Lc = invert_free(fisher_information(b[used], fix.position_m, fix.R, self.h_ap_mm, ss))[:3, :3]
+            M = np.linalg.cholesky(fix.covariance[:3, :3]) @ np.linalg.inv(np.linalg.cholesky(Lc))
+            Cp = M @ cov[:3, :3] @ M.T
+            return with_position_block(cov, Cp)
+        except (np.linalg.LinAlgError, LpsError):
+            return cov
 
     # -- public --------------------------------------------------------------------------------
     def update(self, t_s: float, beacons_m, image_points_mm, sigma_mm) -> PoseResult:
@@ -230,11 +286,37 @@ class PoseTracker:
         except LpsError as exc:
             return PoseResult("invalid", reason=str(exc), method="ekf")
         Rm = np.linalg.inv(W)  # per-point measurement covariances (mm^2)
+        try:
+            t_s = float(t_s)
+        except (TypeError, ValueError):
+            return PoseResult("invalid", reason=f"time {t_s!r} is not a number", method="ekf")
+        if not np.isfinite(t_s):
+            self.time_rejections += 1
+            return PoseResult("invalid", reason=f"time {t_s!r} is not finite", method="ekf")
         if not self.initialised:
+            if not det.any():
+                return no_fix("no beacon detected to initialise the tracker from", det, "ekf")
             return self._initialise(t_s, b, p, sigma_mm)
-        dt = float(t_s) - self.t_s
-        if dt < 0:
-            return PoseResult("invalid", reason=f"time went backwards ({t_s} < {self.t_s})", method="ekf")
+        dt = t_s - self.t_s
+        if dt < 0 or dt > self.max_coast_s:
+            self.time_rejections += 1
+            kind = "backwards" if dt < 0 else "forward"
+            pend = self._pending + [t_s]
+            tail = pend[-self.restart_after:]
+            agree = len(tail) >= self.restart_after and all(
+                0 <= tail[i + 1] - tail[i] <= self.max_coast_s for i in range(len(tail) - 1))
+            if agree and det.any():
+                self.restarts += 1
+                self.reset()
+                res = self._initialise(t_s, b, p, sigma_mm)
+                res.reason = (f"re-initialised on a new time base ({self.restart_after} measurements "
+                              f"{kind} of the filter by {dt:.3g} s); {res.reason}")
+                return res
+            self._pending = pend[-self.restart_after:]
+            return PoseResult("invalid", reason=(f"time jump {kind} by {dt:.6g} s (filter at {self.t_s:.6g} s, "
+                                                 f"allowed 0..{self.max_coast_s:g} s): measurement rejected, "
+                                                 "state kept"), used=np.zeros(n_all, dtype=bool), method="ekf")
+        self._pending = []
         ekf = self.ekf
         ekf.F, ekf.Q = self._F_Q(dt)
         ekf.predict()
@@ -291,6 +373,14 @@ class PoseTracker:
                 res = self._initialise(t_s, b, p, sigma_mm, prior=prior)
                 res.reason = f"re-initialised after {self.max_rejected_updates} all-rejected updates; {res.reason}"
                 return res
+        if accepted:
+            self.t_meas_s = float(t_s)
+        coast = float(t_s) - self.t_meas_s
+        if not accepted and coast > self.max_coast_s:
+            self.coast_expiries += 1
+            self.reset()
+            return no_fix(f"no beacon accepted for {coast:.3g} s (coast limit {self.max_coast_s:g} s): "
+                          "the track is dropped and re-initialises at the next measurement", used, "ekf")
         x = ekf.x.ravel()
         if not np.all(np.isfinite(x)) or not np.all(np.isfinite(ekf.P)):
             self.ekf = None
@@ -300,8 +390,11 @@ class PoseTracker:
         if rejected:
             notes.append(f"rejected beacons {rejected} (innovation beyond the chi2(2) 99% gate)")
         if not accepted:
-            notes.append("prediction only (no beacon accepted)")
+            notes.append(f"prediction only (no beacon accepted; coasting {coast:.3g} s of {self.max_coast_s:g} s)")
         resid = (reprojection_rms_mm(b[used], p[used], t, R, self.h_ap_mm) if used.any() else None)
+        cov = self._pose_covariance(R)
+        if not self.level and used.sum() >= 3:
+            cov = self._honest(b, p, used, sigma_mm, t, R, cov)
         return PoseResult(status="ok", position_m=t.copy(), R=R, rotation_rad=euler_from_rotation(R),
-                          covariance=self._pose_covariance(R), reason="; ".join(notes), used=used,
+                          covariance=cov, reason="; ".join(notes), used=used,
                           residual_rms_mm=resid, method="ekf")
