@@ -194,4 +194,13 @@ def test_ml_covariance_matches_crb_at_truth():
     b = np.array([[0.5, 0.5, 2.5], [-0.5, 0.5, 2.5], [-0.5, -0.5, 2.5], [0.5, -0.5, 2.5]])
     t, R = np.array([0.1, 0.35, 0.0]), np.eye(3)
     r = solve(b, project(b, t, R, F), F, method="ml", sigma_mm=1e-3)
-    assert np.allclose(r.covariance, pose_crb(b, t, R, F, 1e-3), rtol=1e-6, atol=1e-15)
+    crb = pose_crb(b, t, R, F, 1e-3)
+    # the Laplace covariance is the CRB at the estimate ...
+    from lps.pose.ml import ml_covariance
+    lap = ml_covariance(b, project(b, t, R, F), F, r, 1e-3, None)
+    assert np.allclose(lap, crb, rtol=1e-6, atol=1e-15)
+    # ... and the reported (honest, lps.pose.uncertainty) one covers it, close to it where the likelihood is
+    # nearly Gaussian (sigma 1 um: the valley's curvature widens the position block by a few per cent)
+    D = r.covariance[:3, :3] - crb[:3, :3]
+    assert np.linalg.eigvalsh(D).min() >= -1e-12 * np.trace(crb[:3, :3])
+    assert np.trace(r.covariance[:3, :3]) <= 1.1 * np.trace(crb[:3, :3])

@@ -26,7 +26,7 @@ from lps.errors import ConfigError, LpsError
 from lps.pose._result import PoseCandidate, candidate, same_pose
 from lps.pose.crb import _drot, fisher_information, information_matrices, invert_free
 
-__all__ = ["check_constraints", "ml_candidates", "ml_covariance", "refine"]
+__all__ = ["check_constraints", "ml_candidates", "ml_covariance", "refine", "refine_fast"]
 
 
 def check_constraints(constraints) -> dict:
@@ -175,9 +175,33 @@ def ml_candidates(beacons_m, image_points_mm, h_ap_mm, starts: list[PoseCandidat
             # starts this close fall into the same basin: refine one of them
             if not any(same_pose(s, d, 1e-2, 1e-2) for d in distinct):
                 distinct.append(s)
-    out = []
-    for s in distinct:
-        c = refine(beacons_m, image_points_mm, h_ap_mm, s, W, constraints)
-        if np.isfinite(c.residual_rms_mm):
-            out.append(c)
-    return out
+    return [c for c in refine_fast(beacons_m, image_points_mm, h_ap_mm, distinct, W, constraints)
+            if np.isfinite(c.residual_rms_mm)]
+
+
+def refine_fast(beacons_m, image_points_mm, h_ap_mm, starts: list[PoseCandidate], W=None, constraints=None,
+                max_iter: int = 40) -> list[PoseCandidate]:
+    """All starts refined at once by :func:`lps.pose.fast.lm_refine` (same minimum as :func:`refine`, the
+    scipy reference, to ~1e-9 m); a start that does not converge in the budget is finished by :func:`refine`."""
+    from lps.pose.fast import basis_for, lm_refine
+
+    if not starts:
+        return []
+    b = np.asarray(beacons_m, float)
+    p = np.asarray(image_points_mm, float)
+    n = len(b)
+    cons = check_constraints(constraints)
+    level, zfix = cons.get("level", False), cons.get("z_m")
+    Wm = np.broadcast_to(np.eye(2), (n, 2, 2)) if W is None else np.asarray(W, float)
+    t0 = np.array([s.position_m for s in starts], float)
+    R0 = np.array([s.R for s in starts], float)
+    if zfix is not None:
+        t0[:, 2] = zfix
+    if level:
+        R0 = np.array([rot_z(euler_from_rotation(R)[2]) for R in R0])
+    if 2 * n < (6 - 2 * level - (zfix is not None)):
+        return [refine(b, p, h_ap_mm, s, W, constraints) for s in starts]
+    ts, Rs, _, conv = lm_refine(b, np.broadcast_to(p, (len(starts), n, 2)), Wm, t0, R0, h_ap_mm,
+                                basis=basis_for(level, zfix is not None), max_iter=max_iter)
+    return [candidate(b, p, ts[i], Rs[i], h_ap_mm, "ml") if conv[i]
+            else refine(b, p, h_ap_mm, starts[i], W, constraints) for i in range(len(starts))]

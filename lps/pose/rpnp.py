@@ -18,7 +18,12 @@ Not in OpenCV. The steps (REFERENCES §5):
 4. Each x fixes the depths of the axis pair, hence the axis direction in the receiver frame; the
    remaining rotation angle about the axis and the translation follow linearly from all points
    (unknowns cos θ, sin θ, t: two equations per point), then the translation again with θ fixed.
-5. Every candidate is scored by reprojection; the caller keeps the best (or reports the ambiguity).
+5. Every candidate is refined by Gauss-Newton on the reprojection error, the finishing step of the
+   authors' implementation (RPnP's closed form minimises an algebraic cost, so it is not exact on
+   noise-free data of some layouts: 3.5 mm / 0.06° on a square before this step). The refinement is
+   unweighted (the closed form knows no image noise) and uses :func:`lps.pose.fast.lm_refine`; a candidate
+   that does not converge keeps its closed-form pose. ``refine=False`` gives the raw closed form.
+6. Every candidate is scored by reprojection; the caller keeps the best (or reports the ambiguity).
 """
 
 from __future__ import annotations
@@ -106,7 +111,7 @@ def _pose_for_root(x, i0, j0, v, b, d12, c12):
     return t, R
 
 
-def solve_rpnp(beacons_m, image_points_mm, h_ap_mm) -> list[PoseCandidate]:
+def solve_rpnp(beacons_m, image_points_mm, h_ap_mm, refine: bool = True) -> list[PoseCandidate]:
     """RPnP candidates, best reprojection first (N >= 3; see module doc).
 
     Raises :class:`lps.errors.LpsError` when no candidate survives.
@@ -160,4 +165,14 @@ def solve_rpnp(beacons_m, image_points_mm, h_ap_mm) -> list[PoseCandidate]:
                 cands.append(c)
     if not cands:
         raise LpsError("rpnp: no candidate pose has every beacon in front of the receiver")
+    if refine:
+        from lps.pose.fast import lm_refine
+
+        W = np.broadcast_to(np.eye(2), (n, 2, 2))
+        ts, Rs, _, conv = lm_refine(b, np.broadcast_to(p, (len(cands), n, 2)), W,
+                                    np.array([c.position_m for c in cands]), np.array([c.R for c in cands]),
+                                    h_ap_mm, tol=1e-12)
+        refined = [candidate(b, p, ts[i], Rs[i], h_ap_mm, "rpnp") if conv[i] else c for i, c in enumerate(cands)]
+        cands = [r if np.isfinite(r.residual_rms_mm) and r.residual_rms_mm <= c.residual_rms_mm else c
+                 for r, c in zip(refined, cands)]
     return sorted(cands, key=lambda c: c.residual_rms_mm)
