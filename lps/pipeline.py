@@ -127,6 +127,11 @@ def fix_to_proto(result, method: str, msg: pb.Fix | None = None) -> pb.Fix:
         if result.covariance is not None:
             msg.covariance.extend(float(v) for v in np.asarray(result.covariance).ravel())
         msg.residual_rms_mm = float(result.residual_rms_mm or 0.0)
+        if result.status == "ambiguous":
+            for c in result.alternatives or []:
+                a = msg.alternatives.add(residual_rms_mm=float(c.residual_rms_mm))
+                a.position_m.x, a.position_m.y, a.position_m.z = map(float, c.position_m)
+                a.rotation_rad.x, a.rotation_rad.y, a.rotation_rad.z = map(float, c.rotation_rad)
     return msg
 
 
