@@ -22,6 +22,8 @@ Sensor signals
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = [
@@ -117,3 +119,31 @@ def project(points_m: np.ndarray, position_m: np.ndarray, R: np.ndarray, h_ap_mm
     ok = q[:, 2] > 0
     out[ok] = -h_ap_mm * q[ok, :2] / q[ok, 2:3]
     return out
+
+
+def quaternion_xyzw(R) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix (Shepperd's method; no scipy object).
+
+    For ``foxglove.PoseInFrame`` orientations, called once per message: plain floats, a few microseconds.
+
+    >>> quaternion_xyzw([[1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    (0.0, 0.0, 0.0, 1.0)
+    """
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = np.asarray(R, dtype=float).tolist()
+    tr = m00 + m11 + m22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        w, x, y, z = 0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s
+    elif m00 >= m11 and m00 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 0.0))
+        w, x, y, z = (m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s
+    elif m11 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 0.0))
+        w, x, y, z = (m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 0.0))
+        w, x, y, z = (m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s
+    if w < 0.0:
+        x, y, z, w = -x, -y, -z, -w
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    return (x / n, y / n, z / n, w / n)
