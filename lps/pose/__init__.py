@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from lps.conventions import euler_from_rotation
 from lps.errors import ConfigError, LpsError
 from lps.pose._result import (
     AMBIGUITY_RATIO,
@@ -40,7 +41,7 @@ from lps.pose.pnp import MIN_POINTS, solve_epnp, solve_ippe, solve_sqpnp
 from lps.pose.rpnp import solve_rpnp
 from lps.pose.uncertainty import fix_covariance
 
-__all__ = ["AMBIGUITY_RATIO", "METHODS", "PoseCandidate", "PoseResult", "pose_crb", "solve"]
+__all__ = ["AMBIGUITY_RATIO", "METHODS", "PoseCandidate", "PoseResult", "pose_crb", "solve", "solve_batch"]
 
 METHODS = ("aoa", "epnp", "ippe", "rpnp", "ml", "sqpnp")
 COPLANAR_REL_TOL = 1e-6  # smallest / largest singular value of the centred beacons for IPPE
@@ -260,3 +261,99 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
     return PoseResult(status=status, position_m=best.position_m, R=best.R, rotation_rad=best.rotation_rad,
                       covariance=cov, reason=reason, used=used, residual_rms_mm=best.residual_rms_mm,
                       method=method, alternatives=others)
+
+
+def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_mm=None, constraints=None,
+                priors=None, covariance: str = "honest") -> list[PoseResult]:
+    """:func:`solve` for a stack of frames (F, N, 2) of one receiver geometry, refined in one batch.
+
+    ``method``: "ml" (with ``constraints`` as in :func:`solve`, e.g. ``{"level": True}`` for ``ml-level``);
+    any other method is solved frame by frame. Starts: AoA for a level receiver, else IPPE's two solutions
+    (coplanar beacons) or EPnP and SQPnP, plus the frame's prior; every start of every frame is refined by
+    one call of :func:`lps.pose.fast.lm_refine`. Frames the batch cannot take (fewer than 4 points,
+    degenerate geometry, a start that fails) go through :func:`solve`. The answers are :func:`solve`'s
+    (same minimum to ~1e-9 m, tests/test_pose_fast.py). ``covariance``: "honest" (as :func:`solve`) or
+    "laplace" (the CRB at the estimate only, for timing or when the caller does its own analysis).
+    """
+    from lps.conventions import rot_z
+    from lps.pose.crb import fisher_information as _fisher, invert_free as _invert
+    from lps.pose.fast import basis_for, lm_refine
+    from lps.pose.ml import fixed_indices
+
+    P = np.asarray(image_points_mm, float)
+    F, N = P.shape[:2]
+    b = np.asarray(beacons_m, float)
+    priors = list(priors) if priors is not None else [None] * F
+    sig = None if sigma_mm is None else np.broadcast_to(np.asarray(sigma_mm, float),
+                                                         (F,) + np.shape(sigma_mm)[-3:] if np.ndim(sigma_mm) >= 3
+                                                         else (F,) + np.shape(sigma_mm))
+    if method != "ml" or sig is None or sig.shape[1:] != (N, 2, 2):
+        return [solve(b, P[f], h_ap_mm, method, None if sig is None else sig[f], priors[f], constraints)
+                for f in range(F)]
+    cons = check_constraints(constraints)
+    level, zfix = cons.get("level", False), cons.get("z_m")
+    out: list[PoseResult | None] = [None] * F
+    planar = _planarity(b) <= IPPE_PLANARITY_TOL
+    owner, T0, R0, Ws, Ps = [], [], [], [], []
+    for f in range(F):
+        used = ~np.isnan(P[f, :, 0])
+        if used.sum() < 4 or np.any(np.isnan(P[f, :, 1]) != ~used):
+            continue
+        bu, pu = b[used], P[f, used]
+        if _degeneracy(bu, pu, float(h_ap_mm), np.flatnonzero(used)):
+            continue
+        try:
+            if level:
+                t, R, _ = solve_aoa(bu, pu, h_ap_mm)
+                starts = [(t, R)]
+            elif planar:
+                starts = [(c.position_m, c.R) for c in solve_ippe(bu, pu, h_ap_mm)[:2]]
+            else:
+                starts = [(c.position_m, c.R) for c in solve_epnp(bu, pu, h_ap_mm)[:1] + solve_sqpnp(bu, pu, h_ap_mm)[:1]]
+        except LpsError:
+            continue
+        pp = prior_pose(priors[f])
+        if pp is not None:
+            starts.append(pp)
+        W = np.zeros((N, 2, 2))
+        W[used] = np.linalg.inv(sig[f][used])
+        for t, R in starts:
+            t = np.array(t, float)
+            if zfix is not None:
+                t[2] = zfix
+            owner.append(f)
+            T0.append(t)
+            R0.append(rot_z(euler_from_rotation(R)[2]) if level else np.asarray(R, float))
+            Ws.append(W)
+            Ps.append(np.where(used[:, None], P[f], 0.0))
+    if owner:
+        ts, Rs, _, conv = lm_refine(b, np.array(Ps), np.array(Ws), np.array(T0), np.array(R0), h_ap_mm,
+                                    basis=basis_for(level, zfix is not None), max_iter=40)
+        owner = np.array(owner)
+        for f in np.unique(owner):
+            k = np.flatnonzero(owner == f)
+            if not np.all(conv[k]):
+                continue
+            used = ~np.isnan(P[f, :, 0])
+            bu, pu, su = b[used], P[f, used], sig[f][used]
+            cands = [candidate(bu, pu, ts[i], Rs[i], h_ap_mm, "ml") for i in k]
+            best, others, status, reason = choose(cands, priors[f])
+            if best is None:
+                continue
+            info = information_matrices(su, len(bu))
+            sigma_rms = float(np.sqrt(np.mean([np.trace(np.linalg.inv(w)) / 2 for w in info])))
+            spread = float(np.sqrt(np.mean(np.sum((pu - pu.mean(axis=0)) ** 2, axis=1))))
+            if best.residual_rms_mm > max(FIT_FAIL_RATIO * spread, FIT_FAIL_SIGMAS * sigma_rms):
+                continue   # solve() words the refusal
+            if covariance == "laplace":
+                try:
+                    cov = _invert(_fisher(bu, best.position_m, best.R, h_ap_mm, su), fixed_indices(cons))
+                except LpsError:
+                    cov = None
+            else:
+                cov = fix_covariance("ml", bu, pu, h_ap_mm, best, others, su, constraints)
+            out[f] = PoseResult(status=status, position_m=best.position_m, R=best.R,
+                                rotation_rad=best.rotation_rad, covariance=cov, reason=reason, used=used,
+                                residual_rms_mm=best.residual_rms_mm, method="ml", alternatives=others)
+    return [r if r is not None else solve(b, P[f], h_ap_mm, "ml", sig[f], priors[f], constraints)
+            for f, r in enumerate(out)]
