@@ -1,0 +1,102 @@
+"""Honest covariances (lps.pose.uncertainty): AoA propagation vs Monte Carlo, Gaussian limit, NEES bounds.
+
+NEES bounds are those of issue 14 (REFERENCES §7): median in [1.0, 4.5], >= 85 % below chi2_3(0.95) = 7.81,
+<= 2 % beyond 5 sigma (25). The 10 dB image noise (9 um) is the default deployment's (its ImagePoints).
+"""
+
+import numpy as np
+import pytest
+
+from lps.constants import TABLE_3_1_BEACONS_M
+from lps.conventions import project, rotation_from_euler
+from lps.pose import solve
+from lps.pose.aoa import solve_aoa
+from lps.pose.uncertainty import aoa_covariance
+
+F = 2.6
+SIGMA_10DB_MM = 9e-3
+
+
+def _nees_stats(nees):
+    a = np.asarray(nees)
+    return float(np.median(a)), float(np.mean(a < 7.81)), float(np.mean(a > 25.0))
+
+
+def test_aoa_covariance_matches_monte_carlo():
+    rng = np.random.default_rng(0)
+    b = np.array(TABLE_3_1_BEACONS_M)
+    t = np.array([1.1, 0.9, 0.0])
+    R = rotation_from_euler(0, 0, np.radians(30))
+    p0 = project(b, t, R, F)
+    sig = 2e-3   # small enough for the first-order propagation to be the whole story
+    S = np.broadcast_to(np.eye(2) * sig**2, (4, 2, 2))
+    C = aoa_covariance(b, p0, F, S, solve_aoa)
+    est = np.array([solve_aoa(b, p0 + rng.normal(0, sig, p0.shape), F)[0] for _ in range(3000)])
+    emp = np.cov(est.T)
+    # each variance within the Monte Carlo sampling error (3000 trials: ~2.6 % per variance, 4 sigma)
+    assert np.allclose(np.diag(emp), np.diag(C[:3, :3]), rtol=0.12)
+    assert np.all(C[3:5] == 0) and C[5, 5] > 0
+
+
+def test_gaussian_limit_keeps_the_laplace_covariance():
+    b = np.array([[0.5, 0.5, 2.5], [-0.5, 0.5, 2.5], [-0.5, -0.5, 2.5], [0.5, -0.5, 2.5]])
+    t, R = np.array([0.1, 0.35, 0.0]), np.eye(3)
+    from lps.pose import pose_crb
+    r = solve(b, project(b, t, R, F), F, method="ml", sigma_mm=1e-5, constraints={"level": True})
+    crb = pose_crb(b, t, R, F, 1e-5, fixed=(3, 4))
+    assert np.allclose(r.covariance[:3, :3], crb[:3, :3], rtol=2e-3, atol=1e-6 * np.trace(crb[:3, :3]))
+
+
+def _default_frames(rng, n, sig):
+    b = np.array(TABLE_3_1_BEACONS_M)
+    out = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        t = np.array([1.0 + 0.25 * np.cos(a), 1.0 + 0.25 * np.sin(a), 0.0])
+        R = rotation_from_euler(0.0, 0.0, a + np.radians(30))
+        out.append((b, t, R, project(b, t, R, F) + rng.normal(0, sig, (4, 2))))
+    return out
+
+
+@pytest.mark.parametrize("method,constraints", [("ml", None), ("ml", {"level": True}), ("aoa", None),
+                                                ("ippe", None)])
+def test_nees_default_geometry_at_10_db(method, constraints):
+    """The default deployment's geometry: 6-DoF ml had median NEES 13 and 30 % beyond 5 sigma before."""
+    rng = np.random.default_rng(11)
+    nees = []
+    for b, t, R, p in _default_frames(rng, 60, SIGMA_10DB_MM):
+        r = solve(b, p, F, method=method, sigma_mm=SIGMA_10DB_MM, constraints=constraints)
+        assert r.has_pose and r.covariance is not None
+        e = r.position_m - t
+        nees.append(e @ np.linalg.solve(r.covariance[:3, :3], e))
+    med, inside, beyond = _nees_stats(nees)
+    assert 1.0 <= med <= 4.5 and inside >= 0.85 and beyond <= 0.02, (med, inside, beyond)
+
+
+@pytest.mark.parametrize("sigma_mm", [SIGMA_10DB_MM, SIGMA_10DB_MM / 100])   # 10 dB and 50 dB
+def test_nees_irregular_tilted_layouts(sigma_mm):
+    rng = np.random.default_rng(21)
+    nees, err = [], []
+    for g in range(12):
+        n = int(rng.integers(4, 9))
+        ceil = rng.uniform(2.5, 4.0)
+        b = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), ceil - rng.uniform(0, 0.3, n)])
+        t = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), rng.uniform(0, 1)])
+        tilt, az = np.radians(rng.uniform(0, 15)), rng.uniform(0, 2 * np.pi)
+        R = rotation_from_euler(tilt * np.cos(az), tilt * np.sin(az), rng.uniform(-np.pi, np.pi))
+        p0 = project(b, t, R, F)
+        vis = np.all(np.abs(p0) < 1.2, axis=1)      # inside the 2.75 mm aperture's linear field of view
+        if vis.sum() < 4:
+            continue
+        for _ in range(5):
+            p = p0[vis] + rng.normal(0, sigma_mm, (int(vis.sum()), 2))
+            r = solve(b[vis], p, F, method="ml", sigma_mm=sigma_mm)
+            if r.has_pose:
+                e = r.position_m - t
+                nees.append(e @ np.linalg.solve(r.covariance[:3, :3], e))
+                err.append(np.linalg.norm(e))
+    assert len(nees) >= 30
+    med, inside, beyond = _nees_stats(nees)
+    assert 1.0 <= med <= 4.5 and inside >= 0.85 and beyond <= 0.02, (med, inside, beyond)
+    if sigma_mm < 1e-3:
+        assert np.percentile(err, 90) < 0.02
