@@ -179,7 +179,7 @@ def run(n_frames: int = 50, seed: int = 0) -> dict:
             bank.correlate(volts, "direct"), bank.correlate(volts, "fft")
         st = {k: [] for k in ("correlation", "peaks", "image_points", "pose", "correlation_direct",
                               "correlation_fft", "baseline")}
-        per_frame, n_detected, ip_errors = [], [], []
+        per_frame, n_detected, ip_errors, pose_in = [], [], [], []
         for volts, sat in frames:
             t = time.perf_counter()
             res = bank.correlate(volts)
@@ -209,6 +209,9 @@ def run(n_frames: int = 50, seed: int = 0) -> dict:
                     t = time.perf_counter()
                     solve(beacons_m, uu, intr.h_ap_mm, method="ippe")
                     st["pose"].append(time.perf_counter() - t)
+                    cc = np.asarray(getattr(u, "cov_mm2", np.broadcast_to(np.eye(2) * 1e-6, (len(ids), 2, 2))), float)
+                    ok = np.all(np.isfinite(uu), axis=1) & np.all(np.isfinite(cc.reshape(len(ids), -1)), axis=1)
+                    pose_in.append((uu, np.where(ok[:, None, None], cc, np.eye(2) * 1e-6)))
         # Each comparison in its own pass over the frames, so no stage runs with caches another
         # one has just flushed (the baseline's transforms are megabytes).
         for meth in ("direct", "fft"):
@@ -222,6 +225,8 @@ def run(n_frames: int = 50, seed: int = 0) -> dict:
                 for k in range(waveforms.shape[0]):
                     scipy.signal.correlate(volts[c], waveforms[k], mode="full")
             st["baseline"].append(time.perf_counter() - t)
+
+        pose_ms = _pose_timings(beacons_m, intr.h_ap_mm, pose_in) if solve is not None and pose_in else {}
 
     stages = {k: _median_ms(st[k]) for k in ("correlation", "peaks", "image_points", "pose") if st[k]}
     per_frame_ms = _median_ms(per_frame)
@@ -244,11 +249,38 @@ def run(n_frames: int = 50, seed: int = 0) -> dict:
         "bank_setup_ms": setup_ms,
         "image_points_impl": ip_impl,
         "pose_method": "ippe" if st["pose"] else None,
+        "pose_ms_per_frame": pose_ms,
         "detected_median": float(np.median(n_detected)),
         "threads": how,
     }
     if ip_errors:
         out["image_points_error"] = ip_errors[0]
+    return out
+
+
+def _pose_timings(beacons_m, h_ap_mm: float, frames: list) -> dict:
+    """Mean ms per frame of every pose method on the bench's image points (median of 3 passes)."""
+    from lps.pose import solve, solve_batch
+
+    P = np.array([f[0] for f in frames])
+    C = np.array([f[1] for f in frames])
+    out = {}
+    runs = [(m, lambda m=m: [solve(beacons_m, P[i], h_ap_mm, method=m, sigma_mm=C[i]) for i in range(len(P))])
+            for m in ("aoa", "ippe", "epnp", "sqpnp", "rpnp")]
+    runs += [("ml-level", lambda: [solve(beacons_m, P[i], h_ap_mm, "ml", C[i], constraints={"level": True})
+                                   for i in range(len(P))]),
+             ("ml", lambda: [solve(beacons_m, P[i], h_ap_mm, "ml", C[i]) for i in range(len(P))])]
+    for cov in ("honest", "laplace"):
+        runs += [(f"ml-level batch ({cov})", lambda cov=cov: solve_batch(beacons_m, P, h_ap_mm, "ml", C,
+                                                                         {"level": True}, covariance=cov)),
+                 (f"ml batch ({cov})", lambda cov=cov: solve_batch(beacons_m, P, h_ap_mm, "ml", C, covariance=cov))]
+    for name, fn in runs:
+        ts = []
+        for _ in range(3):
+            t = time.perf_counter()
+            fn()
+            ts.append((time.perf_counter() - t) / len(P))
+        out[name] = float(np.median(ts) * 1e3)
     return out
 
 
@@ -264,6 +296,11 @@ def _text(r: dict) -> str:
     lines.append(f"  baseline      {r['baseline_ms']:8.3f} ms  (scipy.signal.correlate, 3 channels x "
                  f"{r['n_beacons']} waveforms, mode='full')")
     lines.append(f"  speedup       {r['speedup']:8.1f} x")
+    if r.get("pose_ms_per_frame"):
+        lines.append("  pose, ms per frame (with the image points' covariances; 'batch': lps.pose.solve_batch"
+                     " over all frames at once):")
+        for name, ms in r["pose_ms_per_frame"].items():
+            lines.append(f"    {name:<24} {ms:8.3f} ms")
     if "image_points_error" in r:
         lines.append(f"  note: image points failed: {r['image_points_error']}")
     return "\n".join(lines)

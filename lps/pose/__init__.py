@@ -330,6 +330,7 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
         ts, Rs, _, conv = lm_refine(b, np.array(Ps), np.array(Ws), np.array(T0), np.array(R0), h_ap_mm,
                                     basis=basis_for(level, zfix is not None), max_iter=40)
         owner = np.array(owner)
+        done = []   # (frame, used, best, others, status, reason)
         for f in np.unique(owner):
             k = np.flatnonzero(owner == f)
             if not np.all(conv[k]):
@@ -345,13 +346,22 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
             spread = float(np.sqrt(np.mean(np.sum((pu - pu.mean(axis=0)) ** 2, axis=1))))
             if best.residual_rms_mm > max(FIT_FAIL_RATIO * spread, FIT_FAIL_SIGMAS * sigma_rms):
                 continue   # solve() words the refusal
-            if covariance == "laplace":
+            done.append((int(f), used, best, others, status, reason))
+        if covariance == "laplace":
+            covs = []
+            for f, used, best, _, _, _ in done:
                 try:
-                    cov = _invert(_fisher(bu, best.position_m, best.R, h_ap_mm, su), fixed_indices(cons))
+                    covs.append(_invert(_fisher(b[used], best.position_m, best.R, h_ap_mm, sig[f][used]),
+                                        fixed_indices(cons)))
                 except LpsError:
-                    cov = None
-            else:
-                cov = fix_covariance("ml", bu, pu, h_ap_mm, best, others, su, constraints)
+                    covs.append(None)
+        else:
+            from lps.pose.uncertainty import ml_covariances_batch
+
+            fr = [d[0] for d in done]
+            covs = ml_covariances_batch(b, P[fr], h_ap_mm, sig[fr], np.array([d[1] for d in done]).reshape(len(fr), N),
+                                        [d[2] for d in done], [d[3] for d in done], constraints) if done else []
+        for (f, used, best, others, status, reason), cov in zip(done, covs):
             out[f] = PoseResult(status=status, position_m=best.position_m, R=best.R,
                                 rotation_rad=best.rotation_rad, covariance=cov, reason=reason, used=used,
                                 residual_rms_mm=best.residual_rms_mm, method="ml", alternatives=others)

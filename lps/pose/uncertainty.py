@@ -100,6 +100,16 @@ def profile_position_covariance(beacons_m, image_points_mm, W, position_m, R, h_
     (3, 3) covariance (zero rows/columns for fixed coordinates) and a dict of diagnostics
     (``inflation``: the enclosing factor, ``open``: rays whose 95 % level was not reached).
     """
+    plan = _profile_plan(position_m, P_tt, free, rot_basis)
+    n = plan["T"].shape[0]
+    t_opt, _, c, _ = lm_refine(beacons_m, np.broadcast_to(image_points_mm, (n,) + np.shape(image_points_mm)),
+                               W, plan["T"], np.broadcast_to(R, (n, 3, 3)), h_ap_mm, basis=plan["basis"],
+                               max_iter=10, tol=1e-8)
+    return _profile_finish(plan, t_opt, c, c_min, extra)
+
+
+def _profile_plan(position_m, P_tt, free=(0, 1, 2), rot_basis=None) -> dict:
+    """The ray points (n, 3) and the increment basis of the profile of one estimate."""
     free = list(free)
     k = len(free)
     t_hat = np.asarray(position_m, float)
@@ -123,10 +133,13 @@ def profile_position_covariance(beacons_m, image_points_mm, W, position_m, R, h_
     Bs = np.zeros((6, k - m))
     Bs[free, :] = Vs
     basis = np.concatenate([Bs, rot_basis], axis=1)
-    n = T.shape[0]
-    t_opt, _, c, _ = lm_refine(beacons_m, np.broadcast_to(image_points_mm, (n,) + np.shape(image_points_mm)),
-                               W, T, np.broadcast_to(R, (n, 3, 3)), h_ap_mm, basis=basis, max_iter=10,
-                               tol=1e-8)
+    return dict(free=free, k=k, m=m, t_hat=t_hat, Vs=Vs, ls=ls, U=U, rho=rho, n_r=n_r, n_p=n_p, T=T,
+                basis=basis)
+
+
+def _profile_finish(plan: dict, t_opt, c, c_min: float, extra=()):
+    free, k, m, t_hat, Vs, ls, U, rho, n_r, n_p = (plan[x] for x in ("free", "k", "m", "t_hat", "Vs", "ls", "U",
+                                                                    "rho", "n_r", "n_p"))
     dc = (c - c_min).reshape(n_r, n_p)
     dc = np.where(np.isfinite(dc), dc, np.inf)
     path = (t_opt[:, free] - t_hat[free]).reshape(n_r, n_p, k)
@@ -163,6 +176,28 @@ def profile_position_covariance(beacons_m, image_points_mm, W, position_m, R, h_
     C = np.zeros((3, 3))
     C[np.ix_(free, free)] = kappa * S
     return C, {"inflation": kappa, "open": int(np.sum(dc[:, -1] < l95))}
+
+
+
+
+def profile_batch(beacons_m, image_points_mm, W, positions_m, Rs, h_ap_mm: float, P_tts, c_mins, free=(0, 1, 2),
+                  rot_basis=None, extras=None):
+    """:func:`profile_position_covariance` for F estimates at once (one :func:`lps.pose.fast.lm_refine`).
+
+    ``beacons_m`` (N, 3); ``image_points_mm`` (F, N, 2) and ``W`` (F, N, 2, 2) (zero weight: missing point).
+    """
+    F = len(positions_m)
+    plans = [_profile_plan(positions_m[f], P_tts[f], free, rot_basis) for f in range(F)]
+    n = plans[0]["T"].shape[0]
+    T = np.concatenate([pl["T"] for pl in plans])
+    A = np.concatenate([np.broadcast_to(pl["basis"], (n,) + pl["basis"].shape) for pl in plans])
+    Pp = np.repeat(np.asarray(image_points_mm, float), n, axis=0)
+    Wp = np.repeat(np.asarray(W, float), n, axis=0)
+    R0 = np.repeat(np.asarray(Rs, float), n, axis=0)
+    t_opt, _, c, _ = lm_refine(beacons_m, Pp, Wp, T, R0, h_ap_mm, basis=A, max_iter=10, tol=1e-8)
+    extras = extras or [()] * F
+    return [_profile_finish(plans[f], t_opt[f * n:(f + 1) * n], c[f * n:(f + 1) * n], c_mins[f], extras[f])
+            for f in range(F)]
 
 
 def enclose_alternatives(C_tt, position_m, extra, free=(0, 1, 2)):
@@ -313,3 +348,66 @@ def _cover(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     D = B - A
     w, V = np.linalg.eigh(0.5 * (D + D.T))
     return A + (V * np.maximum(w, 0.0)) @ V.T
+
+
+
+def ml_covariances_batch(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, used, bests, others,
+                         constraints=None):
+    """:func:`fix_covariance` of method ``ml`` for F frames of one receiver, the profiles in one batch.
+
+    ``image_points_mm`` (F, N, 2), ``sigma_mm`` (F, N, 2, 2), ``used`` (F, N) bool, ``bests``/``others`` the
+    chosen candidates per frame. Returns a list of (6, 6) covariances (None where it cannot be given).
+    """
+    from lps.errors import LpsError
+    from lps.pose.crb import fisher_information, information_matrices, invert_free
+    from lps.pose.fast import batch_cost
+    from lps.pose.ml import check_constraints, fixed_indices
+
+    b = np.asarray(beacons_m, float)
+    used = np.asarray(used, bool)
+    P = np.where(used[..., None], np.asarray(image_points_mm, float), 0.0)
+    F, N = P.shape[:2]
+    cons = check_constraints(constraints)
+    level, zfix = bool(cons.get("level")), "z_m" in cons
+    fixed = fixed_indices(cons)
+    free = [0, 1] if zfix else [0, 1, 2]
+    rot_basis = np.eye(6)[:, 5:] if level else np.eye(6)[:, 3:]
+    W = np.zeros((F, N, 2, 2))
+    out: list = [None] * F
+    rows, C6s, cmins, extras = [], [], [], []
+    for f in range(F):
+        u = used[f]
+        sf = np.asarray(sigma_mm[f], float)[u]
+        try:
+            W[f, u] = information_matrices(sf, int(u.sum()))
+            C6 = invert_free(fisher_information(b[u], bests[f].position_m, bests[f].R, h_ap_mm, sf), fixed)
+        except LpsError:
+            continue
+        cm = float(batch_cost(b[None], P[f][None], W[f][None], bests[f].position_m[None], bests[f].R[None],
+                              h_ap_mm)[0])
+        ex = []
+        for c in others[f] or []:
+            ca = float(batch_cost(b[None], P[f][None], W[f][None], np.asarray(c.position_m)[None],
+                                  np.asarray(c.R)[None], h_ap_mm)[0])
+            if np.isfinite(ca):
+                ex.append((c.position_m, max(ca - cm, 0.0)))
+        rows.append(f)
+        C6s.append(C6)
+        cmins.append(cm)
+        extras.append(ex)
+    if not rows:
+        return out
+    try:
+        res = profile_batch(b, P[rows], W[rows], [bests[f].position_m for f in rows], [bests[f].R for f in rows],
+                            h_ap_mm, [C[:3, :3] for C in C6s], cmins, free=free, rot_basis=rot_basis,
+                            extras=extras)
+    except np.linalg.LinAlgError:
+        return out
+    for f, C6, (Cp, _) in zip(rows, C6s, res):
+        try:
+            C = with_position_block(C6, Cp, free)
+        except np.linalg.LinAlgError:
+            continue
+        if np.all(np.isfinite(C)):
+            out[f] = C
+    return out
