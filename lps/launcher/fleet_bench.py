@@ -134,10 +134,14 @@ def run_layout(n: int, rate_hz: float, layout: str, duration_s: float, warmup_s:
     summary_path = work / f"summary-{layout}-{n}.json"
     log_path = work / f"up-{layout}-{n}.log"
     run_s = warmup_s + duration_s + 2.0
+    # A plain loopback bus, so that this process can watch the statuses without credentials; what mTLS and
+    # access control cost is measured by lps.security.bench.
+    env = dict(os.environ, LPS_BUS_SECURITY="none")
     with open(log_path, "wb") as log:
         proc = subprocess.Popen([sys.executable, "-m", "lps", "up", "--config", str(cfg), "--duration", str(run_s),
                                  "--record", str(rec), "--listen", endpoint, "--summary-json", str(summary_path),
-                                 "--start-timeout", str(start_timeout_s)], stdout=log, stderr=subprocess.STDOUT)
+                                 "--start-timeout", str(start_timeout_s)], stdout=log, stderr=subprocess.STDOUT,
+                                env=env)
     statuses: dict[tuple[str, str], pb.ServiceStatus] = {}
     lock = threading.Lock()
 
