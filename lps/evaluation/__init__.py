@@ -3,7 +3,10 @@ services' stages, the thesis' error statistics, plots, and the reproduction repo
 
 * :mod:`lps.evaluation.scenario` — ``load_scenario(path) -> Scenario`` (deploy/scenarios/thesis-*.toml);
 * :mod:`lps.evaluation.runner` — ``run_scenario(scn, trials, seed, jobs) -> RunResult`` (parallel, deterministic);
-* :mod:`lps.evaluation.metrics` — ``compute_metrics(result) -> dict`` (metrics.json);
+* :mod:`lps.evaluation.metrics` — ``compute_metrics(result) -> dict`` (metrics.json), ``nees(err, cov)`` and
+  ``nees_stats`` (consistency of the fixes' covariances, REFERENCES.md §7);
+* :mod:`lps.evaluation.trust` — judges the Fix messages of a recording against its GroundTruth (NEES, p90,
+  issue 14's goals; ``bash deploy/check-trust.sh OUT``);
 * :mod:`lps.evaluation.plots` — CDFs, 95 % ellipses, error maps (PNG);
 * :mod:`lps.evaluation.simulate` — ``lps simulate``; :mod:`lps.evaluation.report` — ``lps report``.
 """
