@@ -9,6 +9,10 @@ Methods
 ``sqpnp``  OpenCV SQPnP, N >= 3.
 ``ml``     maximum likelihood (Mahalanobis-weighted reprojection), with covariance (:mod:`lps.pose.ml`).
 
+Covariance: with ``sigma_mm`` every method reports one that is honest about the likelihood
+(:mod:`lps.pose.uncertainty`), not only its curvature at the estimate. :func:`solve_batch` solves a stack
+of frames at once (:mod:`lps.pose.fast`).
+
 Answers (:class:`PoseResult`): ``ok``; ``ambiguous`` (several distinct poses fit within
 ``AMBIGUITY_RATIO`` = 1.5x of the best reprojection and there is no prior: the best is given, the rest
 in ``alternatives``; IPPE's planar two-fold ambiguity and the P3P roots with 3 points); ``no_fix``
