@@ -113,9 +113,8 @@ def _closed_form(method, b, p, f, n, planar, sigma_used, prior, constraints):
     # ml: every closed form that applies is a start
     cons = check_constraints(constraints)
     starts: list[PoseCandidate] = []
-    raw_rpnp = lambda b_, p_, f_: solve_rpnp(b_, p_, f_, refine=False)  # noqa: E731 - ml refines every start
     for fn, ok in ((solve_ippe, planar and n >= 4), (solve_epnp, n >= 4), (solve_sqpnp, True),
-                   (raw_rpnp, True)):
+                   (solve_rpnp, True)):
         if ok:
             try:
                 starts += fn(b, p, f)[:4]
