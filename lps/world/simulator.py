@@ -473,6 +473,10 @@ def beacon_signals_many(worlds, positions_m, rotations) -> list[BeaconSignals]:
             w._pose_cache = (key, sig)
             out[i] = sig
     for items in los_groups.values():
+        if len(items) == 1:                # one receiver: the plain path has less overhead
+            i, w, t, R, key = items[0]
+            out[i] = w.beacon_signals(t, R)
+            continue
         for (i, w, _, _, key), sig in zip(items, _los_signals_many([it[1] for it in items], np.stack([it[2] for it in items]),
                                                                    np.stack([it[3] for it in items]))):
             w._pose_cache = (key, sig)
