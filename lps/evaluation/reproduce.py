@@ -199,8 +199,9 @@ def timing_section(rows: list[dict], jobs: int, total_wall_s: float, load: tuple
          f"`bash deploy/reproduce.sh` with `--jobs {jobs}`: {len(rows)} steps, {total_wall_s:.0f} s wall, {cpu:.0f} s "
          f"CPU (every process, workers included)" + (f"; load average at the end {load[0]:.1f} / {load[1]:.1f} / "
                                                        f"{load[2]:.1f} (1 / 5 / 15 min)" if load else "") + ". "
-         "CPU seconds do not depend on what else the machine runs; on an idle machine with N cores the wall time is "
-         "about CPU / N plus a few seconds per step." + (f" {note}" if note else ""), "",
+         "CPU seconds depend little on what else the machine runs (contention inflates them somewhat); on an idle "
+         "machine with N cores the wall time is about CPU / N plus the serial part of each step (imports, writing the "
+         "outputs: a few seconds)." + (f" {note}" if note else ""), "",
          "| step | wall (s) | CPU (s) | exit |", "|---|---|---|---|"]
     L += [f"| {r['step']} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} | {r['rc']} |" for r in rows]
     L += [f"| **all** | **{total_wall_s:.0f}** | **{cpu:.0f}** | |", ""]
