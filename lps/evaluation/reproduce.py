@@ -78,7 +78,7 @@ STEPS = [
     Step("thesis-fig-4.26-snr", "thesis-fig-4.26-snr.toml", cost_s=104),
     Step("thesis-fig-4.26", "thesis-fig-4.26.toml", cost_s=150),
     Step("thesis-fig-5.9", "thesis-fig-5.9.toml", cost_s=197),
-    Step("thesis-fig-5.8", "thesis-fig-5.8.toml", cost_s=320),
+    Step("thesis-fig-5.8", "thesis-fig-5.8.toml", cost_s=281),
     Step("thesis-fig-5.6", "thesis-fig-5.6.toml", cost_s=480),
 ]
 
