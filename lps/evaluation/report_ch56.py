@@ -182,6 +182,7 @@ def _section_centralized(key: str, th: dict, metrics: dict, run: dict, d: Path) 
 def _fig_5_6_checks(results: dict, diffs: list) -> list[str]:
     """The ordering claims of Fig. 5.6: at each spacing the non-aligned square is best; larger spacing is better."""
     e3d = {s.split("/")[0]: _p90(r, "e3d") for s, r in results.items() if s.endswith("/lse")}
+    se = {s.split("/")[0]: (r.get("p90_se_cm") or {}).get("e3d") or 0.0 for s, r in results.items()}
     L = []
     best_ok = []
     for d in (5, 10, 20):
@@ -189,7 +190,11 @@ def _fig_5_6_checks(results: dict, diffs: list) -> list[str]:
         if group:
             winner = min(group, key=group.get)
             best_ok.append(winner.startswith("d-4-nonaligned"))
-            L.append(f"d = {d} cm: best {winner} (e3d p90 {_mm(group[winner])} mm)")
+            na, sq = f"d-4-nonaligned-{d}cm", f"c-4-square-{d}cm"
+            tie = ""
+            if na in group and sq in group and abs(group[na] - group[sq]) <= 2 * (se[na] ** 2 + se[sq] ** 2) ** 0.5:
+                tie = f", non-aligned {_mm(group[na])} and square {_mm(group[sq])} mm tie within two standard errors"
+            L.append(f"d = {d} cm: best {winner} (e3d p90 {_mm(group[winner])} mm{tie})")
     spacing = []
     for dep in ("a-2-aligned", "b-3-triangle", "c-4-square", "d-4-nonaligned"):
         vals = [e3d.get(f"{dep}-{d}cm") for d in (5, 10, 20)]
