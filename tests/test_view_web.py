@@ -281,9 +281,9 @@ def test_viewer_ports_listen_on_loopback_only(web_run):
 
 def test_every_listening_socket_of_the_process_tree_is_loopback(web_run):
     ours = [(addr, port, pid) for addr, port, pid in web_run["listening"] if pid is not None]
-    # router + 7 service peers + gRPC server + web viewer: at least the viewer's two and the router
-    assert {web_run["web_port"], web_run["grpc_port"], web_run["bus_port"]} <= {p for _, p, _ in ours}
-    assert len(ours) >= 10, ours
+    # the router, the gRPC server and the web viewer; the services are mTLS clients of the router (the
+    # secured bus): they listen nowhere
+    assert {web_run["web_port"], web_run["grpc_port"], web_run["bus_port"]} == {p for _, p, _ in ours}, ours
     wide = [(str(addr), port, web_run["tree"][pid]) for addr, port, pid in ours if not is_loopback(addr)]
     assert not wide, f"listening beyond loopback: {wide}"
 
