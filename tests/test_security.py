@@ -26,18 +26,29 @@ SETTLE_S = 0.8   # routes form in ~0.1 s on loopback; generous under load
 
 
 @pytest.fixture(scope="module")
-def creds(tmp_path_factory):
+def per_receiver(tmp_path_factory) -> Path:
+    """The default deployment with one process per stage and receiver (``layout = "per-receiver"``):
+    identities such as ``pose.rx0`` whose grants name one receiver, so rx1's keys are someone else's."""
+    cfg = tmp_path_factory.mktemp("per_receiver") / "dep.toml"
+    text = DEFAULT_CONFIG.read_text().replace('zenoh_config = "zenoh/peer.json5"',
+                                              f'zenoh_config = "{DEFAULT_CONFIG.parent / "zenoh" / "peer.json5"}"')
+    cfg.write_text(text.replace("[deployment]\n", '[deployment]\nlayout = "per-receiver"\n', 1))
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def creds(tmp_path_factory, per_receiver):
     folder = tmp_path_factory.mktemp("creds")
-    dep = load_deployment(DEFAULT_CONFIG)
-    ensure_credentials(dep, folder=folder)
+    ensure_credentials(load_deployment(per_receiver), folder=folder)
     return folder
 
 
 @pytest.fixture
-def secured(creds, monkeypatch):
-    """The default deployment's router (mTLS + ACL) on a free port: (session, endpoint, deployment)."""
+def secured(creds, per_receiver, monkeypatch):
+    """The (per-receiver) default deployment's router (mTLS + ACL) on a free port: (session, endpoint,
+    deployment)."""
     monkeypatch.setenv("LPS_CREDENTIALS", str(creds))
-    dep = load_deployment(DEFAULT_CONFIG)
+    dep = load_deployment(per_receiver)
     endpoint = loopback_endpoint(free_tcp_port(), tls=True)
     router = open_deployment_router(dep, [endpoint])
     yield router, endpoint, dep
@@ -245,7 +256,27 @@ def test_launcher_says_how_the_bus_is_secured(mode, tmp_path, monkeypatch, capsy
     err = capsys.readouterr().err
     if mode == "mtls":
         assert endpoint.startswith("tls/") and "bus secured: mTLS + access control" in err
-        assert (tmp_path / "creds" / "pose.rx0.pem").exists()
+        assert (tmp_path / "creds" / "pose.main.pem").exists()   # the stage process serving every receiver
     else:
         assert endpoint.startswith("tcp/") and "WARNING: bus security is OFF" in err
         assert not (tmp_path / "creds").exists()
+
+
+def test_a_stage_process_holds_the_grants_of_every_receiver_it_may_be_handed(tmp_path):
+    """``layout = "stage"`` (the default): pose/main (or a replica r0, r1) may be handed any receiver by
+    rendezvous hashing, so it may publish every receiver's fixes - and nothing else; a per-receiver
+    instance keeps its own receiver's keys only."""
+    from lps.security.acl import service_grants
+
+    cfg = tmp_path / "two.toml"
+    text = DEFAULT_CONFIG.read_text().replace('zenoh_config = "zenoh/peer.json5"',
+                                              f'zenoh_config = "{DEFAULT_CONFIG.parent / "zenoh" / "peer.json5"}"')
+    rx1 = text[text.index("[receivers.rx0]"):text.index("[acquisition]")].replace("receivers.rx0", "receivers.rx1")
+    cfg.write_text(text.replace("[acquisition]", rx1 + "[acquisition]", 1))
+    dep = load_deployment(cfg)
+    g = service_grants(dep, "pose", "main")
+    assert {f"{keys.ROOT}/rx/rx0/fix/*", f"{keys.ROOT}/rx/rx1/fix/*"} <= g.publish
+    assert not any("cell" in k or "raw" in k for k in g.publish)
+    assert keys.alive("pose", "*") in g.watch
+    assert g.publish == service_grants(dep, "pose", "r1").publish
+    assert all("rx1" not in k for k in service_grants(dep, "pose", "rx0").publish)

@@ -199,7 +199,7 @@ def web_run(tmp_path_factory):
         facts["wasm"] = _get(f"http://127.0.0.1:{web_port}/re_viewer_bg.wasm", 8)
         # wait for the whole deployment so that every service's peer is listening too
         deadline = time.monotonic() + START_TIMEOUT_S
-        while "acquisition/rx0 up" not in log_path.read_text():
+        while "acquisition/main up" not in log_path.read_text():
             assert proc.poll() is None, log_path.read_text()
             assert time.monotonic() < deadline, "deployment did not come up\n" + log_path.read_text()
             time.sleep(0.5)
