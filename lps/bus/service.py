@@ -493,22 +493,29 @@ class Service:
         return 0
 
 
+# Signals within this window of the first are one request: the kernel sends the parent-death signal
+# once per thread of the child that holds it, so one SIGKILLed launcher arrives as several SIGTERMs.
+REPEAT_WINDOW_S = 0.2
 STOP_GRACE_S = 10.0   # a service still running this long after SIGTERM exits hard (a busy handler)
 
 
 def install_signal_handlers(service: Service, grace_s: float = STOP_GRACE_S) -> None:
     """SIGINT/SIGTERM stop the loop cleanly; a second signal, or ``grace_s`` without the loop ending (a
     handler busy in a long computation), ends the process at once (``os._exit``): SIGTERM always works."""
-    state = {"n": 0}
+    state = {"n": 0, "first": 0.0}
 
     def hard_exit(signum: int) -> None:
         log.error("%s: still running %.0f s after signal %d; exiting now", service.source, grace_s, signum)
         os._exit(128 + signum)
 
     def handler(signum, _frame):
+        now = time.monotonic()
+        if state["n"] and now - state["first"] < REPEAT_WINDOW_S:
+            return   # the same request delivered again (a parent-death signal reaches every thread)
         state["n"] += 1
         if state["n"] > 1:
             os._exit(128 + signum)
+        state["first"] = now
         service.stop()
         timer = threading.Timer(grace_s, hard_exit, args=(signum,))
         timer.daemon = True

@@ -73,7 +73,7 @@ def score_recording(path: str | Path) -> dict:
         elif rec.type_name == "lps.v1.Fix" and "/rx/" in rec.topic:
             fixes.append(rec.decode())
     receivers = sorted({f.frame.receiver_id for f in fixes})
-    groups: dict = defaultdict(lambda: {"err": [], "cov": [], "no_fix": 0, "no_cov": 0, "unmatched": 0})
+    groups: dict = defaultdict(lambda: {"err": [], "cov": [], "ok": [], "no_fix": 0, "no_cov": 0, "unmatched": 0})
     for f in fixes:
         rid = f.frame.receiver_id
         g = groups[f.method if len(receivers) == 1 else f"{f.method}@{rid}"]
@@ -86,12 +86,19 @@ def score_recording(path: str | Path) -> dict:
             g["unmatched"] += 1
             continue
         g["err"].append(np.array([f.position_m.x, f.position_m.y, f.position_m.z]) - t)
+        g["ok"].append(f.status == pb.FIX_OK)
         c = fix_position_covariance(f.covariance)
         g["cov"].append(np.full((3, 3), np.nan) if c is None else c)
     out = {}
     for name, g in sorted(groups.items()):
         s = method_stats(np.array(g["err"]).reshape(-1, 3), np.array(g["cov"]).reshape(-1, 3, 3), g["no_fix"], 0)
         s["unmatched"] = g["unmatched"]
+        # ambiguous fixes (several poses fit: P3P roots, the planar twin) carry the best pose, the others in
+        # Fix.alternatives and a covariance enclosing them all; their share and the error of the rest
+        ok = np.array(g["ok"], dtype=bool)
+        e_ok = np.linalg.norm(np.array(g["err"]).reshape(-1, 3)[ok], axis=1) * 100 if ok.any() else np.zeros(0)
+        s["ambiguous"] = int((~ok).sum())
+        s["e3d_p90_ok_cm"] = round(float(np.percentile(e_ok, 90)), 4) if e_ok.size else None
         s["snr_db"] = snr.get(g.get("rx"))
         out[name] = s
     return out
@@ -125,7 +132,7 @@ def _f(v, fmt):
 def format_table(results: dict) -> str:
     """Markdown table of ``{recording name: score_recording(...)}``."""
     L = ["| recording | series | SNR dB | fixes | no fix | no cov | median NEES | inside 95 % | beyond 5σ | "
-         "p90 3D (cm) | goals |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+         "p90 3D (cm) | ambiguous | p90 3D of ok (cm) | goals |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for rec, series in results.items():
         for name, s in series.items():
             miss = check_goals(name, s)
@@ -133,7 +140,8 @@ def format_table(results: dict) -> str:
                      f"{s['no_cov']} | {_f(s['nees_median'], '.2f')} | "
                      f"{_f(None if s['inside_95'] is None else 100 * s['inside_95'], '.1f')} | "
                      f"{_f(None if s['beyond_5sigma'] is None else 100 * s['beyond_5sigma'], '.1f')} | "
-                     f"{_f(s['e3d_p90_cm'], '.2f')} | {'met' if not miss else '; '.join(miss)} |")
+                     f"{_f(s['e3d_p90_cm'], '.2f')} | {s.get('ambiguous', 0)} | {_f(s.get('e3d_p90_ok_cm'), '.2f')} | "
+                     f"{'met' if not miss else '; '.join(miss)} |")
     return "\n".join(L)
 
 
