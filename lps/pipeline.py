@@ -222,6 +222,7 @@ class PoseStage:
 
     def process(self, msg: pb.ImagePoints) -> list[MethodFix]:
         from lps.pose import solve
+        from lps.pose.memo import frame_memo
 
         ids = self.cell.beacon_ids()
         index = {b: i for i, b in enumerate(ids)}
@@ -246,23 +247,25 @@ class PoseStage:
                 trk.reset()
         self._last_seq = seq
         out = []
-        for m in self.methods:
-            solver, constraints = self.specs[m]
-            if solver in TRACKERS:
-                from lps.pose.tracking import PoseTracker
+        # the methods of this frame share its closed forms and likelihood analyses (lps.pose.memo)
+        with frame_memo():
+            for m in self.methods:
+                solver, constraints = self.specs[m]
+                if solver in TRACKERS:
+                    from lps.pose.tracking import PoseTracker
 
-                trk = self.trackers.get(m)
-                if trk is None:
-                    trk = self.trackers[m] = PoseTracker(h_ap, level=(m == "track-level"), **self.tracker_options)
-                result = trk.update(msg.frame.acq_time_ns * 1e-9, beacons, pts, cov)
-            else:
-                result = solve(beacons, pts, h_ap, method=solver, sigma_mm=cov, prior=self.priors.get(m),
-                               constraints=constraints)
-            fix = fix_to_proto(result, m)
-            copy_frame(fix.frame, msg.frame)
-            if result.used is not None:
-                fix.beacons_used.extend(b for b, u in zip(ids, result.used) if u)
-            if result.status in ("ok", "ambiguous"):
-                self.priors[m] = result
-            out.append(MethodFix(m, fix, result))
+                    trk = self.trackers.get(m)
+                    if trk is None:
+                        trk = self.trackers[m] = PoseTracker(h_ap, level=(m == "track-level"), **self.tracker_options)
+                    result = trk.update(msg.frame.acq_time_ns * 1e-9, beacons, pts, cov)
+                else:
+                    result = solve(beacons, pts, h_ap, method=solver, sigma_mm=cov, prior=self.priors.get(m),
+                                   constraints=constraints)
+                fix = fix_to_proto(result, m)
+                copy_frame(fix.frame, msg.frame)
+                if result.used is not None:
+                    fix.beacons_used.extend(b for b, u in zip(ids, result.used) if u)
+                if result.status in ("ok", "ambiguous"):
+                    self.priors[m] = result
+                out.append(MethodFix(m, fix, result))
         return out

@@ -96,33 +96,35 @@ def _as_array(x, name, n_cols=None):
 
 def _closed_form(method, b, p, f, n, planar, sigma_used, prior, constraints):
     """Candidates (and a note) for one method, on the used points only."""
+    from lps.pose.memo import cached
+
     if method == "aoa":
-        t, R, note = solve_aoa(b, p, f)
+        t, R, note = cached("aoa", solve_aoa, b, p, f)
         return [candidate(b, p, t, R, f, "aoa")], note
     if method == "rpnp":
-        return solve_rpnp(b, p, f), ""
+        return cached("rpnp", solve_rpnp, b, p, f), ""
     if method == "sqpnp":
-        c = solve_sqpnp(b, p, f)
+        c = cached("sqpnp", solve_sqpnp, b, p, f)
         if n == 3:  # SQPnP returns one P3P root: add RPnP's so the ambiguity (or the prior) shows
-            c += solve_rpnp(b, p, f)
+            c += cached("rpnp", solve_rpnp, b, p, f)
         return c, ""
     if method == "epnp":
-        return solve_epnp(b, p, f), ""
+        return cached("epnp", solve_epnp, b, p, f), ""
     if method == "ippe":
-        return solve_ippe(b, p, f), ""
+        return cached("ippe", solve_ippe, b, p, f), ""
     # ml: every closed form that applies is a start
     cons = check_constraints(constraints)
     starts: list[PoseCandidate] = []
-    for fn, ok in ((solve_ippe, planar and n >= 4), (solve_epnp, n >= 4), (solve_sqpnp, True),
-                   (solve_rpnp, True)):
+    for tag, fn, ok in (("ippe", solve_ippe, planar and n >= 4), ("epnp", solve_epnp, n >= 4),
+                        ("sqpnp", solve_sqpnp, True), ("rpnp", solve_rpnp, True)):
         if ok:
             try:
-                starts += fn(b, p, f)[:4]
+                starts += cached(tag, fn, b, p, f)[:4]
             except LpsError:
                 pass
     if cons.get("level") or n == 3:
         try:
-            t, R, _ = solve_aoa(b, p, f)
+            t, R, _ = cached("aoa", solve_aoa, b, p, f)
             starts.append(candidate(b, p, t, R, f, "aoa"))
         except LpsError:
             pass

@@ -201,7 +201,18 @@ def refine_fast(beacons_m, image_points_mm, h_ap_mm, starts: list[PoseCandidate]
         R0 = np.array([rot_z(euler_from_rotation(R)[2]) for R in R0])
     if 2 * n < (6 - 2 * level - (zfix is not None)):
         return [refine(b, p, h_ap_mm, s, W, constraints) for s in starts]
-    ts, Rs, _, conv = lm_refine(b, np.broadcast_to(p, (len(starts), n, 2)), Wm, t0, R0, h_ap_mm,
-                                basis=basis_for(level, zfix is not None), max_iter=max_iter)
-    return [candidate(b, p, ts[i], Rs[i], h_ap_mm, "ml") if conv[i]
-            else refine(b, p, h_ap_mm, starts[i], W, constraints) for i in range(len(starts))]
+    from lps.pose import memo
+
+    # within a frame memo (lps.pose.memo) a start already refined on this frame by another method is reused
+    keys = [memo.key_of("refine", b, p, np.asarray(Wm), float(h_ap_mm), bool(level), zfix, t0[i], R0[i],
+                        int(max_iter)) for i in range(len(starts))] if memo.active() else [None] * len(starts)
+    out = [memo.lookup(k) if k is not None else memo._MISSING for k in keys]
+    todo = [i for i, o in enumerate(out) if o is memo._MISSING]
+    if todo:
+        ts, Rs, _, conv = lm_refine(b, np.broadcast_to(p, (len(todo), n, 2)), Wm, t0[todo], R0[todo], h_ap_mm,
+                                    basis=basis_for(level, zfix is not None), max_iter=max_iter)
+        for j, i in enumerate(todo):
+            c = (candidate(b, p, ts[j], Rs[j], h_ap_mm, "ml") if conv[j]
+                 else refine(b, p, h_ap_mm, starts[i], W, constraints))
+            out[i] = c if keys[i] is None else memo.store(keys[i], c)
+    return out

@@ -310,10 +310,12 @@ def fix_covariance(method: str, beacons_m, image_points_mm, h_ap_mm: float, best
         if not conv[0]:
             return None
         t_ml, R_ml = t_[0], R_[0]
-    c_min = float(batch_cost(b[None], p[None], W[None], t_ml[None], R_ml[None], h_ap_mm)[0])
+    free = [0, 1] if zfix else [0, 1, 2]
+    rot_basis = np.eye(6)[:, 5:] if level else np.eye(6)[:, 3:]
     try:
-        C6 = invert_free(fisher_information(b, t_ml, R_ml, h_ap_mm, sigma_mm), fixed)
-    except LpsError:
+        t_ml, R_ml, c_min, C6, plan, t_opt, c_prof = _likelihood_analysis(b, p, W, t_ml, R_ml, h_ap_mm, sigma_mm,
+                                                                          fixed, free, rot_basis)
+    except (LpsError, np.linalg.LinAlgError):
         return None
     extra = []
     for c in others or []:
@@ -321,11 +323,8 @@ def fix_covariance(method: str, beacons_m, image_points_mm, h_ap_mm: float, best
                               np.asarray(c.R)[None], h_ap_mm)[0])
         if np.isfinite(ca):
             extra.append((c.position_m, max(ca - c_min, 0.0)))
-    free = [0, 1] if zfix else [0, 1, 2]
-    rot_basis = np.eye(6)[:, 5:] if level else np.eye(6)[:, 3:]
     try:
-        Cp, _ = profile_position_covariance(b, p, W, t_ml, R_ml, h_ap_mm, C6[:3, :3], c_min, free=free,
-                                            rot_basis=rot_basis, extra=extra)
+        Cp, _ = _profile_finish(plan, t_opt, c_prof, c_min, extra)
         C = with_position_block(C6, Cp, free)
     except np.linalg.LinAlgError:
         return None
@@ -342,6 +341,44 @@ def fix_covariance(method: str, beacons_m, image_points_mm, h_ap_mm: float, best
         return None
     return 0.5 * (C + C.T)
 
+
+
+def _likelihood_analysis(b, p, W, t_ml, R_ml, h_ap_mm, sigma_mm, fixed, free, rot_basis):
+    """The ML point's cost, Laplace covariance and traced profile (what :func:`fix_covariance` needs).
+
+    Depends on the frame's points, their information and the constraints only; within a frame memo
+    (:mod:`lps.pose.memo`) the analysis of a minimum already analysed for another method is reused: the
+    same minimum is recognised by its position within 1e-3 of the smallest Laplace standard deviation and
+    its rotation within 1e-6 rad (distinct minima lie several standard deviations apart; methods reaching
+    the same one differ by the refinement's convergence, ~1e-10). Returns
+    (t_ml, R_ml, c_min, C6, plan, t_opt, c) with the analysed minimum's t_ml, R_ml.
+    """
+    from lps.pose import memo
+    from lps.pose._result import rotation_distance_rad
+    from lps.pose.crb import fisher_information, invert_free
+    from lps.pose.fast import batch_cost
+
+    key = (memo.key_of("analysis", b, p, W, float(h_ap_mm), tuple(fixed), tuple(free), rot_basis)
+           if memo.active() else None)
+    entries = memo.lookup(key) if key is not None else memo._MISSING
+    if entries is not memo._MISSING:
+        for e in entries:
+            C6 = e[3]
+            sd = float(np.sqrt(max(np.min(np.diag(C6)[free]), 0.0)))
+            if (np.max(np.abs(e[0] - t_ml)) <= 1e-3 * sd
+                    and rotation_distance_rad(e[1], R_ml) <= 1e-6):
+                return e
+    c_min = float(batch_cost(b[None], p[None], W[None], t_ml[None], R_ml[None], h_ap_mm)[0])
+    C6 = invert_free(fisher_information(b, t_ml, R_ml, h_ap_mm, sigma_mm), fixed)
+    plan = _profile_plan(t_ml, C6[:3, :3], free, rot_basis)
+    n = plan["T"].shape[0]
+    t_opt, _, c, _ = lm_refine(b, np.broadcast_to(p, (n,) + np.shape(p)), W, plan["T"],
+                               np.broadcast_to(R_ml, (n, 3, 3)), h_ap_mm, basis=plan["basis"], max_iter=10,
+                               tol=1e-8)
+    e = (np.array(t_ml, float), np.array(R_ml, float), c_min, C6, plan, t_opt, c)
+    if key is not None:
+        memo.store(key, (entries if entries is not memo._MISSING else []) + [e])
+    return e
 
 def _cover(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """A covariance at least as wide as both A and B in every direction (on B's support): A + (B - A)_+."""
