@@ -71,14 +71,19 @@ def batch_cost(b, p, W, t, R, h):
     return np.where(np.all(front | ~used, axis=1), c, np.inf)
 
 
-def jacobian(b, p, t, R, h, We=None):
+def jacobian(b, p, t, R, h, We=None, W=None):
     """Residuals e (F, N, 2) and their Jacobian de/d(dt, dw) (F, N, 2, 6) at (t, R).
 
     With ``We`` (F, N, 2) = W e given, also the residual-curvature term of the Hessian (F, 6, 6),
     ``sum_i sum_a We_ia d2e_ia`` in the local chart ``q(dt, w) = Exp(-w) (q0 - R.T dt)``, with
     ``d2e_a = Jq.T d2e_a/dq2 Jq + sum_m de_a/dq_m d2q_m`` (tests/test_pose_fast.py checks it).
+    With ``W`` (F, N, 2, 2) given instead, ``We = W e`` is formed here (one pass, the same numbers) and
+    (e, J, C, We) is returned.
     """
     q, Z, e, _ = _residuals(b, p, t, R, h)
+    ret_we = W is not None
+    if ret_we:
+        We = np.einsum("fnab,fnb->fna", W, e)
     F, N = q.shape[:2]
     X, Y = q[..., 0], q[..., 1]
     dedq = np.zeros((F, N, 2, 3))
@@ -96,6 +101,13 @@ def jacobian(b, p, t, R, h, We=None):
     J = dedq @ dq
     if We is None:
         return e, J
+    C = _curvature(q, Z, X, Y, We, dedq, dq, R, h)
+    return (e, J, C, We) if ret_we else (e, J, C)
+
+
+def _curvature(q, Z, X, Y, We, dedq, dq, R, h):
+    """The residual-curvature term of :func:`jacobian` (F, 6, 6)."""
+    F, N = q.shape[:2]
     # d2/dq2 of e_a = h q_a / Z, contracted with We: only the (a, Z) and (Z, Z) entries
     wa = We / Z[..., None] ** 2                                   # (F, N, 2)
     M = np.zeros((F, N, 3, 3))
@@ -108,8 +120,9 @@ def jacobian(b, p, t, R, h, We=None):
     v = np.einsum("fna,fnam->fnm", We, dedq)                      # (F, N, 3)
     vs = np.sum(v, axis=1)                                        # (F, 3)
     # v . (e_j x r_k) = e_j . (r_k x v): with r_k = R.T e_k, sum over points first
-    Rt = np.swapaxes(R, 1, 2)
-    tw = np.cross(np.swapaxes(Rt, 1, 2), vs[:, None, :])          # (F, k, j) = r_k x v
+    a, w = R, vs[:, None, :]                                      # (F, k, j) = r_k x v, written out
+    tw = np.stack([a[..., 1] * w[..., 2] - a[..., 2] * w[..., 1], a[..., 2] * w[..., 0] - a[..., 0] * w[..., 2],
+                   a[..., 0] * w[..., 1] - a[..., 1] * w[..., 0]], axis=-1)
     # v . (e_i x (e_j x q)) = v . (e_j (e_i . q) - q (e_i . e_j)) = v_j q_i - (v . q) delta_ij
     qv = np.einsum("fni,fnj->fij", q, v)                          # sum_n q_i v_j
     ww = qv - np.einsum("fii->f", qv)[:, None, None] * np.eye(3)
@@ -117,7 +130,7 @@ def jacobian(b, p, t, R, h, We=None):
     C[:, :3, 3:] += tw
     C[:, 3:, :3] += np.swapaxes(tw, 1, 2)
     C[:, 3:, 3:] += ww
-    return e, J, C
+    return C
 
 
 def _broadcast(b, p, W, t0, R0):
@@ -166,8 +179,10 @@ def lm_refine(beacons_m, image_points_mm, W, t0, R0, h_ap_mm: float, basis=None,
         if len(act) == 0:
             break
         ba, pa, Wa, ta, Ra, Aa = b[act], p[act], W[act], t[act], R[act], A[act]
-        e, Je = jacobian(ba, pa, ta, Ra, h)
-        We = np.einsum("fnab,fnb->fna", Wa, e)
+        if newton:
+            e, Je, Cc, We = jacobian(ba, pa, ta, Ra, h, W=Wa)
+        else:
+            e, Je = jacobian(ba, pa, ta, Ra, h)
         J = Je @ Aa[:, None]                      # (f, N, 2, k)
         WJ = Wa @ J
         H = np.einsum("fnai,fnaj->fij", J, WJ)
@@ -175,7 +190,6 @@ def lm_refine(beacons_m, image_points_mm, W, t0, R0, h_ap_mm: float, basis=None,
         if newton:
             # add the residual-curvature term where the Hessian stays positive definite (the flat
             # tilt/position valley makes plain Gauss-Newton converge only linearly there)
-            Cc = jacobian(ba, pa, ta, Ra, h, We=We)[2]
             Hn = H + np.swapaxes(Aa, 1, 2) @ Cc @ Aa
             sc = np.max(np.abs(np.einsum("fii->fi", H)), axis=1)
             pd = np.linalg.eigvalsh(Hn)[:, 0] > 1e-12 * sc
