@@ -77,21 +77,34 @@ def information_matrices(sigma_mm, n: int) -> np.ndarray:
     Raises :class:`lps.errors.ConfigError` (key ``sigma_mm``) for a wrong shape, a non-finite value or a
     covariance that is not positive definite.
     """
+    from lps.pose import memo
+
     s = np.asarray(sigma_mm, dtype=float)
+    if memo.active():   # the methods of one frame ask for the same matrices (read-only when shared)
+        return memo.cached("information", _information_matrices, s, int(n))
+    return _information_matrices(s, n)
+
+
+def _information_matrices(s: np.ndarray, n: int) -> np.ndarray:
     if not np.all(np.isfinite(s)):
         raise ConfigError("sigma_mm", "must be finite")
     if s.ndim == 0 or s.shape == (n,):
         if np.any(s <= 0):
             raise ConfigError("sigma_mm", "standard deviations must be > 0")
         var = np.broadcast_to(s**2, (n,))
-        return np.eye(2)[None, :, :] / var[:, None, None]
+        return _frozen(np.eye(2)[None, :, :] / var[:, None, None])
     if s.shape == (n, 2, 2):
         if not np.allclose(s, np.swapaxes(s, 1, 2), rtol=1e-9, atol=0.0):
             raise ConfigError("sigma_mm", "2x2 covariances must be symmetric")
         if np.any(np.linalg.eigvalsh(s) <= 0):
             raise ConfigError("sigma_mm", "2x2 covariances must be positive definite")
-        return np.linalg.inv(s)
+        return _frozen(np.linalg.inv(s))
     raise ConfigError("sigma_mm", f"expected a scalar, ({n},) or ({n}, 2, 2); got shape {s.shape}")
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
 
 
 def fisher_information(beacons_m, position_m, R, h_ap_mm: float, sigma_mm) -> np.ndarray:
