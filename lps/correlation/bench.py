@@ -281,6 +281,25 @@ def _pose_timings(beacons_m, h_ap_mm: float, frames: list) -> dict:
         runs += [(f"ml-level batch ({cov})", lambda cov=cov: solve_batch(beacons_m, P, h_ap_mm, "ml", C,
                                                                          {"level": True}, covariance=cov)),
                  (f"ml batch ({cov})", lambda cov=cov: solve_batch(beacons_m, P, h_ap_mm, "ml", C, covariance=cov))]
+    def default_six():
+        # the default deployment's six methods on every frame, as PoseStage runs them: one frame memo
+        # (lps.pose.memo) shares the closed forms and likelihood analyses between them
+        from lps.pose.memo import frame_memo
+        from lps.pose.tracking import PoseTracker
+
+        trk = {lv: PoseTracker(h_ap_mm, level=lv) for lv in (False, True)}
+        prior: dict = {}
+        for i in range(len(P)):
+            with frame_memo():
+                for m, cons in (("aoa", None), ("ml", {"level": True}), ("ml", None), ("ippe", None)):
+                    key = m + str(cons)
+                    r = solve(beacons_m, P[i], h_ap_mm, m, C[i], prior=prior.get(key), constraints=cons)
+                    if r.has_pose:
+                        prior[key] = r
+                for lv in (False, True):
+                    trk[lv].update(0.05 * i, beacons_m, P[i], C[i])
+
+    runs.append(("default six (memo)", default_six))
     for name, fn in runs:
         ts = []
         for _ in range(3):
