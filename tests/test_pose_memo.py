@@ -95,4 +95,4 @@ def test_memo_is_off_outside_a_frame():
         memo.cached("t", fn, np.ones(2))
         memo.cached("t", fn, np.ones(2))
         memo.cached("t", fn, np.zeros(2))
-    assert len(calls) == 5
+    assert len(calls) == 4   # ones once, zeros once
