@@ -307,8 +307,10 @@ def fix_covariance(method: str, beacons_m, image_points_mm, h_ap_mm: float, best
         if level:
             R0 = rot_z(float(np.arctan2(R0[1, 0], R0[0, 0])))
         t_, R_, _, conv = lm_refine(b, p, W, t0[None], R0[None], h_ap_mm, basis=basis_for(level, zfix))
-        if not conv[0]:
-            return None
+        if not conv[0]:   # a slow valley: carry on from where the budget ended before giving up
+            t_, R_, _, conv = lm_refine(b, p, W, t_, R_, h_ap_mm, basis=basis_for(level, zfix), max_iter=200)
+            if not conv[0]:
+                return None
         t_ml, R_ml = t_[0], R_[0]
     free = [0, 1] if zfix else [0, 1, 2]
     rot_basis = np.eye(6)[:, 5:] if level else np.eye(6)[:, 3:]
