@@ -110,7 +110,6 @@ configuration is a queryable, so beacon control can start before its users."""
             name, _, inst = item.partition("/")
             out.append((name, inst or "main"))
         return out
-    rxs = dep.receivers
     out = [("recorder", "main"), ("viewer", "main"), ("beacon_control", str(dep.table("cell").get("id", "cell0")))]
     for svc in RECEIVER_STAGES:
         out += [(svc, inst) for inst in stage_instances(dep, svc)]
