@@ -64,6 +64,7 @@ class CorrelationStage:
         """``process`` of many raw frames (any receivers of this cell), correlated in one pass
         (``CorrelationBank.correlate_many``: the same numbers as frame by frame)."""
         from lps.correlation import detect
+        from lps.correlation.clipping import clip_excess_bound
 
         frames = [RawFrameData.from_proto(msg) for msg in msgs]
         t0 = time.perf_counter()
@@ -80,7 +81,9 @@ class CorrelationStage:
         ids, lags = self.cell.beacon_ids(), self.cell.expected_lags()
         out = []
         for msg, frame, result in zip(msgs, frames, results):
-            peaks = detect(result, ids, expected_lags=lags, saturated=frame.saturation(), **self.detect_kwargs)
+            sat = frame.saturation()   # a few clipped samples need not cost the beacons (lps.correlation.clipping)
+            peaks = detect(result, ids, expected_lags=lags, saturated=sat, **self.detect_kwargs,
+                           clip_excess_v=clip_excess_bound(frame)[0] if sat.any() else None)
             pk = pb.CorrelationPeaks(cell_version=self.cell.version)
             copy_frame(pk.frame, msg.frame)
             for p in peaks:

@@ -33,6 +33,7 @@ class RawFrameData:
     source_kind: str = "sim"
     cell_version: int = 0
     saturated: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=bool))
+    clipped_samples: np.ndarray | None = None   # (3,) samples at the rails per channel; None: count the codes
 
     def volts(self) -> np.ndarray:
         """(3, n) float32 input volts with each channel's AGC gain undone."""
@@ -47,6 +48,17 @@ class RawFrameData:
         if self.samples.dtype.kind == "f":
             return np.zeros(3, dtype=bool)
         return (self.samples.max(axis=1) >= self.adc_full_scale) | (self.samples.min(axis=1) <= 0)
+
+    def clipped_counts(self) -> np.ndarray:
+        """(3,) int64: samples per channel at the rails (code 0 or ``adc_full_scale``).
+
+        The producer's count (``clipped_samples``, e.g. the front end's) when it sent one, else counted
+        from the codes (float frames: zeros)."""
+        if self.clipped_samples is not None:
+            return np.asarray(self.clipped_samples, dtype=np.int64).reshape(3)
+        if self.samples.dtype.kind == "f":
+            return np.zeros(3, dtype=np.int64)
+        return ((self.samples >= self.adc_full_scale) | (self.samples <= 0)).sum(axis=1).astype(np.int64)
 
     def to_proto(self, msg: pb.RawFrame | None = None) -> pb.RawFrame:
         msg = msg or pb.RawFrame()
@@ -67,6 +79,8 @@ class RawFrameData:
         msg.samples = arr.tobytes()
         msg.source_kind = self.source_kind
         msg.cell_version = int(self.cell_version)
+        del msg.clipped_samples[:]
+        msg.clipped_samples.extend(int(c) for c in self.clipped_counts())
         return msg
 
     @classmethod
@@ -92,6 +106,12 @@ class RawFrameData:
         samples = np.frombuffer(msg.samples, dtype=dt).reshape(msg.n_channels, msg.n_samples)
         if dt.kind == "f" and not np.all(np.isfinite(samples)):
             raise DecodeError("RawFrame.samples: non-finite values in a float frame")
+        clipped = None
+        if len(msg.clipped_samples):
+            if len(msg.clipped_samples) != 3 or max(msg.clipped_samples) > msg.n_samples:
+                raise DecodeError(f"RawFrame.clipped_samples: expected 3 counts in 0..n_samples={msg.n_samples}, "
+                                  f"got {list(msg.clipped_samples)}")
+            clipped = np.array(msg.clipped_samples, dtype=np.int64)
         return cls(
             receiver_id=msg.frame.receiver_id,
             frame_seq=msg.frame.frame_seq,
@@ -105,4 +125,5 @@ class RawFrameData:
             sync=msg.sync,
             source_kind=msg.source_kind,
             cell_version=msg.cell_version,
+            clipped_samples=clipped,
         )

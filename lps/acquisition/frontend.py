@@ -36,7 +36,24 @@ Signal chain, per acquisition frame
    clamped to 0..n_steps−1. With the thesis ranges the top range keeps creeping up by one step per frame
    until a frame saturates, then drops: a slow limit cycle whose saturated frames are flagged
    (``saturated``); ``agc_ranges=((3000, 20), (3500, 10), (4000, 0))`` holds the gain instead.
-   ``fixed_gains`` disables the AGC.
+   ``fixed_gains`` disables the AGC. This is ``agc_mode = "thesis"`` (the default).
+6. **Headroom AGC** (``agc_mode = "headroom"``). Holding anywhere up to full scale aims at the edge: when
+   noise dominates a channel (v_LR, v_BT at 10 dB), the frame's peak is the maximum of N noisy samples,
+   and it fluctuates from frame to frame (extreme-value statistics: its spread is ~σ·π/√6/√(2 ln N),
+   ~7 % of its value for N = 11560), so a gain held at a peak of 3900 clips in a good fraction of
+   frames. For N iid Gaussian samples of standard deviation σ, ``P(max|x| ≤ c) = (1 − 2Q(c/σ))^N ≈
+   exp(−2N·Q(c/σ))``, so the q-quantile of the peak is ``σ·d(q)`` with ``d(q) = Q⁻¹(−ln q / 2N)``, and a
+   peak of ``σ·d_p``, ``d_p = Q⁻¹(p / 2N)``, is exceeded with probability p (``agc_clip_probability``,
+   default 1e-3 per channel and frame). The level the AGC must not hold beyond is the one whose *median*
+   peak clips with probability p: ``m_hi = half·d(0.5)/d_p`` from mid-scale (``half = min(adc_offset,
+   adc_full_scale − adc_offset)``); the hold band below it is as wide as the peak's own 2 %–98 % range,
+   ``m_lo = m_hi·d(0.02)/d(0.98)``, so a held gain is not pushed around by that fluctuation. For
+   N = 11560 and p = 1e-3: maxValue 3124–3499 (the thesis' 3500 is this ``m_hi``). Rules: saturated →
+   the 0.85 decrease above; ``max_value ≥ m_hi`` → the gain scaled to put the peak at the band's centre
+   ``sqrt(m_lo·m_hi)`` (at least one step down); ``m_lo ≤ max_value < m_hi`` → hold; below ``m_lo`` → the
+   ``agc_ranges`` increment, capped at the step whose expected peak stays below ``m_hi``. A channel whose
+   peak is signal (high SNR) fluctuates less than noise, so the band is conservative there.
+   :func:`headroom_levels` computes the band.
 
 Examples
 --------
@@ -52,6 +69,7 @@ Examples
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,7 +78,33 @@ from scipy import signal
 from lps import constants as C
 from lps.errors import ConfigError
 
-__all__ = ["AcquiredFrame", "FrontEnd", "FrontEndOptions", "bandpass_sos", "combine_quadrants"]
+__all__ = ["AGC_MODES", "AcquiredFrame", "FrontEnd", "FrontEndOptions", "bandpass_sos", "combine_quadrants",
+           "headroom_levels"]
+
+AGC_MODES = ("thesis", "headroom")
+
+
+@functools.lru_cache(maxsize=64)
+def headroom_levels(n_samples: int, clip_probability: float = 1e-3, adc_offset: float = 2000.0,
+                    adc_full_scale: float = float(C.ADC_FULL_SCALE)) -> tuple[float, float]:
+    """``(lo, hi)``: the headroom AGC's hold band in maxValue codes (module docstring, item 6).
+
+    Examples
+    --------
+    >>> lo, hi = headroom_levels(11560, 1e-3)
+    >>> round(lo), round(hi)
+    (3124, 3499)
+    """
+    from scipy.stats import norm
+
+    n = int(n_samples)
+    if n < 2 or not 0 < clip_probability < 1:
+        raise ConfigError("agc_clip_probability", f"need n_samples >= 2 and 0 < p < 1, got {n}, {clip_probability}")
+    half = min(adc_offset, adc_full_scale - adc_offset)
+    d = lambda q: float(norm.isf(-math.log(q) / (2 * n)))          # noqa: E731  peak quantile / σ
+    hi = half * d(0.5) / float(norm.isf(clip_probability / (2 * n)))
+    lo = hi * d(0.02) / d(0.98)
+    return adc_offset + lo, adc_offset + hi
 
 
 def combine_quadrants(quadrant_volts: np.ndarray) -> np.ndarray:
@@ -106,6 +150,7 @@ class AcquiredFrame:
     adc_full_scale: float = float(C.ADC_FULL_SCALE)
     max_value: np.ndarray = field(default_factory=lambda: np.zeros(3))   # (3,) AGC maxValue (codes)
     steps: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=int))  # (3,) pot steps used
+    clipped_samples: np.ndarray | None = None   # (3,) codes at 0 or the full scale per channel
 
     def to_raw_frame(self, receiver_id: str, frame_seq: int, acq_time_ns: int, **kwargs):
         """A :class:`~lps.acquisition.frame.RawFrameData` with these samples (extra fields by keyword)."""
@@ -115,12 +160,13 @@ class AcquiredFrame:
                             samples=self.samples, gains=np.asarray(self.gains, dtype=float),
                             adc_offset=float(self.adc_offset), adc_full_scale=float(self.adc_full_scale),
                             codes_per_volt=float(self.codes_per_volt), saturated=self.saturated.copy(),
+                            clipped_samples=None if self.clipped_samples is None else self.clipped_samples.copy(),
                             **kwargs)
 
 
 _OPTION_KEYS = ("sample_rate_hz", "low_hz", "high_hz", "filter_order", "codes_per_volt", "adc_offset",
                 "adc_full_scale", "gain_min", "gain_max", "n_steps", "initial_steps", "fixed_gains",
-                "agc_ranges", "agc_down_factor", "bandpass")
+                "agc_ranges", "agc_down_factor", "bandpass", "agc_mode", "agc_clip_probability")
 
 
 @dataclass(frozen=True)
@@ -142,6 +188,8 @@ class FrontEndOptions:
     fixed_gains: tuple | None = None
     agc_ranges: tuple = C.AGC_RANGES
     agc_down_factor: float = 0.85
+    agc_mode: str = "thesis"
+    agc_clip_probability: float = 1e-3
 
     @classmethod
     def from_dict(cls, d: dict | None, prefix: str = "frontend", source: str | None = None) -> FrontEndOptions:
@@ -186,6 +234,10 @@ class FrontEndOptions:
             bad("agc_ranges", f"need increasing (upper_bound, increment) pairs, got {self.agc_ranges}")
         if not 0 < self.agc_down_factor < 1:
             bad("agc_down_factor", f"must be in (0, 1), got {self.agc_down_factor}")
+        if self.agc_mode not in AGC_MODES:
+            bad("agc_mode", f"expected one of {', '.join(AGC_MODES)}, got {self.agc_mode!r}")
+        if not 0 < self.agc_clip_probability < 1:
+            bad("agc_clip_probability", f"must be in (0, 1), got {self.agc_clip_probability}")
         bandpass_sos(self.low_hz, self.high_hz, self.sample_rate_hz, self.filter_order)
 
 
@@ -246,7 +298,8 @@ class FrontEnd:
         return y
 
     def digitise(self, volts: np.ndarray, gains: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """ADC codes (3, n) int16 and saturation flags (3,) of band-passed volts at the given gains."""
+        """ADC codes (3, n) int16 and saturation flags (3,) of band-passed volts at the given gains
+        (:meth:`clipped_counts` counts the clipped samples)."""
         o = self.options
         codes = (np.asarray(gains, dtype=float)[:, None] * o.codes_per_volt) * np.asarray(volts, dtype=float)
         codes += o.adc_offset
@@ -256,24 +309,46 @@ class FrontEnd:
         saturated = (codes.max(axis=1) >= o.adc_full_scale) | (codes.min(axis=1) <= 0)
         return codes, saturated
 
+    def clipped_counts(self, codes: np.ndarray) -> np.ndarray:
+        """(3,) number of codes per channel at 0 or the full scale (the clipped samples)."""
+        return ((codes >= self.options.adc_full_scale) | (codes <= 0)).sum(axis=1).astype(np.int64)
+
     def max_value(self, codes: np.ndarray) -> np.ndarray:
         """(3,) the AGC's ``maxValue``: ``adc_offset + max|code - adc_offset|`` per channel."""
         off = self.options.adc_offset
         return off + np.maximum(codes.max(axis=1) - off, off - codes.min(axis=1))
 
-    def agc_update(self, max_value: np.ndarray, saturated: np.ndarray) -> np.ndarray:
-        """Next steps from this frame's ``maxValue`` and saturation (Fig. 3.8, rules in the module doc)."""
+    def agc_update(self, max_value: np.ndarray, saturated: np.ndarray, n_samples: int | None = None) -> np.ndarray:
+        """Next steps from this frame's ``maxValue`` and saturation (Fig. 3.8, rules in the module doc;
+        ``agc_mode = "headroom"`` needs the frame's ``n_samples``)."""
         o = self.options
         inc = np.zeros(3, dtype=int)
+        headroom = o.agc_mode == "headroom"
+        if headroom:
+            if n_samples is None:
+                raise ConfigError("n_samples", "the headroom AGC needs the frame's sample count")
+            lo, hi = headroom_levels(int(n_samples), float(o.agc_clip_probability), float(o.adc_offset),
+                                     float(o.adc_full_scale))
         for c in range(3):
             if saturated[c]:
                 target = self.step_of_gain(o.agc_down_factor * float(self.gain_of_step(self.steps[c])))
                 inc[c] = min(target - int(self.steps[c]), -1)
                 continue
+            if headroom and max_value[c] >= lo:
+                if max_value[c] >= hi:     # peak at the band's centre, at least one step down
+                    g = float(self.gain_of_step(self.steps[c]))
+                    centre = math.sqrt((lo - o.adc_offset) * (hi - o.adc_offset))
+                    target = self.step_of_gain(g * centre / (max_value[c] - o.adc_offset))
+                    inc[c] = min(target - int(self.steps[c]), -1)
+                continue                   # in the band: hold
             for upper, step in o.agc_ranges:
                 if max_value[c] < upper:
                     inc[c] = int(step)
                     break
+            if headroom:                   # never past the step whose expected peak reaches hi
+                m = max(float(max_value[c]) - o.adc_offset, 1.0)
+                cap = self.step_of_gain(float(self.gain_of_step(self.steps[c])) * (hi - o.adc_offset) / m)
+                inc[c] = max(min(inc[c] if inc[c] > 0 else 1, cap - int(self.steps[c])), 0)
         self.steps = np.clip(self.steps + inc, 0, o.n_steps - 1)
         return self.steps
 
@@ -304,8 +379,10 @@ class FrontEnd:
         codes, saturated = self.digitise(y, gains)
         mv = self.max_value(codes)
         if self.options.fixed_gains is None:
-            self.agc_update(mv, saturated)
+            self.agc_update(mv, saturated, codes.shape[1])
         o = self.options
         return AcquiredFrame(samples=codes, gains=gains, adc_offset=float(o.adc_offset),
                              codes_per_volt=float(o.codes_per_volt), saturated=saturated,
-                             adc_full_scale=float(o.adc_full_scale), max_value=mv, steps=steps)
+                             adc_full_scale=float(o.adc_full_scale), max_value=mv, steps=steps,
+                             clipped_samples=self.clipped_counts(codes) if saturated.any()
+                             else np.zeros(3, dtype=np.int64))

@@ -352,6 +352,41 @@ def joint_amplitudes(result: CorrelationResult, present=None, crosstalk=None) ->
     return A, tau
 
 
+def _saturation_reasons(result: CorrelationResult, sat, sigma_w, var_scale, clip_excess_v) -> list[str]:
+    """Per beacon, why its saturated channels reject it ('' when they do not): every beacon when no bound
+    is given, else those whose peak the clipping could move by more than ``CLIP_BIAS_FRACTION`` of its
+    noise σ (lps.correlation.clipping)."""
+    from lps.correlation.clipping import CLIP_BIAS_FRACTION
+
+    K = result.n_beacons
+    names = [CHANNELS[c] for c in range(3) if sat[c]]
+    if not names:
+        return [""] * K
+    if clip_excess_v is None:
+        return [f"channel{'s' if len(names) > 1 else ''} {', '.join(names)} saturated"] * K
+    excess = np.asarray(clip_excess_v, dtype=float).reshape(-1)
+    if excess.shape != (3,):
+        raise ConfigError("clip_excess_v", f"expected 3 bounds [v_sum, v_LR, v_BT], got {excess.shape}")
+    waves = getattr(result.bank, "_waveforms", None)
+    # max|w_i| (the bank's waveforms); without them the always-valid |w_n| <= ||w||_2 = sqrt(E_i)
+    w_peak = np.abs(waves).max(axis=1) if waves is not None else np.sqrt(result.energy)
+    out = []
+    for k in range(K):
+        bad = []
+        for c in np.flatnonzero(sat):
+            sigma = math.sqrt(max(float(sigma_w[c, c] * var_scale[k]), 0.0))
+            bias = float(excess[c]) * float(w_peak[k]) / float(result.energy[k])
+            if bias <= CLIP_BIAS_FRACTION * sigma:
+                continue
+            if math.isinf(bias):
+                bad.append(f"{CHANNELS[c]} (clipping beyond the noise tail)")
+            else:
+                bad.append(f"{CHANNELS[c]} (clipping may bias the peak by "
+                           f"{bias / sigma if sigma > 0 else math.inf:.2g} sigma > {CLIP_BIAS_FRACTION:g})")
+        out.append(f"channel{'s' if len(bad) > 1 else ''} {', '.join(bad)} saturated" if bad else "")
+    return out
+
+
 def check_ratio(ratio) -> str:
     """``ratio`` if it is one of :data:`RATIOS`, else ConfigError naming ``correlation.ratio``."""
     if ratio not in RATIOS:
@@ -363,7 +398,7 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
            saturated=None, snr_threshold_db: float = SNR_THRESHOLD_DB,
            psr_threshold_db: float = PSR_THRESHOLD_DB, reject_saturated: bool = True,
            min_snr_db: float | None = None, min_psr_db: float | None = None, ratio: str = "peak",
-           lobe_halfwidth: int = 2, mai: str = "joint", crosstalk=None) -> list[BeaconPeakData]:
+           lobe_halfwidth: int = 2, mai: str = "joint", crosstalk=None, clip_excess_v=None) -> list[BeaconPeakData]:
     """Peaks of ``s_i``, ratios (Eqs. 4.3–4.4) and quality records, one per beacon.
 
     Parameters
@@ -383,6 +418,11 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
         Detection thresholds on ``snr_db`` and ``psr_db`` (module docstring).
     reject_saturated : bool
         A clipped channel biases the ratios: by default such beacons are not detected.
+    clip_excess_v : (3,) float, optional
+        Per channel, a bound on the clipped samples' summed excess (volts;
+        :func:`lps.correlation.clipping.clip_excess_bound`). With it a saturated channel rejects only the
+        beacons whose peak that bound could move by more than ``CLIP_BIAS_FRACTION`` of its noise σ;
+        without it (or where it is ``inf``) any saturated channel rejects every beacon.
     min_snr_db, min_psr_db : float, optional
         Aliases of ``snr_threshold_db`` / ``psr_threshold_db`` (the ``[correlation]`` TOML keys).
     ratio : {"peak", "lobe"}
@@ -437,7 +477,6 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
     sat = np.zeros(3, dtype=bool) if saturated is None else np.asarray(saturated, dtype=bool).reshape(-1)
     if sat.shape != (3,):
         raise ConfigError("saturated", f"expected 3 flags [v_sum, v_LR, v_BT], got {sat.shape}")
-    sat_names = [CHANNELS[c] for c in range(3) if sat[c]]
 
     idx = _peak_index(result)
     side = _outside_main_lobe(result, idx)
@@ -453,9 +492,9 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
     peak_lags = result.lags[idx]
     # 1. the checks of the single-code reading (s peak, SNR, PSR, lag); saturation is judged apart, so a
     #    clipped frame's beacons still enter the MAI model below (their peaks are real)
-    signal_reasons, sat_reason = [], ""
-    if sat_names and reject_saturated:
-        sat_reason = f"channel{'s' if len(sat_names) > 1 else ''} {', '.join(sat_names)} saturated"
+    signal_reasons = []
+    sat_reasons = _saturation_reasons(result, sat, sigma_w, var_scale, clip_excess_v) if reject_saturated \
+        else [""] * K
     snr, psr = np.zeros(K), np.zeros(K)
     for k in range(K):
         lag = int(peak_lags[k])
@@ -494,7 +533,7 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
         lag = int(peak_lags[k])
         s, r, t = float(at_peak[0, k]), float(at_peak[1, k]), float(at_peak[2, k])
         cov3 = sigma_w * var_scale[k]
-        reasons = ([sat_reason] if sat_reason else []) + signal_reasons[k]
+        reasons = ([sat_reasons[k]] if sat_reasons[k] else []) + signal_reasons[k]
         detected = not reasons
         jk = None if joint is None else joint.row.get(k)
 
