@@ -197,7 +197,7 @@ def test_headroom_levels_follow_the_peak_distribution():
     sigma = (hi - 2000) / d_med
     assert 1 - (1 - 2 * stats.norm.sf(2000 / sigma)) ** 11560 == pytest.approx(1e-3, rel=0.01)
     assert 2000 < lo < hi < 4000
-    lo2, hi2 = headroom_levels(11560, 1e-4)
+    _, hi2 = headroom_levels(11560, 1e-4)
     assert hi2 < hi                                             # rarer clipping: more headroom
     with pytest.raises(ConfigError, match="agc_mode"):
         FrontEndOptions.from_dict({"agc_mode": "edge"})

@@ -101,7 +101,7 @@ def headroom_levels(n_samples: int, clip_probability: float = 1e-3, adc_offset: 
     if n < 2 or not 0 < clip_probability < 1:
         raise ConfigError("agc_clip_probability", f"need n_samples >= 2 and 0 < p < 1, got {n}, {clip_probability}")
     half = min(adc_offset, adc_full_scale - adc_offset)
-    d = lambda q: float(norm.isf(-math.log(q) / (2 * n)))          # noqa: E731  peak quantile / σ
+    d = lambda q: float(norm.isf(-math.log(q) / (2 * n)))          # peak quantile / σ
     hi = half * d(0.5) / float(norm.isf(clip_probability / (2 * n)))
     lo = hi * d(0.02) / d(0.98)
     return adc_offset + lo, adc_offset + hi
