@@ -234,3 +234,24 @@ def test_holding_up_to_full_scale_clips_often():
     c, n = _clipping_frames(10.0, 0, "table", 500)
     print(f"hold table at 10 dB: {c} of {n} frames clipped")
     assert c > stats.binom.isf(1e-3, n, 3 * 1e-3)
+
+
+def test_headroom_rules_hold_in_band_step_down_above_and_cap_the_climb():
+    fe = FrontEnd(agc_mode="headroom", initial_steps=(100, 100, 100))
+    n = 11560
+    lo, hi = headroom_levels(n, 1e-3)
+    g = float(fe.gain_of_step(100))
+    steps = fe.agc_update(np.array([0.5 * (lo + hi), hi + 50.0, 2000.0 + 0.5 * (lo - 2000.0)]),
+                          np.zeros(3, dtype=bool), n)
+    assert steps[0] == 100                                      # in the band: hold
+    centre = np.sqrt((lo - 2000.0) * (hi - 2000.0))
+    assert steps[1] < 100 and fe.gain_of_step(steps[1]) * (hi + 50.0 - 2000.0) / g <= centre
+    # below the band: the table's +20, capped where the expected peak would reach hi
+    assert 100 < steps[2] <= 120 and fe.gain_of_step(steps[2]) * 0.5 * (lo - 2000.0) / g < hi - 2000.0
+    low = FrontEnd(agc_mode="headroom", initial_steps=(5, 5, 5))   # gain 6: the table's +10 would be 2.7x
+    s_low = low.agc_update(np.array([lo - 10.0] * 3), np.zeros(3, dtype=bool), n)
+    assert 5 < s_low[0] < 15 and low.gain_of_step(s_low[0]) * (lo - 10.0 - 2000.0) / 6.0 < hi - 2000.0
+    sat = fe.agc_update(np.array([4000.0] * 3), np.ones(3, dtype=bool), n)
+    assert np.all(sat < steps)                                  # a clipped frame still steps down (0.85x)
+    with pytest.raises(ConfigError, match="n_samples"):
+        fe.agc_update(np.zeros(3), np.zeros(3, dtype=bool))
