@@ -29,6 +29,7 @@ import numpy as np
 __all__ = ["BASIS_6DOF", "basis_for", "batch_cost", "exp_so3", "lm_refine"]
 
 BASIS_6DOF = np.eye(6)
+BACKEND = "numba"   # "numpy": the reference implementation (tests/test_pose_kernels.py compares them)
 _Z_MIN = 1e-9
 
 
@@ -63,8 +64,21 @@ def _residuals(b, p, t, R, h):
     return q, Zs, e, front
 
 
-def batch_cost(b, p, W, t, R, h):
+def batch_cost(b, p, W, t, R, h, backend: str | None = None):
     """Cost (F,) of poses t (F, 3), R (F, 3, 3); inf where a weighted beacon is behind the receiver."""
+    if (backend or BACKEND) == "numpy":
+        return _batch_cost_numpy(b, p, W, t, R, h)
+    from lps.pose import _kernels
+
+    p = np.asarray(p, float)
+    F, N = p.shape[:2]
+    return _kernels.cost_batch(_lead(b, F, (N, 3)), np.ascontiguousarray(p), _lead(W, F, (N, 2, 2)),
+                               np.ascontiguousarray(np.broadcast_to(np.asarray(t, float), (F, 3))),
+                               np.ascontiguousarray(np.broadcast_to(np.asarray(R, float), (F, 3, 3))), float(h))
+
+
+def _batch_cost_numpy(b, p, W, t, R, h):
+    """The numpy reference of :func:`batch_cost`."""
     _, _, e, front = _residuals(b, p, t, R, h)
     c = np.einsum("fna,fnab,fnb->f", e, W, e)
     used = np.any(W.reshape(W.shape[:2] + (4,)) != 0, axis=-1)
@@ -251,8 +265,45 @@ def lm_refine(beacons_m, image_points_mm, W, t0, R0, h_ap_mm: float, basis=None,
 
 
 def _lm_refine(beacons_m, image_points_mm, W, t0, R0, h_ap_mm: float, basis=None, max_iter=30, tol=1e-10,
-               newton: bool = True):
-    """:func:`lm_refine` itself (no memo)."""
+               newton: bool = True, backend: str | None = None):
+    """:func:`lm_refine` itself (no memo); ``backend`` "numba" (compiled, :mod:`lps.pose._kernels`, default
+    :data:`BACKEND`) or "numpy" (the reference, the same decisions frame by frame)."""
+    if (backend or BACKEND) == "numpy":
+        return _lm_refine_numpy(beacons_m, image_points_mm, W, t0, R0, h_ap_mm, basis, max_iter, tol, newton)
+    from lps.pose import _kernels
+
+    p = np.asarray(image_points_mm, float)
+    if p.ndim == 2:
+        p = p[None]
+    F, N = p.shape[:2]
+    p = np.where(np.isfinite(p), p, 0.0)
+    b = _lead(beacons_m, F, (N, 3))
+    W = _lead(W, F, (N, 2, 2))
+    t = np.array(np.broadcast_to(np.asarray(t0, float), (F, 3)), order="C")
+    R = np.array(np.broadcast_to(np.asarray(R0, float), (F, 3, 3)), order="C")
+    A = _lead(BASIS_6DOF if basis is None else basis, F, None)
+    budget = np.ascontiguousarray(np.broadcast_to(np.asarray(max_iter, np.int64), (F,)))
+    tols = np.ascontiguousarray(np.broadcast_to(np.asarray(tol, float), (F,)))
+    cost, conv = _kernels.lm_batch(b, p, W, t, R, float(h_ap_mm), A, budget, tols, bool(newton))
+    return t, R, cost, conv
+
+
+def _lead(x, F: int, tail):
+    """``x`` as a C-contiguous float array with a leading frame dimension of 1 or F (no broadcast copy)."""
+    x = np.asarray(x, float)
+    tail = x.shape[-2:] if tail is None else tail
+    if x.ndim == len(tail):
+        x = x[None]
+    elif x.ndim == len(tail) + 1 and x.shape[0] not in (1, F):
+        raise ValueError(f"leading dimension {x.shape[0]} is neither 1 nor {F}")
+    if x.ndim == len(tail) + 1 and x.shape[0] == F and F > 1 and x.strides[0] == 0:
+        x = x[:1]   # a broadcast stack: one row serves every frame
+    return np.ascontiguousarray(x)
+
+
+def _lm_refine_numpy(beacons_m, image_points_mm, W, t0, R0, h_ap_mm: float, basis=None, max_iter=30, tol=1e-10,
+                     newton: bool = True):
+    """The numpy reference of :func:`_lm_refine` (vectorised over frames)."""
     b, p, W, t, R = _broadcast(beacons_m, image_points_mm, W, t0, R0)
     p = np.where(np.isfinite(p), p, 0.0)
     F = p.shape[0]
