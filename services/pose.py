@@ -81,6 +81,10 @@ class PoseService(Service):
         self.rx_subs: dict = {}
         self.subscribe(keys.cell_config(cell_id(self)), pb.CellConfig, self.on_cell)
         self.last_status: dict[tuple[str, str], int] = {}
+        from lps.bus.service import log
+        from lps.pose import warm_up   # compile/load the pose kernels now, not on the first real frame
+
+        log.info("pose kernels ready in %.2f s", warm_up())
         self.serve_receivers(self.assign, self.release)
 
     def assign(self, rx: str) -> None:

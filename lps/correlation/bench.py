@@ -310,13 +310,24 @@ def _pose_timings(beacons_m, h_ap_mm: float, frames: list) -> dict:
 
     runs.append(("default six (memo)", lambda: default_six(False)))
     runs.append(("default six (batched)", lambda: default_six(True)))
-    for name, fn in runs:
-        ts = []
-        for _ in range(3):   # CPU time of this process: what a pose process spends, whatever else runs
-            t = time.process_time()
-            fn()
-            ts.append((time.process_time() - t) / len(P))
-        out[name] = float(np.median(ts) * 1e3)
+    from lps.pose import fast, warm_up
+
+    warm_up()   # the compiled kernels' first call (a service pays it at start, lps.pose.warm_up)
+    ref = {}
+    for backend, res in (("numba", out), ("numpy", ref)):
+        # the compiled kernels (lps.pose._kernels) and their numpy reference (lps.pose.fast, backend="numpy")
+        fast.BACKEND = backend
+        try:
+            for name, fn in runs:
+                ts = []
+                for _ in range(3):   # CPU time of this process: what a pose process spends, whatever else runs
+                    t = time.process_time()
+                    fn()
+                    ts.append((time.process_time() - t) / len(P))
+                res[name] = float(np.median(ts) * 1e3)
+        finally:
+            fast.BACKEND = "numba"
+    out["numpy reference"] = ref
     return out
 
 
@@ -342,8 +353,14 @@ def _text(r: dict) -> str:
     if r.get("pose_ms_per_frame"):
         lines.append("  pose, CPU ms per frame (with the image points' covariances; 'batch': lps.pose.solve_batch"
                      " over all frames at once):")
+        ref = r["pose_ms_per_frame"].get("numpy reference", {})
+        lines.append(f"    {'':<24} {'compiled':>11} {'numpy ref':>11} {'ratio':>6}")
         for name, ms in r["pose_ms_per_frame"].items():
-            lines.append(f"    {name:<24} {ms:8.3f} ms")
+            if name == "numpy reference":
+                continue
+            rm = ref.get(name)
+            tail = f" {rm:8.3f} ms {rm / ms:6.1f}" if rm else ""
+            lines.append(f"    {name:<24} {ms:8.3f} ms{tail}")
     if "image_points_error" in r:
         lines.append(f"  note: image points failed: {r['image_points_error']}")
     return "\n".join(lines)

@@ -49,7 +49,7 @@ from lps.pose.pnp import MIN_POINTS, solve_epnp, solve_ippe, solve_sqpnp
 from lps.pose.rpnp import solve_rpnp
 from lps.pose.uncertainty import fix_covariance
 
-__all__ = ["AMBIGUITY_RATIO", "METHODS", "PoseCandidate", "PoseResult", "pose_crb", "solve", "solve_batch"]
+__all__ = ["AMBIGUITY_RATIO", "METHODS", "PoseCandidate", "PoseResult", "pose_crb", "solve", "solve_batch", "warm_up"]
 
 METHODS = ("aoa", "epnp", "ippe", "rpnp", "ml", "sqpnp")
 COPLANAR_REL_TOL = 1e-6  # smallest / largest singular value of the centred beacons for IPPE
@@ -391,3 +391,30 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
                                 residual_rms_mm=best.residual_rms_mm, method="ml", alternatives=others)
     return [r if r is not None else solve(b, P[f], h_ap_mm, "ml", sig[f], priors[f], constraints)
             for f, r in enumerate(out)]
+
+
+def warm_up() -> float:
+    """Compile (or load from the cache) the pose kernels (:mod:`lps.pose._kernels`) now; returns seconds taken.
+
+    numba compiles a kernel at its first call (seconds), caching the machine code in ``__pycache__`` (or
+    ``NUMBA_CACHE_DIR``) so that later processes only load it (tens of ms). A pose service calls this at
+    start so that its first real frame does not pay the compilation. Every kernel is called once with the
+    argument types the solvers use.
+    """
+    import time
+
+    from lps.pose import _kernels
+
+    t0 = time.perf_counter()
+    b = np.array([[[0.3, 0.3, 3.0], [-0.3, 0.3, 3.0], [-0.3, -0.3, 3.0], [0.3, -0.3, 3.0]]])
+    p = np.zeros((1, 4, 2))
+    W = np.broadcast_to(np.eye(2), (1, 4, 2, 2)).copy()
+    t = np.zeros((1, 3))
+    R = np.eye(3)[None].copy()
+    A = np.eye(6)[None].copy()
+    for newton in (True, False):
+        _kernels.lm_batch(b, p, W, t.copy(), R.copy(), 2.6, A, np.array([2], np.int64), np.array([1e-10]), newton)
+    _kernels.cost_batch(b, p, W, t, R, 2.6)
+    _kernels.information_batch(b, W, t, R, 2.6, A)
+    _kernels.exp_so3_batch(t)
+    return time.perf_counter() - t0
