@@ -32,8 +32,12 @@ def _compare(ra, rb):
     return 1
 
 
-def test_receivers_batched_equal_one_by_one():
+@pytest.mark.parametrize("batched", [True, None])   # the collect passes forced, and the backend's default
+def test_receivers_batched_equal_one_by_one(batched, monkeypatch):
     from test_pose_memo import _frames, _tilted_cell
+    from lps.pose import batch
+
+    monkeypatch.setattr(batch, "BATCHED", batched)
 
     cells = [default_cell(), _tilted_cell(), default_cell()]
     streams = [_frames(c, 12, seed=10 + i, tilt_rad=0.05 * i) for i, c in enumerate(cells)]

@@ -23,10 +23,12 @@ from lps.pose import memo
 
 __all__ = ["solve_frames"]
 
+BATCHED = None     # solve_frames' default for ``batched`` (None: by the backend)
 MAX_PASSES = 12   # a frame of the six default methods needs 4; the rest is computed directly
 
 
-def solve_frames(jobs: list[tuple[dict, dict[str, Callable]]], stats: dict | None = None) -> list[dict]:
+def solve_frames(jobs: list[tuple[dict, dict[str, Callable]]], stats: dict | None = None,
+                 batched: bool | None = None) -> list[dict]:
     """Run every frame's method closures with their refinements batched (module doc).
 
     Parameters
@@ -36,16 +38,27 @@ def solve_frames(jobs: list[tuple[dict, dict[str, Callable]]], stats: dict | Non
         given by its attribute ``first_pass`` (default 1: a closure that is costly to start again can wait
         for the refinements every method needs first).
     stats : optional dict that receives ``passes`` and ``rows`` (refinement rows solved in batches).
+    batched : run the collect passes (True) or every frame's methods straight through with its memo (False;
+        the same results). Default: passes only with the numpy backend (``lps.pose.fast.BACKEND``); with the
+        compiled kernels a refinement row costs microseconds and re-running the methods' Python in every
+        pass costs more than the batches save (lps bench: default six 18 ms sequential, 28 ms in passes).
 
     Returns
     -------
     One {method: result} per frame, in the jobs' order.
     """
+    batched = BATCHED if batched is None else batched
+    if batched is None:
+        from lps.pose import fast
+
+        batched = fast.BACKEND == "numpy"
     results = [dict() for _ in jobs]
     todo = [dict(fns) for _, fns in jobs]
     passes = rows = 0
+    if not batched:
+        todo = [dict(sorted(t.items(), key=lambda kv: getattr(kv[1], "first_pass", 1))) for t in todo]
     # one method of one frame has nothing to share a batch with: it runs straight through (no passes)
-    while any(todo) and passes < MAX_PASSES and sum(len(t) for t in todo) > 1:
+    while batched and any(todo) and passes < MAX_PASSES and sum(len(t) for t in todo) > 1:
         passes += 1
         requests: list = []
         progress = False
