@@ -134,5 +134,24 @@ def test_warm_up_compiles_every_kernel():
     assert warm_up() >= 0.0
     from lps.pose import _kernels
 
-    for k in (_kernels.lm_batch, _kernels.cost_batch, _kernels.information_batch, _kernels.exp_so3_batch):
+    for k in (_kernels.lm_batch, _kernels.cost_batch, _kernels.information_batch, _kernels.exp_so3_batch,
+              _kernels.reprojection_rms):
         assert k.signatures, k
+
+
+def test_reprojection_rms_kernel_equals_reference(monkeypatch):
+    from lps.pose._result import reprojection_rms_mm
+
+    rng = np.random.default_rng(4)
+    for trial in range(20):
+        b, t, R = _case(rng, 3 + trial % 6)
+        p = project(b, t, R, H) + rng.normal(0, 1e-3, (len(b), 2))
+        if trial % 5 == 1:
+            p[0] = np.nan                       # NaN point: NaN, as the reference
+        if trial % 5 == 2:
+            t = t + np.array([0, 0, 3.0])       # above a beacon: inf
+        got = reprojection_rms_mm(b, p, t, R, H)
+        monkeypatch.setattr(fast, "BACKEND", "numpy")
+        ref = reprojection_rms_mm(b, p, t, R, H)
+        monkeypatch.setattr(fast, "BACKEND", "numba")
+        assert (np.isnan(got) and np.isnan(ref)) or got == pytest.approx(ref, rel=1e-12), (trial, got, ref)

@@ -417,4 +417,5 @@ def warm_up() -> float:
     _kernels.cost_batch(b, p, W, t, R, 2.6)
     _kernels.information_batch(b, W, t, R, 2.6, A)
     _kernels.exp_so3_batch(t)
+    _kernels.reprojection_rms(b[0], p[0], t[0], R[0], 2.6)
     return time.perf_counter() - t0

@@ -426,3 +426,25 @@ def information_batch(b, W, t, R, h, A):
         _normal1(b[_row(f, b.shape[0])], p0, W[_row(f, W.shape[0])], t[f], R[f], h, A[_row(f, A.shape[0])],
                  False, out[f], g, Cc, J0, J1, C6)
     return out
+
+
+@njit(cache=True)
+def reprojection_rms(b, p, t, R, h):
+    """:func:`lps.pose._result.reprojection_rms_mm`: RMS Euclidean reprojection error (mm) of one pose; inf if
+    a beacon is behind the receiver (Z <= 0) or projects to a non-finite point; NaN image points give NaN."""
+    n = b.shape[0]
+    s = 0.0
+    for i in range(n):
+        d0, d1, d2 = b[i, 0] - t[0], b[i, 1] - t[1], b[i, 2] - t[2]
+        X = d0 * R[0, 0] + d1 * R[1, 0] + d2 * R[2, 0]
+        Y = d0 * R[0, 1] + d1 * R[1, 1] + d2 * R[2, 1]
+        Z = d0 * R[0, 2] + d1 * R[1, 2] + d2 * R[2, 2]
+        if not Z > 0.0:
+            return np.inf
+        u = -h * X / Z
+        v = -h * Y / Z
+        if not (np.isfinite(u) and np.isfinite(v)):
+            return np.inf
+        e0, e1 = u - p[i, 0], v - p[i, 1]
+        s += e0 * e0 + e1 * e1
+    return math.sqrt(s / n) if n else np.nan

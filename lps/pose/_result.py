@@ -87,6 +87,15 @@ class PoseResult:
 
 def reprojection_rms_mm(beacons_m, image_points_mm, position_m, R, h_ap_mm) -> float:
     """RMS over points of the Euclidean reprojection error (mm); inf if a beacon is behind the receiver."""
+    from lps.pose import fast
+
+    b = np.asarray(beacons_m, dtype=float)
+    if fast.BACKEND != "numpy" and b.ndim == 2 and b.shape[1] == 3 and len(b):   # compiled (lps.pose._kernels)
+        from lps.pose._kernels import reprojection_rms
+
+        return float(reprojection_rms(np.ascontiguousarray(b), np.ascontiguousarray(image_points_mm, dtype=float),
+                                      np.ascontiguousarray(position_m, dtype=float).reshape(3),
+                                      np.ascontiguousarray(R, dtype=float).reshape(3, 3), float(h_ap_mm)))
     p = project(beacons_m, position_m, R, h_ap_mm)
     if not np.all(np.isfinite(p)):
         return float("inf")

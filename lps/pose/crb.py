@@ -94,11 +94,17 @@ def _information_matrices(s: np.ndarray, n: int) -> np.ndarray:
         var = np.broadcast_to(s**2, (n,))
         return _frozen(np.eye(2)[None, :, :] / var[:, None, None])
     if s.shape == (n, 2, 2):
-        if not np.allclose(s, np.swapaxes(s, 1, 2), rtol=1e-9, atol=0.0):
+        # written out for 2 x 2 (the same tests as allclose / eigvalsh / inv, without their overhead per frame)
+        a, b_, c_, d = s[:, 0, 0], s[:, 0, 1], s[:, 1, 0], s[:, 1, 1]
+        if not np.all(np.abs(b_ - c_) <= 1e-9 * np.abs(c_)):
             raise ConfigError("sigma_mm", "2x2 covariances must be symmetric")
-        if np.any(np.linalg.eigvalsh(s) <= 0):
+        det = a * d - c_ * c_                            # eigvalsh reads the lower triangle
+        if not np.all((a > 0) & (d > 0) & (det > 0)):
             raise ConfigError("sigma_mm", "2x2 covariances must be positive definite")
-        return _frozen(np.linalg.inv(s))
+        det = a * d - b_ * c_
+        out = np.empty_like(s)
+        out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = d / det, -b_ / det, -c_ / det, a / det
+        return _frozen(out)
     raise ConfigError("sigma_mm", f"expected a scalar, ({n},) or ({n}, 2, 2); got shape {s.shape}")
 
 
