@@ -110,11 +110,11 @@ def used_mask(W):
 @njit(cache=True)
 def cost_batch(b, p, W, t, R, h):
     """:func:`lps.pose.fast.batch_cost`: (F,) costs; b (1|F, N, 3), p (F, N, 2), W (1|F, N, 2, 2)."""
-    F = p.shape[0]
+    F = t.shape[0]
     used = used_mask(W)
     out = np.empty(F)
     for f in range(F):
-        out[f] = _cost1(b[_row(f, b.shape[0])], p[f], W[_row(f, W.shape[0])], t[f], R[f], h, used[_row(f, W.shape[0])])
+        out[f] = _cost1(b[_row(f, b.shape[0])], p[_row(f, p.shape[0])], W[_row(f, W.shape[0])], t[f], R[f], h, used[_row(f, W.shape[0])])
     return out
 
 
@@ -304,10 +304,10 @@ def _lstsq(M, rhs, out):
 def lm_batch(b, p, W, t, R, h, A, budget, tols, newton):
     """Levenberg-Marquardt of every frame (:func:`lps.pose.fast._lm_refine`, the same decisions per frame).
 
-    b (1|F, N, 3), p (F, N, 2), W (1|F, N, 2, 2), A (1|F, 6, k), budget (F,) int, tols (F,); t (F, 3) and
+    b (1|F, N, 3), p (1|F, N, 2), W (1|F, N, 2, 2), A (1|F, 6, k), budget (F,) int, tols (F,); t (F, 3) and
     R (F, 3, 3) are the starts and are overwritten with the result. Returns (cost (F,), converged (F,)).
     """
-    F, N = p.shape[0], p.shape[1]
+    F = t.shape[0]
     k = A.shape[2]
     used = used_mask(W)
     cost = np.empty(F)
@@ -331,7 +331,7 @@ def lm_batch(b, p, W, t, R, h, A, budget, tols, newton):
         Wf = W[_row(f, W.shape[0])]
         uf = used[_row(f, W.shape[0])]
         Af = A[_row(f, A.shape[0])]
-        pf = p[f]
+        pf = p[_row(f, p.shape[0])]
         tf = t[f]
         Rf = R[f]
         for a in range(k):

@@ -33,6 +33,19 @@ BACKEND = "numba"   # "numpy": the reference implementation (tests/test_pose_ker
 _Z_MIN = 1e-9
 
 
+_KERNELS = None
+
+
+def _compiled():
+    """:mod:`lps.pose._kernels`, imported on first use (numba is not loaded by ``import lps.pose``)."""
+    global _KERNELS
+    if _KERNELS is None:
+        from lps.pose import _kernels
+
+        _KERNELS = _kernels
+    return _KERNELS
+
+
 def basis_for(level: bool = False, z_fixed: bool = False) -> np.ndarray:
     """(6, k) basis of the allowed increments (dt_x, dt_y, dt_z, dw_x, dw_y, dw_z)."""
     keep = [0, 1] + ([] if z_fixed else [2]) + ([5] if level else [3, 4, 5])
@@ -68,8 +81,7 @@ def batch_cost(b, p, W, t, R, h, backend: str | None = None):
     """Cost (F,) of poses t (F, 3), R (F, 3, 3); inf where a weighted beacon is behind the receiver."""
     if (backend or BACKEND) == "numpy":
         return _batch_cost_numpy(b, p, W, t, R, h)
-    from lps.pose import _kernels
-
+    _kernels = _compiled()
     p = np.asarray(p, float)
     F, N = p.shape[:2]
     return _kernels.cost_batch(_lead(b, F, (N, 3)), np.ascontiguousarray(p), _lead(W, F, (N, 2, 2)),
@@ -270,20 +282,25 @@ def _lm_refine(beacons_m, image_points_mm, W, t0, R0, h_ap_mm: float, basis=None
     :data:`BACKEND`) or "numpy" (the reference, the same decisions frame by frame)."""
     if (backend or BACKEND) == "numpy":
         return _lm_refine_numpy(beacons_m, image_points_mm, W, t0, R0, h_ap_mm, basis, max_iter, tol, newton)
-    from lps.pose import _kernels
-
+    _kernels = _compiled()
     p = np.asarray(image_points_mm, float)
     if p.ndim == 2:
         p = p[None]
     F, N = p.shape[:2]
-    p = np.where(np.isfinite(p), p, 0.0)
+    p = _lead(p, F, (N, 2))
+    if not np.isfinite(p).all():
+        p = np.where(np.isfinite(p), p, 0.0)
     b = _lead(beacons_m, F, (N, 3))
     W = _lead(W, F, (N, 2, 2))
-    t = np.array(np.broadcast_to(np.asarray(t0, float), (F, 3)), order="C")
-    R = np.array(np.broadcast_to(np.asarray(R0, float), (F, 3, 3)), order="C")
+    t = np.empty((F, 3))
+    t[:] = t0
+    R = np.empty((F, 3, 3))
+    R[:] = R0
     A = _lead(BASIS_6DOF if basis is None else basis, F, None)
-    budget = np.ascontiguousarray(np.broadcast_to(np.asarray(max_iter, np.int64), (F,)))
-    tols = np.ascontiguousarray(np.broadcast_to(np.asarray(tol, float), (F,)))
+    budget = np.empty(F, np.int64)
+    budget[:] = max_iter
+    tols = np.empty(F)
+    tols[:] = tol
     cost, conv = _kernels.lm_batch(b, p, W, t, R, float(h_ap_mm), A, budget, tols, bool(newton))
     return t, R, cost, conv
 
@@ -291,14 +308,13 @@ def _lm_refine(beacons_m, image_points_mm, W, t0, R0, h_ap_mm: float, basis=None
 def _lead(x, F: int, tail):
     """``x`` as a C-contiguous float array with a leading frame dimension of 1 or F (no broadcast copy)."""
     x = np.asarray(x, float)
-    tail = x.shape[-2:] if tail is None else tail
-    if x.ndim == len(tail):
+    if x.ndim == (2 if tail is None else len(tail)):
         x = x[None]
-    elif x.ndim == len(tail) + 1 and x.shape[0] not in (1, F):
+    elif x.shape[0] not in (1, F):
         raise ValueError(f"leading dimension {x.shape[0]} is neither 1 nor {F}")
-    if x.ndim == len(tail) + 1 and x.shape[0] == F and F > 1 and x.strides[0] == 0:
+    elif F > 1 and x.strides[0] == 0:
         x = x[:1]   # a broadcast stack: one row serves every frame
-    return np.ascontiguousarray(x)
+    return x if x.flags.c_contiguous else np.ascontiguousarray(x)
 
 
 def _lm_refine_numpy(beacons_m, image_points_mm, W, t0, R0, h_ap_mm: float, basis=None, max_iter=30, tol=1e-10,
