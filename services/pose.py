@@ -84,7 +84,7 @@ class PoseService(Service):
         from lps.bus.service import log
         from lps.pose import warm_up   # compile/load the pose kernels now, not on the first real frame
 
-        log.info("pose kernels ready in %.2f s", warm_up())
+        warm_up(background=True, on_done=lambda s: log.info("pose kernels ready in %.2f s", s))
         self.serve_receivers(self.assign, self.release)
 
     def assign(self, rx: str) -> None:

@@ -9,6 +9,14 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def pytest_sessionstart(session):
+    """Compile the pose kernels once (lps.pose.warm_up) before any test: in a fresh clone it writes numba's
+    cache, so that the service subprocesses the tests start load it instead of compiling for seconds."""
+    from lps.pose import warm_up
+
+    warm_up()
+
+
 @pytest.fixture
 def router():
     """A plain zenoh router (no TLS, no access control) on a free loopback port; yields (session,

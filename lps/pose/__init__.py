@@ -393,15 +393,28 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
             for f, r in enumerate(out)]
 
 
-def warm_up() -> float:
+def warm_up(background: bool = False, on_done=None) -> float | None:
     """Compile (or load from the cache) the pose kernels (:mod:`lps.pose._kernels`) now; returns seconds taken.
 
-    numba compiles a kernel at its first call (seconds), caching the machine code in ``__pycache__`` (or
-    ``NUMBA_CACHE_DIR``) so that later processes only load it (tens of ms). A pose service calls this at
-    start so that its first real frame does not pay the compilation. Every kernel is called once with the
-    argument types the solvers use.
+    numba compiles a kernel at its first call (~15 s for all of them on this machine, idle), caching the
+    machine code in ``__pycache__`` (or ``NUMBA_CACHE_DIR``) so that later processes only load it (~0.25 s).
+    A pose service calls this at start so that its first real frame does not pay the compilation. Every
+    kernel is called once with the argument types the solvers use. ``background=True``: in a daemon thread
+    (a service comes up and answers at once; a frame that arrives meanwhile waits for the kernels), calling
+    ``on_done(seconds)`` when finished; returns None.
     """
     import time
+
+    if background:
+        import threading
+
+        def run():
+            s = warm_up()
+            if on_done is not None:
+                on_done(s)
+
+        threading.Thread(target=run, name="lps-pose-warm-up", daemon=True).start()
+        return None
 
     from lps.pose import _kernels
 

@@ -131,6 +131,8 @@ def _normal1(b, p, W, t, R, h, A, newton, H, g, Cc, J0, J1, C6):
     qv = np.zeros((3, 3))
     JA0 = np.empty(k)
     JA1 = np.empty(k)
+    Sv = np.empty(6)
+    r2 = np.empty(6)
     for i in range(p.shape[0]):
         d0, d1, d2 = b[i, 0] - t[0], b[i, 1] - t[1], b[i, 2] - t[2]
         X = d0 * R[0, 0] + d1 * R[1, 0] + d2 * R[2, 0]
@@ -173,8 +175,8 @@ def _normal1(b, p, W, t, R, h, A, newton, H, g, Cc, J0, J1, C6):
             Sv3 = m1 * Z - m2h * Y
             Sv4 = -m0 * Z + m2h * X
             Sv5 = m0 * Y - m1 * X
-            Sv = (Sv0, Sv1, Sv2, Sv3, Sv4, Sv5)
-            r2 = (r2_0, r2_1, r2_2, r2_3, r2_4, 0.0)
+            Sv[0], Sv[1], Sv[2], Sv[3], Sv[4], Sv[5] = Sv0, Sv1, Sv2, Sv3, Sv4, Sv5
+            r2[0], r2[1], r2[2], r2[3], r2[4], r2[5] = r2_0, r2_1, r2_2, r2_3, r2_4, 0.0
             for a in range(6):
                 for c in range(6):
                     C6[a, c] += Sv[a] * r2[c] + r2[a] * Sv[c]
