@@ -24,12 +24,20 @@ to 1e-15) to ~1e-9 m (tests/test_pose_fast.py); it costs tens of microseconds pe
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 __all__ = ["BASIS_6DOF", "basis_for", "batch_cost", "exp_so3", "lm_refine"]
 
 BASIS_6DOF = np.eye(6)
-BACKEND = "numba"   # "numpy": the reference implementation (tests/test_pose_kernels.py compares them)
+# "numba": the compiled kernels (lps.pose._kernels); "numpy": the reference implementation (the same answers,
+# tests/test_pose_kernels.py); the environment variable LPS_POSE_BACKEND chooses at start
+BACKEND = os.environ.get("LPS_POSE_BACKEND", "numba")
+if BACKEND not in ("numba", "numpy"):
+    from lps.errors import ConfigError
+
+    raise ConfigError("LPS_POSE_BACKEND", f"expected 'numba' or 'numpy', got {BACKEND!r}")
 _Z_MIN = 1e-9
 
 
