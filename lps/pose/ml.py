@@ -209,8 +209,16 @@ def refine_fast(beacons_m, image_points_mm, h_ap_mm, starts: list[PoseCandidate]
     out = [memo.lookup(k) if k is not None else memo._MISSING for k in keys]
     todo = [i for i, o in enumerate(out) if o is memo._MISSING]
     if todo:
+        basis = basis_for(level, zfix is not None)
         ts, Rs, _, conv = lm_refine(b, np.broadcast_to(p, (len(todo), n, 2)), Wm, t0[todo], R0[todo], h_ap_mm,
-                                    basis=basis_for(level, zfix is not None), max_iter=max_iter)
+                                    basis=basis, max_iter=max_iter)
+        slow = np.flatnonzero(~conv)
+        if len(slow):   # a slow valley: carry on from where the budget ended (as fix_covariance does); the
+            # scipy reference only for what still does not converge (it reaches the same minimum, ~1e-8 m)
+            ts2, Rs2, _, conv2 = lm_refine(b, np.broadcast_to(p, (len(slow), n, 2)), Wm, ts[slow], Rs[slow],
+                                           h_ap_mm, basis=basis, max_iter=5 * max_iter)
+            ts, Rs, conv = ts.copy(), Rs.copy(), conv.copy()
+            ts[slow], Rs[slow], conv[slow] = ts2, Rs2, conv2
         for j, i in enumerate(todo):
             c = (candidate(b, p, ts[j], Rs[j], h_ap_mm, "ml") if conv[j]
                  else refine(b, p, h_ap_mm, starts[i], W, constraints))

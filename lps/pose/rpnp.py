@@ -38,11 +38,16 @@ __all__ = ["solve_rpnp"]
 
 
 def _basis(z: np.ndarray) -> np.ndarray:
-    """Right-handed orthonormal basis (columns) whose third axis is ``z``."""
-    a = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(a, z)
-    x /= np.linalg.norm(x)
-    return np.column_stack([x, np.cross(z, x), z])
+    """Right-handed orthonormal basis (columns) whose third axis is ``z`` (cross products written out: the
+    same numbers as ``np.cross``, without its per-call overhead)."""
+    z0, z1, z2 = (float(v) for v in z)
+    # x = a x z with a = e_x (or e_y when z is close to e_x)
+    x0, x1, x2 = (0.0, -z2, z1) if abs(z0) < 0.9 else (z2, 0.0, -z0)
+    nx = (x0 * x0 + x1 * x1 + x2 * x2) ** 0.5
+    x0, x1, x2 = x0 / nx, x1 / nx, x2 / nx
+    return np.array([[x0, z1 * x2 - z2 * x1, z0],
+                     [x1, z2 * x0 - z0 * x2, z1],
+                     [x2, z0 * x1 - z1 * x0, z2]])
 
 
 def _quartic(c12, c1k, c2k, D1, D2) -> np.ndarray:
