@@ -82,7 +82,7 @@ class PoseService(Service):
         self.subscribe(keys.cell_config(cell_id(self)), pb.CellConfig, self.on_cell)
         self.last_status: dict[tuple[str, str], int] = {}
         from lps.bus.service import log
-        from lps.pose import warm_up   # compile/load the pose kernels now, not on the first real frame
+        from lps.pose import warm_up  # compile/load the pose kernels now, not on the first real frame
 
         warm_up(background=True, on_done=lambda s: log.info("pose kernels ready in %.2f s", s))
         self.serve_receivers(self.assign, self.release)

@@ -35,6 +35,7 @@ def _compare(ra, rb):
 @pytest.mark.parametrize("batched", [True, None])   # the collect passes forced, and the backend's default
 def test_receivers_batched_equal_one_by_one(batched, monkeypatch):
     from test_pose_memo import _frames, _tilted_cell
+
     from lps.pose import batch
 
     monkeypatch.setattr(batch, "BATCHED", batched)

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import numba
+import numpy as np
 
 
 def njit(*args, **kw):
@@ -138,7 +138,7 @@ def _normal1(b, p, W, t, R, h, A, newton, H, g, Cc, J0, J1, C6):
         X = d0 * R[0, 0] + d1 * R[1, 0] + d2 * R[2, 0]
         Y = d0 * R[0, 1] + d1 * R[1, 1] + d2 * R[2, 1]
         Z = d0 * R[0, 2] + d1 * R[1, 2] + d2 * R[2, 2]
-        iz = 1.0 / (Z if Z > Z_MIN else Z_MIN)
+        iz = 1.0 / (Z if Z > Z_MIN else Z_MIN)   # noqa: FURB136 (a NaN Z takes Z_MIN, as np.where)
         u, v = X * iz, Y * iz
         gz = h * iz
         e0, e1 = p[i, 0] + h * u, p[i, 1] + h * v
