@@ -16,3 +16,7 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ deploy/constraints.
   .venv/bin/python -m pip install -q -e ".[test]" -c deploy/constraints.txt
   touch "$stamp"
 fi
+# The pose kernels are compiled by numba at their first call (~15 s of CPU) and cached in __pycache__:
+# compile them here, once, so that the first `lps up` does not spend its first seconds compiling
+# (a no-op costing ~0.3 s when the cache is current).
+.venv/bin/python -c "from lps.pose import warm_up; warm_up()"
