@@ -131,12 +131,20 @@ def test_noise_free_peaks_give_exact_ratios():
         assert p.s == pytest.approx(amp[k], rel=1e-5)
         assert p.p_x == pytest.approx(px[k], abs=1e-5) and p.p_y == pytest.approx(py[k], abs=1e-5)
         assert math.isfinite(p.psr_db) and math.isfinite(p.snr_db) and p.snr_db > 60
-    # random codes have cross-correlation sidelobes: the weak beacon's ratio carries MAI
+    # random codes have cross-correlation sidelobes: the single-code reading carries MAI, and the weak
+    # beacon C hides under A's and B's sidelobes (psr below threshold)
     wr = _bpsk(_codes())
     nr = wr.shape[1] + 30
     vr = _frame(wr, lags, amp, px, py, nr)
-    pr = detect(CorrelationBank(wr, nr, expected_lags=lags, search_halfwidth=2 * M).correlate(vr), ["A", "B", "C"])
+    res = CorrelationBank(wr, nr, expected_lags=lags, search_halfwidth=2 * M).correlate(vr)
+    pr = detect(res, ["A", "B", "C"], mai="none")
     assert max(abs(p.p_x - x) for p, x in zip(pr, px)) > 1e-3
+    assert not pr[2].detected and "psr" in pr[2].reason
+    # joint: A's and B's parts removed, C is detected on the cleaned correlations and every ratio is exact
+    pj = detect(res, ["A", "B", "C"])
+    assert all(p.detected for p in pj)
+    assert max(abs(p.p_x - x) for p, x in zip(pj, px)) < 1e-5
+    assert max(abs(p.p_y - y) for p, y in zip(pj, py)) < 1e-5
 
 
 def _mc(n_frames, noise, amp, px, py, seed=3):

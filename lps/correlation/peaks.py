@@ -241,11 +241,18 @@ class _Joint:
     pooled: np.ndarray        # (P, 3) the same from the pooled Σ_w when the model is complete (else = moments)
     sigma_w: np.ndarray       # (3, 3) pooled white-equivalent noise covariance of the residuals
     failed: dict              # beacon index -> reason (not separable, amplitude not positive)
+    residual: np.ndarray | None = None   # (3, K, n_lags) correlations minus every modelled part (noise + the unmodelled)
+    var_unit: np.ndarray | None = None   # (P,) (B C Bᵀ)_kk: var(a_k) over the white-equivalent σ² of the channel
 
 
 def _joint_amplitudes(result: CorrelationResult, ct, idx: np.ndarray, present: np.ndarray,
-                      noise_lags: np.ndarray) -> _Joint:
-    """Decorrelating detector over the detected lags (REFERENCES §8; module docstring, "MAI")."""
+                      noise_lags: np.ndarray, fixed=None, s_ref=None) -> _Joint:
+    """Decorrelating detector over the detected lags (REFERENCES §8; module docstring, "MAI").
+
+    ``fixed`` (K,) bool: rows whose emission lag is ``lags[idx] − peak_offset`` as given (weak interferers
+    placed at their expected lags), not refined on ``s``. ``s_ref`` (K, n_lags): the ``s`` the emission lags
+    are refined on (default the bank's; the cancellation passes the previous model's cleaned rows, on which
+    a weak beacon's main lobe is not distorted by the strong beacons' sidelobes)."""
     lags = result.lags
     n = lags.size
     corr = result.corr.astype(np.float64)
@@ -257,7 +264,8 @@ def _joint_amplitudes(result: CorrelationResult, ct, idx: np.ndarray, present: n
     cols = idx[P][:, None] + off[None, :]                                              # (P, 2 spc - 1)
     inside = (cols >= 0) & (cols < n)
     cols = np.clip(cols, 0, n - 1)
-    sw = np.where(inside, corr[0, P[:, None], cols], 0.0)
+    sref = corr[0] if s_ref is None else s_ref
+    sw = np.where(inside, sref[P[:, None], cols], 0.0)
     base = lags[idx[P]] - ct.peak_offset[P]
     cand = base[:, None] + np.array([-1, 0, 1])[None, :]                               # (P, 3)
     x = ct.at(P[:, None, None], P[:, None, None], lags[cols][:, None, :] - cand[:, :, None])   # (P, 3, lobe)
@@ -266,6 +274,8 @@ def _joint_amplitudes(result: CorrelationResult, ct, idx: np.ndarray, present: n
     xs = np.einsum("pcl,pl->pc", x, sw)
     fit = np.where(xx > 0.0, xs * xs / np.where(xx > 0.0, xx, 1.0), 0.0)                # residual = |s|² − fit
     tau = cand[np.arange(P.size), np.argmax(fit, axis=1)]
+    if fixed is not None:
+        tau = np.where(np.asarray(fixed, dtype=bool)[P], base, tau)
     # one row per present beacon, at its detected peak: G a = z, per channel (a square system)
     G = ct.at(P[:, None], P[None, :], lags[idx[P]][:, None] - tau[None, :])            # (P, P)
     Z = corr[:, P, idx[P]].T                                                           # (P, 3)
@@ -286,15 +296,15 @@ def _joint_amplitudes(result: CorrelationResult, ct, idx: np.ndarray, present: n
     tl = lags[idx[P]]
     C = ct.at(P[:, None], P[None, :], tl[:, None] - tl[None, :], "W") / result.energy[P][None, :]
     C = 0.5 * (C + C.T)
-    inflation = np.einsum("ij,jk,ik->i", B, C, B) * result.energy[P] * np.diag(G) ** 2
+    var_unit = np.einsum("ij,jk,ik->i", B, C, B)
+    inflation = var_unit * result.energy[P] * np.diag(G) ** 2
     # every beacon's modelled correlation functions; the cleaned rows keep only their own beacon's part
     Xall = ct.at(np.arange(result.n_beacons)[:, None, None], P[None, :, None],
                  lags[None, None, :] - tau[None, :, None])                             # (K, P, n)
-    parts = np.einsum("kpn,pc->ckpn", Xall, A)                                         # (3, K, P, n)
-    model = parts.sum(axis=2)
+    model = np.einsum("kpn,pc->ckn", Xall, A)                                          # (3, K, n)
     e = corr - model                                                                   # residuals: noise only
-    clean = corr - model
-    clean[:, P] += parts[:, P, np.arange(P.size)]                                      # add back the own part
+    clean = e.copy()
+    clean[:, P] += Xall[P, np.arange(P.size)][None] * A.T[:, :, None]                  # add back the own part
     wgt = np.zeros(noise_lags.shape)
     np.divide(1.0, result.coverage, out=wgt, where=noise_lags)
     cnt = np.maximum(noise_lags.sum(axis=1), 1)
@@ -327,7 +337,75 @@ def _joint_amplitudes(result: CorrelationResult, ct, idx: np.ndarray, present: n
                            Sw[2, 2] - 2 * py * Sw[0, 2] + py * py * Sw[0, 0],
                            Sw[1, 2] - py * Sw[0, 1] - px * Sw[0, 2] + px * py * Sw[0, 0]], axis=1) \
             / result.energy[P][:, None]
-    return _Joint({int(k): j for j, k in enumerate(P)}, clean, A, tau, inflation, moments, pooled, sigma_w, failed)
+    return _Joint({int(k): j for j, k in enumerate(P)}, clean, A, tau, inflation, moments, pooled, sigma_w, failed,
+                  e, var_unit)
+
+
+def _cancel_and_redetect(result: CorrelationResult, ct, idx: np.ndarray, present: np.ndarray, expected_lags,
+                         search_halfwidth: int, snr_threshold_db: float, psr_threshold_db: float):
+    """Successive interference cancellation over the bank (module docstring, "Weak beacons and interferers").
+
+    Returns ``(joint, present, idx, noise_lags, found, interferers)``: the final joint model, the present
+    beacons (those detected on the cleaned correlations added), their peak indices, the noise lags, ``found``
+    {k: (snr_db, psr_db)} of the beacons detected only once the others' parts were removed, and the (K,)
+    bool mask of the undetected beacons modelled as interferers."""
+    K = result.n_beacons
+    lags, spc = result.lags, result.samples_per_chip
+    exp = np.asarray(expected_lags, dtype=np.int64)
+    window = np.abs(lags[None, :] - exp[:, None]) <= search_halfwidth                    # (K, n)
+    present, idx = present.copy(), idx.copy()
+    noise_lags = _outside_main_lobe(result, idx) & (result.coverage >= MIN_COVERAGE)
+    joint = _joint_amplitudes(result, ct, idx, present, noise_lags)
+    found: dict = {}
+    for _ in range(K):                              # each round detects at least one more beacon, or stops
+        cand = np.flatnonzero(~present)
+        if cand.size == 0 or not joint.row:
+            break
+        e_s = np.abs(joint.residual[0, cand])                                             # (C, n)
+        j = np.argmax(np.where(window[cand], e_s, -1.0), axis=1)
+        a = joint.residual[0, cand, j]
+        sigma = math.sqrt(max(float(joint.sigma_w[0, 0]), 0.0)) * np.sqrt(result.coverage[cand, j]
+                                                                           / result.energy[cand])
+        side = np.abs(lags[None, :] - lags[j][:, None]) >= spc
+        sidelobe = np.max(e_s * side, axis=1)
+        new = []
+        for c in np.flatnonzero(a > 0.0):
+            snr_k = _db(float(a[c]), float(sigma[c]))
+            psr_k = _db(float(a[c]), float(sidelobe[c])) if side[c].any() else DB_CAP
+            if snr_k >= snr_threshold_db and psr_k >= psr_threshold_db:
+                new.append((int(cand[c]), int(j[c]), snr_k, psr_k))
+        if not new:
+            break
+        for k, j, snr_k, psr_k in new:
+            present[k], idx[k] = True, j
+            found[int(k)] = (snr_k, psr_k)
+        noise_lags = _outside_main_lobe(result, idx) & (result.coverage >= MIN_COVERAGE)
+        joint = _joint_amplitudes(result, ct, idx, present, noise_lags, s_ref=joint.clean[0])
+    interferers = np.zeros(K, dtype=bool)
+    P = np.flatnonzero(present)
+    rest = np.flatnonzero(~present)
+    if rest.size and P.size and joint.row:
+        # the undetected at their expected lags (plus the delay the detected beacons show), in the model:
+        # kept when their amplitude exceeds its own standard deviation, a_k² > var(â_k) (module docstring)
+        delay = int(np.median(lags[idx[P]] - exp[P]))
+        trial_idx = idx.copy()
+        pos = np.clip(exp[rest] + delay - lags[0], 0, lags.size - 1)
+        trial_idx[rest] = pos
+        fixed = np.zeros(K, dtype=bool)
+        fixed[rest] = True
+        nl = _outside_main_lobe(result, trial_idx) & (result.coverage >= MIN_COVERAGE)
+        trial = _joint_amplitudes(result, ct, trial_idx, np.ones(K, dtype=bool), nl, fixed)
+        if trial.row:
+            rows = np.array([trial.row[int(k)] for k in rest])
+            a = trial.amplitudes[rows, 0]
+            interferers[rest] = (a > 0.0) & (a * a > max(float(trial.sigma_w[0, 0]), 0.0) * trial.var_unit[rows])
+        if interferers[rest].all():
+            idx, noise_lags, joint = trial_idx, nl, trial
+        elif interferers.any():
+            idx[interferers] = trial_idx[interferers]
+            noise_lags = _outside_main_lobe(result, idx) & (result.coverage >= MIN_COVERAGE)
+            joint = _joint_amplitudes(result, ct, idx, present | interferers, noise_lags, interferers)
+    return joint, present, idx, noise_lags, found, interferers
 
 
 
@@ -484,7 +562,20 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
         if ct is None:
             raise ConfigError("correlation.mai", "'joint' needs the bank's crosstalk (a CorrelationResult from "
                                                  "CorrelationBank.correlate, or crosstalk=bank.crosstalk())")
-        joint = _joint_amplitudes(result, ct, idx, present, noise_lags)
+        if expected_lags is not None and not present.all():     # weak beacons and interferers (module docstring)
+            joint, present, idx, noise_lags, found, _interf = _cancel_and_redetect(
+                result, ct, idx, present, expected_lags, search_halfwidth, snr_threshold_db, psr_threshold_db)
+            for k, (snr[k], psr[k]) in found.items():
+                signal_reasons[k] = []
+            n_res = noise_lags.sum(axis=1)
+            if found:                   # their peaks on the cleaned correlations (the others' as before)
+                fk = np.array(sorted(found))
+                peak_lags, at_peak, var_scale = peak_lags.copy(), at_peak.copy(), var_scale.copy()
+                peak_lags[fk] = result.lags[idx[fk]]
+                at_peak[:, fk] = result.corr[:, fk, idx[fk]]
+                var_scale[fk] = result.coverage[fk, idx[fk]] / result.energy[fk]
+        else:
+            joint = _joint_amplitudes(result, ct, idx, present, noise_lags)
         for k in np.flatnonzero(present):
             if k in joint.failed:
                 signal_reasons[k].append(joint.failed[k])
