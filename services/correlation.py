@@ -56,6 +56,8 @@ class CorrelationService(Service):
             pose = self.deployment.table("pose")
             self.fix_method = pose.get("primary") or (pose.get("methods") or ["ml-level"])[0]
             self.stage = self.site_corr.stage(selector.search_banks()[0])
+            for c in self.site.cells:                  # each cell's new versions (SiteCorrelation.update_cell)
+                self.subscribe(keys.cell_config(c.cell_id), pb.CellConfig, self.on_site_cell)
         else:
             self.stage = CorrelationStage(cell, **self.options)
         self.subscribe(keys.cell_config(cell_id(self)), pb.CellConfig, self.on_cell)
@@ -82,7 +84,21 @@ class CorrelationService(Service):
             p = msg.position_m
             self.site_corr.on_fix(rec.key.split("/")[3], (p.x, p.y, p.z), msg.frame.acq_time_ns * 1e-9)
 
+    def on_site_cell(self, msg: pb.CellConfig, rec) -> None:
+        """A site's cell republished: a new version rebuilds the banks (a refused one is counted, the site kept)."""
+        from lps.errors import LpsError
+
+        try:
+            if self.site_corr.update_cell(CellConfig.from_proto(msg).validate()):
+                self.site = self.site_corr.site
+                self.stage = self.site_corr.stage(self.site_corr.selector.search_banks()[0])
+                self.event(f"cell {msg.cell_id} configuration version {msg.version} loaded (site banks rebuilt)")
+        except LpsError as exc:
+            self.count_error("invalid", f"{rec.key}: {exc}")
+
     def on_cell(self, msg: pb.CellConfig, _rec) -> None:
+        if self.site_corr is not None:                 # a site follows its cells (on_site_cell)
+            return
         if msg.version != self.stage.cell.version:
             self.stage = CorrelationStage(CellConfig.from_proto(msg), **self.options)
             self.event(f"cell configuration version {msg.version} loaded")

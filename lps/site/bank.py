@@ -6,10 +6,19 @@ not "every code of the site": it is the beacons **in range** of where the receiv
 point within ``[plan] guard_m`` of it, the set the plan made free of repeated codes:
 
 * **tracking**: from the receiver's last fix (:meth:`BankSelector.bank_for`), the in-range set of the
-  nearest grid point (nearest receiver height of ``[plan] heights_m``);
+  nearest grid point (nearest receiver height of ``[plan] heights_m``) to where the fix puts it at the frame's
+  time: the last fix moved on by the velocity of the last two (a fix arrives a pipeline latency after its
+  frame, 0.3–2 s under load, in which a walking receiver crosses a tile: the bank of the stale position would
+  be the previous room's at a door), for at most ``max_age_s``;
 * **lost** (no fix yet, or none for ``max_age_s`` = 2 s of acquisition time): a **full search** (:meth:`BankSelector.search_banks`):
   the in-range set at each cell's centre, in turn — each free of repeated codes, together covering every
   beacon — and the bank that detects most beacons is kept.
+
+**Cell changes**: :meth:`SiteCorrelation.update_cell` takes a new version of one cell (a ``CellConfig``
+from beacon control): the site with that cell replaced, its banks checked again (an unplanned code is
+refused, and the previous site kept), the correlation stages rebuilt from it; the visibility grid is
+reused when only codes or shifts changed (:meth:`lps.site.model.Site.geometry_key`), and computed again
+when a beacon moved or changed its beam or power.
 
 Hand-over between cells is nothing special: the bank follows the fix, the set of visible beacons changes,
 and the pose and tracker (``lps.pipeline.PoseStage``) see the same beacon ids throughout.
@@ -30,11 +39,12 @@ class BankSelector:
     """Banks of a site with its configured codes (module docstring). Raises ConfigError naming a point
     and the two beacons when the configured codes put one code twice in a bank (an unplanned site)."""
 
-    def __init__(self, site: Site, options: PlanOptions | None = None, max_age_s: float = 2.0):
+    def __init__(self, site: Site, options: PlanOptions | None = None, max_age_s: float = 2.0, grid=None):
         self.site = site
         self.options = options or PlanOptions()
         self.max_age_s = float(max_age_s)
-        self.grid = g = visibility_grid(site, self.options)
+        self.grid = g = grid if grid is not None else visibility_grid(site, self.options)
+        self.geometry = site.geometry_key()
         self.ids = site.beacon_ids()
         slots = [(int(b.code_index), int(b.shift_samples)) for b in site.beacons()]
         for j in np.flatnonzero(g.in_range.sum(axis=1) > 1):
@@ -97,6 +107,7 @@ class SiteCorrelation:
     ``process(rx, raw_msg)`` returns what ``CorrelationStage.process`` does plus the bank used;
     ``on_fix(rx, position_m, t_s)`` records a receiver's fix (the primary method's, status OK); times are the
     frames' acquisition times (a fix is as old as the frame it was computed from, however late it arrives).
+    ``update_cell(cell)`` follows a new version of one cell (module docstring).
     """
 
     def __init__(self, site: Site, selector: BankSelector, **stage_options):
@@ -105,8 +116,23 @@ class SiteCorrelation:
         self.stage_options = dict(stage_options)
         self.stages: dict[tuple[str, ...], object] = {}
         self.last_fix: dict[str, tuple[np.ndarray, float]] = {}
+        self.velocity: dict[str, np.ndarray] = {}
         self.searches = 0
         self.last_ms = 0.0
+
+    def update_cell(self, cell) -> bool:
+        """Follow a new version of one of the site's cells; False when it is the version already held.
+        Raises ConfigError (the site is then unchanged) for an unknown cell or codes the plan did not make."""
+        held = {c.cell_id: c for c in self.site.cells}.get(cell.cell_id)
+        if held is not None and held.version == cell.version:
+            return False
+        site = self.site.with_cell(cell)
+        old = self.selector
+        grid = old.grid if site.geometry_key() == old.geometry else None
+        self.selector = BankSelector(site, old.options, old.max_age_s, grid=grid)
+        self.site = site
+        self.stages.clear()
+        return True
 
     def stage(self, bank: tuple[str, ...]):
         from lps.pipeline import CorrelationStage
@@ -120,15 +146,28 @@ class SiteCorrelation:
 
     def on_fix(self, rx: str, position_m, t_s: float) -> None:
         p = np.asarray(position_m, dtype=float).reshape(3)
-        if np.all(np.isfinite(p)):
-            self.last_fix[rx] = (p, float(t_s))
+        if not np.all(np.isfinite(p)):
+            return
+        prev = self.last_fix.get(rx)
+        if prev is not None:
+            dt = float(t_s) - prev[1]
+            if dt <= 0.0:                   # an older frame's fix, arriving late (another pose replica)
+                return
+            self.velocity[rx] = (p - prev[0]) / dt if dt <= self.selector.max_age_s else np.zeros(3)
+        self.last_fix[rx] = (p, float(t_s))
 
-    def bank(self, rx: str, t_s: float) -> tuple[str, ...] | None:
-        """The tracking bank, or None when the receiver is lost."""
+    def predicted(self, rx: str, t_s: float) -> np.ndarray | None:
+        """Where the last fix puts the receiver at ``t_s`` (module docstring), or None when it is lost."""
         fix = self.last_fix.get(rx)
         if fix is None or self.selector.is_lost(fix[1], t_s):
             return None
-        return self.selector.bank_for(fix[0])
+        dt = min(max(float(t_s) - fix[1], 0.0), self.selector.max_age_s)
+        return fix[0] + self.velocity.get(rx, np.zeros(3)) * dt
+
+    def bank(self, rx: str, t_s: float) -> tuple[str, ...] | None:
+        """The tracking bank, or None when the receiver is lost."""
+        p = self.predicted(rx, t_s)
+        return None if p is None else self.selector.bank_for(p)
 
     def process(self, rx: str, msg, t_s: float):
         bank = self.bank(rx, t_s)

@@ -190,6 +190,22 @@ class Site:
             cells.append(dataclasses.replace(c, beacons=bs, codes=codes))
         return Site(self.name, cells, self.walls.copy(), self.source)
 
+    def with_cell(self, cell: CellConfig) -> Site:
+        """A copy with the cell of ``cell.cell_id`` replaced by ``cell`` (a new version from beacon control),
+        checked (:meth:`check`); ConfigError naming ``cells`` when the site has no such cell."""
+        ids = [c.cell_id for c in self.cells]
+        if cell.cell_id not in ids:
+            raise ConfigError("cells", f"the site has no cell {cell.cell_id!r} (cells: {', '.join(ids)})", self.source)
+        cells = [cell if c.cell_id == cell.cell_id else c for c in self.cells]
+        return Site(self.name, cells, self.walls.copy(), self.source).check()
+
+    def geometry_key(self) -> tuple:
+        """What the visibility of the beacons depends on (ids, positions, boresights, beams, powers, light, the
+        walls), not their codes: two sites with one key share their visibility grid."""
+        return tuple((b.id, np.asarray(b.position_m, dtype=float).tobytes(), np.asarray(b.boresight, dtype=float).tobytes(),
+                      float(b.power_w), float(b.beam_angle_deg), str(b.light)) for b in self.beacons()) \
+            + (self.walls.tobytes(),)
+
     def bounds_m(self, margin_m: float = 0.0) -> tuple[float, float, float, float]:
         """(xmin, ymin, xmax, ymax) of the beacons and walls."""
         pts = [self.beacon_positions_m()[:, :2]]

@@ -1,0 +1,71 @@
+"""The site's correlation stage follows its receivers and its cells (lps.site.bank, issue 17):
+
+* the bank is chosen where the last fix puts the receiver at the frame's time (moved on by its velocity), so a
+  fix that is a pipeline latency old does not leave a walking receiver with the previous room's bank;
+* a new version of one cell rebuilds the banks: same geometry, new codes → the visibility grid is reused;
+  a moved beacon → computed again; codes the plan did not make → refused, the site kept.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from lps.errors import ConfigError
+from lps.qada.geometry import Intrinsics
+from lps.site.bank import BankSelector, SiteCorrelation
+from lps.site.layouts import grid_site
+from lps.site.model import Site
+from lps.site.plan import PlanOptions, plan_site
+
+WIDE = Intrinsics(side_mm=7.8)
+
+
+@pytest.fixture(scope="module")
+def planned():
+    site = Site.from_dict(grid_site(2, 1, sync={"period_s": 0.25}), require_codes=False)
+    opts = PlanOptions(grid_step_m=0.2, heights_m=(0.0,), intrinsics=WIDE, snr_db=20.0)
+    site = plan_site(site, opts).site
+    return site, opts, BankSelector(site, opts)
+
+
+def test_bank_follows_the_predicted_position(planned):
+    site, _opts, sel = planned
+    corr = SiteCorrelation(site, sel)
+    corr.on_fix("rx", (2.0, 2.0, 0.0), 10.0)
+    corr.on_fix("rx", (2.5, 2.0, 0.0), 11.0)           # 0.5 m/s towards the door at x = 4
+    np.testing.assert_allclose(corr.predicted("rx", 12.5), (3.25, 2.0, 0.0))
+    assert corr.bank("rx", 12.5) == sel.bank_for((3.25, 2.0, 0.0))
+    corr.on_fix("rx", (9.0, 9.0, 0.0), 10.5)           # an older frame's fix arriving late: ignored
+    np.testing.assert_allclose(corr.predicted("rx", 11.0), (2.5, 2.0, 0.0))
+    # no further than max_age_s of motion, and lost beyond it
+    np.testing.assert_allclose(corr.predicted("rx", 11.0 + sel.max_age_s), (2.5 + 0.5 * sel.max_age_s, 2.0, 0.0))
+    assert corr.predicted("rx", 11.0 + sel.max_age_s + 0.1) is None and corr.bank("rx", 20.0) is None
+
+
+def test_new_cell_version_rebuilds_the_banks(planned):
+    site, opts, sel = planned
+    corr = SiteCorrelation(site, sel)
+    bank = sel.search_banks()[0]
+    v0 = corr.stage(bank).cell.version
+    a1 = site.cells[0]
+    assert not corr.update_cell(a1)                      # the version already held
+    # same geometry, new version (codes as planned): the grid is reused, the stages rebuilt
+    assert corr.update_cell(dataclasses.replace(a1, version=a1.version + 1))
+    assert corr.selector.grid is sel.grid and corr.stage(bank).cell.version == v0 + 1
+    # a beacon moved: the visibility is computed again
+    moved = [dataclasses.replace(a1.beacons[0], position_m=np.asarray(a1.beacons[0].position_m) + (0.5, 0.0, 0.0))]
+    assert corr.update_cell(dataclasses.replace(a1, beacons=moved + list(a1.beacons[1:]), version=a1.version + 2))
+    assert corr.selector.grid is not sel.grid
+    np.testing.assert_allclose(corr.site.cells[0].beacons[0].position_m, np.asarray(a1.beacons[0].position_m) + (0.5, 0, 0))
+    # an unplanned code (A1-1 takes A2-1's, both seen through the door): refused, the site kept
+    held = corr.site
+    a2_code = site.cells[1].beacons[0]
+    clash = dataclasses.replace(a1.beacons[0], code_index=a2_code.code_index, shift_samples=a2_code.shift_samples)
+    with pytest.raises(ConfigError, match="share code"):
+        corr.update_cell(dataclasses.replace(a1, beacons=[clash] + list(a1.beacons[1:]), version=a1.version + 3))
+    assert corr.site is held
+    with pytest.raises(ConfigError, match="no cell"):
+        corr.update_cell(dataclasses.replace(a1, cell_id="Z9", version=9))
