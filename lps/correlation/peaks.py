@@ -343,7 +343,13 @@ def _joint_amplitudes(result: CorrelationResult, ct, idx: np.ndarray, present: n
 
 def _cancel_and_redetect(result: CorrelationResult, ct, idx: np.ndarray, present: np.ndarray, expected_lags,
                          search_halfwidth: int, snr_threshold_db: float, psr_threshold_db: float):
-    """Successive interference cancellation over the bank (module docstring, "Weak beacons and interferers").
+    """Interference cancellation over the whole bank (module docstring, "Weak beacons and interferers").
+
+    One joint model of every bank beacon — the detected at their peaks, the others at their expected lags
+    plus the delay the detected show — gives each undetected beacon its correlations with every other
+    beacon's part removed (``clean``); on those it is detected with the same SNR / PSR checks, or else kept in
+    the model as an interferer when ``a_k² > var(â_k)``. A second solve places the newly detected at their
+    peaks and drops the interferers that failed that test (skipped when nothing changes).
 
     Returns ``(joint, present, idx, noise_lags, found, interferers)``: the final joint model, the present
     beacons (those detected on the cleaned correlations added), their peak indices, the noise lags, ``found``
@@ -352,59 +358,51 @@ def _cancel_and_redetect(result: CorrelationResult, ct, idx: np.ndarray, present
     K = result.n_beacons
     lags, spc = result.lags, result.samples_per_chip
     exp = np.asarray(expected_lags, dtype=np.int64)
-    window = np.abs(lags[None, :] - exp[:, None]) <= search_halfwidth                    # (K, n)
     present, idx = present.copy(), idx.copy()
-    noise_lags = _outside_main_lobe(result, idx) & (result.coverage >= MIN_COVERAGE)
-    joint = _joint_amplitudes(result, ct, idx, present, noise_lags)
-    found: dict = {}
-    for _ in range(K):                              # each round detects at least one more beacon, or stops
-        cand = np.flatnonzero(~present)
-        if cand.size == 0 or not joint.row:
-            break
-        e_s = np.abs(joint.residual[0, cand])                                             # (C, n)
-        j = np.argmax(np.where(window[cand], e_s, -1.0), axis=1)
-        a = joint.residual[0, cand, j]
-        sigma = math.sqrt(max(float(joint.sigma_w[0, 0]), 0.0)) * np.sqrt(result.coverage[cand, j]
-                                                                           / result.energy[cand])
-        side = np.abs(lags[None, :] - lags[j][:, None]) >= spc
-        sidelobe = np.max(e_s * side, axis=1)
-        new = []
-        for c in np.flatnonzero(a > 0.0):
-            snr_k = _db(float(a[c]), float(sigma[c]))
-            psr_k = _db(float(a[c]), float(sidelobe[c])) if side[c].any() else DB_CAP
-            if snr_k >= snr_threshold_db and psr_k >= psr_threshold_db:
-                new.append((int(cand[c]), int(j[c]), snr_k, psr_k))
-        if not new:
-            break
-        for k, j, snr_k, psr_k in new:
-            present[k], idx[k] = True, j
-            found[int(k)] = (snr_k, psr_k)
-        noise_lags = _outside_main_lobe(result, idx) & (result.coverage >= MIN_COVERAGE)
-        joint = _joint_amplitudes(result, ct, idx, present, noise_lags, s_ref=joint.clean[0])
-    interferers = np.zeros(K, dtype=bool)
-    P = np.flatnonzero(present)
     rest = np.flatnonzero(~present)
-    if rest.size and P.size and joint.row:
-        # the undetected at their expected lags (plus the delay the detected beacons show), in the model:
-        # kept when their amplitude exceeds its own standard deviation, a_k² > var(â_k) (module docstring)
-        delay = int(np.median(lags[idx[P]] - exp[P]))
-        trial_idx = idx.copy()
-        pos = np.clip(exp[rest] + delay - lags[0], 0, lags.size - 1)
-        trial_idx[rest] = pos
-        fixed = np.zeros(K, dtype=bool)
-        fixed[rest] = True
-        nl = _outside_main_lobe(result, trial_idx) & (result.coverage >= MIN_COVERAGE)
-        trial = _joint_amplitudes(result, ct, trial_idx, np.ones(K, dtype=bool), nl, fixed)
-        if trial.row:
-            rows = np.array([trial.row[int(k)] for k in rest])
-            a = trial.amplitudes[rows, 0]
-            interferers[rest] = (a > 0.0) & (a * a > max(float(trial.sigma_w[0, 0]), 0.0) * trial.var_unit[rows])
-        if interferers[rest].all():
-            idx, noise_lags, joint = trial_idx, nl, trial
-        elif interferers.any():
-            idx[interferers] = trial_idx[interferers]
-            noise_lags = _outside_main_lobe(result, idx) & (result.coverage >= MIN_COVERAGE)
-            joint = _joint_amplitudes(result, ct, idx, present | interferers, noise_lags, interferers)
+    P = np.flatnonzero(present)
+    interferers = np.zeros(K, dtype=bool)
+    found: dict = {}
+    noise_lags = _outside_main_lobe(result, idx) & (result.coverage >= MIN_COVERAGE)
+    if rest.size == 0 or P.size == 0:
+        return _joint_amplitudes(result, ct, idx, present, noise_lags), present, idx, noise_lags, found, interferers
+    delay = int(np.median(lags[idx[P]] - exp[P]))
+    trial_idx = idx.copy()
+    trial_idx[rest] = np.clip(exp[rest] + delay - lags[0], 0, lags.size - 1)
+    fixed = ~present
+    nl = _outside_main_lobe(result, trial_idx) & (result.coverage >= MIN_COVERAGE)
+    trial = _joint_amplitudes(result, ct, trial_idx, np.ones(K, dtype=bool), nl, fixed)
+    if not trial.row:                               # not separable with every beacon: the detected alone
+        return _joint_amplitudes(result, ct, idx, present, noise_lags), present, idx, noise_lags, found, interferers
+    # 1. detection of the undetected on their cleaned correlations, within their search windows
+    window = np.abs(lags[None, :] - exp[rest][:, None]) <= search_halfwidth                # (R, n)
+    c_s = trial.clean[0, rest]
+    mag = np.abs(c_s)
+    j = np.argmax(np.where(window, mag, -1.0), axis=1)
+    a = c_s[np.arange(rest.size), j]
+    sigma = math.sqrt(max(float(trial.sigma_w[0, 0]), 0.0)) * np.sqrt(result.coverage[rest, j] / result.energy[rest])
+    side = np.abs(lags[None, :] - lags[j][:, None]) >= spc
+    sidelobe = np.max(mag * side, axis=1)
+    for c in np.flatnonzero(a > 0.0):
+        snr_k = _db(float(a[c]), float(sigma[c]))
+        psr_k = _db(float(a[c]), float(sidelobe[c])) if side[c].any() else DB_CAP
+        if snr_k >= snr_threshold_db and psr_k >= psr_threshold_db:
+            k = int(rest[c])
+            present[k], idx[k] = True, int(j[c])
+            found[k] = (snr_k, psr_k)
+    # 2. the others stay in the model when their amplitude exceeds its own standard deviation
+    for k in rest:
+        if not present[k]:
+            r = trial.row[int(k)]
+            amp = float(trial.amplitudes[r, 0])
+            interferers[k] = amp > 0.0 and amp * amp > max(float(trial.sigma_w[0, 0]), 0.0) * float(trial.var_unit[r])
+            idx[k] = trial_idx[k] if interferers[k] else idx[k]
+    if all(present[k] or interferers[k] for k in rest) and all(idx[k] == trial_idx[k] for k in found):
+        return trial, present, trial_idx, nl, found, interferers
+    noise_lags = _outside_main_lobe(result, idx) & (result.coverage >= MIN_COVERAGE)
+    joint = _joint_amplitudes(result, ct, idx, present | interferers, noise_lags, interferers, s_ref=trial.clean[0])
+    if not joint.row:
+        return trial, present, trial_idx, nl, found, interferers
     return joint, present, idx, noise_lags, found, interferers
 
 
