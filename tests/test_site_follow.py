@@ -69,3 +69,20 @@ def test_new_cell_version_rebuilds_the_banks(planned):
     assert corr.site is held
     with pytest.raises(ConfigError, match="no cell"):
         corr.update_cell(dataclasses.replace(a1, cell_id="Z9", version=9))
+
+
+def test_lost_receiver_searches_once_then_keeps_the_bank_found(planned):
+    from lps.site.plan import _receiver
+
+    site, _opts, sel = planned
+    corr = SiteCorrelation(site, sel)
+    rx = _receiver(site, (2.0, 2.0, 0.0), WIDE, 20.0, "quadrant", 2)      # gains settled, as the plan's map
+    banks = []
+    for k in range(4):                                  # no fix arrives: lost throughout
+        raw, _truth = rx.frame(k)
+        _out, _res, peaks, bank = corr.process("rx", raw.to_proto(), k * 0.25)
+        assert sum(p.detected for p in peaks) >= 4
+        banks.append(bank)
+    assert corr.searches == 1 and len(set(banks)) == 1 and {f"A1-{i}" for i in range(1, 5)} <= set(banks[0])
+    corr.on_fix("rx", (2.0, 2.0, 0.0), 1.0)            # a fix: the bank of its tile, the search forgotten
+    assert corr.bank("rx", 1.25) == sel.bank_for((2.0, 2.0, 0.0))

@@ -82,6 +82,35 @@ numerators alone have ~15 degrees of freedom ν, and a covariance that random ma
 although their mean matched the scatter). Cost per frame: one K×K solve and K gathers of the precomputed table (no convolution).
 ``mai="none"`` is the thesis' single-code reading, unchanged.
 
+Weak beacons and interferers (``mai="joint"``, expected lags known)
+------------------------------------------------------------------
+The single-code checks measure the noise floor and the PSR on lags that, with Kasami codes, also hold the
+strong beacons' cross-correlations: on a site, a beacon of the next room lit through a door at a few % of
+the room's amplitude hides under them (SNR 6–11 dB against that floor at 60 dB input SNR), is not
+detected, and — left out of the joint model — its own MAI biases every detected beacon (20–100 µm on the
+image plane at the site's doors). So when some bank beacon fails those checks, one joint model of the
+**whole bank** is solved: the detected at their peaks, the others at their expected lags plus the delay the
+detected show (``median(lag − expected)``), lags fixed. Each undetected beacon's ``clean`` row is then its
+correlation with every other beacon's modelled part removed, whose floor is the channel noise; on it the
+beacon is
+
+* **detected** with the same checks and thresholds (its peak in ``expected ± search_halfwidth``, positive,
+  ``snr_db`` against the residuals' pooled ``Σ_w``, ``psr_db`` against the cleaned row's sidelobes): the
+  threshold keeps its false-alarm meaning, now against noise instead of MAI;
+* else kept **in the model as an interferer** when ``â_k² > var(â_k) = Σ_w,ss (B C Bᵀ)_kk``. The rule is the
+  mean-square error of the others: leaving beacon k out biases beacon i's amplitude by ``G_ik a_k``;
+  modelling it removes that bias and adds ``G_ik² var(â_k)`` of variance (first order in the small
+  cross-correlation ``G_ik``), so including it helps exactly when ``a_k² > var(â_k)`` — amplitude SNR above
+  0 dB, whatever the code family's ``G`` (its MAI scales both terms alike). ``â_k`` stands for ``a_k``.
+  Beacons that are not lit at all fail it (``â_k`` is noise) about one time in six and then cost their
+  ``G_ik² var(â_k)``, which the reported covariances include (the Gram inflation).
+
+A second solve places the newly detected at their peaks (lags refined on the cleaned ``s``) and drops the
+interferers that failed; it is skipped when nothing changed. Cost: at most two K×K solves per frame instead
+of one. Measured on deploy/site.toml's door points at 60 dB (7 points, 4 frames each): image-point error
+against the simulator's ideal points median 28.8 → 0.36 µm, max 105 → 2.3 µm; every lit beacon of the bank
+detected.
+
 Definitions
 -----------
 snr_db

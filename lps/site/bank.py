@@ -12,7 +12,10 @@ point within ``[plan] guard_m`` of it, the set the plan made free of repeated co
   be the previous room's at a door), for at most ``max_age_s``;
 * **lost** (no fix yet, or none for ``max_age_s`` = 2 s of acquisition time): a **full search** (:meth:`BankSelector.search_banks`):
   the in-range set at each cell's centre, in turn — each free of repeated codes, together covering every
-  beacon — and the bank that detects most beacons is kept.
+  beacon — and the bank that detects most beacons is kept. The next frames of a lost receiver try that bank
+  first and search again only when it detects fewer than ``[plan] min_beacons`` (a search costs one
+  correlation per cell: searching every frame until the first fix arrives, a pipeline latency later, made
+  a loaded correlation process fall further behind — 94 searches for 6 receivers in one 60 s run).
 
 **Cell changes**: :meth:`SiteCorrelation.update_cell` takes a new version of one cell (a ``CellConfig``
 from beacon control): the site with that cell replaced, its banks checked again (an unplanned code is
@@ -117,6 +120,7 @@ class SiteCorrelation:
         self.stages: dict[tuple[str, ...], object] = {}
         self.last_fix: dict[str, tuple[np.ndarray, float]] = {}
         self.velocity: dict[str, np.ndarray] = {}
+        self.found: dict[str, tuple[tuple[str, ...], float]] = {}     # rx -> (bank a full search chose, time)
         self.searches = 0
         self.last_ms = 0.0
 
@@ -132,6 +136,7 @@ class SiteCorrelation:
         self.selector = BankSelector(site, old.options, old.max_age_s, grid=grid)
         self.site = site
         self.stages.clear()
+        self.found.clear()
         return True
 
     def stage(self, bank: tuple[str, ...]):
@@ -172,10 +177,25 @@ class SiteCorrelation:
     def process(self, rx: str, msg, t_s: float):
         bank = self.bank(rx, t_s)
         if bank is not None:
+            self.found.pop(rx, None)
             st = self.stage(bank)
             out = st.process(msg)
             self.last_ms = st.last_ms
             return (*out, bank)
+        prev = self.found.get(rx)                 # the bank a search found, while it still detects enough
+        if prev is not None and t_s - prev[1] <= self.selector.max_age_s:
+            st = self.stage(prev[0])
+            out = st.process(msg)
+            self.last_ms = st.last_ms
+            if sum(1 for p in out[2] if p.detected) >= self.selector.options.min_beacons:
+                self.found[rx] = (prev[0], float(t_s))
+                return (*out, prev[0])
+        best = self._search(msg)
+        if sum(1 for p in best[2] if p.detected) >= self.selector.options.min_beacons:
+            self.found[rx] = (best[-1], float(t_s))
+        return best
+
+    def _search(self, msg):
         self.searches += 1
         best, best_n, total = None, -1, 0.0
         for b in self.selector.search_banks():
