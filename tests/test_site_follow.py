@@ -86,3 +86,23 @@ def test_lost_receiver_searches_once_then_keeps_the_bank_found(planned):
     assert corr.searches == 1 and len(set(banks)) == 1 and {f"A1-{i}" for i in range(1, 5)} <= set(banks[0])
     corr.on_fix("rx", (2.0, 2.0, 0.0), 1.0)            # a fix: the bank of its tile, the search forgotten
     assert corr.bank("rx", 1.25) == sel.bank_for((2.0, 2.0, 0.0))
+
+
+def test_tile_stage_is_a_subset_of_the_site_bank_with_the_same_ratios(planned):
+    from lps.pipeline import CorrelationStage
+    from lps.site.plan import _receiver
+
+    site, _opts, sel = planned
+    corr = SiteCorrelation(site, sel)
+    bank = sel.bank_for((3.5, 2.0, 0.0))                 # at the door: both rooms' beacons
+    st = corr.stage(bank)
+    assert st.bank._crosstalk.parent is corr.base.bank.crosstalk()     # no table of its own
+    own = CorrelationStage(site.view(bank))
+    raw, _ = _receiver(site, (3.5, 2.0, 0.0), WIDE, 20.0, "quadrant", 5).frame(0)
+    a, b = st.process(raw.to_proto())[2], own.process(raw.to_proto())[2]
+    assert [p.beacon_id for p in a] == list(bank) == [p.beacon_id for p in b]
+    assert [p.detected for p in a] == [p.detected for p in b] and sum(p.detected for p in a) >= 4
+    for p, q in zip(a, b):
+        if p.detected:                                    # the same model; the noise floor over a wider window
+            assert abs(p.p_x - q.p_x) < 1e-9 and abs(p.p_y - q.p_y) < 1e-9
+            assert abs(p.sigma_p_x / q.sigma_p_x - 1) < 0.05

@@ -385,6 +385,40 @@ class CorrelationBank:
                                   self.expected_lags, self.search_halfwidth, "direct", bank=self)
                 for i in range(len(vs))]
 
+    def subset(self, rows) -> CorrelationBank:
+        """A bank of some of this bank's beacons (``rows``, in that order) over the same lags, sharing its
+        precomputed tables: the chip matrix's columns, the code spectra's rows and a view of its
+        :class:`Crosstalk` (built here once if not yet). Same numbers as those beacons' rows of this bank;
+        costs no transform (a site builds one bank of every beacon and one subset per tile's bank).
+
+        >>> import numpy as np
+        >>> rng = np.random.default_rng(1)
+        >>> w = np.repeat(rng.choice([-1.0, 1.0], size=(3, 63)), 4, axis=1)
+        >>> bank = CorrelationBank(w, 300, expected_lags=[0, 10, 20])
+        >>> v = rng.standard_normal((3, 300))
+        >>> sub = bank.subset([2, 0])
+        >>> bool(np.allclose(sub.correlate(v).corr, bank.correlate(v).corr[:, [2, 0]]))
+        True
+        """
+        import copy
+
+        r = np.asarray(rows, dtype=np.int64).reshape(-1)
+        if r.size == 0 or r.min() < 0 or r.max() >= self.n_beacons or np.unique(r).size != r.size:
+            raise ConfigError("rows", f"expected distinct beacon rows in [0, {self.n_beacons}), got {r.tolist()}")
+        ct = self.crosstalk()
+        if self.method == "fft":
+            self._build_fft()
+        b = copy.copy(self)
+        b.n_beacons = int(r.size)
+        b.energy = self.energy[r]
+        b.coverage = self.coverage[r]
+        b.expected_lags = None if self.expected_lags is None else self.expected_lags[r]
+        b._chips_T = np.ascontiguousarray(self._chips_T[:, r])
+        b._wspec = None if self._wspec is None else self._wspec[r]
+        b._waveforms = None                       # not needed: spectra and crosstalk are the parent's
+        b._crosstalk = CrosstalkView(ct, r)
+        return b
+
     def crosstalk(self) -> Crosstalk:
         """The ``Crosstalk`` of this bank's waveforms through ``template_sos`` (built once, on first use)."""
         if self._crosstalk is None:
@@ -508,3 +542,31 @@ class Crosstalk:
         """``X[i, k](delta)`` (or ``W``) for broadcastable index arrays."""
         T = self.X if table == "X" else self.W
         return T[np.asarray(i), np.asarray(k), self.index(delta)]
+
+
+class CrosstalkView:
+    """The :class:`Crosstalk` of some of a bank's beacons (``CorrelationBank.subset``): indexes the parent's
+    tables, no copy. Same interface as far as the MAI model uses it (``at``, ``index``, ``peak_offset``,
+    ``filtered``, ``delta``)."""
+
+    def __init__(self, parent: Crosstalk, rows):
+        self.parent = parent
+        self.rows = np.asarray(rows, dtype=np.int64)
+        self.delta = parent.delta
+        self.filtered = parent.filtered
+        self.peak_offset = parent.peak_offset[self.rows]
+
+    def index(self, delta) -> np.ndarray:
+        return self.parent.index(delta)
+
+    def at(self, i, k, delta, table: str = "X") -> np.ndarray:
+        """``X[i, k](delta)`` (or ``W``) of the subset's rows."""
+        return self.parent.at(self.rows[np.asarray(i)], self.rows[np.asarray(k)], delta, table)
+
+    @property
+    def X(self) -> np.ndarray:
+        return self.parent.X[np.ix_(self.rows, self.rows)]
+
+    @property
+    def W(self) -> np.ndarray:
+        return self.parent.W[np.ix_(self.rows, self.rows)]

@@ -118,6 +118,7 @@ class SiteCorrelation:
         self.selector = selector
         self.stage_options = dict(stage_options)
         self.stages: dict[tuple[str, ...], object] = {}
+        self.base = None                  # the stage of every beacon, whose bank the others are subsets of
         self.last_fix: dict[str, tuple[np.ndarray, float]] = {}
         self.velocity: dict[str, np.ndarray] = {}
         self.found: dict[str, tuple[tuple[str, ...], float]] = {}     # rx -> (bank a full search chose, time)
@@ -136,17 +137,32 @@ class SiteCorrelation:
         self.selector = BankSelector(site, old.options, old.max_age_s, grid=grid)
         self.site = site
         self.stages.clear()
+        self.base = None
         self.found.clear()
         return True
 
     def stage(self, bank: tuple[str, ...]):
-        from lps.pipeline import CorrelationStage
+        """The ``CorrelationStage`` of one bank: a copy of the site's stage of every beacon with the bank's
+        cell view and ``CorrelationBank.subset`` of its bank (no transform: a new tile's bank costs
+        microseconds, where building its own bank and crosstalk took 0.5–2.4 s and stalled every receiver
+        of the process — the site has 130 distinct banks)."""
+        import copy
 
         st = self.stages.get(bank)
         if st is None:
+            if self.base is None:
+                from lps.pipeline import CorrelationStage
+
+                self.base = CorrelationStage(self.site.world_cell(), **self.stage_options)
+                self.base.bank.crosstalk()
+                self._row = {b: i for i, b in enumerate(self.site.world_cell().beacon_ids())}
             if len(self.stages) >= 256:
                 self.stages.pop(next(iter(self.stages)))
-            st = self.stages[bank] = CorrelationStage(self.site.view(bank), **self.stage_options)
+            view = self.site.view(bank)
+            st = copy.copy(self.base)
+            st.cell = view
+            st.bank = self.base.bank.subset([self._row[b] for b in view.beacon_ids()])
+            self.stages[bank] = st
         return st
 
     def on_fix(self, rx: str, position_m, t_s: float) -> None:
