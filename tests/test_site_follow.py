@@ -86,6 +86,12 @@ def test_lost_receiver_searches_once_then_keeps_the_bank_found(planned):
     assert corr.searches == 1 and len(set(banks)) == 1 and {f"A1-{i}" for i in range(1, 5)} <= set(banks[0])
     corr.on_fix("rx", (2.0, 2.0, 0.0), 1.0)            # a fix: the bank of its tile, the search forgotten
     assert corr.bank("rx", 1.25) == sel.bank_for((2.0, 2.0, 0.0))
+    # the fix grows stale (a pipeline latency beyond max_age_s): its bank is tried first, no search
+    t = 1.0 + sel.max_age_s + 1.0
+    assert corr.bank("rx", t) is None
+    raw, _truth = rx.frame(9)
+    _out, _res, peaks, bank = corr.process("rx", raw.to_proto(), t)
+    assert corr.searches == 1 and bank == sel.bank_for((2.0, 2.0, 0.0)) and sum(p.detected for p in peaks) >= 4
 
 
 def test_tile_stage_is_a_subset_of_the_site_bank_with_the_same_ratios(planned):

@@ -12,10 +12,13 @@ point within ``[plan] guard_m`` of it, the set the plan made free of repeated co
   be the previous room's at a door), for at most ``max_age_s``;
 * **lost** (no fix yet, or none for ``max_age_s`` = 2 s of acquisition time): a **full search** (:meth:`BankSelector.search_banks`):
   the in-range set at each cell's centre, in turn — each free of repeated codes, together covering every
-  beacon — and the bank that detects most beacons is kept. The next frames of a lost receiver try that bank
-  first and search again only when it detects fewer than ``[plan] min_beacons`` (a search costs one
-  correlation per cell: searching every frame until the first fix arrives, a pipeline latency later, made
-  a loaded correlation process fall further behind — 94 searches for 6 receivers in one 60 s run).
+  beacon — and the bank that detects most beacons is kept. Before searching, a lost receiver tries the bank
+  where its last fix, however old, puts it, then the bank its last search found, and keeps the first that
+  detects at least ``[plan] min_beacons`` (a search costs one correlation per cell: under load the
+  pipeline's latency alone, p99 up to 2.8 s, makes fixes older than ``max_age_s``, and searching every such
+  frame made a loaded correlation process fall further behind — 94 searches for 6 receivers in one 60 s
+  run). Any bank used away from its tile risks what the full search risks: a beacon outside the bank
+  sharing a bank member's code; the pose stage's residual check is what catches such a fix.
 
 **Cell changes**: :meth:`SiteCorrelation.update_cell` takes a new version of one cell (a ``CellConfig``
 from beacon control): the site with that cell replaced, its banks checked again (an unplanned code is
@@ -198,15 +201,27 @@ class SiteCorrelation:
             out = st.process(msg)
             self.last_ms = st.last_ms
             return (*out, bank)
-        prev = self.found.get(rx)                 # the bank a search found, while it still detects enough
-        if prev is not None and t_s - prev[1] <= self.selector.max_age_s:
-            st = self.stage(prev[0])
+        # lost: first the bank where the last fix, however old, puts the receiver, then the bank the last
+        # search found; the first that detects at least min_beacons is kept, else a full search
+        tries = []
+        fix = self.last_fix.get(rx)
+        if fix is not None:
+            dt = min(max(float(t_s) - fix[1], 0.0), self.selector.max_age_s)
+            tries.append(self.selector.bank_for(fix[0] + self.velocity.get(rx, np.zeros(3)) * dt))
+        prev = self.found.get(rx)
+        if prev is not None and t_s - prev[1] <= self.selector.max_age_s and prev[0] not in tries:
+            tries.append(prev[0])
+        total = 0.0
+        for b in tries:
+            st = self.stage(b)
             out = st.process(msg)
-            self.last_ms = st.last_ms
+            total += st.last_ms
             if sum(1 for p in out[2] if p.detected) >= self.selector.options.min_beacons:
-                self.found[rx] = (prev[0], float(t_s))
-                return (*out, prev[0])
+                self.found[rx] = (b, float(t_s))
+                self.last_ms = total
+                return (*out, b)
         best = self._search(msg)
+        self.last_ms += total
         if sum(1 for p in best[2] if p.detected) >= self.selector.options.min_beacons:
             self.found[rx] = (best[-1], float(t_s))
         return best
