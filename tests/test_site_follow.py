@@ -53,8 +53,11 @@ def test_new_cell_version_rebuilds_the_banks(planned):
     a1 = site.cells[0]
     assert not corr.update_cell(a1)                      # the version already held
     # same geometry, new version (codes as planned): the grid is reused, the stages rebuilt
+    base = corr.base
     assert corr.update_cell(dataclasses.replace(a1, version=a1.version + 1))
     assert corr.selector.grid is sel.grid and corr.stage(bank).cell.version == v0 + 1
+    assert corr.base is base                              # same codes: the bank of every beacon is kept
+    assert not corr.update_cell(a1)                       # the older version, republished: ignored
     # a beacon moved: the visibility is computed again
     moved = [dataclasses.replace(a1.beacons[0], position_m=np.asarray(a1.beacons[0].position_m) + (0.5, 0.0, 0.0))]
     assert corr.update_cell(dataclasses.replace(a1, beacons=moved + list(a1.beacons[1:]), version=a1.version + 2))

@@ -24,7 +24,8 @@ point within ``[plan] guard_m`` of it, the set the plan made free of repeated co
 from beacon control): the site with that cell replaced, its banks checked again (an unplanned code is
 refused, and the previous site kept), the correlation stages rebuilt from it; the visibility grid is
 reused when only codes or shifts changed (:meth:`lps.site.model.Site.geometry_key`), and computed again
-when a beacon moved or changed its beam or power.
+when a beacon moved or changed its beam or power; the bank of every beacon is kept unless a code or shift
+changed. Only a version above the one held is taken (beacon control republishes its cells).
 
 Hand-over between cells is nothing special: the bank follows the fix, the set of visible beacons changes,
 and the pose and tracker (``lps.pipeline.PoseStage``) see the same beacon ids throughout.
@@ -106,6 +107,10 @@ class BankSelector:
         return last_fix_time_s is None or now_s - last_fix_time_s > self.max_age_s
 
 
+def _codes_key(site: Site) -> tuple:
+    return tuple((b.id, int(b.code_index), int(b.shift_samples)) for b in site.beacons())
+
+
 class SiteCorrelation:
     """The correlation stage of a site's receivers: per receiver, the bank of :class:`BankSelector` from its
     last fix, or the full search when lost; one ``lps.pipeline.CorrelationStage`` per distinct bank (cached).
@@ -129,18 +134,20 @@ class SiteCorrelation:
         self.last_ms = 0.0
 
     def update_cell(self, cell) -> bool:
-        """Follow a new version of one of the site's cells; False when it is the version already held.
-        Raises ConfigError (the site is then unchanged) for an unknown cell or codes the plan did not make."""
+        """Follow a newer version of one of the site's cells; False when its version is not above the one held
+        (beacon control republishes every few seconds: versions only move forward). Raises ConfigError (the
+        site is then unchanged) for an unknown cell or codes the plan did not make."""
         held = {c.cell_id: c for c in self.site.cells}.get(cell.cell_id)
-        if held is not None and held.version == cell.version:
+        if held is not None and cell.version <= held.version:
             return False
         site = self.site.with_cell(cell)
         old = self.selector
         grid = old.grid if site.geometry_key() == old.geometry else None
         self.selector = BankSelector(site, old.options, old.max_age_s, grid=grid)
+        if self.base is not None and _codes_key(site) != _codes_key(self.site):
+            self.base = None                      # new codes: the bank of every beacon is built again
         self.site = site
         self.stages.clear()
-        self.base = None
         self.found.clear()
         return True
 
