@@ -254,6 +254,7 @@ class CorrelationBank:
         K, Lw = w.shape
         self.n_beacons, self.waveform_samples, self.n_samples = K, Lw, int(n_samples)
         self.energy = energy
+        self.waveform_peak = np.max(np.abs(w), axis=1)      # (K,) max |w_i| (kept by subset, which drops w)
 
         factors = factor_waveforms(w)
         if samples_per_chip is None:
@@ -411,6 +412,7 @@ class CorrelationBank:
         b = copy.copy(self)
         b.n_beacons = int(r.size)
         b.energy = self.energy[r]
+        b.waveform_peak = self.waveform_peak[r]
         b.coverage = self.coverage[r]
         b.expected_lags = None if self.expected_lags is None else self.expected_lags[r]
         b._chips_T = np.ascontiguousarray(self._chips_T[:, r])
