@@ -21,8 +21,13 @@ from lps.acquisition.frontend import bandpass_sos
 from lps.beacons.emission import bpsk_waveform
 from lps.codes import code_family
 from lps.correlation import CorrelationBank, detect
-from lps.correlation.peaks import (MIN_COVERAGE, _cancel_and_redetect, _joint_amplitudes, _outside_main_lobe,
-                                  _peak_index)
+from lps.correlation.peaks import (
+    MIN_COVERAGE,
+    _cancel_and_redetect,
+    _joint_amplitudes,
+    _outside_main_lobe,
+    _peak_index,
+)
 
 SOS = bandpass_sos()
 

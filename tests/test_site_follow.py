@@ -46,7 +46,7 @@ def test_bank_follows_the_predicted_position(planned):
 
 
 def test_new_cell_version_rebuilds_the_banks(planned):
-    site, opts, sel = planned
+    site, _opts, sel = planned
     corr = SiteCorrelation(site, sel)
     bank = sel.search_banks()[0]
     v0 = corr.stage(bank).cell.version
