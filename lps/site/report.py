@@ -15,11 +15,12 @@ put in the first class that explains it, following the frame down the chain by `
 * ``correlation: no peaks``: no ``CorrelationPeaks`` recorded (dropped as late, or lost before it);
 * ``image_points: dropped`` / ``pose: dropped``: the previous stage's output is there, this one's is not;
 * ``pose <STATUS>: <reason>``: the fix was computed and refused (the reason with its numbers as ``#``),
-  split by what happened to the beacons the truth says are visible (``GroundTruth.image_points`` valid):
+  split by what happened to the beacons the truth says are lit (``GroundTruth.image_points`` valid: the
+  beacon's direct light reaches the photodiode, in the field of view or not):
   ``saturated``, ``not in bank`` (the frame's peaks do not hold it), ``not detected: <check>`` (the failed
   detection checks: snr / psr / lag / not positive / MAI), ``<image-point code>`` (outside_fov, ...).
 
-The same split over the visible beacons of *every* frame that reached image points (``visible_unused``)
+The same split over the lit beacons of *every* frame that reached image points (``visible_unused``)
 says how much of the field of view the chain loses, with or without a fix. ``checks`` compares the figures
 with the issue's goals (≥ 6 CellConfigs, ≥ 24 beacons, ≥ 10 receivers, availability ≥ 99 % for every
 receiver, median 3-D error < 5 cm, boundary / inside ≤ 1.5, some fixes using ≥ 2 cells); ``--check`` makes
@@ -80,7 +81,7 @@ def _peak_checks(reason: str) -> str:
 
 
 def _beacon_fate(bid: str, peaks: dict | None, points: dict | None) -> str:
-    """What became of one visible beacon in a frame (module docstring)."""
+    """What became of one lit beacon in a frame (module docstring)."""
     if peaks is None:
         return "no peaks"
     pk = peaks.get(bid)
@@ -171,7 +172,7 @@ def analyse(paths, config, warmup_s: float = 3.0, boundary_m: float = 0.75) -> d
                 used = sum(1 for c in pt.values() if c == "used")
                 lost = ", ".join(f"{n} {k}" for k, n in sorted(fates.items()) if k != "used") or "none lost"
                 why = (f"pose {pb.FixStatus.Name(f[0]).replace('FIX_', '')}: {_norm(reason_of.get(key, ''))} "
-                       f"[{used} used; visible beacons lost: {lost}]")
+                       f"[{used} used; lit beacons lost: {lost}]")
             r["missing"][why] += 1
             missing[why] += 1
             continue
@@ -266,7 +267,7 @@ def main(argv=None) -> int:
         if r["missing"]:
             print(f"  {rx}: " + "; ".join(f"{n} {k.split(' [')[0]}" for k, n in sorted(r["missing"].items(),
                                                                                key=lambda kv: -kv[1])))
-    print("visible beacons not used (frames that reached image points): "
+    print("lit beacons not used (frames that reached image points): "
           + (", ".join(f"{k} {n}" for k, n in out["visible_unused"].items()) or "none"))
     failed = 0
     for goal, ok, got in out["checks"]:
