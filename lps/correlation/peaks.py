@@ -82,6 +82,35 @@ numerators alone have ~15 degrees of freedom ν, and a covariance that random ma
 although their mean matched the scatter). Cost per frame: one K×K solve and K gathers of the precomputed table (no convolution).
 ``mai="none"`` is the thesis' single-code reading, unchanged.
 
+Weak beacons and interferers (``mai="joint"``, expected lags known)
+------------------------------------------------------------------
+The single-code checks measure the noise floor and the PSR on lags that, with Kasami codes, also hold the
+strong beacons' cross-correlations: on a site, a beacon of the next room lit through a door at a few % of
+the room's amplitude hides under them (SNR 6–11 dB against that floor at 60 dB input SNR), is not
+detected, and — left out of the joint model — its own MAI biases every detected beacon (20–100 µm on the
+image plane at the site's doors). So when some bank beacon fails those checks, one joint model of the
+**whole bank** is solved: the detected at their peaks, the others at their expected lags plus the delay the
+detected show (``median(lag − expected)``), lags fixed. Each undetected beacon's ``clean`` row is then its
+correlation with every other beacon's modelled part removed, whose floor is the channel noise; on it the
+beacon is
+
+* **detected** with the same checks and thresholds (its peak in ``expected ± search_halfwidth``, positive,
+  ``snr_db`` against the residuals' pooled ``Σ_w``, ``psr_db`` against the cleaned row's sidelobes): the
+  threshold keeps its false-alarm meaning, now against noise instead of MAI;
+* else kept **in the model as an interferer** when ``â_k² > var(â_k) = Σ_w,ss (B C Bᵀ)_kk``. The rule is the
+  mean-square error of the others: leaving beacon k out biases beacon i's amplitude by ``G_ik a_k``;
+  modelling it removes that bias and adds ``G_ik² var(â_k)`` of variance (first order in the small
+  cross-correlation ``G_ik``), so including it helps exactly when ``a_k² > var(â_k)`` — amplitude SNR above
+  0 dB, whatever the code family's ``G`` (its MAI scales both terms alike). ``â_k`` stands for ``a_k``.
+  Beacons that are not lit at all fail it (``â_k`` is noise) about one time in six and then cost their
+  ``G_ik² var(â_k)``, which the reported covariances include (the Gram inflation).
+
+A second solve places the newly detected at their peaks (lags refined on the cleaned ``s``) and drops the
+interferers that failed; it is skipped when nothing changed. Cost: at most two K×K solves per frame instead
+of one. Measured on deploy/site.toml's door points at 60 dB (7 points, 4 frames each): image-point error
+against the simulator's ideal points median 28.8 → 0.36 µm, max 105 → 2.3 µm; every lit beacon of the bank
+detected.
+
 Definitions
 -----------
 snr_db
@@ -241,11 +270,18 @@ class _Joint:
     pooled: np.ndarray        # (P, 3) the same from the pooled Σ_w when the model is complete (else = moments)
     sigma_w: np.ndarray       # (3, 3) pooled white-equivalent noise covariance of the residuals
     failed: dict              # beacon index -> reason (not separable, amplitude not positive)
+    residual: np.ndarray | None = None   # (3, K, n_lags) correlations minus every modelled part (noise + the unmodelled)
+    var_unit: np.ndarray | None = None   # (P,) (B C Bᵀ)_kk: var(a_k) over the white-equivalent σ² of the channel
 
 
 def _joint_amplitudes(result: CorrelationResult, ct, idx: np.ndarray, present: np.ndarray,
-                      noise_lags: np.ndarray) -> _Joint:
-    """Decorrelating detector over the detected lags (REFERENCES §8; module docstring, "MAI")."""
+                      noise_lags: np.ndarray, fixed=None, s_ref=None) -> _Joint:
+    """Decorrelating detector over the detected lags (REFERENCES §8; module docstring, "MAI").
+
+    ``fixed`` (K,) bool: rows whose emission lag is ``lags[idx] − peak_offset`` as given (weak interferers
+    placed at their expected lags), not refined on ``s``. ``s_ref`` (K, n_lags): the ``s`` the emission lags
+    are refined on (default the bank's; the cancellation passes the previous model's cleaned rows, on which
+    a weak beacon's main lobe is not distorted by the strong beacons' sidelobes)."""
     lags = result.lags
     n = lags.size
     corr = result.corr.astype(np.float64)
@@ -257,7 +293,8 @@ def _joint_amplitudes(result: CorrelationResult, ct, idx: np.ndarray, present: n
     cols = idx[P][:, None] + off[None, :]                                              # (P, 2 spc - 1)
     inside = (cols >= 0) & (cols < n)
     cols = np.clip(cols, 0, n - 1)
-    sw = np.where(inside, corr[0, P[:, None], cols], 0.0)
+    sref = corr[0] if s_ref is None else s_ref
+    sw = np.where(inside, sref[P[:, None], cols], 0.0)
     base = lags[idx[P]] - ct.peak_offset[P]
     cand = base[:, None] + np.array([-1, 0, 1])[None, :]                               # (P, 3)
     x = ct.at(P[:, None, None], P[:, None, None], lags[cols][:, None, :] - cand[:, :, None])   # (P, 3, lobe)
@@ -266,6 +303,8 @@ def _joint_amplitudes(result: CorrelationResult, ct, idx: np.ndarray, present: n
     xs = np.einsum("pcl,pl->pc", x, sw)
     fit = np.where(xx > 0.0, xs * xs / np.where(xx > 0.0, xx, 1.0), 0.0)                # residual = |s|² − fit
     tau = cand[np.arange(P.size), np.argmax(fit, axis=1)]
+    if fixed is not None:
+        tau = np.where(np.asarray(fixed, dtype=bool)[P], base, tau)
     # one row per present beacon, at its detected peak: G a = z, per channel (a square system)
     G = ct.at(P[:, None], P[None, :], lags[idx[P]][:, None] - tau[None, :])            # (P, P)
     Z = corr[:, P, idx[P]].T                                                           # (P, 3)
@@ -286,15 +325,15 @@ def _joint_amplitudes(result: CorrelationResult, ct, idx: np.ndarray, present: n
     tl = lags[idx[P]]
     C = ct.at(P[:, None], P[None, :], tl[:, None] - tl[None, :], "W") / result.energy[P][None, :]
     C = 0.5 * (C + C.T)
-    inflation = np.einsum("ij,jk,ik->i", B, C, B) * result.energy[P] * np.diag(G) ** 2
+    var_unit = np.einsum("ij,jk,ik->i", B, C, B)
+    inflation = var_unit * result.energy[P] * np.diag(G) ** 2
     # every beacon's modelled correlation functions; the cleaned rows keep only their own beacon's part
     Xall = ct.at(np.arange(result.n_beacons)[:, None, None], P[None, :, None],
                  lags[None, None, :] - tau[None, :, None])                             # (K, P, n)
-    parts = np.einsum("kpn,pc->ckpn", Xall, A)                                         # (3, K, P, n)
-    model = parts.sum(axis=2)
+    model = np.einsum("kpn,pc->ckn", Xall, A)                                          # (3, K, n)
     e = corr - model                                                                   # residuals: noise only
-    clean = corr - model
-    clean[:, P] += parts[:, P, np.arange(P.size)]                                      # add back the own part
+    clean = e.copy()
+    clean[:, P] += Xall[P, np.arange(P.size)][None] * A.T[:, :, None]                  # add back the own part
     wgt = np.zeros(noise_lags.shape)
     np.divide(1.0, result.coverage, out=wgt, where=noise_lags)
     cnt = np.maximum(noise_lags.sum(axis=1), 1)
@@ -327,7 +366,73 @@ def _joint_amplitudes(result: CorrelationResult, ct, idx: np.ndarray, present: n
                            Sw[2, 2] - 2 * py * Sw[0, 2] + py * py * Sw[0, 0],
                            Sw[1, 2] - py * Sw[0, 1] - px * Sw[0, 2] + px * py * Sw[0, 0]], axis=1) \
             / result.energy[P][:, None]
-    return _Joint({int(k): j for j, k in enumerate(P)}, clean, A, tau, inflation, moments, pooled, sigma_w, failed)
+    return _Joint({int(k): j for j, k in enumerate(P)}, clean, A, tau, inflation, moments, pooled, sigma_w, failed,
+                  e, var_unit)
+
+
+def _cancel_and_redetect(result: CorrelationResult, ct, idx: np.ndarray, present: np.ndarray, expected_lags,
+                         search_halfwidth: int, snr_threshold_db: float, psr_threshold_db: float):
+    """Interference cancellation over the whole bank (module docstring, "Weak beacons and interferers").
+
+    One joint model of every bank beacon — the detected at their peaks, the others at their expected lags
+    plus the delay the detected show — gives each undetected beacon its correlations with every other
+    beacon's part removed (``clean``); on those it is detected with the same SNR / PSR checks, or else kept in
+    the model as an interferer when ``a_k² > var(â_k)``. A second solve places the newly detected at their
+    peaks and drops the interferers that failed that test (skipped when nothing changes).
+
+    Returns ``(joint, present, idx, noise_lags, found, interferers)``: the final joint model, the present
+    beacons (those detected on the cleaned correlations added), their peak indices, the noise lags, ``found``
+    {k: (snr_db, psr_db)} of the beacons detected only once the others' parts were removed, and the (K,)
+    bool mask of the undetected beacons modelled as interferers."""
+    K = result.n_beacons
+    lags, spc = result.lags, result.samples_per_chip
+    exp = np.asarray(expected_lags, dtype=np.int64)
+    present, idx = present.copy(), idx.copy()
+    rest = np.flatnonzero(~present)
+    P = np.flatnonzero(present)
+    interferers = np.zeros(K, dtype=bool)
+    found: dict = {}
+    noise_lags = _outside_main_lobe(result, idx) & (result.coverage >= MIN_COVERAGE)
+    if rest.size == 0 or P.size == 0:
+        return _joint_amplitudes(result, ct, idx, present, noise_lags), present, idx, noise_lags, found, interferers
+    delay = int(np.median(lags[idx[P]] - exp[P]))
+    trial_idx = idx.copy()
+    trial_idx[rest] = np.clip(exp[rest] + delay - lags[0], 0, lags.size - 1)
+    fixed = ~present
+    nl = _outside_main_lobe(result, trial_idx) & (result.coverage >= MIN_COVERAGE)
+    trial = _joint_amplitudes(result, ct, trial_idx, np.ones(K, dtype=bool), nl, fixed)
+    if not trial.row:                               # not separable with every beacon: the detected alone
+        return _joint_amplitudes(result, ct, idx, present, noise_lags), present, idx, noise_lags, found, interferers
+    # 1. detection of the undetected on their cleaned correlations, within their search windows
+    window = np.abs(lags[None, :] - exp[rest][:, None]) <= search_halfwidth                # (R, n)
+    c_s = trial.clean[0, rest]
+    mag = np.abs(c_s)
+    j = np.argmax(np.where(window, mag, -1.0), axis=1)
+    a = c_s[np.arange(rest.size), j]
+    sigma = math.sqrt(max(float(trial.sigma_w[0, 0]), 0.0)) * np.sqrt(result.coverage[rest, j] / result.energy[rest])
+    side = np.abs(lags[None, :] - lags[j][:, None]) >= spc
+    sidelobe = np.max(mag * side, axis=1)
+    for c in np.flatnonzero(a > 0.0):
+        snr_k = _db(float(a[c]), float(sigma[c]))
+        psr_k = _db(float(a[c]), float(sidelobe[c])) if side[c].any() else DB_CAP
+        if snr_k >= snr_threshold_db and psr_k >= psr_threshold_db:
+            k = int(rest[c])
+            present[k], idx[k] = True, int(j[c])
+            found[k] = (snr_k, psr_k)
+    # 2. the others stay in the model when their amplitude exceeds its own standard deviation
+    for k in rest:
+        if not present[k]:
+            r = trial.row[int(k)]
+            amp = float(trial.amplitudes[r, 0])
+            interferers[k] = amp > 0.0 and amp * amp > max(float(trial.sigma_w[0, 0]), 0.0) * float(trial.var_unit[r])
+            idx[k] = trial_idx[k] if interferers[k] else idx[k]
+    if all(present[k] or interferers[k] for k in rest) and all(idx[k] == trial_idx[k] for k in found):
+        return trial, present, trial_idx, nl, found, interferers
+    noise_lags = _outside_main_lobe(result, idx) & (result.coverage >= MIN_COVERAGE)
+    joint = _joint_amplitudes(result, ct, idx, present | interferers, noise_lags, interferers, s_ref=trial.clean[0])
+    if not joint.row:
+        return trial, present, trial_idx, nl, found, interferers
+    return joint, present, idx, noise_lags, found, interferers
 
 
 
@@ -523,7 +628,20 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
         if ct is None:
             raise ConfigError("correlation.mai", "'joint' needs the bank's crosstalk (a CorrelationResult from "
                                                  "CorrelationBank.correlate, or crosstalk=bank.crosstalk())")
-        joint = _joint_amplitudes(result, ct, idx, present, noise_lags)
+        if expected_lags is not None and not present.all():     # weak beacons and interferers (module docstring)
+            joint, present, idx, noise_lags, found, _interf = _cancel_and_redetect(
+                result, ct, idx, present, expected_lags, search_halfwidth, snr_threshold_db, psr_threshold_db)
+            for k, (snr[k], psr[k]) in found.items():
+                signal_reasons[k] = []
+            n_res = noise_lags.sum(axis=1)
+            if found:                   # their peaks on the cleaned correlations (the others' as before)
+                fk = np.array(sorted(found))
+                peak_lags, at_peak, var_scale = peak_lags.copy(), at_peak.copy(), var_scale.copy()
+                peak_lags[fk] = result.lags[idx[fk]]
+                at_peak[:, fk] = result.corr[:, fk, idx[fk]]
+                var_scale[fk] = result.coverage[fk, idx[fk]] / result.energy[fk]
+        else:
+            joint = _joint_amplitudes(result, ct, idx, present, noise_lags)
         for k in np.flatnonzero(present):
             if k in joint.failed:
                 signal_reasons[k].append(joint.failed[k])
