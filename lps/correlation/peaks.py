@@ -472,9 +472,12 @@ def _saturation_reasons(result: CorrelationResult, sat, sigma_w, var_scale, clip
     excess = np.asarray(clip_excess_v, dtype=float).reshape(-1)
     if excess.shape != (3,):
         raise ConfigError("clip_excess_v", f"expected 3 bounds [v_sum, v_LR, v_BT], got {excess.shape}")
-    waves = getattr(result.bank, "_waveforms", None)
-    # max|w_i| (the bank's waveforms); without them the always-valid |w_n| <= ||w||_2 = sqrt(E_i)
-    w_peak = np.abs(waves).max(axis=1) if waves is not None else np.sqrt(result.energy)
+    # max|w_i| of the bank's waveforms (CorrelationBank.waveform_peak, kept by subset banks, which drop the
+    # waveforms); without it the always-valid |w_n| <= ||w||_2 = sqrt(E_i)
+    w_peak = getattr(result.bank, "waveform_peak", None)
+    if w_peak is None:
+        waves = getattr(result.bank, "_waveforms", None)
+        w_peak = np.abs(waves).max(axis=1) if waves is not None else np.sqrt(result.energy)
     out = []
     for k in range(K):
         bad = []
