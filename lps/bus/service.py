@@ -55,6 +55,7 @@ Handler = Callable[[Message, Received], None]
 
 _STOP = object()
 _CALL = object()          # a control item: call handler() on the loop
+_HAS_HEADER: dict = {}    # message class -> has a lps.v1.Header (looked up once per class)
 EVENT_EVERY_S = 5.0       # at most one "falling behind" Event per this many seconds
 
 
@@ -396,7 +397,10 @@ class Service:
     def _check_sequence(self, rec: Received) -> None:
         """Losses from ``topic_seq`` gaps, bounded (lps.bus.sequence): a jump beyond the bound is one
         ``seq_anomaly``, not a loss; what this process dropped itself is ``queue_overflow`` only."""
-        if "header" not in rec.msg.DESCRIPTOR.fields_by_name:
+        has = _HAS_HEADER.get(type(rec.msg))
+        if has is None:
+            has = _HAS_HEADER[type(rec.msg)] = "header" in rec.msg.DESCRIPTOR.fields_by_name
+        if not has:
             return
         h = rec.msg.header
         missed, anomaly = self._seq.observe(rec.key, h.source, h.epoch, h.topic_seq, time.monotonic())

@@ -32,9 +32,11 @@ class TypedPublisher:
         self.encoding = encoding_of(msg_cls)
         self.epoch_ns = epoch_ns if epoch_ns is not None else time.time_ns()
         self.seq = 0
+        self._has_header = "header" in msg_cls.DESCRIPTOR.fields_by_name
+        self._zenc = zenoh.Encoding(self.encoding)     # built once, not per message
         # BLOCK rather than zenoh's default DROP: under a burst nothing is lost (subscribers here only
         # enqueue in their callbacks, so a slow consumer cannot stall the publisher through zenoh).
-        self._pub = session.declare_publisher(key, encoding=zenoh.Encoding(self.encoding),
+        self._pub = session.declare_publisher(key, encoding=self._zenc,
                                               congestion_control=zenoh.CongestionControl.BLOCK)
 
     def has_subscribers(self) -> bool:
@@ -50,10 +52,10 @@ class TypedPublisher:
         return self.has_subscribers()
 
     def stamp(self, msg: Message) -> Message:
-        if not isinstance(msg, self.msg_cls):
+        if type(msg) is not self.msg_cls and not isinstance(msg, self.msg_cls):
             raise TypeError(f"{self.key} carries {self.msg_cls.DESCRIPTOR.full_name}, "
                             f"not {msg.DESCRIPTOR.full_name}")
-        if "header" in msg.DESCRIPTOR.fields_by_name:
+        if self._has_header:
             h = msg.header
             h.topic_seq = self.seq
             h.stamp_ns = time.time_ns()
@@ -64,7 +66,7 @@ class TypedPublisher:
 
     def put(self, msg: Message) -> bytes:
         payload = self.stamp(msg).SerializeToString()
-        self._pub.put(payload, encoding=zenoh.Encoding(self.encoding))
+        self._pub.put(payload)          # the publisher's declared encoding (self._zenc) goes with it
         return payload
 
     def undeclare(self) -> None:
@@ -82,6 +84,9 @@ class Received:
     encoding: str
 
 
+_ENCODINGS: dict[str, tuple] = {}    # encoding -> (type name, registered class or None, payload bound)
+
+
 def decode_sample(sample: zenoh.Sample, expected: type[Message] | None) -> Received:
     """Decode a sample; raise DecodeError saying what was wrong (type, size, bytes).
 
@@ -92,15 +97,21 @@ def decode_sample(sample: zenoh.Sample, expected: type[Message] | None) -> Recei
     payload = sample.payload.to_bytes()
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise DecodeError(f"{key}: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
-    name = type_from_encoding(enc)
-    if name is None:
-        raise DecodeError(f"{key}: encoding {enc!r} names no protobuf message type")
-    if len(payload) > limits.max_payload_bytes(name):
-        raise limits.LimitError(f"{key}: {name} of {len(payload)} bytes exceeds {limits.max_payload_bytes(name)} "
+    known = _ENCODINGS.get(enc)
+    if known is None:
+        name = type_from_encoding(enc)
+        if name is None:
+            raise DecodeError(f"{key}: encoding {enc!r} names no protobuf message type")
+        known = (name, message_class(name), limits.max_payload_bytes(name))
+        if len(_ENCODINGS) < 1024:      # bounded: a stream of made-up encodings cannot grow it
+            _ENCODINGS[enc] = known
+    name, registered, max_bytes = known
+    if len(payload) > max_bytes:
+        raise limits.LimitError(f"{key}: {name} of {len(payload)} bytes exceeds {max_bytes} "
                                 "(lps.bus.limits)")
     if expected is not None and name != expected.DESCRIPTOR.full_name:
         raise DecodeError(f"{key}: message type {name}, expected {expected.DESCRIPTOR.full_name}")
-    cls = expected or message_class(name)
+    cls = expected or registered
     if cls is None:
         raise DecodeError(f"{key}: unknown message type {name}")
     msg = cls()
