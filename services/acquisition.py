@@ -130,6 +130,14 @@ class AcquisitionService(Service):
                 frames = [sim.frame(k) for _rx, sim, *_ in self.sims]
             else:
                 frames = simulate_frames([(sim, k) for _rx, sim, *_ in self.sims])
+            # A board can send a frame only once its last sample is taken: hold the frames until the end of
+            # the acquisition window (acq_time + n_samples / f_s), so that the latency measured from
+            # acq_time means what it would on hardware (docs/architecture.md, "Latency").
+            end_ns = max(f.acq_time_ns + round(f.samples.shape[-1] * 1e9 / f.sample_rate_hz) for f, _t in frames)
+            early_s = (end_ns - time.time_ns()) * 1e-9
+            self.gauges["ready_before_end_ms"] = early_s * 1e3     # > 0: the simulator was that much ahead
+            if early_s > 0:
+                self._stop.wait(early_s)
             for (rx, sim, raw_pub, truth_pub, target_pubs), (frame, truth) in zip(self.sims, frames):
                 frame.cell_version = self.cell.version
                 if rx in self.imu_pubs:    # the period's IMU samples first: the pose stage needs them by the frame

@@ -7,6 +7,14 @@ of the frame (the sync pulse that started it) to the fix's publication by the po
 are the ``RawFrame`` records (when raw frames are decimated in the recording, the ``GroundTruth``
 records, one per frame in simulation, are counted instead).
 
+A frame's samples are taken from ``acq_time_ns`` to its end, ``acq_time_ns + n_samples / f_s`` (46 ms
+for LS-1151 at 25 kHz chips); neither a board nor the simulator (which holds each frame until then,
+services/acquisition.py) can publish it sooner, so the latency from ``acq_time`` is at least the frame's
+duration. The figures are given both ways: from ``acq_time`` (the issue's definition, the sync) and
+from the frame's end (what processing adds). ``hops`` gives, per topic kind (``raw``, ``peaks``,
+``image_points``, ``fix/<method>``), ``header.stamp_ns − acq_time_ns`` of its messages: where along
+the chain the time goes.
+
 ``python -m lps.launcher.latency FILE.mcap [--json]`` prints the figures.
 """
 
@@ -43,12 +51,19 @@ def analyse(path: str | Path, warmup_s: float = 0.0) -> dict:
     acq: dict[tuple[str, int], int] = {}
     fixes: dict[str, dict[str, set[int]]] = defaultdict(lambda: defaultdict(set))
     lat: dict[str, list[tuple[int, int]]] = defaultdict(list)
+    hops: dict[str, list[tuple[int, int]]] = defaultdict(list)
+    duration_ns: dict[str, int] = {}        # per receiver: a frame's acquisition window
     for rec, msg in RecordReader(path).messages():
         parts = rec.topic.split("/")
         if len(parts) < 4 or parts[2] != "rx":
             continue
         rx, kind = parts[3], parts[4] if len(parts) > 4 else ""
+        if rec.type_name in _HOP_TYPES and msg.frame.acq_time_ns:
+            hop = "fix/" + parts[5] if kind == "fix" and len(parts) > 5 else kind
+            hops[hop].append((msg.frame.acq_time_ns, msg.header.stamp_ns - msg.frame.acq_time_ns))
         if kind == "raw" and rec.type_name == "lps.v1.RawFrame":
+            if msg.sample_rate_hz > 0:
+                duration_ns.setdefault(rx, round(msg.n_samples * 1e9 / msg.sample_rate_hz))
             frames_raw[rx].add(msg.frame.frame_seq)
             acq[(rx, msg.frame.frame_seq)] = msg.frame.acq_time_ns
         elif kind == "truth" and rec.type_name == "lps.v1.GroundTruth":
@@ -56,7 +71,7 @@ def analyse(path: str | Path, warmup_s: float = 0.0) -> dict:
             acq.setdefault((rx, msg.frame.frame_seq), msg.frame.acq_time_ns)
         elif kind == "fix" and rec.type_name == "lps.v1.Fix" and len(parts) > 5 and parts[5] != "us":
             fixes[parts[5]][rx].add(msg.frame.frame_seq)
-            lat[parts[5]].append((msg.frame.acq_time_ns, msg.header.stamp_ns - msg.frame.acq_time_ns))
+            lat[parts[5]].append((msg.frame.acq_time_ns, msg.header.stamp_ns - msg.frame.acq_time_ns, rx))
     t_first = min(acq.values()) if acq else 0
     t_cut = t_first + int(warmup_s * 1e9)
     receivers = sorted(set(frames_raw) | set(frames_truth))
@@ -76,10 +91,22 @@ def analyse(path: str | Path, warmup_s: float = 0.0) -> dict:
                    if acq.get((rx, s), 0) > t_last - int(0.5e9))
         out["methods"][m] = {"frames": total, "with_fix": total - missing, "missing": missing,
                              "missing_in_last_0.5_s": tail,
-                             **percentiles_ms(d for t, d in lat[m] if t >= t_cut)}
-    all_lat = [d for m in lat for t, d in lat[m] if t >= t_cut]
+                             **percentiles_ms(d for t, d, _rx in lat[m] if t >= t_cut),
+                             "from_frame_end": percentiles_ms(d - duration_ns.get(r, 0) for t, d, r in lat[m]
+                                                              if t >= t_cut)}
+    all_lat = [d for m in lat for t, d, _rx in lat[m] if t >= t_cut]
     out["all_methods"] = percentiles_ms(all_lat)
+    out["frame_duration_ms"] = {rx: d * 1e-6 for rx, d in sorted(duration_ns.items())}
+    out["hops"] = {h: percentiles_ms(d for t, d in v if t >= t_cut) for h, v in sorted(hops.items(), key=_hop_order)}
     return out
+
+
+_HOP_TYPES = {"lps.v1.RawFrame", "lps.v1.CorrelationPeaks", "lps.v1.ImagePoints", "lps.v1.Fix"}
+_HOP_RANK = {"raw": 0, "peaks": 1, "image_points": 2}
+
+
+def _hop_order(item) -> tuple:
+    return (_HOP_RANK.get(item[0], 3), item[0])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,8 +125,22 @@ def main(argv: list[str] | None = None) -> int:
             p50 = f"{f['p50_ms']:.1f}" if f["p50_ms"] is not None else "n/a"
             p99 = f"{f['p99_ms']:.1f}" if f["p99_ms"] is not None else "n/a"
             print(f"  {m:<12} frames {f['frames']:>6}  with fix {f['with_fix']:>6}  missing {f['missing']:>5} "
-                  f"(of which in the last 0.5 s {f['missing_in_last_0.5_s']})  latency p50 {p50} ms  p99 {p99} ms")
+                  f"(of which in the last 0.5 s {f['missing_in_last_0.5_s']})  latency p50 {p50} ms  p99 {p99} ms"
+                  + _fmt_end(f["from_frame_end"]))
+        if r["frame_duration_ms"]:
+            d = sorted(set(r["frame_duration_ms"].values()))
+            print(f"  frame duration {', '.join(f'{x:.1f}' for x in d)} ms (the least latency from acq_time)")
+        for h, f in r["hops"].items():
+            if f["n"]:
+                print(f"  hop {h:<18} published after acq_time: p50 {f['p50_ms']:7.1f} ms  p99 {f['p99_ms']:7.1f} ms"
+                      f"  (n={f['n']})")
     return 0
+
+
+def _fmt_end(f: dict) -> str:
+    if not f["n"]:
+        return ""
+    return f"  (from the frame's end: p50 {f['p50_ms']:.1f}  p99 {f['p99_ms']:.1f})"
 
 
 if __name__ == "__main__":
