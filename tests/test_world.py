@@ -283,3 +283,38 @@ def test_trajectory_from_dict():
     with pytest.raises(ConfigError) as e:
         trajectory_from_dict({"kind": "spiral"})
     assert e.value.key == "trajectory.kind"
+
+
+def test_square_quadrant_areas_equal_the_polygon_clipping():
+    """The closed-form areas of the first reflections' spots (lps.world.channel.square_quadrant_areas) are
+    the polygon-clipping areas of lps.qada.geometry.quadrant_areas for an unrotated aperture: spots inside,
+    across the rim and outside the disc, spots larger than the disc."""
+    from lps.qada.geometry import quadrant_areas
+    from lps.world.channel import square_quadrant_areas
+
+    rng = np.random.default_rng(7)
+    s = rng.uniform(-7.0, 7.0, (20_000, 2))
+    for side_mm, radius_mm in [(2.75, 3.9), (1.0, 3.9), (8.0, 3.9), (2.75, 1.0)]:
+        a = square_quadrant_areas(s, side_mm, radius_mm)
+        b = quadrant_areas(s, side_mm, radius_mm)
+        assert np.allclose(a, b, rtol=0, atol=1e-9 * side_mm**2)
+        assert np.all(a >= -1e-12) and np.all(a.sum(axis=1) <= min(side_mm**2, np.pi * radius_mm**2) + 1e-9)
+
+
+def test_first_reflections_leg_split_equals_the_one_shot_gain():
+    """FirstReflections (the LED -> patch leg computed once) gives first_reflection_gain's dH."""
+    from lps.world.channel import FirstReflections, first_reflection_gain
+    from lps.world.room import Room
+
+    rng = np.random.default_rng(3)
+    p = Room().patches(0.5)
+    led = np.array([[1.0, 1.0, 3.4], [0.5, 1.5, 3.4]])
+    axis = np.array([[0, 0, -1.0], [0, 0, -1.0]])
+    fr = FirstReflections(led, axis, [1.0, 2.0], p.centres_m, p.normals, p.areas_m2, p.reflectance, [150.0, 150.0])
+    for _ in range(5):
+        rx = rng.uniform([0.3, 0.3, 0.0], [1.7, 1.7, 1.0])
+        ref = first_reflection_gain(led, axis, [1.0, 2.0], p.centres_m, p.normals, p.areas_m2, p.reflectance,
+                                    rx, [0, 0, 1.0], 1e-5, [150.0, 150.0])
+        assert np.allclose(fr.gain(rx, [0, 0, 1.0], 1e-5), ref, rtol=1e-12, atol=0)
+        idx = np.arange(0, len(p.centres_m), 3)
+        assert np.allclose(fr.gain(rx, [0, 0, 1.0], 1e-5, idx), ref[:, idx], rtol=1e-12, atol=0)

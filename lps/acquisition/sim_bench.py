@@ -3,7 +3,8 @@ every frame: the geometry is not cached), SNR 10 dB, no multipath, the AGC on. `
 receiver's frames one by one (``SimulatedReceiver.frame``, the channel-domain fast path);
 ``simulator_batch_ms``: ``simulate_frames`` over a fleet of receivers per call, per receiver frame;
 ``simulator_reference_ms``: the reference path (four quadrants through ``OpticalWorld.render`` and
-``FrontEnd.acquire``), measured in the same run. Medians over frames (batch: over calls)."""
+``FrontEnd.acquire``), measured in the same run; ``simulator_multipath_ms``: ``simulator_ms`` with the first
+reflections on (896 wall patches of 0.25 m). Medians over frames (batch: over calls)."""
 
 from __future__ import annotations
 
@@ -21,9 +22,9 @@ def simulator_costs(n_frames: int = 50, n_receivers: int = 20, seed: int = 0) ->
 
     cell = default_cell()
 
-    def fleet(n, path):
+    def fleet(n, path, multipath=False):
         return [SimulatedReceiver(cell, f"rx{i}", CircleTrajectory((1.0, 1.0, 0.0), 0.2 + 0.01 * i, 10.0 + i),
-                                  world={"multipath": False}, seed=seed, path=path) for i in range(n)]
+                                  world={"multipath": multipath}, seed=seed, path=path) for i in range(n)]
 
     def per_frame(rx):
         rx.frame(0)
@@ -43,6 +44,7 @@ def simulator_costs(n_frames: int = 50, n_receivers: int = 20, seed: int = 0) ->
         simulate_frames([(rx, k) for rx in many])
         times.append((time.perf_counter() - t) / n_receivers)
     single, reference = per_frame(fast), per_frame(ref)
-    return {"simulator_ms": single, "simulator_batch_ms": float(np.median(times) * 1e3),
+    multipath = per_frame(fleet(1, "channels", multipath=True)[0])
+    return {"simulator_multipath_ms": multipath,"simulator_ms": single, "simulator_batch_ms": float(np.median(times) * 1e3),
             "simulator_batch_receivers": int(n_receivers), "simulator_reference_ms": reference,
             "simulator_speedup": reference / single}

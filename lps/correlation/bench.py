@@ -335,7 +335,9 @@ def _text(r: dict) -> str:
     if "simulator_ms" in r:
         lines.append(f"  simulator     {r['simulator_ms']:8.3f} ms per receiver frame  (batch of "
                      f"{r['simulator_batch_receivers']}: {r['simulator_batch_ms']:.3f} ms; reference path "
-                     f"{r['simulator_reference_ms']:.3f} ms)")
+                     f"{r['simulator_reference_ms']:.3f} ms)"
+                     + (f"; with first reflections {r['simulator_multipath_ms']:.3f} ms" if "simulator_multipath_ms" in r
+                        else ""))
         rc = r["recorder_us_per_message"]
         lines.append(f"  recorder      {rc['fix']:8.1f} us per Fix, {rc['raw_frame']:.1f} us per raw frame "
                      f"({rc['raw_frame_every_10']:.1f} us at raw_frames = \"every:10\")")

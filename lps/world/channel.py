@@ -134,35 +134,99 @@ def first_reflection_gain(led_m, led_axis, m, centres_m, normals, areas_m2, refl
     >>> bool(np.isclose(g[0, 0], 2 * 1e-4 * 0.5 * 0.01 / (2 * np.pi**2 * 4 * 1)))
     True
     """
-    led = np.atleast_2d(np.asarray(led_m, dtype=float))                # (K, 3)
-    c = np.atleast_2d(np.asarray(centres_m, dtype=float))               # (P, 3)
-    n = np.atleast_2d(np.asarray(normals, dtype=float))
-    rx = np.asarray(rx_m, dtype=float)
-    m = np.asarray(m, dtype=float).reshape(-1)
-    # patch -> receiver leg (independent of the LED)
-    v2 = rx[None, :] - c
-    d2sq = np.einsum("ij,ij->i", v2, v2)
-    d2 = np.sqrt(d2sq)
-    cos_beta = np.einsum("ij,ij->i", v2, n) / d2
-    cos_psi = -(v2 @ _unit(rx_axis)[0]) / d2
-    seen = (cos_beta > 0) & (cos_psi > 0)
-    out = np.zeros((led.shape[0], c.shape[0]))
-    if not np.any(seen):
+    return FirstReflections(led_m, led_axis, m, centres_m, normals, areas_m2, reflectance, beam_angle_deg,
+                            led_cone).gain(rx_m, rx_axis, area_m2)
+
+
+class FirstReflections:
+    """:func:`first_reflection_gain` split into its two legs: the LED → patch leg (``(m + 1)·cos^m φ·cos α / d₁²``
+    per LED and patch, lit or not) depends on the room and the beacons only, so it is computed once;
+    :meth:`gain` adds the patch → receiver leg (``A·ρ·cos β·cos ψ / d₂²``) of one receiver pose. The
+    same formulas as before the split (products regrouped: equal to rounding)."""
+
+    def __init__(self, led_m, led_axis, m, centres_m, normals, areas_m2, reflectance, beam_angle_deg=None,
+                 led_cone: str = "hemisphere"):
+        led = np.atleast_2d(np.asarray(led_m, dtype=float))                # (K, 3)
+        self.c = np.atleast_2d(np.asarray(centres_m, dtype=float))          # (P, 3)
+        self.n = np.atleast_2d(np.asarray(normals, dtype=float))
+        m = np.asarray(m, dtype=float).reshape(-1)
+        # LED -> patch leg
+        v1 = self.c[None, :, :] - led[:, None, :]                          # (K, P, 3)
+        d1sq = np.einsum("kij,kij->ki", v1, v1)
+        d1 = np.sqrt(d1sq)
+        cos_phi = np.einsum("kij,kj->ki", v1, _unit(led_axis)) / d1
+        cos_alpha = -np.einsum("kij,ij->ki", v1, self.n) / d1
+        cut = _cone_cos(m, beam_angle_deg if beam_angle_deg is not None else np.full(m.shape, 179.0), led_cone)
+        lit = (cos_phi > np.asarray(cut).reshape(-1, 1)) & (cos_alpha > 0)
+        g = np.where(lit, np.clip(cos_phi, 0.0, None) ** m[:, None] * cos_alpha, 0.0)
+        self.led_leg = (m[:, None] + 1.0) * g / d1sq                       # (K, P)
+        self.area_refl = np.asarray(areas_m2, dtype=float) * np.asarray(reflectance, dtype=float)   # (P,)
+
+    def gain(self, rx_m, rx_axis, area_m2: float, idx: np.ndarray | None = None) -> np.ndarray:
+        """dH (K, P) of one receiver (``idx``: only those patches, (K, len(idx)))."""
+        c, n = (self.c, self.n) if idx is None else (self.c[idx], self.n[idx])
+        led_leg = self.led_leg if idx is None else self.led_leg[:, idx]
+        area_refl = self.area_refl if idx is None else self.area_refl[idx]
+        rx = np.asarray(rx_m, dtype=float)
+        # patch -> receiver leg (independent of the LED)
+        v2 = rx[None, :] - c
+        d2sq = np.einsum("ij,ij->i", v2, v2)
+        d2 = np.sqrt(d2sq)
+        cos_beta = np.einsum("ij,ij->i", v2, n) / d2
+        cos_psi = -(v2 @ _unit(rx_axis)[0]) / d2
+        seen = (cos_beta > 0) & (cos_psi > 0)
+        out = np.zeros(led_leg.shape)
+        if not np.any(seen):
+            return out
+        weight = area_refl[seen] * cos_beta[seen] * cos_psi[seen] / d2sq[seen]
+        out[:, seen] = area_m2 / (2.0 * np.pi**2) * led_leg[:, seen] * weight[None, :]
         return out
-    cs, ns, d2s = c[seen], n[seen], d2sq[seen]
-    # LED -> patch leg
-    v1 = cs[None, :, :] - led[:, None, :]                              # (K, S, 3)
-    d1sq = np.einsum("kij,kij->ki", v1, v1)
-    d1 = np.sqrt(d1sq)
-    cos_phi = np.einsum("kij,kj->ki", v1, _unit(led_axis)) / d1
-    cos_alpha = -np.einsum("kij,ij->ki", v1, ns) / d1
-    cut = _cone_cos(m, beam_angle_deg if beam_angle_deg is not None else np.full(m.shape, 179.0), led_cone)
-    lit = (cos_phi > np.asarray(cut).reshape(-1, 1)) & (cos_alpha > 0)
-    g = np.where(lit, np.clip(cos_phi, 0.0, None) ** m[:, None] * cos_alpha, 0.0)
-    weight = (np.asarray(areas_m2, dtype=float)[seen] * np.asarray(reflectance, dtype=float)[seen]
-              * cos_beta[seen] * cos_psi[seen] / d2s)
-    out[:, seen] = (m[:, None] + 1.0) * area_m2 / (2.0 * np.pi**2) * g / d1sq * weight[None, :]
-    return out
+
+
+def _corner_area(x: np.ndarray, y: np.ndarray, r: float) -> np.ndarray:
+    """Signed area of the rectangle with corners (0, 0) and (x, y) inside the disc of radius ``r`` at the
+    origin: ``sign(x)·sign(y)·|[0, |x|] × [0, |y|] ∩ disc|``, in closed form. With ``a = min(|x|, r)``,
+    ``b = min(|y|, r)``: ``a·b`` when the corner (a, b) is inside the disc, else the rectangle up to
+    ``a' = √(r² − b²)`` plus ``∫_{a'}^{a} √(r² − u²) du = ½[u√(r² − u²) + r² asin(u/r)]_{a'}^{a}``."""
+    x, y = np.broadcast_arrays(x, y)
+    a = np.minimum(np.abs(x), r)
+    b = np.minimum(np.abs(y), r)
+    r2 = r * r
+    out = a * b
+    cut = a * a + b * b > r2
+    if np.any(cut):
+        ac, bc = a[cut], b[cut]
+        a1 = np.sqrt(np.maximum(r2 - bc * bc, 0.0))
+        b1 = np.sqrt(np.maximum(r2 - ac * ac, 0.0))
+        out[cut] = a1 * bc + 0.5 * (ac * b1 - a1 * bc + r2 * (np.arcsin(np.minimum(ac / r, 1.0))
+                                                             - np.arcsin(np.minimum(a1 / r, 1.0))))
+    return np.sign(x) * np.sign(y) * out
+
+
+def square_quadrant_areas(spot_centre_mm, side_mm: float, radius_mm: float) -> np.ndarray:
+    """Lit areas A1..A4 (N, 4) of axis-aligned square spots ∩ the photodiode disc ∩ quadrant k (1: +x +y,
+    2: −x +y, 3: −x −y, 4: +x −y): what :func:`lps.qada.geometry.quadrant_areas` gives for ``delta_rad = 0``,
+    from 9 corner areas per spot (:func:`_corner_area`, inclusion–exclusion over the grid
+    ``{x0, clip(0), x1} × {y0, clip(0), y1}``) instead of polygon clipping: the first reflections'
+    hundreds of patch spots per frame in a fraction of the time.
+
+    Examples
+    --------
+    >>> from lps.qada.geometry import quadrant_areas
+    >>> s = np.array([[0.2, -0.1], [3.0, 1.5], [-4.5, 0.3], [0.0, 0.0]])
+    >>> bool(np.allclose(square_quadrant_areas(s, 2.75, 3.9), quadrant_areas(s, 2.75, 3.9), atol=1e-12))
+    True
+    """
+    s = np.atleast_2d(np.asarray(spot_centre_mm, dtype=float))
+    h = 0.5 * float(side_mm)
+    xs = np.stack([s[:, 0] - h, np.clip(0.0, s[:, 0] - h, s[:, 0] + h), s[:, 0] + h], axis=1)   # (N, 3)
+    ys = np.stack([s[:, 1] - h, np.clip(0.0, s[:, 1] - h, s[:, 1] + h), s[:, 1] + h], axis=1)
+    F = _corner_area(xs[:, :, None], ys[:, None, :], float(radius_mm))                         # (N, 3, 3)
+
+    def rect(i, j):      # [xs_i, xs_i+1] x [ys_j, ys_j+1]
+        return F[:, i + 1, j + 1] - F[:, i, j + 1] - F[:, i + 1, j] + F[:, i, j]
+
+    return np.stack([rect(1, 1), rect(0, 1), rect(0, 0), rect(1, 0)], axis=1)
 
 
 def shot_noise_sigma_a(current_a, bandwidth_hz: float) -> np.ndarray:

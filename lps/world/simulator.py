@@ -87,10 +87,11 @@ from lps.qada.geometry import Intrinsics, in_field_of_view, quadrant_areas, spot
 from lps.world.channel import (
     LED_CONES,
     Ambient,
-    first_reflection_gain,
+    FirstReflections,
     lambertian_order,
     los_gain,
     shot_noise_sigma_a,
+    square_quadrant_areas,
 )
 from lps.world.room import Room
 from lps.world.walls import los_blocked
@@ -276,6 +277,33 @@ class OpticalWorld:
         frac[frac < 1e-12] = 0.0      # rounding residue of an unlit quadrant (~1e-17 mm²) is no light
         return s, frac
 
+    def _first_reflections(self) -> FirstReflections:
+        """The LED -> patch leg of the first reflections, computed once per beacon layout
+        (:class:`lps.world.channel.FirstReflections`)."""
+        key = (self.beacon_m.tobytes(), self.beacon_axis.tobytes(), self.m.tobytes(), self.beam_deg.tobytes())
+        cached = getattr(self, "_refl_cache", None)
+        if cached is None or cached[0] != key:
+            p = self.patches
+            cached = self._refl_cache = (key, FirstReflections(
+                self.beacon_m, self.beacon_axis, self.m, p.centres_m, p.normals, p.areas_m2, p.reflectance,
+                self.beam_deg, self.options.led_cone))
+        return cached[1]
+
+    def _patch_fractions(self, u_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_areas_fraction` for the first reflections' patch spots: the same areas, in closed form
+        for an unrotated aperture (:func:`lps.world.channel.square_quadrant_areas`), else the polygon
+        clipping of :func:`lps.qada.geometry.quadrant_areas`."""
+        intr = self.intrinsics
+        if intr.delta_rad != 0.0:
+            return self._areas_fraction(u_mm)
+        s = spot_centre_from_image_point(u_mm, intr)
+        frac = np.zeros((s.shape[0], 4))
+        near = np.hypot(s[:, 0], s[:, 1]) < intr.radius_mm + intr.side_mm * 0.7072
+        if np.any(near):
+            frac[near] = square_quadrant_areas(s[near], intr.side_mm, intr.radius_mm) / intr.side_mm**2
+        frac[frac < 1e-12] = 0.0
+        return s, frac
+
     def beacon_signals(self, position_m, R) -> BeaconSignals:
         """Quadrant amplitudes of every beacon (LOS and first reflections) and the truth at a pose."""
         t = np.asarray(position_m, dtype=float).reshape(3)
@@ -326,13 +354,11 @@ class OpticalWorld:
             up = project(p.centres_m, t, R, intr.h_ap_mm)
             ok = np.all(np.isfinite(up), axis=1)
             if np.any(ok):
-                _, pf = self._areas_fraction(up[ok])
+                _, pf = self._patch_fractions(up[ok])
                 lit = pf.sum(axis=1) > 0
                 if np.any(lit):
                     idx = np.flatnonzero(ok)[lit]
-                    dH = first_reflection_gain(self.beacon_m, self.beacon_axis, self.m, p.centres_m[idx],
-                                               p.normals[idx], p.areas_m2[idx], p.reflectance[idx], t, R[:, 2],
-                                               self.area_m2, self.beam_deg, o.led_cone)
+                    dH = self._first_reflections().gain(t, R[:, 2], self.area_m2, idx)
                     refl = scale[:, None] * (dH @ pf[lit])
         visible = self._visibility(in_front, H, frac, s, intr)
         dc = float((self.resp * self.power_w * H * frac.sum(axis=1)).sum() / 4.0)
