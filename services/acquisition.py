@@ -136,6 +136,7 @@ class AcquisitionService(Service):
             end_ns = max(f.acq_time_ns + round(f.samples.shape[-1] * 1e9 / f.sample_rate_hz) for f, _t in frames)
             early_s = (end_ns - time.time_ns()) * 1e-9
             self.gauges["ready_before_end_ms"] = early_s * 1e3     # > 0: the simulator was that much ahead
+            self.gauges["frame_duration_ms"] = (end_ns - frames[0][0].acq_time_ns) * 1e-6
             if early_s > 0:
                 self._stop.wait(early_s)
             for (rx, sim, raw_pub, truth_pub, target_pubs), (frame, truth) in zip(self.sims, frames):

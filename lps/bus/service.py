@@ -38,6 +38,7 @@ import traceback
 from collections import defaultdict, deque
 from collections.abc import Callable
 
+import numpy as np
 import zenoh
 from google.protobuf.message import Message
 
@@ -55,6 +56,9 @@ Handler = Callable[[Message, Received], None]
 
 _STOP = object()
 _CALL = object()          # a control item: call handler() on the loop
+_STAGE_OUTPUTS = {pb.RawFrame, pb.CorrelationPeaks, pb.ImagePoints, pb.Fix}   # frame outputs whose latency is kept
+_LAT_BINS_PER_NS = 4e-6   # 0.25 ms bins
+_LAT_NBINS = 40_000       # up to 10 s; later ones in the last bin
 _HAS_HEADER: dict = {}    # message class -> has a lps.v1.Header (looked up once per class)
 EVENT_EVERY_S = 5.0       # at most one "falling behind" Event per this many seconds
 
@@ -104,6 +108,7 @@ class Service:
         self.frames_in = 0      # real-time samples received (taken or dropped)
         self.frames_out = 0     # frames fully processed (set by the service)
         self.batches = 0
+        self._lat_hist = np.zeros(_LAT_NBINS + 1, dtype=np.int64)   # output latency, 0.25 ms bins
         self.assigned: list[str] = []
         self._replicas = None
         self._pubs: dict[str, TypedPublisher] = {}
@@ -260,6 +265,23 @@ class Service:
     def publish(self, pub: TypedPublisher, msg: Message) -> None:
         pub.put(msg)
         self.published += 1
+        if pub.msg_cls in _STAGE_OUTPUTS:       # a stage's frame output: its latency since acquisition
+            d = msg.header.stamp_ns - msg.frame.acq_time_ns
+            if msg.frame.acq_time_ns and d >= 0:
+                self._lat_hist[min(int(d * _LAT_BINS_PER_NS), _LAT_NBINS)] += 1
+
+    def output_latency_ms(self) -> tuple[float, float, int] | None:
+        """p50, p99 (ms) and count of this process' frame outputs' latency (``header.stamp_ns −
+        frame.acq_time_ns`` of its RawFrame / CorrelationPeaks / ImagePoints / Fix messages) over the run,
+        from a 0.25 ms histogram; None before the first."""
+        h = self._lat_hist
+        n = int(h.sum())
+        if n == 0:
+            return None
+        c = np.cumsum(h)
+        p50 = (float(np.searchsorted(c, 0.5 * n)) + 0.5) / (_LAT_BINS_PER_NS * 1e6)
+        p99 = (float(np.searchsorted(c, 0.99 * n)) + 0.5) / (_LAT_BINS_PER_NS * 1e6)
+        return p50, p99, n
 
     def queryable(self, key: str, answer: Callable[[zenoh.Query], Message | None]):
         """Answer queries on ``key`` with the message ``answer(query)`` returns (None: no reply)."""
@@ -423,6 +445,9 @@ class Service:
                                published=self.published, errors=sum(self.errors.values()),
                                last_error=self.last_error, late_dropped=self.late_dropped)
         self.gauges.update(frames_in=self.frames_in, frames_out=self.frames_out, batches=self.batches)
+        lat = self.output_latency_ms()
+        if lat is not None:
+            self.gauges.update(latency_p50_ms=lat[0], latency_p99_ms=lat[1], latency_n=lat[2])
         for k, v in self.errors.items():
             msg.error_counts[k] = v
         for k, v in self.gauges.items():

@@ -255,6 +255,9 @@ class Tally:
                 d["frames_out"] += int(st.gauges.get("frames_out", 0))
                 d["late_dropped"] += int(st.late_dropped)
                 d["queue_overflow"] += int(st.error_counts.get("queue_overflow", 0))
+                for g in ("latency_p50_ms", "latency_p99_ms", "frame_duration_ms"):   # the worst instance's
+                    if g in st.gauges:
+                        d[g] = max(d.get(g, 0.0), float(st.gauges[g]))
                 if "lag_ms" in st.gauges:        # a source behind the clock (simulated acquisition)
                     d["lag_ms"] = max(d.get("lag_ms", 0.0), float(st.gauges["lag_ms"]))
         # services that handle no frames (beacon control, recorder, viewer) are not stages
@@ -625,9 +628,16 @@ class Launcher:
             print("  no fixes were published")
         for m, r in s.get("latency_ms", {}).items():
             print(f"  latency {m:<{width}} p50 {r['p50']:8.1f} ms  p99 {r['p99']:8.1f} ms  (acquisition -> fix, n={r['n']})")
-        for svc, d in s.get("stages", {}).items():
+        stages = s.get("stages", {})
+        frame_ms = max((d.get("frame_duration_ms", 0.0) for d in stages.values()), default=0.0)
+        if frame_ms:
+            print(f"  (a frame's samples take {frame_ms:.1f} ms: no fix can come sooner after acquisition; "
+                  "from the frame's end, subtract that)")
+        for svc, d in stages.items():
+            lat = (f"  output latency p50 {d['latency_p50_ms']:7.1f} ms  p99 {d['latency_p99_ms']:7.1f} ms"
+                   if "latency_p99_ms" in d else "")
             print(f"  stage {svc:<13} x{d['instances']}  frames in {d['frames_in']:>7}  out {d['frames_out']:>7}  "
-                  f"dropped {d['late_dropped'] + d['queue_overflow']:>5}")
+                  f"dropped {d['late_dropped'] + d['queue_overflow']:>5}{lat}")
         if s.get("peak_rss_sum_mb"):
             cpu = sum(p["cpu_s"] for p in s["processes"].values())
             print(f"  processes: {len(s['processes'])}, CPU {cpu:.1f} s, peak RSS (sum) {s['peak_rss_sum_mb']:.0f} MB")
