@@ -141,8 +141,9 @@ class PoseService(Service):
         self.publish_fixes(rx, stage.process(msg))
 
     def publish_fixes(self, rx: str, fixes) -> None:
-        for mf in fixes:
+        for mf in fixes:      # the fixes first (their latency is the figure), then the views and events
             self.publish(self.pub_for(keys.fix(rx, mf.method), pb.Fix), mf.fix)
+        for mf in fixes:
             if mf.result.status in ("ok", "ambiguous"):
                 self.publish(self.pub_for(keys.pose(rx, mf.method), PoseInFrame), pose_in_frame(mf.fix, mf.result.R))
             if self.last_status.get((rx, mf.method)) != mf.fix.status:

@@ -43,18 +43,28 @@ from lps.msg import pb
 VIEW_MODES = ("none", "save", "web", "spawn")
 SOURCES = ("acquisition", "ultrasonic")   # publish on their own: start last, stop first
 SINKS = ("recorder", "viewer")            # record / show everything: stop last
+# The sinks run this much nicer than the stages: on a busy machine the CPU goes to the chain first (the fix
+# latency), and the sinks' queues absorb the burst (their lag does not enter any latency: the recorder logs
+# each message with its publisher's stamp). Small, so that they still keep up (counted: recorder "dropped").
+SINK_NICE = 3
 
 
 PR_SET_PDEATHSIG = 1          # <linux/prctl.h>
 
 
-def _die_with_parent(parent_pid: int, sig: int = signal.SIGTERM):
+def _die_with_parent(parent_pid: int, sig: int = signal.SIGTERM, nice: int = 0):
     """A ``preexec_fn``: the kernel sends ``sig`` to the child when the launcher dies, SIGKILL included
     (``prctl(PR_SET_PDEATHSIG)``); if the launcher is already gone when it runs, the child exits at once.
-    Linux only; elsewhere a no-op (the services' own stop then relies on the launcher)."""
+    Linux only; elsewhere a no-op (the services' own stop then relies on the launcher). ``nice``: added to the
+    child's niceness first (the sinks, ``SINK_NICE``)."""
     import ctypes
 
     def hook() -> None:
+        if nice:
+            try:
+                os.nice(nice)
+            except OSError:
+                pass
         try:
             libc = ctypes.CDLL(None, use_errno=True)
             libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
@@ -101,7 +111,8 @@ class Child:
             out = None
         self.proc = subprocess.Popen(self.cmd, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None,
                                      stdin=subprocess.DEVNULL, start_new_session=True,
-                                     preexec_fn=_die_with_parent(os.getpid()))
+                                     preexec_fn=_die_with_parent(os.getpid(),
+                                                                 nice=SINK_NICE if self.service in SINKS else 0))
         self.started_at = time.monotonic()
         self.restart_at = None
         self.last_status_s = None
