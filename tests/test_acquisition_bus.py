@@ -57,6 +57,8 @@ def test_sim_acquisition_publishes_config_raw_and_truth_at_the_sync_rate(router,
     for m in raws:
         t = by_seq[m.frame.frame_seq]
         assert t.frame.acq_time_ns == m.frame.acq_time_ns
+        # as a board: published only once the frame's last sample is taken (acq_time + n_samples / f_s)
+        assert m.header.stamp_ns >= m.frame.acq_time_ns + round(m.n_samples * 1e9 / m.sample_rate_hz)
     assert cells, "beacon control publishes its configuration too"
 
 

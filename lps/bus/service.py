@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import queue
 import signal
@@ -57,8 +58,9 @@ Handler = Callable[[Message, Received], None]
 _STOP = object()
 _CALL = object()          # a control item: call handler() on the loop
 _STAGE_OUTPUTS = {pb.RawFrame, pb.CorrelationPeaks, pb.ImagePoints, pb.Fix}   # frame outputs whose latency is kept
-_LAT_BINS_PER_NS = 4e-6   # 0.25 ms bins
-_LAT_NBINS = 40_000       # up to 10 s; later ones in the last bin
+_LAT_MIN_MS = 0.1                        # output latency histogram: log bins from 0.1 ms ...
+_LAT_BINS_PER_E = 1.0 / math.log(1.005)  # ... 0.5 % wide ...
+_LAT_NBINS = int(math.log(1e8 / _LAT_MIN_MS) * _LAT_BINS_PER_E) + 1   # ... up to 10^5 s (3 700 bins)
 _HAS_HEADER: dict = {}    # message class -> has a lps.v1.Header (looked up once per class)
 EVENT_EVERY_S = 5.0       # at most one "falling behind" Event per this many seconds
 
@@ -108,7 +110,7 @@ class Service:
         self.frames_in = 0      # real-time samples received (taken or dropped)
         self.frames_out = 0     # frames fully processed (set by the service)
         self.batches = 0
-        self._lat_hist = np.zeros(_LAT_NBINS + 1, dtype=np.int64)   # output latency, 0.25 ms bins
+        self._lat_hist = np.zeros(_LAT_NBINS, dtype=np.int64)   # output latency (output_latency_ms)
         self.assigned: list[str] = []
         self._replicas = None
         self._pubs: dict[str, TypedPublisher] = {}
@@ -268,20 +270,24 @@ class Service:
         if pub.msg_cls in _STAGE_OUTPUTS:       # a stage's frame output: its latency since acquisition
             d = msg.header.stamp_ns - msg.frame.acq_time_ns
             if msg.frame.acq_time_ns and d >= 0:
-                self._lat_hist[min(int(d * _LAT_BINS_PER_NS), _LAT_NBINS)] += 1
+                i = int(math.log(d * 1e-6 / _LAT_MIN_MS) * _LAT_BINS_PER_E) if d * 1e-6 > _LAT_MIN_MS else 0
+                self._lat_hist[min(i, _LAT_NBINS - 1)] += 1
 
     def output_latency_ms(self) -> tuple[float, float, int] | None:
         """p50, p99 (ms) and count of this process' frame outputs' latency (``header.stamp_ns −
         frame.acq_time_ns`` of its RawFrame / CorrelationPeaks / ImagePoints / Fix messages) over the run,
-        from a 0.25 ms histogram; None before the first."""
+        from a histogram of 0.5 % wide bins from 0.1 ms to 10⁵ s (a bin's centre is within 0.25 % of any
+        latency in it); None before the first."""
         h = self._lat_hist
         n = int(h.sum())
         if n == 0:
             return None
         c = np.cumsum(h)
-        p50 = (float(np.searchsorted(c, 0.5 * n)) + 0.5) / (_LAT_BINS_PER_NS * 1e6)
-        p99 = (float(np.searchsorted(c, 0.99 * n)) + 0.5) / (_LAT_BINS_PER_NS * 1e6)
-        return p50, p99, n
+
+        def centre(q):
+            return _LAT_MIN_MS * math.exp((float(np.searchsorted(c, q * n)) + 0.5) / _LAT_BINS_PER_E)
+
+        return centre(0.5), centre(0.99), n
 
     def queryable(self, key: str, answer: Callable[[zenoh.Query], Message | None]):
         """Answer queries on ``key`` with the message ``answer(query)`` returns (None: no reply)."""
