@@ -8,9 +8,10 @@ a free loopback port, recording to MCAP) and reports:
   steady state, after ``--warmup`` s, divided by the receiver frames acquired in between; for a stage
   also ``cpu_ms_per_frame_handled``, divided by the frames it handled itself, its status' ``frames_out``)
   and peak RSS (``VmHWM``); the sum over the process tree (launcher and router included);
-* per stage: frames in / out / late-dropped (from the services' ``ServiceStatus``);
+* per stage: frames in / out / late-dropped and the latency of its frame outputs (from the services'
+  ``ServiceStatus``);
 * fix latency p50 / p99 per method and completeness, from the MCAP (``lps.launcher.latency``:
-  ``Fix.header.stamp_ns − FrameRef.acq_time_ns``);
+  ``Fix.header.stamp_ns − FrameRef.acq_time_ns``, and from the frame's end; per hop in ``hops_ms``);
 
 then the same for the one-process-per-receiver layout (``[deployment] layout = "per-receiver"``) in the
 same run, with ``--compare-receivers`` receivers (default N), and the ratios per-receiver / stage of
@@ -219,8 +220,9 @@ def run_layout(n: int, rate_hz: float, layout: str, duration_s: float, warmup_s:
         "per_process": per_proc, "stages": summary.get("stages", {}), "latency_live_ms": summary.get("latency_ms", {}),
         "warnings": summary.get("warnings", []),
         "fixes": {m: {k: v for k, v in r.items() if k in ("frames", "with_fix", "missing", "missing_in_last_0.5_s",
-                                                         "p50_ms", "p99_ms", "max_ms")}
+                                                         "p50_ms", "p99_ms", "max_ms", "from_frame_end")}
                   for m, r in lat.get("methods", {}).items()},
+        "hops_ms": lat.get("hops", {}), "frame_duration_ms": lat.get("frame_duration_ms", {}),
         "config": str(cfg), "log": str(log_path), "recording": str(mcaps[-1]) if mcaps else None,
     }
 
@@ -277,8 +279,15 @@ def main(argv: list[str]) -> int:
             print(f"{r['layout']}: {r['receivers']} receivers, {r['processes']} processes, "
                   f"{r['frames_per_s']:.1f} of {r['frames_per_s_wanted']:.1f} frames/s, "
                   f"CPU {r['cpu_ms_per_frame_total']:.1f} ms/frame, RSS {r['peak_rss_mb_total']:.0f} MB")
+            for svc, d in r["stages"].items():
+                lat = (f", output latency p50 {d['latency_p50_ms']:.1f} ms p99 {d['latency_p99_ms']:.1f} ms"
+                       if "latency_p99_ms" in d else "")
+                print(f"  stage {svc} x{d['instances']}: frames in {d['frames_in']} out {d['frames_out']} "
+                      f"dropped {d['late_dropped'] + d['queue_overflow']}{lat}")
             for mth, f in r["fixes"].items():
-                print(f"  {mth}: {f['with_fix']}/{f['frames']} frames with a fix, latency p50 {f['p50_ms']} ms p99 {f['p99_ms']} ms")
+                end = f.get("from_frame_end") or {}
+                print(f"  {mth}: {f['with_fix']}/{f['frames']} frames with a fix, latency p50 {f['p50_ms']} ms p99 {f['p99_ms']} ms"
+                      + (f" (from the frame's end p50 {end['p50_ms']:.1f} p99 {end['p99_ms']:.1f})" if end.get("n") else ""))
         if "ratio_per_receiver_over_stage" in out:
             print("ratio per-receiver / stage:", json.dumps(out["ratio_per_receiver_over_stage"]))
     return 0
