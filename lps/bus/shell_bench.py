@@ -5,7 +5,8 @@ A relay :class:`~lps.bus.service.Service` (the real shell: zenoh subscriber call
 ``lps/v1/rx/<rx>/peaks`` for ``receivers`` receivers and republishes each one as ``ImagePoints``,
 with no core work in between. Everything runs in this process on a loopback router; the shell's cost
 is the CPU of a run with the relay minus that of the same traffic without it (the sink then takes
-the source's messages directly), divided by the messages relayed.
+the source's messages directly), divided by the messages relayed; the loop thread's own CPU
+(``time.thread_time``) is the Python share of it, the rest zenoh's threads (receive, callback).
 
 ``python -m lps.bus.shell_bench [--messages N] [--receivers R] [--rate HZ]`` prints the figures.
 They are CPU times of this process, so other load on the machine inflates them little (wall-clock
@@ -87,7 +88,14 @@ def run(messages: int = 2000, receivers: int = 4, rate_hz: float = 400.0) -> dic
             if relayed:
                 relay = _Relay(dep, rxs, relay_s)
                 relay._own_session = False
-                th = threading.Thread(target=relay.run, daemon=True)
+                loop_cpu = {}
+
+                def loop(_r=relay, _c=loop_cpu):
+                    c = time.thread_time()
+                    _r.run()
+                    _c["s"] = time.thread_time() - c
+
+                th = threading.Thread(target=loop, daemon=True)
                 th.start()
                 deadline = time.monotonic() + 10
                 while not all(p.has_subscribers() for p in src.values()) and time.monotonic() < deadline:
@@ -111,6 +119,8 @@ def run(messages: int = 2000, receivers: int = 4, rate_hz: float = 400.0) -> dic
                 relay.stop()
                 th.join(10)
                 out["late_dropped"] = relay.late_dropped
+                # the loop thread's own CPU (decode, limits, sequence, handler, stamp, put): the Python share
+                out["loop_thread_cpu_ms_per_message"] = loop_cpu.get("s", float("nan")) * 1e3 / messages
             lat = np.asarray(got, dtype=float) * 1e-6
             out["with_relay" if relayed else "direct"] = {
                 "received": len(got), "cpu_ms_per_message": cpu * 1e3 / messages,
@@ -144,7 +154,9 @@ def main(argv=None) -> int:
               f"latency p50 {d['latency_p50_ms']:.2f} p99 {d['latency_p99_ms']:.2f} ms")
         print(f"  via a shell  received {w['received']}  CPU {w['cpu_ms_per_message']:.3f} ms/message  "
               f"latency p50 {w['latency_p50_ms']:.2f} p99 {w['latency_p99_ms']:.2f} ms  late_dropped {r['late_dropped']}")
-        print(f"  shell: {r['shell_cpu_ms_per_message']:.3f} ms CPU per message relayed")
+        print(f"  shell: {r['shell_cpu_ms_per_message']:.3f} ms CPU per message relayed, of which the loop thread "
+              f"(decode, limits, sequence check, handler, publish) {r['loop_thread_cpu_ms_per_message']:.3f} ms; the rest "
+              "is zenoh's receive side")
     return 0
 
 
