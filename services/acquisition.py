@@ -121,7 +121,8 @@ class AcquisitionService(Service):
         if self.source_kind == "sim":
             # Every frame, in order (the simulated AGC runs frame after frame: skipping ahead would cost every
             # skipped frame anyway). A simulator slower than the sync falls behind the clock: ``lag_ms`` says
-            # by how much (it is in the fix latency too, which starts at the frame's acquisition time).
+            # by how much after the frame's end, when a board would have sent it (it is in the fix latency too,
+            # which starts at the frame's acquisition time).
             k = self.k
             self.k += 1
             try:      # the simulator's batch API: every receiver's frame k in one vectorised call
@@ -153,7 +154,7 @@ class AcquisitionService(Service):
                         if tid in target_pubs:
                             self.publish(target_pubs[tid], self._target_truth_to_proto(truth, position, R))
                 self.frames_out += 1
-                self.gauges["lag_ms"] = (time.time_ns() - frame.acq_time_ns) * 1e-6
+                self.gauges["lag_ms"] = (time.time_ns() - end_ns) * 1e-6     # behind a board (0: in time)
                 if len(self.sims) == 1:
                     self.gauges.update({f"gain_{i}": float(g) for i, g in enumerate(frame.gains)})
         else:
