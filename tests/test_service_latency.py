@@ -34,3 +34,14 @@ def test_output_latency_percentiles_within_half_a_percent():
     assert n == lat_ms.size
     for got, want in ((p50, np.percentile(lat_ms, 50)), (p99, np.percentile(lat_ms, 99))):
         assert abs(got / want - 1.0) < 0.005
+
+
+def test_histogram_is_bounded_and_exact_to_half_a_percent():
+    from lps.bus.service import LatencyHistogram
+
+    h = LatencyHistogram()
+    assert h.percentiles_ms() is None
+    for d_ms in (0.0, 0.05, 3.0, 3.0, 3.0, 1e9):           # below, inside and above the range: counted
+        h.add_ns(int(d_ms * 1e6))
+    p50, p99, n = h.percentiles_ms()
+    assert n == 6 and abs(p50 / 3.0 - 1) < 0.005 and p99 > 1e7

@@ -61,6 +61,31 @@ _STAGE_OUTPUTS = {pb.RawFrame, pb.CorrelationPeaks, pb.ImagePoints, pb.Fix}   # 
 _LAT_MIN_MS = 0.1                        # output latency histogram: log bins from 0.1 ms ...
 _LAT_BINS_PER_E = 1.0 / math.log(1.005)  # ... 0.5 % wide ...
 _LAT_NBINS = int(math.log(1e8 / _LAT_MIN_MS) * _LAT_BINS_PER_E) + 1   # ... up to 10^5 s (3 700 bins)
+class LatencyHistogram:
+    """Latencies in 0.5 % wide log bins from 0.1 ms to 10⁵ s: constant memory, O(1) per value, p50 / p99
+    within 0.25 % (a bin's centre)."""
+
+    def __init__(self):
+        self.counts = np.zeros(_LAT_NBINS, dtype=np.int64)
+
+    def add_ns(self, d_ns: int) -> None:
+        d_ms = d_ns * 1e-6
+        i = int(math.log(d_ms / _LAT_MIN_MS) * _LAT_BINS_PER_E) if d_ms > _LAT_MIN_MS else 0
+        self.counts[min(i, _LAT_NBINS - 1)] += 1
+
+    def percentiles_ms(self) -> tuple[float, float, int] | None:
+        """(p50, p99, count), None when empty."""
+        n = int(self.counts.sum())
+        if n == 0:
+            return None
+        c = np.cumsum(self.counts)
+
+        def centre(q):
+            return _LAT_MIN_MS * math.exp((float(np.searchsorted(c, q * n)) + 0.5) / _LAT_BINS_PER_E)
+
+        return centre(0.5), centre(0.99), n
+
+
 _HAS_HEADER: dict = {}    # message class -> has a lps.v1.Header (looked up once per class)
 EVENT_EVERY_S = 5.0       # at most one "falling behind" Event per this many seconds
 
@@ -110,7 +135,9 @@ class Service:
         self.frames_in = 0      # real-time samples received (taken or dropped)
         self.frames_out = 0     # frames fully processed (set by the service)
         self.batches = 0
-        self._lat_hist = np.zeros(_LAT_NBINS, dtype=np.int64)   # output latency (output_latency_ms)
+        self._lat_hist = LatencyHistogram()        # output latency (output_latency_ms)
+        self._transport_hist = LatencyHistogram()  # real-time inputs: publisher's stamp -> arrival here
+        self._wait_hist = LatencyHistogram()       # real-time inputs: arrival -> handler start (the queue)
         self.assigned: list[str] = []
         self._replicas = None
         self._pubs: dict[str, TypedPublisher] = {}
@@ -157,7 +184,7 @@ class Service:
         """
 
         def on_sample(sample: zenoh.Sample, _cls=msg_cls, _h=handler, _rt=realtime, _b=batch) -> None:
-            item = [sample, _cls, _h, True, _b]
+            item = [sample, _cls, _h, True, _b, time.time_ns() if _rt else 0]   # [5]: arrival of a real-time sample
             with self._cv:
                 if _rt:
                     self.frames_in += 1
@@ -270,24 +297,14 @@ class Service:
         if pub.msg_cls in _STAGE_OUTPUTS:       # a stage's frame output: its latency since acquisition
             d = msg.header.stamp_ns - msg.frame.acq_time_ns
             if msg.frame.acq_time_ns and d >= 0:
-                i = int(math.log(d * 1e-6 / _LAT_MIN_MS) * _LAT_BINS_PER_E) if d * 1e-6 > _LAT_MIN_MS else 0
-                self._lat_hist[min(i, _LAT_NBINS - 1)] += 1
+                self._lat_hist.add_ns(d)
 
     def output_latency_ms(self) -> tuple[float, float, int] | None:
         """p50, p99 (ms) and count of this process' frame outputs' latency (``header.stamp_ns −
         frame.acq_time_ns`` of its RawFrame / CorrelationPeaks / ImagePoints / Fix messages) over the run,
         from a histogram of 0.5 % wide bins from 0.1 ms to 10⁵ s (a bin's centre is within 0.25 % of any
         latency in it); None before the first."""
-        h = self._lat_hist
-        n = int(h.sum())
-        if n == 0:
-            return None
-        c = np.cumsum(h)
-
-        def centre(q):
-            return _LAT_MIN_MS * math.exp((float(np.searchsorted(c, q * n)) + 0.5) / _LAT_BINS_PER_E)
-
-        return centre(0.5), centre(0.99), n
+        return self._lat_hist.percentiles_ms()
 
     def queryable(self, key: str, answer: Callable[[zenoh.Query], Message | None]):
         """Answer queries on ``key`` with the message ``answer(query)`` returns (None: no reply)."""
@@ -387,7 +404,9 @@ class Service:
         place. Returns False when a stop item was among them."""
         batches: dict = {}
         order: list = []
-        for sample, msg_cls, handler, live, batch in items:
+        arrivals: dict = {}
+        for item in items:
+            sample, msg_cls, handler, live, batch = item[:5]
             if sample is _STOP:
                 return False
             if not live:
@@ -401,15 +420,35 @@ class Service:
                     continue
                 if handler not in batches:
                     batches[handler] = []
+                    arrivals[handler] = []
                     order.append(handler)
                 batches[handler].append((rec.msg, rec))
+                if len(item) > 5 and item[5]:
+                    self._note_transport(rec, item[5])
+                    arrivals[handler].append(item[5])
             else:
-                self._dispatch(sample, msg_cls, handler)
+                if len(item) > 5 and item[5]:
+                    rec = self._decode(sample, msg_cls)
+                    if rec is not None:
+                        self._note_transport(rec, item[5])
+                        self._wait_hist.add_ns(max(0, time.time_ns() - item[5]))
+                        self._guarded(rec.key, handler, rec.msg, rec)
+                else:
+                    self._dispatch(sample, msg_cls, handler)
         for handler in order:
+            now = time.time_ns()
+            for t in arrivals[handler]:
+                self._wait_hist.add_ns(max(0, now - t))
             self._guarded(f"batch of {len(batches[handler])}", handler, batches[handler])
         if order:
             self.batches += 1
         return True
+
+    def _note_transport(self, rec: Received, arrival_ns: int) -> None:
+        """Publisher's stamp -> arrival in this process (the bus' share of a hop) of a real-time input."""
+        h = getattr(rec.msg, "header", None)
+        if h is not None and h.stamp_ns and arrival_ns >= h.stamp_ns:
+            self._transport_hist.add_ns(arrival_ns - h.stamp_ns)
 
     def _report_late(self) -> None:
         """An Event when frames were dropped for lateness (the first time, then every 5 s at most)."""
@@ -454,6 +493,10 @@ class Service:
         lat = self.output_latency_ms()
         if lat is not None:
             self.gauges.update(latency_p50_ms=lat[0], latency_p99_ms=lat[1], latency_n=lat[2])
+        for name, hist in (("transport", self._transport_hist), ("queue_wait", self._wait_hist)):
+            q = hist.percentiles_ms()
+            if q is not None:
+                self.gauges[f"{name}_p50_ms"], self.gauges[f"{name}_p99_ms"] = q[0], q[1]
         for k, v in self.errors.items():
             msg.error_counts[k] = v
         for k, v in self.gauges.items():

@@ -266,7 +266,8 @@ class Tally:
                 d["frames_out"] += int(st.gauges.get("frames_out", 0))
                 d["late_dropped"] += int(st.late_dropped)
                 d["queue_overflow"] += int(st.error_counts.get("queue_overflow", 0))
-                for g in ("latency_p50_ms", "latency_p99_ms", "frame_duration_ms"):   # the worst instance's
+                for g in ("latency_p50_ms", "latency_p99_ms", "frame_duration_ms", "transport_p50_ms",
+                          "transport_p99_ms", "queue_wait_p50_ms", "queue_wait_p99_ms"):   # the worst instance's
                     if g in st.gauges:
                         d[g] = max(d.get(g, 0.0), float(st.gauges[g]))
                 if "lag_ms" in st.gauges:        # a source behind the clock (simulated acquisition)
@@ -649,6 +650,9 @@ class Launcher:
                    if "latency_p99_ms" in d else "")
             print(f"  stage {svc:<13} x{d['instances']}  frames in {d['frames_in']:>7}  out {d['frames_out']:>7}  "
                   f"dropped {d['late_dropped'] + d['queue_overflow']:>5}{lat}")
+            if "transport_p99_ms" in d and "queue_wait_p99_ms" in d:
+                print(f"  {'':<19}of its inputs: bus p50 {d['transport_p50_ms']:.1f} / p99 {d['transport_p99_ms']:.1f} ms, "
+                      f"queue p50 {d['queue_wait_p50_ms']:.1f} / p99 {d['queue_wait_p99_ms']:.1f} ms")
         if s.get("peak_rss_sum_mb"):
             cpu = sum(p["cpu_s"] for p in s["processes"].values())
             print(f"  processes: {len(s['processes'])}, CPU {cpu:.1f} s, peak RSS (sum) {s['peak_rss_sum_mb']:.0f} MB")
