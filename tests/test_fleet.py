@@ -104,6 +104,39 @@ def test_latest_frame_semantics_on_a_real_session(tmp_path):
             s.close()
 
 
+def test_skipped_frames_do_not_fill_the_queue(tmp_path):
+    """Far more frames than queue_size arrive while the loop is busy: the ones already skipped by the
+    latest-frame rule are forgotten, so nothing live is lost to queue overflow (the configuration message
+    that came first included), and exactly the newest realtime_depth frames are handled."""
+    ep = loopback_endpoint(free_tcp_port())
+    router = open_router(listen=[ep])
+    s_pub, s_svc = open_peer(connect=[ep]), open_peer(connect=[ep])
+    try:
+        svc = _Probe(_dep(tmp_path, "realtime_depth = 2"), "main", session=s_svc)
+        svc.queue_size = 16
+        svc.setup()
+        pa = TypedPublisher(s_pub, keys.peaks("a"), pb.CorrelationPeaks, "test")
+        cfg = TypedPublisher(s_pub, "lps/v1/test/cfg", pb.CellConfig, "test")
+        assert pa.wait_for_subscribers(5) and cfg.wait_for_subscribers(5)
+        cfg.put(pb.CellConfig(version=1))
+        for k in range(100):
+            m = pb.CorrelationPeaks()
+            m.frame.frame_seq = k
+            pa.put(m)
+        deadline = time.monotonic() + 5
+        while svc.frames_in < 100 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert svc.frames_in == 100
+        assert len(svc._fifo) <= svc.queue_size
+        assert svc._dispatch_all(svc._take(0.1))
+        assert ("cfg", 1) in svc.got
+        assert [seq for k, seq in svc.got if k == keys.peaks("a")] == [98, 99]
+        assert svc.late_dropped == 98 and svc.errors.get("queue_overflow", 0) == 0
+    finally:
+        for s in (s_pub, s_svc, router):
+            s.close()
+
+
 def test_pose_quaternion_matches_scipy():
     from scipy.spatial.transform import Rotation
 

@@ -199,6 +199,8 @@ class Service:
                         self._late_by_key[k] += 1
                         self._note_local_drop(k)
                 self._fifo.append(item)
+                if len(self._fifo) > self.queue_size:    # first forget the frames already skipped (dead items)
+                    self._fifo = deque(it for it in self._fifo if it[3])
                 if len(self._fifo) > self.queue_size:    # keep the newest: drop the oldest waiting sample
                     old = self._fifo.popleft()
                     if old[3] and old[0] is not _CALL and old[0] is not _STOP:
