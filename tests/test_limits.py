@@ -80,3 +80,19 @@ def test_limits_follow_the_code_families():
     assert limits.MAX_CODE_LENGTH == max(max(family_lengths(f)) for f in FAMILIES)
     assert limits.MAX_CODES == max(family_size(f, n) for f in FAMILIES for n in family_lengths(f))
     assert limits.MAX_BEACONS == limits.MAX_CODES
+
+
+def test_size_skip_never_hides_an_excess():
+    """check() skips fields that cannot exceed their limit within the message's byte size; one entry or
+    character over any limit is still caught, at the payload size decode_sample passes."""
+    raw = pb.RawFrame()
+    raw.gains.extend([1.0] * (limits.MAX_CHANNELS + 1))
+    peaks = pb.CorrelationPeaks()
+    peaks.peaks.add(beacon_id="B" * (limits.MAX_ID_CHARS + 1))
+    ip = pb.ImagePoints()
+    for i in range(limits.MAX_BEACONS + 1):
+        ip.points.add()
+    for msg, field in ((raw, "RawFrame.gains"), (peaks, r"CorrelationPeaks.peaks\[0\].beacon_id"),
+                       (ip, "ImagePoints.points")):
+        with pytest.raises(LimitError, match=field):
+            check(msg, n_bytes=len(msg.SerializeToString()))

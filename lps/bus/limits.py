@@ -99,28 +99,35 @@ def _plan(desc) -> tuple:
     _PLANS[desc] = ()                 # a recursive type: its inner occurrences see an empty plan first
     name = desc.full_name
     ops = []
+    # Each op carries ``thr``: the payload size (bytes) at or below which it cannot fail — a string has at
+    # most as many characters as the payload bytes, a repeated field or map at most as many entries — so a
+    # small message skips the op without reading the field.
     for fd in desc.fields:
         lim = _limit(name, fd)
         is_msg = fd.type == FieldDescriptor.TYPE_MESSAGE
         if is_msg and fd.message_type.GetOptions().map_entry:
-            ops.append(("len", fd.name, lim, ()))
+            ops.append(("len", fd.name, lim, (), lim))
         elif fd.is_repeated:
             if is_msg:
-                ops.append(("rep_msg", fd.name, lim, _plan(fd.message_type)))
+                sub = _plan(fd.message_type)
+                ops.append(("rep_msg", fd.name, lim, sub, min([lim, *(o[4] for o in sub)])))
             elif fd.type == FieldDescriptor.TYPE_STRING:
-                ops.append(("rep_str", fd.name, lim, MAX_TEXT_CHARS if fd.name in _TEXT_FIELDS else MAX_ID_CHARS))
+                smax = MAX_TEXT_CHARS if fd.name in _TEXT_FIELDS else MAX_ID_CHARS
+                ops.append(("rep_str", fd.name, lim, smax, min(lim, smax)))
             else:
-                ops.append(("len", fd.name, lim, ()))
+                ops.append(("len", fd.name, lim, (), lim))
         elif is_msg:
             sub = _plan(fd.message_type)
-            if sub or fd.message_type.full_name == name:
-                ops.append(("msg", fd.name, 0, fd.message_type))
+            if fd.message_type.full_name == name:
+                ops.append(("msg", fd.name, 0, fd.message_type, -1))
+            elif sub:
+                ops.append(("msg", fd.name, 0, fd.message_type, min(o[4] for o in sub)))
         elif fd.type == FieldDescriptor.TYPE_STRING:
-            ops.append(("str", fd.name, lim, ()))
+            ops.append(("str", fd.name, lim, (), lim))
         elif fd.type == FieldDescriptor.TYPE_BYTES:
-            ops.append(("bytes", fd.name, lim, ()))
+            ops.append(("bytes", fd.name, lim, (), lim))
         elif (name, fd.name) in _SIZES:
-            ops.append(("size", fd.name, _SIZES[(name, fd.name)], ()))
+            ops.append(("size", fd.name, _SIZES[(name, fd.name)], (), -1))
     plan = _PLANS[desc] = tuple(ops)
     return plan
 
@@ -128,36 +135,59 @@ def _plan(desc) -> tuple:
 _PLANS: dict = {}
 
 
-def check(msg: Message, where: str = "") -> Message:
+class _Exceeded(Exception):
+    """Raised inside :func:`_run` with the path below the level that catches it (built only on failure)."""
+
+    def __init__(self, path: str, text: str):
+        self.path, self.text = path, text
+
+
+def check(msg: Message, where: str = "", n_bytes: int | None = None) -> Message:
     """Raise :class:`LimitError` if ``msg`` (recursively) exceeds a limit; return it otherwise.
 
     The fields to look at are compiled once per message type (:func:`_plan`): a message costs a few
-    attribute reads, not a walk over every set field (about 5-20 µs instead of 15-400 µs)."""
-    _run(msg, _plan(msg.DESCRIPTOR), where or msg.DESCRIPTOR.name)
+    attribute reads, not a walk over every set field (about 2-10 µs instead of 15-400 µs). ``n_bytes``:
+    its serialized size when known (``decode_sample`` passes the payload's), else ``ByteSize()``; fields
+    that cannot exceed their limit within that many bytes are not read."""
+    n = msg.ByteSize() if n_bytes is None else int(n_bytes)
+    try:
+        _run(msg, _plan(msg.DESCRIPTOR), n)
+    except _Exceeded as exc:
+        raise LimitError(f"{where or msg.DESCRIPTOR.name}{exc.path} {exc.text}") from None
     return msg
 
 
-def _run(msg: Message, plan: tuple, where: str) -> None:
-    for op, fname, lim, sub in plan:
+def _run(msg: Message, plan: tuple, n: int) -> None:
+    for op, fname, lim, sub, thr in plan:
+        if n <= thr:
+            continue
         value = getattr(msg, fname)
         if op == "str" or op == "bytes":
             if len(value) > lim:
                 unit = "characters" if op == "str" else "bytes"
-                raise LimitError(f"{where}.{fname} has {len(value)} {unit}, more than the limit {lim} (lps.bus.limits)")
+                raise _Exceeded(f".{fname}", f"has {len(value)} {unit}, more than the limit {lim} (lps.bus.limits)")
         elif op == "size":
             if not 0 <= value <= lim:
-                raise LimitError(f"{where}.{fname} = {value} is outside [0, {lim}] (lps.bus.limits)")
+                raise _Exceeded(f".{fname}", f"= {value} is outside [0, {lim}] (lps.bus.limits)")
         elif op == "msg":
             if msg.HasField(fname):
-                _run(value, _plan(sub), f"{where}.{fname}")
+                try:
+                    _run(value, _plan(sub), n)
+                except _Exceeded as exc:
+                    exc.path = f".{fname}{exc.path}"
+                    raise
         else:
-            n = len(value)
-            if n > lim:
-                raise LimitError(f"{where}.{fname} has {n} entries, more than the limit {lim} (lps.bus.limits)")
+            k = len(value)
+            if k > lim:
+                raise _Exceeded(f".{fname}", f"has {k} entries, more than the limit {lim} (lps.bus.limits)")
             if op == "rep_msg" and sub:
                 for i, item in enumerate(value):
-                    _run(item, sub, f"{where}.{fname}[{i}]")
+                    try:
+                        _run(item, sub, n)
+                    except _Exceeded as exc:
+                        exc.path = f".{fname}[{i}]{exc.path}"
+                        raise
             elif op == "rep_str":
                 for i, s in enumerate(value):
                     if len(s) > sub:
-                        raise LimitError(f"{where}.{fname}[{i}] has {len(s)} characters, more than the limit {sub}")
+                        raise _Exceeded(f".{fname}[{i}]", f"has {len(s)} characters, more than the limit {sub}")

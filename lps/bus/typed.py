@@ -120,7 +120,7 @@ def decode_sample(sample: zenoh.Sample, expected: type[Message] | None) -> Recei
     except (PbDecodeError, RuntimeError, ValueError) as exc:
         raise DecodeError(f"{key}: {len(payload)} bytes do not decode as {name}: {exc}") from exc
     try:
-        limits.check(msg)   # bounded work: sizes checked before any handler sees the message
+        limits.check(msg, n_bytes=len(payload))   # bounded work: sizes checked before any handler sees the message
     except limits.LimitError as exc:
         raise limits.LimitError(f"{key}: {exc}") from None
     return Received(key, msg, payload, enc)
