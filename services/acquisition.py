@@ -121,7 +121,8 @@ class AcquisitionService(Service):
         if self.source_kind == "sim":
             # Every frame, in order (the simulated AGC runs frame after frame: skipping ahead would cost every
             # skipped frame anyway). A simulator slower than the sync falls behind the clock: ``lag_ms`` says
-            # by how much (it is in the fix latency too, which starts at the frame's acquisition time).
+            # by how much after the frame's end, when a board would have sent it (it is in the fix latency too,
+            # which starts at the frame's acquisition time).
             k = self.k
             self.k += 1
             try:      # the simulator's batch API: every receiver's frame k in one vectorised call
@@ -130,6 +131,15 @@ class AcquisitionService(Service):
                 frames = [sim.frame(k) for _rx, sim, *_ in self.sims]
             else:
                 frames = simulate_frames([(sim, k) for _rx, sim, *_ in self.sims])
+            # A board can send a frame only once its last sample is taken: hold the frames until the end of
+            # the acquisition window (acq_time + n_samples / f_s), so that the latency measured from
+            # acq_time means what it would on hardware (docs/architecture.md, "Latency").
+            end_ns = max(f.acq_time_ns + round(f.samples.shape[-1] * 1e9 / f.sample_rate_hz) for f, _t in frames)
+            early_s = (end_ns - time.time_ns()) * 1e-9
+            self.gauges["ready_before_end_ms"] = early_s * 1e3     # > 0: the simulator was that much ahead
+            self.gauges["frame_duration_ms"] = (end_ns - frames[0][0].acq_time_ns) * 1e-6
+            if early_s > 0:
+                self._stop.wait(early_s)
             for (rx, sim, raw_pub, truth_pub, target_pubs), (frame, truth) in zip(self.sims, frames):
                 frame.cell_version = self.cell.version
                 if rx in self.imu_pubs:    # the period's IMU samples first: the pose stage needs them by the frame
@@ -144,7 +154,7 @@ class AcquisitionService(Service):
                         if tid in target_pubs:
                             self.publish(target_pubs[tid], self._target_truth_to_proto(truth, position, R))
                 self.frames_out += 1
-                self.gauges["lag_ms"] = (time.time_ns() - frame.acq_time_ns) * 1e-6
+                self.gauges["lag_ms"] = (time.time_ns() - end_ns) * 1e-6     # behind a board (0: in time)
                 if len(self.sims) == 1:
                     self.gauges.update({f"gain_{i}": float(g) for i, g in enumerate(frame.gains)})
         else:

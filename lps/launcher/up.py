@@ -43,18 +43,28 @@ from lps.msg import pb
 VIEW_MODES = ("none", "save", "web", "spawn")
 SOURCES = ("acquisition", "ultrasonic")   # publish on their own: start last, stop first
 SINKS = ("recorder", "viewer")            # record / show everything: stop last
+# The sinks run this much nicer than the stages: on a busy machine the CPU goes to the chain first (the fix
+# latency), and the sinks' queues absorb the burst (their lag does not enter any latency: the recorder logs
+# each message with its publisher's stamp). Small, so that they still keep up (counted: recorder "dropped").
+SINK_NICE = 3
 
 
 PR_SET_PDEATHSIG = 1          # <linux/prctl.h>
 
 
-def _die_with_parent(parent_pid: int, sig: int = signal.SIGTERM):
+def _die_with_parent(parent_pid: int, sig: int = signal.SIGTERM, nice: int = 0):
     """A ``preexec_fn``: the kernel sends ``sig`` to the child when the launcher dies, SIGKILL included
     (``prctl(PR_SET_PDEATHSIG)``); if the launcher is already gone when it runs, the child exits at once.
-    Linux only; elsewhere a no-op (the services' own stop then relies on the launcher)."""
+    Linux only; elsewhere a no-op (the services' own stop then relies on the launcher). ``nice``: added to the
+    child's niceness first (the sinks, ``SINK_NICE``)."""
     import ctypes
 
     def hook() -> None:
+        if nice:
+            try:
+                os.nice(nice)
+            except OSError:
+                pass
         try:
             libc = ctypes.CDLL(None, use_errno=True)
             libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
@@ -101,7 +111,8 @@ class Child:
             out = None
         self.proc = subprocess.Popen(self.cmd, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None,
                                      stdin=subprocess.DEVNULL, start_new_session=True,
-                                     preexec_fn=_die_with_parent(os.getpid()))
+                                     preexec_fn=_die_with_parent(os.getpid(),
+                                                                 nice=SINK_NICE if self.service in SINKS else 0))
         self.started_at = time.monotonic()
         self.restart_at = None
         self.last_status_s = None
@@ -255,6 +266,10 @@ class Tally:
                 d["frames_out"] += int(st.gauges.get("frames_out", 0))
                 d["late_dropped"] += int(st.late_dropped)
                 d["queue_overflow"] += int(st.error_counts.get("queue_overflow", 0))
+                for g in ("latency_p50_ms", "latency_p99_ms", "frame_duration_ms", "transport_p50_ms",
+                          "transport_p99_ms", "queue_wait_p50_ms", "queue_wait_p99_ms"):   # the worst instance's
+                    if g in st.gauges:
+                        d[g] = max(d.get(g, 0.0), float(st.gauges[g]))
                 if "lag_ms" in st.gauges:        # a source behind the clock (simulated acquisition)
                     d["lag_ms"] = max(d.get("lag_ms", 0.0), float(st.gauges["lag_ms"]))
         # services that handle no frames (beacon control, recorder, viewer) are not stages
@@ -625,9 +640,19 @@ class Launcher:
             print("  no fixes were published")
         for m, r in s.get("latency_ms", {}).items():
             print(f"  latency {m:<{width}} p50 {r['p50']:8.1f} ms  p99 {r['p99']:8.1f} ms  (acquisition -> fix, n={r['n']})")
-        for svc, d in s.get("stages", {}).items():
+        stages = s.get("stages", {})
+        frame_ms = max((d.get("frame_duration_ms", 0.0) for d in stages.values()), default=0.0)
+        if frame_ms:
+            print(f"  (a frame's samples take {frame_ms:.1f} ms: no fix can come sooner after acquisition; "
+                  "from the frame's end, subtract that)")
+        for svc, d in stages.items():
+            lat = (f"  output latency p50 {d['latency_p50_ms']:7.1f} ms  p99 {d['latency_p99_ms']:7.1f} ms"
+                   if "latency_p99_ms" in d else "")
             print(f"  stage {svc:<13} x{d['instances']}  frames in {d['frames_in']:>7}  out {d['frames_out']:>7}  "
-                  f"dropped {d['late_dropped'] + d['queue_overflow']:>5}")
+                  f"dropped {d['late_dropped'] + d['queue_overflow']:>5}{lat}")
+            if "transport_p99_ms" in d and "queue_wait_p99_ms" in d:
+                print(f"  {'':<19}of its inputs: bus p50 {d['transport_p50_ms']:.1f} / p99 {d['transport_p99_ms']:.1f} ms, "
+                      f"queue p50 {d['queue_wait_p50_ms']:.1f} / p99 {d['queue_wait_p99_ms']:.1f} ms")
         if s.get("peak_rss_sum_mb"):
             cpu = sum(p["cpu_s"] for p in s["processes"].values())
             print(f"  processes: {len(s['processes'])}, CPU {cpu:.1f} s, peak RSS (sum) {s['peak_rss_sum_mb']:.0f} MB")
