@@ -72,7 +72,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
     "recorder": {"dir": _S, "prefix": _S, "rotate_mb": _POS, "rotate_s": _POS, "chunk_kb": Field(float, gt=0.0, le=1 << 20),
                  "compression": Field(str, choices=("zstd", "lz4", "none")), "raw_frames": _S,
                  "max_message_kb": _POS, "flush_s": _POS, "queue_size": Field(int, gt=0),
-                 "foxglove": Field(bool), "foxglove_trail": Field(int, ge=0)},
+                 "foxglove": Field(bool), "foxglove_trail": Field(int, ge=0), "foxglove_trail_rate_hz": _NONNEG},
     "viewer": {"trace_rate_hz": _POS, "web_port": _port(), "grpc_port": _port(),
                "mode": Field(str, choices=("none", "save", "web", "spawn"))},
     "beacon_control": {"mode": Field(str, choices=("sim", "serial")), "controllers": Field(dict), "timeout_s": _POS},

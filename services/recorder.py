@@ -68,7 +68,8 @@ class RecorderService(Service):
             chunk_size=int(opts.chunk_kb * 1024), compression=opts.compression, flush_s=opts.flush_s,
             metadata={METADATA_NAME: recording_metadata(self.deployment)},
             attachments=deployment_attachments(self.deployment))
-        deriver = FoxgloveDeriver(room_m=self._room(), trail=opts.foxglove_trail) if opts.foxglove else None
+        deriver = FoxgloveDeriver(room_m=self._room(), trail=opts.foxglove_trail,
+                                   trail_rate_hz=opts.foxglove_trail_rate_hz) if opts.foxglove else None
         self.core = RecorderCore(recorder, RecordPolicy(opts.raw_every, int(opts.max_message_kb * 1024)),
                                  queue_size=opts.queue_size, foxglove=deriver)
         self.recorder = recorder

@@ -235,3 +235,31 @@ def test_a_centralized_target_fix_gets_the_target_frame():
     out = dict(FoxgloveDeriver().derive("lps/v1/target/robot/fix/ml", f, 1))
     assert out["foxglove/target/robot/tf/ml"].child_frame_id == "robot/ml"
     assert "foxglove/target/robot/odom/ml" in out and not any(t.startswith("foxglove/rx/") for t in out)
+
+
+def test_trail_clouds_are_rate_limited_by_stamp_but_keep_every_fix():
+    """A trail cloud re-sends the whole trail: at most trail_rate_hz of them per method (by stamp), each
+    holding every fix so far; 0 sends one per fix."""
+    from lps.msg import lps_v1_pb2 as pb
+    from lps.recording.foxglove import FoxgloveDeriver, read_point_cloud_xyz
+
+    def fixes(n, dt_ns):
+        for k in range(n):
+            f = pb.Fix(method="ml-level", status=pb.FIX_OK)
+            f.frame.receiver_id, f.frame.frame_seq = "rx0", k
+            f.header.stamp_ns = 1_000_000_000 + k * dt_ns
+            f.position_m.x, f.position_m.y, f.position_m.z = 0.01 * k, 0.0, 0.0
+            yield f
+
+    def trails(deriver):
+        out = []
+        for f in fixes(20, 50_000_000):          # 20 Hz for 1 s
+            out += [m for t, m in deriver.derive("lps/v1/rx/rx0/fix/ml-level", f, f.header.stamp_ns)
+                    if t == "foxglove/rx/rx0/trail/ml-level"]
+        return out
+
+    limited = trails(FoxgloveDeriver(trail=60, trail_rate_hz=2.0))
+    assert len(limited) == 2                     # stamps 1.00 s and 1.50 s
+    assert len(read_point_cloud_xyz(limited[-1])) == 11
+    every = trails(FoxgloveDeriver(trail=60, trail_rate_hz=0.0))
+    assert len(every) == 20 and len(read_point_cloud_xyz(every[-1])) == 20

@@ -180,6 +180,7 @@ def _sample_segment(a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
 @dataclass
 class _RxState:
     trails: dict[str, deque] = field(default_factory=dict)
+    trail_sent_ns: dict[str, int] = field(default_factory=dict)
     status: dict[str, int] = field(default_factory=dict)
     ambiguous: set[str] = field(default_factory=set)
 
@@ -194,14 +195,19 @@ class FoxgloveDeriver:
         floor at z = 0), as the rerun viewer draws it.
     trail : int
         Positions kept per method in the ``trail`` point clouds (0: no trails).
+    trail_rate_hz : float
+        At most this many trail clouds per second per method and receiver, by message stamp (every fix
+        still joins the trail). A cloud re-sends the whole trail, so one per fix costs O(trail) per
+        message: at fleet rates that was most of the recorder's time; 0: one per fix.
 
     ``derive(topic, msg, log_ns)`` returns ``[(topic, message), …]`` to write beside ``msg``
     (any ``lps.v1`` message; the ones it does not use give ``[]``).
     """
 
-    def __init__(self, room_m=None, trail: int = 120):
+    def __init__(self, room_m=None, trail: int = 120, trail_rate_hz: float = 0.0):
         self.room_m = None if room_m is None else (np.asarray(room_m[0], float), np.asarray(room_m[1], float))
         self.trail = int(trail)
+        self.trail_period_ns = int(1e9 / trail_rate_hz) if trail_rate_hz > 0 else 0
         self.n_sigma = _ellipsoid_scale()
         self._rx: dict[str, _RxState] = {}
         self._outline_version: dict[str, int] = {}
@@ -324,6 +330,11 @@ class FoxgloveDeriver:
         if tr is None:
             tr = st.trails[name] = deque(maxlen=self.trail)
         tr.append(position)
+        if self.trail_period_ns:
+            last = st.trail_sent_ns.get(name)
+            if last is not None and 0 <= stamp - last < self.trail_period_ns:
+                return []
+            st.trail_sent_ns[name] = stamp
         rgb = METHOD_COLORS.get(name, (200, 200, 200))
         return [(f"foxglove/{kind}/{rx}/trail/{name}", point_cloud_xyz(WORLD, np.array(tr), [(*rgb, 255)], stamp))]
 

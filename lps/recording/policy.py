@@ -28,7 +28,8 @@ __all__ = ["FairQueue", "RecordPolicy", "RecorderCore", "RecorderOptions", "pars
 
 RAW_SUFFIX = "/raw"
 OPTION_KEYS = ("dir", "prefix", "rotate_mb", "rotate_s", "chunk_kb", "compression", "raw_frames", "max_message_kb",
-               "flush_s", "queue_size", "foxglove", "foxglove_trail")
+               "flush_s", "queue_size", "foxglove", "foxglove_trail",
+               "foxglove_trail_rate_hz")
 COMPRESSIONS = ("zstd", "lz4", "none")
 
 
@@ -66,6 +67,7 @@ class RecorderOptions:
     queue_size: int = 4096
     foxglove: bool = True          # derived Foxglove channels beside ours (lps.recording.foxglove)
     foxglove_trail: int = 60       # positions per method in the foxglove trail point clouds (0: none)
+    foxglove_trail_rate_hz: float = 2.0   # trail clouds per second per method (0: one per fix)
 
     @classmethod
     def from_table(cls, t: dict | None, source: str | None = None) -> RecorderOptions:
@@ -98,7 +100,11 @@ class RecorderOptions:
         trail = t.get("foxglove_trail", 60)
         if isinstance(trail, bool) or not isinstance(trail, int) or not 0 <= trail <= 100_000:
             raise ConfigError("recorder.foxglove_trail", f"must be an integer in [0, 100000], got {trail!r}", source)
-        return cls(foxglove=fox, foxglove_trail=trail, dir=t.get("dir"), prefix=t.get("prefix"), rotate_mb=num("rotate_mb", None),
+        trail_rate = t.get("foxglove_trail_rate_hz", 2.0)
+        if isinstance(trail_rate, bool) or not isinstance(trail_rate, (int, float)) or not 0 <= trail_rate < float("inf"):
+            raise ConfigError("recorder.foxglove_trail_rate_hz", f"must be a finite number >= 0, got {trail_rate!r}",
+                              source)
+        return cls(foxglove=fox, foxglove_trail=trail, foxglove_trail_rate_hz=float(trail_rate), dir=t.get("dir"), prefix=t.get("prefix"), rotate_mb=num("rotate_mb", None),
                    rotate_s=num("rotate_s", None), chunk_kb=float(num("chunk_kb", 256.0)), compression=comp,
                    raw_every=raw_every, max_message_kb=float(num("max_message_kb", 4096.0)),
                    flush_s=float(num("flush_s", 0.5)), queue_size=int(num("queue_size", 4096, integer=True)))
