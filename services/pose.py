@@ -80,6 +80,8 @@ class PoseService(Service):
         self.stages: dict[str, PoseStage] = {}
         self.rx_subs: dict = {}
         self.subscribe(keys.cell_config(cell_id(self)), pb.CellConfig, self.on_cell)
+        for c in getattr(getattr(self, "site", None), "cells", ()):   # a site: every cell's new versions
+            self.subscribe(keys.cell_config(c.cell_id), pb.CellConfig, self.on_site_cell)
         self.last_status: dict[tuple[str, str], int] = {}
         from lps.bus.service import log
         from lps.pose import warm_up  # compile/load the pose kernels now, not on the first real frame
@@ -118,6 +120,25 @@ class PoseService(Service):
             self.cell = CellConfig.from_proto(msg)
             for stage in self.stages.values():
                 stage.set_cell(self.cell)
+
+    def on_site_cell(self, msg: pb.CellConfig, rec) -> None:
+        """A site's cell republished: a newer version replaces that cell in the site's beacons (the union of
+        every cell's, ``Site.world_cell``) the receivers are solved against; an invalid one is counted and
+        the site kept."""
+        from lps.errors import LpsError
+
+        held = {c.cell_id: c.version for c in self.site.cells}.get(msg.cell_id)
+        if held is None or msg.version <= held:
+            return
+        try:
+            self.site = self.site.with_cell(CellConfig.from_proto(msg).validate())
+        except LpsError as exc:
+            self.count_error("invalid", f"{rec.key}: {exc}")
+            return
+        self.cell = self.site.world_cell()
+        for stage in self.stages.values():
+            stage.set_cell(self.cell)
+        self.event(f"cell {msg.cell_id} configuration version {msg.version} loaded (site beacons updated)")
 
     def on_batch(self, items) -> None:
         """The image points waiting: every receiver's frames in order, the frames of different receivers

@@ -115,3 +115,36 @@ def test_tile_stage_is_a_subset_of_the_site_bank_with_the_same_ratios(planned):
         if p.detected:                                    # the same model; the noise floor over a wider window
             assert abs(p.p_x - q.p_x) < 1e-9 and abs(p.p_y - q.p_y) < 1e-9
             assert abs(p.sigma_p_x / q.sigma_p_x - 1) < 0.05
+
+
+def test_pose_service_follows_a_site_cells_new_version(planned):
+    """The pose shell solves site receivers against every cell's beacons (``Site.world_cell``): a newer
+    version of one cell (a beacon moved) replaces that cell's beacons there, the other cells' stay; an older
+    version is ignored; an invalid one is counted and the site kept."""
+    import types
+
+    from lps.pipeline import PoseStage
+    from services.pose import PoseService
+
+    site, _opts, _sel = planned
+    events, errors = [], []
+    shell = types.SimpleNamespace(site=site, cell=site.world_cell(), event=events.append,
+                                  count_error=lambda kind, text: errors.append((kind, text)))
+    shell.stages = {"rx0": PoseStage(shell.cell, ["aoa"], 2.6)}
+    a1 = site.cells[0]
+    moved_to = np.asarray(a1.beacons[0].position_m) + (0.5, 0.0, 0.0)
+    moved = dataclasses.replace(a1, beacons=[dataclasses.replace(a1.beacons[0], position_m=moved_to)]
+                                + list(a1.beacons[1:]), version=a1.version + 1)
+    PoseService.on_site_cell(shell, a1.to_proto(), None)            # the version held: nothing changes
+    assert shell.site is site and not events
+    PoseService.on_site_cell(shell, moved.to_proto(), None)
+    ids = shell.cell.beacon_ids()
+    assert ids == site.world_cell().beacon_ids() and len(ids) == len(site.beacon_ids())
+    np.testing.assert_allclose(shell.stages["rx0"].cell.beacon_positions_m()[ids.index(a1.beacons[0].id)], moved_to)
+    assert len(events) == 1 and "version" in events[0]
+    bad = moved.to_proto()
+    bad.version += 1
+    bad.beacons[0].position_m.x = float("nan")
+    held = shell.site
+    PoseService.on_site_cell(shell, bad, types.SimpleNamespace(key="lps/v1/cell/A1/config"))
+    assert shell.site is held and errors and errors[0][0] == "invalid"
