@@ -151,4 +151,6 @@ def test_figs_6_26_6_27_with_the_optical_chain(name, bound_m):
     rate = {k: m[k]["total"]["fix_rate"] for k in ("ir", "us", "kf")}
     assert p90["kf"] < bound_m
     assert p90["kf"] <= min(p90["ir"], p90["us"]) * 1.05       # at (or within 5 % of) the better system
-    assert rate["kf"] > max(rate["ir"], rate["us"])
+    # availability at least each single system's (issue 14): the IR chain no longer loses the frames where a
+    # few ADC codes clip (lps.correlation.clipping), so it can be 100 % itself and the fused rate equal to it
+    assert rate["kf"] >= max(rate["ir"], rate["us"]) and rate["kf"] > min(rate["ir"], rate["us"])
