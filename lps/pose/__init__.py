@@ -42,7 +42,7 @@ from lps.pose._result import (
     no_fix,
     prior_pose,
 )
-from lps.pose.aoa import solve_aoa
+from lps.pose.aoa import solve_aoa, solve_aoa_batch
 from lps.pose.crb import information_matrices, pose_crb
 from lps.pose.ml import check_constraints, ml_candidates, ml_covariance
 from lps.pose.pnp import MIN_POINTS, solve_epnp, solve_ippe, solve_sqpnp
@@ -93,6 +93,34 @@ def _degeneracy(b: np.ndarray, p: np.ndarray, h_ap_mm: float, idx: np.ndarray) -
     if sr[2] <= 1e-9 * sr[0]:
         return "the image points are collinear (the receiver lies in the beacons' plane)"
     return None
+
+
+def _degenerate_frames(b: np.ndarray, P: np.ndarray, h_ap_mm: float) -> np.ndarray:
+    """:func:`_degeneracy` of many frames of the same used beacons ``b`` (n, 3), image points (F, n, 2):
+    True where it would give a reason (the same tests, vectorised over frames)."""
+    F, n = P.shape[:2]
+    i, j = np.triu_indices(n, 1)
+    scale = max(1.0, float(np.max(np.abs(b))))
+    if np.any(np.linalg.norm(b[i] - b[j], axis=1) <= 1e-9 * scale):
+        return np.ones(F, bool)
+    s = np.linalg.svd(b - b.mean(axis=0), compute_uv=False)
+    if s[1] <= 1e-9 * s[0]:
+        return np.ones(F, bool)
+    pscale = np.maximum(1.0, np.max(np.abs(P), axis=(1, 2)))
+    bad = np.any(np.linalg.norm(P[:, i] - P[:, j], axis=2) <= 1e-12 * pscale[:, None], axis=1)
+    rays = np.concatenate([-P, np.full((F, n, 1), h_ap_mm)], axis=2)
+    rays /= np.linalg.norm(rays, axis=2, keepdims=True)
+    sr = np.linalg.svd(rays, compute_uv=False)
+    return bad | (sr[:, 2] <= 1e-9 * sr[:, 0])
+
+
+def _valid_noise(sig: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """Frames whose used (2, 2) covariances pass :func:`lps.pose.crb.information_matrices`' tests (F,)."""
+    a, b_, c_, d = sig[..., 0, 0], sig[..., 0, 1], sig[..., 1, 0], sig[..., 1, 1]
+    with np.errstate(invalid="ignore"):
+        ok = (np.isfinite(sig).all(axis=(2, 3)) & (np.abs(b_ - c_) <= 1e-9 * np.abs(c_))
+              & (a > 0) & (d > 0) & (a * d - c_ * c_ > 0))
+    return np.all(ok | ~masks, axis=1)
 
 
 def _as_array(x, name, n_cols=None):
@@ -300,7 +328,7 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
     "laplace" (the CRB at the estimate only, for timing or when the caller does its own analysis).
     """
     from lps.conventions import rot_z
-    from lps.pose.crb import fisher_information as _fisher, invert_free as _invert
+    from lps.pose.crb import image_jacobians, invert_free_batch
     from lps.pose.fast import basis_for, lm_refine
     from lps.pose.ml import fixed_indices
 
@@ -318,29 +346,57 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
     level, zfix = cons.get("level", False), cons.get("z_m")
     out: list[PoseResult | None] = [None] * F
     planar = _planarity(b) <= IPPE_PLANARITY_TOL
-    owner, T0, R0, Ws, Ps = [], [], [], [], []
-    for f in range(F):
-        used = ~np.isnan(P[f, :, 0])
-        if used.sum() < 4 or np.any(np.isnan(P[f, :, 1]) != ~used):
-            continue
-        bu, pu = b[used], P[f, used]
-        if _degeneracy(bu, pu, float(h_ap_mm), np.flatnonzero(used)):
-            continue
-        try:
-            if level:
-                t, R, _ = solve_aoa(bu, pu, h_ap_mm)
-                starts = [(t, R)]
-            elif planar:
-                starts = [(c.position_m, c.R) for c in solve_ippe(bu, pu, h_ap_mm)[:2]]
-            else:
-                starts = [(c.position_m, c.R) for c in solve_epnp(bu, pu, h_ap_mm)[:1] + solve_sqpnp(bu, pu, h_ap_mm)[:1]]
-        except LpsError:
-            continue
+    h = float(h_ap_mm)
+    masks = ~np.isnan(P[:, :, 0])
+    # frames the batch takes: >= 4 points, whole NaN rows, valid noise and a non-degenerate geometry; the
+    # others go through solve(), which words why (the same tests, vectorised over the frames of one mask)
+    take = (masks.sum(axis=1) >= 4) & np.all(np.isnan(P[:, :, 1]) == ~masks, axis=1)
+    take &= _valid_noise(sig, masks)
+    Wall = np.zeros((F, N, 2, 2))
+    for mask in np.unique(masks[take], axis=0):
+        fr = np.flatnonzero(take & np.all(masks == mask, axis=1))
+        take[fr[_degenerate_frames(b[mask], P[fr][:, mask], h)]] = False
+    fr = np.flatnonzero(take)
+    Winv = np.linalg.inv(np.where(masks[fr][..., None, None], sig[fr], np.eye(2)))   # as solve() does
+    Wall[fr] = np.where(masks[fr][..., None, None], Winv, 0.0)
+    starts_of: dict[int, list] = {}
+    if level:   # AoA of every frame of one mask at once (lps.pose.aoa.solve_aoa_batch)
+        for mask in np.unique(masks[take], axis=0):
+            fm = np.flatnonzero(take & np.all(masks == mask, axis=1))
+            try:
+                tt, gg = solve_aoa_batch(b[mask], P[fm][:, mask], h)
+            except LpsError:   # one frame AoA cannot solve: frame by frame (that one goes to solve())
+                tt, gg = [], []
+                for f in fm:
+                    try:
+                        t_, R_, _ = solve_aoa(b[mask], P[f, mask], h)
+                        tt.append(t_)
+                        gg.append(np.arctan2(R_[1, 0], R_[0, 0]))
+                    except LpsError:
+                        tt.append(None)
+                        gg.append(None)
+            for f, t_, g_ in zip(fm, tt, gg):
+                if t_ is not None:
+                    starts_of[int(f)] = [(t_, rot_z(g_))]
+    owner, T0, R0 = [], [], []
+    for f in np.flatnonzero(take):
+        used = masks[f]
+        if level:
+            starts = starts_of.get(int(f))
+            if starts is None:
+                continue
+        else:
+            bu, pu = b[used], P[f, used]
+            try:
+                if planar:
+                    starts = [(c.position_m, c.R) for c in solve_ippe(bu, pu, h_ap_mm)[:2]]
+                else:
+                    starts = [(c.position_m, c.R) for c in solve_epnp(bu, pu, h_ap_mm)[:1] + solve_sqpnp(bu, pu, h_ap_mm)[:1]]
+            except LpsError:
+                continue
         pp = prior_pose(priors[f])
         if pp is not None:
             starts.append(pp)
-        W = np.zeros((N, 2, 2))
-        W[used] = np.linalg.inv(sig[f][used])
         for t, R in starts:
             t = np.array(t, float)
             if zfix is not None:
@@ -348,37 +404,41 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
             owner.append(f)
             T0.append(t)
             R0.append(rot_z(euler_from_rotation(R)[2]) if level else np.asarray(R, float))
-            Ws.append(W)
-            Ps.append(np.where(used[:, None], P[f], 0.0))
+    Ps = np.where(masks[:, :, None], P, 0.0)
     if owner:
-        ts, Rs, _, conv = lm_refine(b, np.array(Ps), np.array(Ws), np.array(T0), np.array(R0), h_ap_mm,
-                                    basis=basis_for(level, zfix is not None), max_iter=40)
         owner = np.array(owner)
+        ts, Rs, _, conv = lm_refine(b, Ps[owner], Wall[owner], np.array(T0), np.array(R0), h_ap_mm,
+                                    basis=basis_for(level, zfix is not None), max_iter=40)
         done = []   # (frame, used, best, others, status, reason)
-        for f in np.unique(owner):
-            k = np.flatnonzero(owner == f)
+        # the refusal test of solve(), vectorised: RMS of the image noise and spread of the points per frame
+        tr = np.where(masks, (sig[..., 0, 0] + sig[..., 1, 1]) / 2, 0.0)
+        nu = masks.sum(axis=1)
+        sigma_rms = np.sqrt(tr.sum(axis=1) / np.maximum(nu, 1))
+        mu = Ps.sum(axis=1) / np.maximum(nu, 1)[:, None]
+        spread = np.sqrt(np.where(masks, np.sum((Ps - mu[:, None]) ** 2, axis=2), 0.0).sum(axis=1) / np.maximum(nu, 1))
+        limit = np.maximum(FIT_FAIL_RATIO * spread, FIT_FAIL_SIGMAS * sigma_rms)
+        bounds = np.flatnonzero(np.diff(owner)) + 1
+        for k in np.split(np.arange(len(owner)), bounds):
+            f = int(owner[k[0]])
             if not np.all(conv[k]):
                 continue
-            used = ~np.isnan(P[f, :, 0])
-            bu, pu, su = b[used], P[f, used], sig[f][used]
+            used = masks[f]
+            bu, pu = b[used], P[f, used]
             cands = [candidate(bu, pu, ts[i], Rs[i], h_ap_mm, "ml") for i in k]
             best, others, status, reason = choose(cands, priors[f])
             if best is None:
                 continue
-            info = information_matrices(su, len(bu))
-            sigma_rms = float(np.sqrt(np.mean([np.trace(np.linalg.inv(w)) / 2 for w in info])))
-            spread = float(np.sqrt(np.mean(np.sum((pu - pu.mean(axis=0)) ** 2, axis=1))))
-            if best.residual_rms_mm > max(FIT_FAIL_RATIO * spread, FIT_FAIL_SIGMAS * sigma_rms):
+            if best.residual_rms_mm > limit[f]:
                 continue   # solve() words the refusal
-            done.append((int(f), used, best, others, status, reason))
+            done.append((f, used, best, others, status, reason))
         if covariance == "laplace":
             covs = []
-            for f, used, best, _, _, _ in done:
-                try:
-                    covs.append(_invert(_fisher(b[used], best.position_m, best.R, h_ap_mm, sig[f][used]),
-                                        fixed_indices(cons)))
-                except LpsError:
-                    covs.append(None)
+            if done:   # the CRB at the estimates (crb.fisher_information, invert_free), vectorised
+                fr = [d[0] for d in done]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    G = image_jacobians(b, [d[2].position_m for d in done], [d[2].R for d in done], h)
+                G = np.where(masks[fr][:, :, None, None], G, 0.0)
+                covs = invert_free_batch(np.einsum("fnai,fnab,fnbj->fij", G, Wall[fr], G), fixed_indices(cons))
         else:
             from lps.pose.uncertainty import ml_covariances_batch
 

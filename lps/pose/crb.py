@@ -71,6 +71,75 @@ def image_jacobian(beacons_m, position_m, R, h_ap_mm: float) -> np.ndarray:
     return dp_dq @ dq
 
 
+def _elementary(a: np.ndarray, axis: str, derivative: bool = False) -> np.ndarray:
+    """Elementary rotations (or their derivatives, :func:`_drot`) about ``axis`` for angles (F,), (F, 3, 3)."""
+    c, s = np.cos(a), np.sin(a)
+    M = np.zeros(a.shape + (3, 3))
+    k = "xyz".index(axis)
+    i, j = [m for m in range(3) if m != k]
+    if derivative:
+        c, s = -s, c
+    else:
+        M[..., k, k] = 1.0
+    sgn = -1.0 if axis != "y" else 1.0   # Ry has +sin above the diagonal
+    M[..., i, i], M[..., j, j] = c, c
+    M[..., i, j], M[..., j, i] = sgn * s, -sgn * s
+    return M
+
+
+def image_jacobians(beacons_m, position_m, R, h_ap_mm: float) -> np.ndarray:
+    """:func:`image_jacobian` for a stack of poses: beacons (N, 3) or (F, N, 3), positions (F, 3), rotations
+    (F, 3, 3); returns (F, N, 2, 6). The same arithmetic vectorised over frames (equal to ~1e-15)."""
+    t = np.asarray(position_m, dtype=float).reshape(-1, 3)
+    F = t.shape[0]
+    Rin = np.asarray(R, dtype=float).reshape(F, 3, 3)
+    b = np.broadcast_to(np.asarray(beacons_m, dtype=float), (F,) + np.shape(beacons_m)[-2:])
+    e = np.array([euler_from_rotation(r) for r in Rin]).reshape(F, 3)
+    Rx, Ry, Rz = _elementary(e[:, 0], "x"), _elementary(e[:, 1], "y"), _elementary(e[:, 2], "z")
+    Rm = Rz @ Ry @ Rx
+    dRs = (Rz @ Ry @ _elementary(e[:, 0], "x", True), Rz @ _elementary(e[:, 1], "y", True) @ Rx,
+           _elementary(e[:, 2], "z", True) @ Ry @ Rx)
+    d = b - t[:, None, :]
+    q = d @ Rm
+    X, Y, Z = q[..., 0], q[..., 1], q[..., 2]
+    n = b.shape[1]
+    dp_dq = np.zeros((F, n, 2, 3))
+    dp_dq[..., 0, 0] = 1.0
+    dp_dq[..., 1, 1] = 1.0
+    dp_dq[..., 0, 2] = -X / Z
+    dp_dq[..., 1, 2] = -Y / Z
+    dp_dq *= (-h_ap_mm / Z)[..., None, None]
+    dq = np.zeros((F, n, 3, 6))
+    dq[..., :3] = -np.swapaxes(Rm, 1, 2)[:, None]
+    for k, dR in enumerate(dRs):
+        dq[..., 3 + k] = d @ dR
+    return dp_dq @ dq
+
+
+def invert_free_batch(J: np.ndarray, fixed: Sequence[int] = ()) -> list:
+    """:func:`invert_free` for a stack (F, 6, 6): a list of (6, 6) covariances, None where unobservable."""
+    free = [k for k in range(J.shape[-1]) if k not in set(fixed)]
+    Jf = J[:, free][:, :, free]
+    d = np.sqrt(np.clip(np.einsum("fii->fi", Jf), 0.0, None))
+    ok = np.all(d > 0, axis=1)
+    ds = np.where(ok[:, None], d, 1.0)
+    Jn = Jf / (ds[:, :, None] * ds[:, None, :])
+    ok &= np.all(np.isfinite(Jn), axis=(1, 2))
+    Jn[~ok] = np.eye(len(free))
+    ok &= np.linalg.cond(Jn) <= 1e12
+    Jn[~ok] = np.eye(len(free))
+    Cf = np.linalg.inv(Jn) / (ds[:, :, None] * ds[:, None, :])
+    out = []
+    for f in range(J.shape[0]):
+        if not ok[f]:
+            out.append(None)
+            continue
+        C = np.zeros(J.shape[1:])
+        C[np.ix_(free, free)] = 0.5 * (Cf[f] + Cf[f].T)
+        out.append(C)
+    return out
+
+
 def information_matrices(sigma_mm, n: int) -> np.ndarray:
     """Inverse image-noise covariances (n, 2, 2) [1/mm^2] from a scalar sigma, one per point, or (n, 2, 2).
 
