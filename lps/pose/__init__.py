@@ -409,6 +409,12 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
         owner = np.array(owner)
         ts, Rs, _, conv = lm_refine(b, Ps[owner], Wall[owner], np.array(T0), np.array(R0), h_ap_mm,
                                     basis=basis_for(level, zfix is not None), max_iter=40)
+        slow = np.flatnonzero(~conv)
+        if len(slow):   # a slow valley: carried on from where the budget ended, as ml_candidates does
+            ts2, Rs2, _, conv2 = lm_refine(b, Ps[owner[slow]], Wall[owner[slow]], ts[slow], Rs[slow], h_ap_mm,
+                                           basis=basis_for(level, zfix is not None), max_iter=200)
+            ts, Rs, conv = ts.copy(), Rs.copy(), conv.copy()
+            ts[slow], Rs[slow], conv[slow] = ts2, Rs2, conv2
         done = []   # (frame, used, best, others, status, reason)
         # the refusal test of solve(), vectorised: RMS of the image noise and spread of the points per frame
         tr = np.where(masks, (sig[..., 0, 0] + sig[..., 1, 1]) / 2, 0.0)

@@ -85,17 +85,23 @@ class PoseResult:
         return None if self.rotation_rad is None else np.degrees(self.rotation_rad)
 
 
+def _f64(x) -> np.ndarray:
+    """``x`` as a C-contiguous float64 array, without a copy (or a call) when it already is one."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous:
+        return x
+    return np.ascontiguousarray(x, dtype=float)
+
+
 def reprojection_rms_mm(beacons_m, image_points_mm, position_m, R, h_ap_mm) -> float:
     """RMS over points of the Euclidean reprojection error (mm); inf if a beacon is behind the receiver."""
     from lps.pose import fast
 
-    b = np.asarray(beacons_m, dtype=float)
+    b = _f64(beacons_m)
     if fast.BACKEND != "numpy" and b.ndim == 2 and b.shape[1] == 3 and len(b):   # compiled (lps.pose._kernels)
         from lps.pose._kernels import reprojection_rms
 
-        return float(reprojection_rms(np.ascontiguousarray(b), np.ascontiguousarray(image_points_mm, dtype=float),
-                                      np.ascontiguousarray(position_m, dtype=float).reshape(3),
-                                      np.ascontiguousarray(R, dtype=float).reshape(3, 3), float(h_ap_mm)))
+        return float(reprojection_rms(b, _f64(image_points_mm), _f64(position_m).reshape(3),
+                                      _f64(R).reshape(3, 3), float(h_ap_mm)))
     p = project(beacons_m, position_m, R, h_ap_mm)
     if not np.all(np.isfinite(p)):
         return float("inf")
@@ -110,8 +116,8 @@ def rotation_distance_rad(R1, R2) -> float:
 
 
 def candidate(beacons_m, image_points_mm, position_m, R, h_ap_mm, method="") -> PoseCandidate:
-    t = np.asarray(position_m, dtype=float).reshape(3)
-    Rm = np.asarray(R, dtype=float).reshape(3, 3)
+    t = _f64(position_m).reshape(3)
+    Rm = _f64(R).reshape(3, 3)
     return PoseCandidate(t, Rm, reprojection_rms_mm(beacons_m, image_points_mm, t, Rm, h_ap_mm), method)
 
 
