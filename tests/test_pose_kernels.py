@@ -135,7 +135,7 @@ def test_warm_up_compiles_every_kernel():
     from lps.pose import _kernels
 
     for k in (_kernels.lm_batch, _kernels.cost_batch, _kernels.information_batch, _kernels.exp_so3_batch,
-              _kernels.reprojection_rms):
+              _kernels.reprojection_rms, _kernels.rpnp_closed):
         assert k.signatures, k
 
 
@@ -155,3 +155,49 @@ def test_reprojection_rms_kernel_equals_reference(monkeypatch):
         ref = reprojection_rms_mm(b, p, t, R, H)
         monkeypatch.setattr(fast, "BACKEND", "numba")
         assert (np.isnan(got) and np.isnan(ref)) or got == pytest.approx(ref, rel=1e-12), (trial, got, ref)
+
+
+def test_rpnp_closed_form_kernel_equals_numpy_reference():
+    """RPnP's compiled closed form (roots of F' by the companion matrix, the pose per root) gives the same
+    candidates as the numpy reference: closed-form poses to the conditioning of the roots (clustered roots
+    of the degree-7 F' near x = 1 move by ~1e-8 between LAPACK's real and complex eigenvalue routines), and
+    after the polish the same best pose (N >= 4) or the same set of P3P roots (N = 3)."""
+    from lps.pose import rpnp
+
+    rng = np.random.default_rng(11)
+    checked = 0
+    for trial in range(80):
+        n = 3 + trial % 5
+        b, t, R = _case(rng, n)
+        p = project(b, t, R, H) + rng.normal(0, 1e-3, (n, 2))
+        ref = rpnp._closed_candidates_numpy(b, p, H)
+        got = rpnp._closed_candidates(b, p, H)
+        assert len(got) == len(ref)
+        for a, c in zip(ref, got):
+            assert np.allclose(a.position_m, c.position_m, atol=1e-4) and np.allclose(a.R, c.R, atol=1e-4)
+        polished = {}
+        for name, fn in (("ref", rpnp._closed_candidates_numpy), ("got", rpnp._closed_candidates)):
+            orig = rpnp._closed_candidates
+            rpnp._closed_candidates = fn
+            try:
+                polished[name] = rpnp.solve_rpnp(b, p, H)
+            finally:
+                rpnp._closed_candidates = orig
+        A, B = polished["ref"], polished["got"]
+        if n >= 4:
+            assert np.allclose(A[0].position_m, B[0].position_m, atol=1e-6)
+        else:
+            for a in A:
+                assert min(np.abs(a.position_m - c.position_m).max() for c in B) < 1e-6
+        checked += 1
+    assert checked == 80
+
+
+def test_rpnp_closed_form_kernel_degenerate_signalled():
+    from lps.errors import LpsError
+    from lps.pose import rpnp
+
+    b = np.array([[0.0, 0.0, 3.0], [1.0, 0.0, 3.0], [0.0, 1.0, 3.0]])
+    for fn in (rpnp._closed_candidates_numpy, rpnp._closed_candidates):
+        with pytest.raises(LpsError):
+            fn(b[:2], np.zeros((2, 2)), H)

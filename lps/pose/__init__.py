@@ -497,4 +497,6 @@ def warm_up(background: bool = False, on_done=None) -> float | None:
     _kernels.information_batch(b, W, t, R, 2.6, A)
     _kernels.exp_so3_batch(t)
     _kernels.reprojection_rms(b[0], p[0], t[0], R[0], 2.6)
+    _kernels.rpnp_closed(b[0], np.array([[0.1, 0.1], [-0.1, 0.1], [-0.1, -0.1], [0.1, -0.12]]), 2.6)
+    _kernels.polish_roots(np.array([1.0]), np.array([-1.0, 0.0, 1.0]))
     return time.perf_counter() - t0

@@ -450,3 +450,216 @@ def reprojection_rms(b, p, t, R, h):
         e0, e1 = u - p[i, 0], v - p[i, 1]
         s += e0 * e0 + e1 * e1
     return math.sqrt(s / n) if n else np.nan
+
+
+# ---- RPnP closed form (lps.pose.rpnp._closed_candidates, the numpy reference) ----
+
+@njit(cache=True)
+def _polyval(c, x):
+    """Horner, coefficients low order first (``numpy.polynomial.polynomial.polyval``)."""
+    r = c[c.shape[0] - 1]
+    for i in range(c.shape[0] - 2, -1, -1):
+        r = c[i] + r * x
+    return r
+
+
+@njit(cache=True)
+def _polymul(a, b):
+    out = np.zeros(a.shape[0] + b.shape[0] - 1)
+    for i in range(a.shape[0]):
+        for j in range(b.shape[0]):
+            out[i + j] += a[i] * b[j]
+    return out
+
+
+@njit(cache=True)
+def _real_roots(c0):
+    """Real roots of a polynomial (low order first): eigenvalues of the companion matrix (as ``polyroots``),
+    the nearly real ones kept and Newton-polished three times (rpnp._real_roots)."""
+    n = c0.shape[0]
+    while n > 0 and c0[n - 1] == 0.0:
+        n -= 1
+    if n < 2:
+        return np.zeros(0)
+    c = c0[:n].copy()
+    if n == 2:
+        x = np.array([-c[0] / c[1]])
+    else:
+        d = n - 1
+        m = np.zeros((d, d), np.complex128)
+        for i in range(1, d):
+            m[i, i - 1] = 1.0
+        for i in range(d):
+            m[i, d - 1] -= c[i] / c[d]
+        m = m[::-1, ::-1].copy()     # rotated, as numpy's polyroots
+        r = np.linalg.eigvals(m)
+        keep = np.abs(r.imag) <= 1e-6 * (1.0 + np.abs(r.real))
+        x = np.sort(r.real[keep])
+    dc = np.empty(n - 1)
+    for i in range(1, n):
+        dc[i - 1] = i * c[i]
+    for _ in range(3):
+        for k in range(x.shape[0]):
+            dv = _polyval(dc, x[k])
+            if abs(dv) > 1e-300:
+                x[k] = x[k] - _polyval(c, x[k]) / dv
+    return x
+
+
+@njit(cache=True)
+def _basis3(z0, z1, z2):
+    if abs(z0) < 0.9:
+        x0, x1, x2 = 0.0, -z2, z1
+    else:
+        x0, x1, x2 = z2, 0.0, -z0
+    nx = (x0 * x0 + x1 * x1 + x2 * x2) ** 0.5
+    x0, x1, x2 = x0 / nx, x1 / nx, x2 / nx
+    B = np.empty((3, 3))
+    B[0, 0], B[0, 1], B[0, 2] = x0, z1 * x2 - z2 * x1, z0
+    B[1, 0], B[1, 1], B[1, 2] = x1, z2 * x0 - z0 * x2, z1
+    B[2, 0], B[2, 1], B[2, 2] = x2, z0 * x1 - z1 * x0, z2
+    return B
+
+
+@njit(cache=True)
+def _rpnp_pose(x, i0, j0, v, b, d12, c12, t_out, R_out):
+    n = b.shape[0]
+    s1 = d12 / math.sqrt(1.0 + x * x - 2.0 * c12 * x)
+    zc = x * s1 * v[j0] - s1 * v[i0]
+    zc = zc / math.sqrt(zc[0] * zc[0] + zc[1] * zc[1] + zc[2] * zc[2])
+    zo = (b[j0] - b[i0]) / d12
+    Bc = _basis3(zc[0], zc[1], zc[2])
+    Bo = _basis3(zo[0], zo[1], zo[2])
+    mo = 0.5 * (b[i0] + b[j0])
+    u = (b - mo) @ Bo
+    M = np.zeros((2 * n, 5))
+    LC = np.empty(2 * n)
+    LA = np.empty(2 * n)
+    LB = np.empty(2 * n)
+    for i in range(n):
+        mx, my = v[i, 0] / v[i, 2], v[i, 1] / v[i, 2]
+        a = u[i, 0] * Bc[:, 0] + u[i, 1] * Bc[:, 1]
+        bb = -u[i, 1] * Bc[:, 0] + u[i, 0] * Bc[:, 1]
+        cc = u[i, 2] * Bc[:, 2]
+        LA[2 * i], LA[2 * i + 1] = a[0] - mx * a[2], a[1] - my * a[2]
+        LB[2 * i], LB[2 * i + 1] = bb[0] - mx * bb[2], bb[1] - my * bb[2]
+        LC[2 * i], LC[2 * i + 1] = cc[0] - mx * cc[2], cc[1] - my * cc[2]
+        M[2 * i, 2], M[2 * i + 1, 3] = 1.0, 1.0
+        M[2 * i, 4], M[2 * i + 1, 4] = -mx, -my
+    M[:, 0] = LA
+    M[:, 1] = LB
+    eps = 2.220446049250313e-16
+    sol = np.linalg.lstsq(M, -LC, rcond=eps * 2 * n)[0]
+    th = math.atan2(sol[1], sol[0])
+    c, s = math.cos(th), math.sin(th)
+    T = M[:, 2:].copy()
+    tc = np.linalg.lstsq(T, -LC - c * LA - s * LB, rcond=eps * 2 * n)[0]
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    Rc = Bc @ Rz @ Bo.T
+    R = Rc.T.copy()
+    R_out[:, :] = R
+    t_out[:] = mo - R @ tc
+
+
+@njit(cache=True)
+def rpnp_polynomial(b, p, h):
+    """RPnP's rays, axis pair and polynomial (lps.pose.rpnp._closed_candidates): ``(v, i0, j0, c12, d12, c,
+    npoly)`` with ``c`` the quartic (one triplet) or the degree-7 F' (low order first); npoly = -1 when no
+    triplet gives a polynomial (degenerate geometry)."""
+    n = b.shape[0]
+    v = np.empty((n, 3))
+    for i in range(n):
+        v[i, 0], v[i, 1], v[i, 2] = -p[i, 0], -p[i, 1], h
+        nv = math.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2 + v[i, 2] ** 2)
+        v[i] /= nv
+    best = np.inf
+    i0 = j0 = 0
+    for i in range(n):
+        for j in range(n):
+            if i != j:
+                dd = v[i, 0] * v[j, 0] + v[i, 1] * v[j, 1] + v[i, 2] * v[j, 2]
+                if dd < best:
+                    best, i0, j0 = dd, i, j
+    c12 = best
+    db = b[j0] - b[i0]
+    d12 = math.sqrt(db[0] ** 2 + db[1] ** 2 + db[2] ** 2)
+    dF = np.zeros(8)
+    single = np.zeros(5)
+    npoly = 0
+    for k in range(n):
+        if k == i0 or k == j0:
+            continue
+        c1k = v[i0, 0] * v[k, 0] + v[i0, 1] * v[k, 1] + v[i0, 2] * v[k, 2]
+        c2k = v[j0, 0] * v[k, 0] + v[j0, 1] * v[k, 1] + v[j0, 2] * v[k, 2]
+        D1 = np.sum((b[k] - b[i0]) ** 2) / d12 ** 2
+        D2 = np.sum((b[k] - b[j0]) ** 2) / d12 ** 2
+        g = np.array([1.0, -2.0 * c12, 1.0])
+        q1 = np.array([1.0 - D1 * g[0], -(D1 * g[1]), -(D1 * g[2])])
+        q2 = np.array([-(D2 * g[0]), -(D2 * g[1]), 1.0 - D2 * g[2]])
+        p1 = np.array([-2.0 * c1k])
+        p2 = np.array([0.0, -2.0 * c2k])
+        dq = q1 - q2
+        dp = np.array([p1[0] - p2[0], -p2[1]])
+        a1 = _polymul(p2, q1)
+        a2 = _polymul(p1, q2)
+        cross = a1.copy()
+        cross[:3] -= a2
+        f = _polymul(dq, dq) - _polymul(dp, cross)
+        nf = math.sqrt(np.sum(f * f))
+        if nf > 0:
+            f = f / nf
+            npoly += 1
+            single[:] = f
+            df = np.empty(4)
+            for i in range(1, 5):
+                df[i - 1] = i * f[i]
+            dF += 2.0 * _polymul(f, df)[:8]
+    if npoly == 0:
+        return v, i0, j0, c12, d12, dF, -1
+    return v, i0, j0, c12, d12, (single if npoly == 1 else dF), npoly
+
+
+@njit(cache=True)
+def rpnp_poses(roots, v, i0, j0, c12, d12, b):
+    """The poses t (K, 3), R (K, 3, 3) of the positive roots (rpnp._pose_for_root)."""
+    K = 0
+    for x in roots:
+        if x > 0:
+            K += 1
+    ts = np.empty((K, 3))
+    Rs = np.empty((K, 3, 3))
+    k = 0
+    for x in roots:
+        if x > 0:
+            _rpnp_pose(x, i0, j0, v, b, d12, c12, ts[k], Rs[k])
+            k += 1
+    return ts, Rs
+
+
+@njit(cache=True)
+def rpnp_closed(b, p, h):
+    """RPnP's closed-form poses with the roots found here (companion matrix, complex LAPACK): t (K, 3),
+    R (K, 3, 3), K (-1: degenerate). :mod:`lps.pose.rpnp` finds the roots with numpy instead (the degree-7
+    F' of a symmetric layout has a cluster of roots near x = 1 that moves with the eigenvalue routine)."""
+    v, i0, j0, c12, d12, c, npoly = rpnp_polynomial(b, p, h)
+    if npoly < 0:
+        return np.zeros((0, 3)), np.zeros((0, 3, 3)), -1
+    ts, Rs = rpnp_poses(_real_roots(c), v, i0, j0, c12, d12, b)
+    return ts, Rs, ts.shape[0]
+
+
+@njit(cache=True)
+def polish_roots(x, c):
+    """Three Newton steps on the roots ``x`` of ``c`` (low order first): rpnp._real_roots' polish, the same
+    arithmetic (Horner as ``polyval``, the derivative as ``polyder``)."""
+    n = c.shape[0]
+    dc = np.empty(n - 1)
+    for i in range(1, n):
+        dc[i - 1] = i * c[i]
+    x = x.copy()
+    for _ in range(3):
+        for k in range(x.shape[0]):
+            dv = _polyval(dc, x[k])
+            if abs(dv) > 1e-300:
+                x[k] = x[k] - _polyval(c, x[k]) / dv
+    return x

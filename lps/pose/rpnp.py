@@ -117,7 +117,47 @@ def _pose_for_root(x, i0, j0, v, b, d12, c12):
 
 
 def _closed_candidates(b, p, h_ap_mm) -> list[PoseCandidate]:
-    """The RPnP candidates before the polish (see :func:`solve_rpnp`)."""
+    """The RPnP candidates before the polish (see :func:`solve_rpnp`): the polynomial and the pose per root
+    compiled (:func:`lps.pose._kernels.rpnp_polynomial`, ``rpnp_poses``), the roots by numpy's eigenvalues
+    and the same Newton polish, unless the backend is "numpy" (:func:`_closed_candidates_numpy`, the
+    reference). The coefficients agree to rounding; a symmetric layout's F' has a cluster of roots near
+    x = 1 that rounding moves (closed-form poses up to ~2e-5 apart), the polish reaches the same poses
+    (best to ~1e-8 m, tests/test_pose_kernels.py)."""
+    from lps.pose import fast
+
+    if fast.BACKEND == "numpy":
+        return _closed_candidates_numpy(b, p, h_ap_mm)
+    n = len(b)
+    if n < 3:
+        raise LpsError("rpnp: needs at least 3 points")
+    kern = fast._compiled()
+    b = np.ascontiguousarray(b, dtype=float)
+    p = np.ascontiguousarray(p, dtype=float)
+    v, i0, j0, c12, d12, c, npoly = kern.rpnp_polynomial(b, p, float(h_ap_mm))
+    if npoly < 0:
+        raise LpsError("rpnp: degenerate geometry (no P3P polynomial)")
+    # the roots with numpy's eigenvalue routine, as the reference (a symmetric layout's F' has a cluster of
+    # roots near x = 1 whose members move by ~1e-4 between LAPACK's real and complex routines)
+    c = np.trim_zeros(c, "b")
+    if len(c) < 2:
+        roots = np.zeros(0)
+    else:
+        r = P.polyroots(c)
+        roots = kern.polish_roots(np.ascontiguousarray(r.real[np.abs(r.imag) <= 1e-6 * (1.0 + np.abs(r.real))]), c)
+    ts, Rs = kern.rpnp_poses(roots, v, i0, j0, c12, d12, b)
+    cands = []
+    for t, R in zip(ts, Rs):
+        if np.all(np.isfinite(t)) and np.all(np.isfinite(R)):
+            c = candidate(b, p, t, R, h_ap_mm, "rpnp")
+            if np.isfinite(c.residual_rms_mm):
+                cands.append(c)
+    if not cands:
+        raise LpsError("rpnp: no candidate pose has every beacon in front of the receiver")
+    return cands
+
+
+def _closed_candidates_numpy(b, p, h_ap_mm) -> list[PoseCandidate]:
+    """The numpy reference of :func:`_closed_candidates`."""
     n = len(b)
     if n < 3:
         raise LpsError("rpnp: needs at least 3 points")
