@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
+
 import numpy as np
 
 from lps.conventions import euler_from_rotation, project
@@ -110,9 +112,10 @@ def reprojection_rms_mm(beacons_m, image_points_mm, position_m, R, h_ap_mm) -> f
 
 
 def rotation_distance_rad(R1, R2) -> float:
-    """Geodesic angle between two rotations (rad)."""
-    c = (np.trace(np.asarray(R1).T @ np.asarray(R2)) - 1.0) / 2.0
-    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+    """Geodesic angle between two rotations (rad): ``trace(R1.T R2) = sum(R1 * R2)`` (elementwise, without
+    the matrix product; the same angle to rounding)."""
+    c = (float(np.vdot(_f64(R1), _f64(R2))) - 1.0) / 2.0
+    return math.acos(min(1.0, max(-1.0, c))) if c == c else math.nan   # NaN in, NaN out (as np.arccos)
 
 
 def candidate(beacons_m, image_points_mm, position_m, R, h_ap_mm, method="") -> PoseCandidate:
@@ -131,8 +134,8 @@ def invalid(reason: str, n: int = 0, method: str = "") -> PoseResult:
 
 
 def same_pose(a: PoseCandidate, b: PoseCandidate, tol_m: float = 1e-6, tol_rad: float = 1e-6) -> bool:
-    return (np.linalg.norm(a.position_m - b.position_m) <= tol_m
-            and rotation_distance_rad(a.R, b.R) <= tol_rad)
+    d = a.position_m - b.position_m
+    return math.sqrt(float(d @ d)) <= tol_m and rotation_distance_rad(a.R, b.R) <= tol_rad
 
 
 def prior_pose(prior):
