@@ -322,8 +322,10 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
     ``method``: "ml" (with ``constraints`` as in :func:`solve`, e.g. ``{"level": True}`` for ``ml-level``);
     any other method is solved frame by frame. Starts: AoA for a level receiver, else IPPE's two solutions
     (coplanar beacons) or EPnP and SQPnP, plus the frame's prior; every start of every frame is refined by
-    one call of :func:`lps.pose.fast.lm_refine`. Frames the batch cannot take (fewer than 4 points,
-    degenerate geometry, a start that fails) go through :func:`solve`. The answers are :func:`solve`'s
+    one call of :func:`lps.pose.fast.lm_refine` (a start the 40-iteration budget leaves unconverged is carried
+    on, as in :func:`lps.pose.ml.refine_fast`). The screening (degeneracy, noise validity, the refusal limit),
+    the AoA starts and the "laplace" covariance are vectorised over the frames. Frames the batch cannot take
+    (fewer than 4 points, invalid noise, degenerate geometry, a start that fails) go through :func:`solve`. The answers are :func:`solve`'s
     (same minimum to ~1e-9 m, tests/test_pose_fast.py). ``covariance``: "honest" (as :func:`solve`) or
     "laplace" (the CRB at the estimate only, for timing or when the caller does its own analysis).
     """

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -115,7 +114,7 @@ def rotation_distance_rad(R1, R2) -> float:
     """Geodesic angle between two rotations (rad): ``trace(R1.T R2) = sum(R1 * R2)`` (elementwise, without
     the matrix product; the same angle to rounding)."""
     c = (float(np.vdot(_f64(R1), _f64(R2))) - 1.0) / 2.0
-    return math.acos(min(1.0, max(-1.0, c))) if c == c else math.nan   # NaN in, NaN out (as np.arccos)
+    return math.nan if math.isnan(c) else math.acos(min(1.0, max(-1.0, c)))   # NaN in, NaN out (np.arccos)
 
 
 def candidate(beacons_m, image_points_mm, position_m, R, h_ap_mm, method="") -> PoseCandidate:
