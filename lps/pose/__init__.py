@@ -263,13 +263,14 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
     why = cached("degeneracy", _degeneracy, b, p, f, idx)   # once per frame, not per method and pass
     if why:
         return no_fix(why, used, method)
-    planar = _planarity(b) <= IPPE_PLANARITY_TOL
+    planarity = cached("planarity", _planarity, b)
+    planar = planarity <= IPPE_PLANARITY_TOL
     need = MIN_POINTS.get(method, 3)
     if n < need:
         return no_fix(f"{method} needs at least {need} points in OpenCV ({n} detected); "
                       "use rpnp, sqpnp, aoa or ml", used, method)
     if method == "ippe" and not planar:
-        return no_fix(f"ippe needs coplanar beacons (planarity {_planarity(b):.2g} > {IPPE_PLANARITY_TOL:g}); "
+        return no_fix(f"ippe needs coplanar beacons (planarity {planarity:.2g} > {IPPE_PLANARITY_TOL:g}); "
                       "use epnp, rpnp, sqpnp or ml", used, method)
     try:
         cands, note = _closed_form(method, b, p, f, n, planar, sigma_used, prior, constraints)
@@ -292,7 +293,7 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
     limit = FIT_FAIL_RATIO * spread
     if sigma_used is not None:  # noisy image points reproject with about their own noise: allow for it
         info = information_matrices(sigma_used, n)
-        sigma_rms = float(np.sqrt(np.mean([np.trace(np.linalg.inv(w)) / 2 for w in info])))
+        sigma_rms = float(np.sqrt(np.mean(np.trace(np.linalg.inv(info), axis1=1, axis2=2) / 2)))
         limit = max(limit, FIT_FAIL_SIGMAS * sigma_rms)
     if best.residual_rms_mm > limit:
         hint = " (AoA assumes a level receiver)" if method == "aoa" else ""
