@@ -111,9 +111,9 @@ def reprojection_rms_mm(beacons_m, image_points_mm, position_m, R, h_ap_mm) -> f
 
 
 def rotation_distance_rad(R1, R2) -> float:
-    """Geodesic angle between two rotations (rad): ``trace(R1.T R2) = sum(R1 * R2)`` (elementwise, without
-    the matrix product; the same angle to rounding)."""
-    c = (float(np.vdot(_f64(R1), _f64(R2))) - 1.0) / 2.0
+    """Geodesic angle between two rotations (rad): ``arccos((trace(R1.T R2) - 1) / 2)`` (the clip and arccos
+    on a Python float: the same number as numpy's, without the array calls)."""
+    c = float((np.trace(np.asarray(R1).T @ np.asarray(R2)) - 1.0) / 2.0)
     return math.nan if math.isnan(c) else math.acos(min(1.0, max(-1.0, c)))   # NaN in, NaN out (np.arccos)
 
 
