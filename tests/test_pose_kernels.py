@@ -135,7 +135,7 @@ def test_warm_up_compiles_every_kernel():
     from lps.pose import _kernels
 
     for k in (_kernels.lm_batch, _kernels.cost_batch, _kernels.information_batch, _kernels.exp_so3_batch,
-              _kernels.reprojection_rms, _kernels.rpnp_closed):
+              _kernels.reprojection_rms, _kernels.rpnp_polynomial, _kernels.rpnp_poses, _kernels.polish_roots):
         assert k.signatures, k
 
 

@@ -326,7 +326,8 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
     one call of :func:`lps.pose.fast.lm_refine` (a start the 40-iteration budget leaves unconverged is carried
     on, as in :func:`lps.pose.ml.refine_fast`). The screening (degeneracy, noise validity, the refusal limit),
     the AoA starts and the "laplace" covariance are vectorised over the frames. Frames the batch cannot take
-    (fewer than 4 points, invalid noise, degenerate geometry, a start that fails) go through :func:`solve`. The answers are :func:`solve`'s
+    (fewer than 4 points, invalid noise, degenerate geometry, a start that fails) go through :func:`solve`.
+    The answers are :func:`solve`'s
     (same minimum to ~1e-9 m, tests/test_pose_fast.py). ``covariance``: "honest" (as :func:`solve`) or
     "laplace" (the CRB at the estimate only, for timing or when the caller does its own analysis).
     """
@@ -394,7 +395,8 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
                 if planar:
                     starts = [(c.position_m, c.R) for c in solve_ippe(bu, pu, h_ap_mm)[:2]]
                 else:
-                    starts = [(c.position_m, c.R) for c in solve_epnp(bu, pu, h_ap_mm)[:1] + solve_sqpnp(bu, pu, h_ap_mm)[:1]]
+                    starts = [(c.position_m, c.R)
+                              for c in solve_epnp(bu, pu, h_ap_mm)[:1] + solve_sqpnp(bu, pu, h_ap_mm)[:1]]
             except LpsError:
                 continue
         pp = prior_pose(priors[f])
@@ -500,6 +502,7 @@ def warm_up(background: bool = False, on_done=None) -> float | None:
     _kernels.information_batch(b, W, t, R, 2.6, A)
     _kernels.exp_so3_batch(t)
     _kernels.reprojection_rms(b[0], p[0], t[0], R[0], 2.6)
-    _kernels.rpnp_closed(b[0], np.array([[0.1, 0.1], [-0.1, 0.1], [-0.1, -0.1], [0.1, -0.12]]), 2.6)
-    _kernels.polish_roots(np.array([1.0]), np.array([-1.0, 0.0, 1.0]))
+    v, i0, j0, c12, d12, c, _ = _kernels.rpnp_polynomial(b[0], np.array([[0.1, 0.1], [-0.1, 0.1], [-0.1, -0.1],
+                                                                         [0.1, -0.12]]), 2.6)
+    _kernels.rpnp_poses(_kernels.polish_roots(np.array([1.0]), c), v, i0, j0, c12, d12, b[0])
     return time.perf_counter() - t0

@@ -473,40 +473,6 @@ def _polymul(a, b):
 
 
 @njit(cache=True)
-def _real_roots(c0):
-    """Real roots of a polynomial (low order first): eigenvalues of the companion matrix (as ``polyroots``),
-    the nearly real ones kept and Newton-polished three times (rpnp._real_roots)."""
-    n = c0.shape[0]
-    while n > 0 and c0[n - 1] == 0.0:
-        n -= 1
-    if n < 2:
-        return np.zeros(0)
-    c = c0[:n].copy()
-    if n == 2:
-        x = np.array([-c[0] / c[1]])
-    else:
-        d = n - 1
-        m = np.zeros((d, d), np.complex128)
-        for i in range(1, d):
-            m[i, i - 1] = 1.0
-        for i in range(d):
-            m[i, d - 1] -= c[i] / c[d]
-        m = m[::-1, ::-1].copy()     # rotated, as numpy's polyroots
-        r = np.linalg.eigvals(m)
-        keep = np.abs(r.imag) <= 1e-6 * (1.0 + np.abs(r.real))
-        x = np.sort(r.real[keep])
-    dc = np.empty(n - 1)
-    for i in range(1, n):
-        dc[i - 1] = i * c[i]
-    for _ in range(3):
-        for k in range(x.shape[0]):
-            dv = _polyval(dc, x[k])
-            if abs(dv) > 1e-300:
-                x[k] = x[k] - _polyval(c, x[k]) / dv
-    return x
-
-
-@njit(cache=True)
 def _basis3(z0, z1, z2):
     if abs(z0) < 0.9:
         x0, x1, x2 = 0.0, -z2, z1
@@ -634,18 +600,6 @@ def rpnp_poses(roots, v, i0, j0, c12, d12, b):
             _rpnp_pose(x, i0, j0, v, b, d12, c12, ts[k], Rs[k])
             k += 1
     return ts, Rs
-
-
-@njit(cache=True)
-def rpnp_closed(b, p, h):
-    """RPnP's closed-form poses with the roots found here (companion matrix, complex LAPACK): t (K, 3),
-    R (K, 3, 3), K (-1: degenerate). :mod:`lps.pose.rpnp` finds the roots with numpy instead (the degree-7
-    F' of a symmetric layout has a cluster of roots near x = 1 that moves with the eigenvalue routine)."""
-    v, i0, j0, c12, d12, c, npoly = rpnp_polynomial(b, p, h)
-    if npoly < 0:
-        return np.zeros((0, 3)), np.zeros((0, 3, 3)), -1
-    ts, Rs = rpnp_poses(_real_roots(c), v, i0, j0, c12, d12, b)
-    return ts, Rs, ts.shape[0]
 
 
 @njit(cache=True)
