@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -85,17 +86,23 @@ class PoseResult:
         return None if self.rotation_rad is None else np.degrees(self.rotation_rad)
 
 
+def _f64(x) -> np.ndarray:
+    """``x`` as a C-contiguous float64 array, without a copy (or a call) when it already is one."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous:
+        return x
+    return np.ascontiguousarray(x, dtype=float)
+
+
 def reprojection_rms_mm(beacons_m, image_points_mm, position_m, R, h_ap_mm) -> float:
     """RMS over points of the Euclidean reprojection error (mm); inf if a beacon is behind the receiver."""
     from lps.pose import fast
 
-    b = np.asarray(beacons_m, dtype=float)
+    b = _f64(beacons_m)
     if fast.BACKEND != "numpy" and b.ndim == 2 and b.shape[1] == 3 and len(b):   # compiled (lps.pose._kernels)
         from lps.pose._kernels import reprojection_rms
 
-        return float(reprojection_rms(np.ascontiguousarray(b), np.ascontiguousarray(image_points_mm, dtype=float),
-                                      np.ascontiguousarray(position_m, dtype=float).reshape(3),
-                                      np.ascontiguousarray(R, dtype=float).reshape(3, 3), float(h_ap_mm)))
+        return float(reprojection_rms(b, _f64(image_points_mm), _f64(position_m).reshape(3),
+                                      _f64(R).reshape(3, 3), float(h_ap_mm)))
     p = project(beacons_m, position_m, R, h_ap_mm)
     if not np.all(np.isfinite(p)):
         return float("inf")
@@ -104,14 +111,15 @@ def reprojection_rms_mm(beacons_m, image_points_mm, position_m, R, h_ap_mm) -> f
 
 
 def rotation_distance_rad(R1, R2) -> float:
-    """Geodesic angle between two rotations (rad)."""
-    c = (np.trace(np.asarray(R1).T @ np.asarray(R2)) - 1.0) / 2.0
-    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+    """Geodesic angle between two rotations (rad): ``arccos((trace(R1.T R2) - 1) / 2)`` (the clip and arccos
+    on a Python float: the same number as numpy's, without the array calls)."""
+    c = float((np.trace(np.asarray(R1).T @ np.asarray(R2)) - 1.0) / 2.0)
+    return math.nan if math.isnan(c) else math.acos(min(1.0, max(-1.0, c)))   # NaN in, NaN out (np.arccos)
 
 
 def candidate(beacons_m, image_points_mm, position_m, R, h_ap_mm, method="") -> PoseCandidate:
-    t = np.asarray(position_m, dtype=float).reshape(3)
-    Rm = np.asarray(R, dtype=float).reshape(3, 3)
+    t = _f64(position_m).reshape(3)
+    Rm = _f64(R).reshape(3, 3)
     return PoseCandidate(t, Rm, reprojection_rms_mm(beacons_m, image_points_mm, t, Rm, h_ap_mm), method)
 
 
@@ -125,8 +133,8 @@ def invalid(reason: str, n: int = 0, method: str = "") -> PoseResult:
 
 
 def same_pose(a: PoseCandidate, b: PoseCandidate, tol_m: float = 1e-6, tol_rad: float = 1e-6) -> bool:
-    return (np.linalg.norm(a.position_m - b.position_m) <= tol_m
-            and rotation_distance_rad(a.R, b.R) <= tol_rad)
+    d = a.position_m - b.position_m
+    return math.sqrt(float(d @ d)) <= tol_m and rotation_distance_rad(a.R, b.R) <= tol_rad
 
 
 def prior_pose(prior):
