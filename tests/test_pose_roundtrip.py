@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from lps.conventions import project, rot_z, rotation_from_euler
+from lps.pose._result import ambiguity_limits
 from lps.pose import PoseResult, solve
 from lps.pose._result import rotation_distance_rad
 from lps.pose.pnp import solve_epnp
@@ -125,11 +126,37 @@ def test_ippe_two_fold_ambiguity_is_explicit():
         statuses.add(r.status)
         if r.status == "ambiguous":
             alt = r.alternatives[0]
-            assert alt.residual_rms_mm <= 1.5 * r.residual_rms_mm
+            # no noise given: the F test of the RMS ratio (2 residual degrees of freedom, lps.pose._result)
+            assert alt.residual_rms_mm <= ambiguity_limits(6, 4)[1] * r.residual_rms_mm
             # the prior picks the solution with the closest rotation
             r2 = solve(b, q, F, method="ippe", prior=(alt.position_m, alt.R))
             assert r2.status == "ok" and np.allclose(r2.position_m, alt.position_m)
     assert "ambiguous" in statuses
+
+
+def test_ambiguity_is_the_likelihood_ratio_test_with_known_noise():
+    """With the image noise given, the planar twin is "ambiguous" exactly when its Mahalanobis cost is within
+    chi2_6(0.95) = 12.59 of the best (Wilks), whatever the RMS ratio; a twin beyond it leaves the fix "ok"."""
+    from lps.pose.crb import information_matrices
+    from lps.pose.fast import batch_cost
+
+    b = np.array([[0.5, 0.5, 2.5], [-0.5, 0.5, 2.5], [-0.5, -0.5, 2.5], [0.5, -0.5, 2.5]])
+    t, R = np.array([0.1, 0.35, 0.0]), rot_z(0.3)
+    p = project(b, t, R, F)
+    rng = np.random.default_rng(3)
+    seen = set()
+    for sig in (2e-3, 5e-3, 2e-2):
+        W = information_matrices(sig, 4)
+        for _ in range(15):
+            q = p + rng.normal(0, sig, p.shape)
+            r = solve(b, q, F, method="ippe", sigma_mm=sig)
+            if r.status not in ("ok", "ambiguous") or not r.alternatives:
+                continue
+            c = [float(batch_cost(b[None], q[None], W[None], np.asarray(x.position_m)[None], np.asarray(x.R)[None], F)[0])
+                 for x in [r] + list(r.alternatives)]
+            assert (r.status == "ambiguous") == (min(c[1:]) - c[0] <= ambiguity_limits(6, 4)[0] + 1e-9), (r.status, c)
+            seen.add(r.status)
+    assert seen == {"ok", "ambiguous"}
 
 
 def test_missing_and_degenerate_inputs():

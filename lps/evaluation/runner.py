@@ -3,8 +3,9 @@
 One trial = one frame of :class:`lps.acquisition.sim_source.SimulatedReceiver` at a static pose, turned
 into a ``lps.v1.RawFrame`` (``RawFrameData.to_proto``) and passed through the same stages as the services
 (:class:`lps.pipeline.CorrelationStage` → :class:`~lps.pipeline.ImagePointStage` →
-:class:`~lps.pipeline.PoseStage`). Trials are independent: the pose stage's priors are cleared before
-each trial (a prior is tracking, not Monte Carlo).
+:class:`~lps.pipeline.PoseStage`). Trials are independent: the pose stage's priors and trackers are cleared
+before each trial (a prior is tracking, not Monte Carlo), so a tracking method (``track``, ``track-level``)
+answers each trial from that frame alone: its initialisation, the ``ml`` fix of the frame.
 
 Reproducibility. The noise of trial k at (variant v, point p, rotation r) is frame k of a receiver whose
 seed is ``SeedSequence([seed, v, p, r])``; the beacon error of ``[estimator] beacon_sigma_m`` comes from
@@ -206,6 +207,7 @@ def _run_task(task):
                                                 scn.beacon_sigma_m * rng.standard_normal(3)))
         else:
             pose_stage.priors.clear()
+        pose_stage.trackers.clear()      # no track carried from one trial into the next (module doc)
         fixes = pose_stage.process(ip_msg)
         truth[j, :3], truth[j, 3:] = tr.position_m, tr.rotation_rad
         fix_bytes = []

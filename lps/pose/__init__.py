@@ -13,9 +13,11 @@ Covariance: with ``sigma_mm`` every method reports one that is honest about the 
 (:mod:`lps.pose.uncertainty`), not only its curvature at the estimate. :func:`solve_batch` solves a stack
 of frames at once (:mod:`lps.pose.fast`).
 
-Answers (:class:`PoseResult`): ``ok``; ``ambiguous`` (several distinct poses fit within
-``AMBIGUITY_RATIO`` = 1.5x of the best reprojection and there is no prior: the best is given, the rest
-in ``alternatives``; IPPE's planar two-fold ambiguity); ``no_fix``
+Answers (:class:`PoseResult`): ``ok``; ``ambiguous`` (several distinct poses fit alike and there is no
+prior: the best is given, the rest in ``alternatives``; IPPE's planar two-fold ambiguity). "Alike" is the
+likelihood-ratio test of :func:`lps.pose._result.choose`: with the image noise known, a second pose whose
+Mahalanobis cost is within ``chi2_d(0.95)`` of the best (d = :func:`pose_dof`); without it, the F test of
+the reprojection RMS ratio (``ambiguity_limits``); ``no_fix``
 (too few points, degenerate geometry, a method that cannot handle the points, or a "solution" that
 reprojects worse than ``FIT_FAIL_RATIO`` = 10 % of the image-point spread: the reason says which);
 no redundancy (:func:`pose_dof`: 2N equations for as many unknowns, i.e. 3 beacons for a 6-DoF pose)
@@ -65,6 +67,20 @@ FIT_FAIL_SIGMAS = 5.0
 def _planarity(b: np.ndarray) -> float:
     s = np.linalg.svd(b - b.mean(axis=0), compute_uv=False)
     return float(s[2] / s[0]) if s[0] > 0 else 0.0
+
+
+def _costs(cands, b, p, h_ap_mm, sigma) -> list | None:
+    """Mahalanobis reprojection costs of candidate poses (None without the image noise): what
+    :func:`lps.pose._result.choose` tests ties with."""
+    if sigma is None or not cands:
+        return None
+    from lps.pose.fast import batch_cost
+
+    W = information_matrices(sigma, len(b))
+    k = len(cands)
+    return list(batch_cost(np.broadcast_to(b, (k,) + b.shape), np.broadcast_to(p, (k,) + p.shape),
+                           np.broadcast_to(W, (k,) + W.shape), np.array([c.position_m for c in cands]),
+                           np.array([c.R for c in cands]), float(h_ap_mm)))
 
 
 def pose_dof(method: str, constraints=None) -> int:
@@ -247,7 +263,8 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
         cands, note = _closed_form(method, b, p, f, n, planar, sigma_used, prior, constraints)
     except LpsError as exc:
         return no_fix(str(exc), used, method)
-    best, others, status, reason = choose(cands, prior)
+    best, others, status, reason = choose(cands, prior, costs=_costs(cands, b, p, f, sigma_used),
+                                          dof=pose_dof(method, constraints), n_points=n)
     if best is None:
         return no_fix(reason, used, method)
     exact = 2 * n <= pose_dof(method, constraints)   # no redundancy: every root fits the points exactly
@@ -362,7 +379,8 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
             used = ~np.isnan(P[f, :, 0])
             bu, pu, su = b[used], P[f, used], sig[f][used]
             cands = [candidate(bu, pu, ts[i], Rs[i], h_ap_mm, "ml") for i in k]
-            best, others, status, reason = choose(cands, priors[f])
+            best, others, status, reason = choose(cands, priors[f], costs=_costs(cands, bu, pu, h_ap_mm, su),
+                                                  dof=pose_dof("ml", constraints), n_points=len(bu))
             if best is None:
                 continue
             info = information_matrices(su, len(bu))

@@ -9,8 +9,10 @@ import numpy as np
 from lps.conventions import euler_from_rotation, project
 
 __all__ = [
+    "AMBIGUITY_LEVEL",
     "AMBIGUITY_RATIO",
     "STATUSES",
+    "ambiguity_limits",
     "PoseCandidate",
     "PoseResult",
     "candidate",
@@ -21,8 +23,15 @@ __all__ = [
 ]
 
 STATUSES = ("ok", "no_fix", "ambiguous", "invalid")
-# a second solution whose reprojection RMS is within this factor of the best one is as plausible
-AMBIGUITY_RATIO = 1.5
+# Two distinct poses are tied (status "ambiguous") when the likelihood cannot tell them apart: the second
+# lies inside the best one's likelihood-ratio confidence region of level AMBIGUITY_LEVEL (Wilks: under "the
+# second is the truth", c_2 - c_min ~ chi2_d, d the pose's unknowns), i.e. c_2 - c_best <= chi2_d(0.95) for
+# the Mahalanobis costs c = sum_i e_i' W_i e_i -- the level lps.pose.uncertainty encloses other minima at.
+# Without the noise (no sigma) the residual variance is estimated from the best fit's 2N - d degrees of
+# freedom and the test is the F test of nested least squares: c_2 / c_best <= 1 + d/(2N - d) F_{d, 2N-d}(0.95),
+# the RMS ratio limit ambiguity_limits() returns. AMBIGUITY_RATIO is that limit's value for the thesis'
+# case (N = 4 beacons, d = 6) only, kept for its name: choose() derives its limit per call.
+AMBIGUITY_LEVEL = 0.95
 # floor (mm) under which two reprojection residuals are both "exact" (noise-free data)
 RESIDUAL_FLOOR_MM = 1e-9
 
@@ -136,14 +145,46 @@ def prior_pose(prior):
     return t, R
 
 
-def choose(cands: list[PoseCandidate], prior=None, ambiguous_if_tied: bool = True):
-    """Pick among candidates: best reprojection; ties (within AMBIGUITY_RATIO) go to the prior's rotation.
+def ambiguity_limits(dof: int, n_points: int) -> tuple[float, float]:
+    """``(delta_cost, rms_ratio)``: the tie limits of :func:`choose` for a ``dof``-unknown pose from
+    ``n_points`` image points (module constants): the chi-square quantile of the Mahalanobis cost difference,
+    and the F-test limit of the reprojection RMS ratio when the noise is unknown (inf without redundancy,
+    ``2 n_points <= dof``: every root reprojects exactly, none can be excluded).
 
-    Returns ``(best, others, status, reason)``; ``status`` is "ambiguous" when a distinct candidate ties
-    with the best and there is no prior to break the tie.
+    >>> [round(v, 2) for v in ambiguity_limits(6, 4)]
+    [12.59, 7.69]
+    >>> [round(v, 2) for v in ambiguity_limits(4, 4)]
+    [9.49, 2.76]
     """
+    from scipy.stats import chi2, f as fdist
+
+    d, m = int(dof), 2 * int(n_points)
+    dc = float(chi2.ppf(AMBIGUITY_LEVEL, d))
+    if m <= d:
+        return dc, float("inf")
+    return dc, float(np.sqrt(1.0 + d / (m - d) * fdist.ppf(AMBIGUITY_LEVEL, d, m - d)))
+
+
+# the F-test limit for the thesis' case, 4 beacons and a 6-DoF pose (7.69): the default of choose()
+AMBIGUITY_RATIO = ambiguity_limits(6, 4)[1]
+
+
+def choose(cands: list[PoseCandidate], prior=None, ambiguous_if_tied: bool = True, costs=None,
+           dof: int = 6, n_points: int | None = None):
+    """Pick among candidates: best fit; ties (the likelihood cannot tell them apart) go to the prior's rotation.
+
+    ``costs`` (one per candidate): their Mahalanobis reprojection costs ``sum_i e_i' W_i e_i`` (known image
+    noise); a candidate is tied with the best when its cost exceeds the best's by at most the chi-square
+    ``AMBIGUITY_LEVEL`` quantile with ``dof`` degrees of freedom (:func:`ambiguity_limits`). Without costs
+    the reprojection RMS ratio is tested against the F-test limit for ``n_points`` points (default: tied
+    within the thesis' ``AMBIGUITY_RATIO``). Returns ``(best, others, status, reason)``; ``status`` is
+    "ambiguous" when a distinct candidate ties with the best and there is no prior to break the tie.
+    """
+    if costs is not None:
+        cmap = {id(c): float(k) for c, k in zip(cands, costs)}
+        cands = [c for c in cands if np.isfinite(cmap[id(c)])]
     cands = [c for c in cands if np.isfinite(c.residual_rms_mm)]
-    cands.sort(key=lambda c: c.residual_rms_mm)
+    cands.sort(key=(lambda c: cmap[id(c)]) if costs is not None else (lambda c: c.residual_rms_mm))
     uniq: list[PoseCandidate] = []
     for c in cands:
         if not any(same_pose(c, u, 1e-6 * max(1.0, np.linalg.norm(u.position_m)), 1e-6) for u in uniq):
@@ -151,8 +192,14 @@ def choose(cands: list[PoseCandidate], prior=None, ambiguous_if_tied: bool = Tru
     if not uniq:
         return None, [], "no_fix", "no candidate pose with every beacon in front of the receiver"
     best = uniq[0]
-    limit = AMBIGUITY_RATIO * max(best.residual_rms_mm, RESIDUAL_FLOOR_MM)
-    tied = [c for c in uniq if c.residual_rms_mm <= limit]
+    dc, ratio = ambiguity_limits(dof, n_points) if n_points is not None else (None, AMBIGUITY_RATIO)
+    if costs is not None:
+        tied = [c for c in uniq if cmap[id(c)] - cmap[id(best)] <= dc]
+        crit = f"Mahalanobis cost within chi2_{int(dof)}({AMBIGUITY_LEVEL:g}) = {dc:.3g} of the best"
+    else:
+        limit = ratio * max(best.residual_rms_mm, RESIDUAL_FLOOR_MM)
+        tied = [c for c in uniq if c.residual_rms_mm <= limit]
+        crit = f"reprojection within {ratio:.3g}x of the best"
     pp = prior_pose(prior)
     status, reason = "ok", ""
     if len(tied) > 1:
@@ -161,7 +208,7 @@ def choose(cands: list[PoseCandidate], prior=None, ambiguous_if_tied: bool = Tru
             reason = f"{len(tied)} candidates fit equally well; chose the one closest to the prior"
         elif ambiguous_if_tied:
             status = "ambiguous"
-            reason = (f"{len(tied)} distinct poses reproject within {AMBIGUITY_RATIO}x of the best "
-                      f"({', '.join(f'{c.residual_rms_mm:.3g}' for c in tied)} mm); give a prior to choose")
+            reason = (f"{len(tied)} distinct poses fit alike ({crit}; RMS "
+                      f"{', '.join(f'{c.residual_rms_mm:.3g}' for c in tied)} mm); give a prior to choose")
     others = [c for c in uniq if c is not best]
     return best, others, status, reason
