@@ -55,11 +55,12 @@ def test_updates_with_two_beacons_and_reinitialises():
     p[2:] = np.nan
     r = trk.update(0.1, B, p, sigma)  # tightly coupled: two beacons still update
     assert r.status == "ok" and r.used.sum() == 2
-    # the receiver jumps: every point fails the gate; after 3 such updates the tracker re-initialises
+    # the receiver jumps by 0.67 m: every beacon agrees with the frame's own fix, so the process noise is
+    # scaled up to explain the move (maximum likelihood, lps.pose.tracking "Process noise") and the filter
+    # follows at once; it used to reject three good frames and then re-initialise
     t2 = t + [0.6, -0.3, 0.0]
-    for k in range(3):
-        r = trk.update(0.2 + 0.1 * k, B, project(B, t2, R, 2.6), sigma)
-    assert "re-initialised" in r.reason
+    r = trk.update(0.2, B, project(B, t2, R, 2.6), sigma)
+    assert r.status == "ok" and r.used.all() and trk.last_process_scale[0] > 1.0
     assert np.linalg.norm(r.position_m - t2) < 1e-3
 
 

@@ -152,9 +152,9 @@ def ambiguity_limits(dof: int, n_points: int) -> tuple[float, float]:
     ``2 n_points <= dof``: every root reprojects exactly, none can be excluded).
 
     >>> [round(v, 2) for v in ambiguity_limits(6, 4)]
-    [12.59, 7.69]
+    [12.59, 7.68]
     >>> [round(v, 2) for v in ambiguity_limits(4, 4)]
-    [9.49, 2.76]
+    [9.49, 2.72]
     """
     from scipy.stats import chi2, f as fdist
 
@@ -165,7 +165,7 @@ def ambiguity_limits(dof: int, n_points: int) -> tuple[float, float]:
     return dc, float(np.sqrt(1.0 + d / (m - d) * fdist.ppf(AMBIGUITY_LEVEL, d, m - d)))
 
 
-# the F-test limit for the thesis' case, 4 beacons and a 6-DoF pose (7.69): the default of choose()
+# the F-test limit for the thesis' case, 4 beacons and a 6-DoF pose (7.68): the default of choose()
 AMBIGUITY_RATIO = ambiguity_limits(6, 4)[1]
 
 

@@ -9,9 +9,22 @@ is its image point ``h_i(x) = project(b_i; t, R)`` (lps.conventions), with the J
 :func:`image_jacobian_rotvec`, so one or two beacons still correct the state (a loosely coupled filter
 would need a full fix). Fixes report (alpha, beta, gamma) and their covariance, converted at the output.
 
-Per-point gating: a beacon whose innovation ``nu_i`` has ``nu_i.T inv(S_i) nu_i`` above the chi-square(2)
-99 % quantile (9.21) is rejected for that update (a reflection or a wrong correlation peak) and counted in
-``PoseTracker.rejections``. The filter is initialised from a closed-form + ML fix (:func:`lps.pose.solve`,
+Process noise. The constant-velocity model's white accelerations (``accel_std_m_s2``,
+``ang_accel_std_rad_s2``: the nominal ``Q_t``, ``Q_r``) fit a slow robot; a multirotor at 2 frames/s dashes
+and tilts 25° between two frames (4.6 m/s², ~10 rad/s²), and with the nominal noise the filter rejected the
+good points, coasted and diverged (drone flight: 32 % of fixes inside the 95 % ellipsoid, 62 % beyond 5σ).
+Each step therefore scales them, ``Q = lambda_t Q_t + lambda_r Q_r``, by the maximum-likelihood values
+(``>= 1``) given this frame: its own ``ml`` fix (started at the prediction) differs from the prediction by
+``d ~ N(0, C_fix + F P F' + Q)`` on the pose block when the model holds (:meth:`PoseTracker._process_scale`;
+``last_process_scale``). Without a fix of the frame (fewer than 3 beacons) the nominal noise is kept.
+
+Update: the iterated EKF (Gauss-Newton on the MAP cost, Bell & Cathey 1993), started at the prediction and
+at the frame's fix, the lower MAP cost winning; the covariance in Joseph form at the solution. The one-step
+EKF update linearised at the prediction is wrong by decimetres in the tilt/position valley.
+
+Per-point gating: a beacon whose innovation ``nu_i`` (linearised about the better of the two starts, with the
+scaled process noise) has ``nu_i.T inv(S_i) nu_i`` above the chi-square(2) 99 % quantile (9.21) is rejected
+for that update (a reflection or a wrong correlation peak) and counted in ``PoseTracker.rejections``. The filter is initialised from a closed-form + ML fix (:func:`lps.pose.solve`,
 method ``ml``), and re-initialised (with the current pose as the prior) after ``max_rejected_updates``
 consecutive updates in which every beacon was rejected.
 
@@ -43,6 +56,7 @@ from lps.conventions import euler_from_rotation, project, rotation_from_euler, w
 from lps.errors import LpsError
 from lps.pose._result import PoseResult, no_fix, reprojection_rms_mm
 from lps.pose.crb import information_matrices
+from lps.pose.ml import _right_jacobian
 
 __all__ = ["GATE_CHI2_2DOF_99", "PoseTracker", "image_jacobian_rotvec"]
 
@@ -50,6 +64,8 @@ GATE_CHI2_2DOF_99 = float(chi2.ppf(0.99, 2))  # 9.21
 _POSE = [0, 1, 2, 6, 7, 8]  # state indices of (x, y, z, dtheta)
 _TILT = [6, 7, 9, 10]       # body-x, body-y parts of dtheta and of the rate (held at zero by a level tracker)
 _EPS = 1e-7                 # finite-difference step (rad) of the Euler <-> dtheta conversions
+MAX_PROCESS_SCALE = 1e6     # upper bound of the estimated process-noise scale (numerical guard only)
+IEKF_MAX_ITER = 10          # Gauss-Newton iterations of the iterated update (converges in 2-4)
 
 
 def _exp(w) -> np.ndarray:
@@ -140,6 +156,7 @@ class PoseTracker:
         self.R_ref = np.eye(3)        # the orientation dtheta is relative to (module docstring)
         self.t_s: float | None = None
         self.rejections = 0           # beacons rejected by the gate, in total
+        self.last_process_scale = (1.0, 1.0)   # (lambda_t, lambda_r) of the last step (module docstring)
         self.last_rejected: list[int] = []
         self._all_rejected_run = 0
         if not (np.isfinite(max_coast_s) and max_coast_s > 0):
@@ -237,7 +254,116 @@ class PoseTracker:
                           used=fix.used, residual_rms_mm=fix.residual_rms_mm, method="ekf",
                           alternatives=fix.alternatives)
 
-    def _honest(self, b, p, used, sigma_mm, t, R, cov):
+    def _state_delta(self, t, R) -> np.ndarray:
+        """The 12-state vector whose pose is ``(t, R)`` (dtheta relative to R_ref), other states as now."""
+        x = self.ekf.x.ravel().copy()
+        x[0:3] = t
+        x[6:9] = Rotation.from_matrix(self.R_ref.T @ np.asarray(R, float)).as_rotvec()
+        return x
+
+    def _process_scale(self, P0, Qs, t_pred, R_pred, fix) -> tuple[float, float]:
+        """The process-noise scales ``(lambda_t, lambda_r) >= 1`` of this step (module docstring, "Process noise").
+
+        The frame's own fix ``(t_f, R_f)`` with its honest covariance ``C_f`` differs from the prediction by
+        ``d = (t_f - t_pred, Log(R_pred' R_f))``, distributed as ``N(0, C_f + P0 + lambda_t Q_t + lambda_r Q_r)``
+        (pose blocks) when the motion model with the translational and rotational process noises ``Q_t``,
+        ``Q_r`` scaled so holds; the lambdas are the maximum-likelihood values of that two-parameter family
+        (bounded quasi-Newton on their logarithms), at least 1 (the nominal noise).
+        """
+        if fix is None:
+            return 1.0, 1.0
+        d = np.concatenate([np.asarray(fix.position_m, float) - t_pred,
+                            Rotation.from_matrix(R_pred.T @ np.asarray(fix.R, float)).as_rotvec()])
+        T = np.eye(6)
+        try:
+            T[3:, 3:] = _dtheta_of_euler(fix.rotation_rad)
+        except Exception:   # noqa: BLE001 - a gimbal-locked fix: no scale estimate from it
+            return 1.0, 1.0
+        Cf = T @ np.asarray(fix.covariance, float) @ T.T
+        A = Cf + P0[np.ix_(_POSE, _POSE)]
+        Bt, Br = (Q[np.ix_(_POSE, _POSE)] for Q in Qs)
+        keep = np.diag(A) + np.diag(Bt) + np.diag(Br) > 0     # a level tracker's fixed tilt rows are all zero
+        A, Bt, Br, d = A[np.ix_(keep, keep)], Bt[np.ix_(keep, keep)], Br[np.ix_(keep, keep)], d[keep]
+
+        def nll(log_lam):
+            S = A + np.exp(log_lam[0]) * Bt + np.exp(log_lam[1]) * Br
+            try:
+                L = np.linalg.cholesky(0.5 * (S + S.T))
+            except np.linalg.LinAlgError:
+                return np.inf
+            y = np.linalg.solve(L, d)
+            return float(2.0 * np.sum(np.log(np.diag(L))) + y @ y)
+
+        from scipy.optimize import minimize
+
+        n0 = nll(np.zeros(2))
+        if not np.isfinite(n0):
+            return 1.0, 1.0
+        hi = np.log(MAX_PROCESS_SCALE)
+        best = (n0, np.zeros(2))
+        for x0 in ([0.0, 0.0], [0.5 * hi, 0.5 * hi]):     # the likelihood may have a shelf at lambda = 1
+            r = minimize(nll, np.array(x0), method="L-BFGS-B", bounds=[(0.0, hi)] * 2)
+            if np.isfinite(r.fun) and r.fun < best[0]:
+                best = (float(r.fun), r.x)
+        return float(np.exp(best[1][0])), float(np.exp(best[1][1]))
+
+    def _iterated_update(self, bi, zi, Rm, starts) -> bool:
+        """Iterated EKF update (Gauss-Newton on the MAP cost, Bell & Cathey 1993) from each start; the
+        lowest MAP cost wins. Sets the state and the Joseph-form covariance at the solution; False when the
+        innovation covariance is singular."""
+        ekf = self.ekf
+        x_pred = ekf.x.ravel().copy()
+        P = ekf.P
+        n = len(bi)
+        Rz = np.zeros((2 * n, 2 * n))
+        for m in range(n):
+            Rz[2 * m:2 * m + 2, 2 * m:2 * m + 2] = Rm[m]
+        try:
+            Pi = np.linalg.pinv(0.5 * (P + P.T), hermitian=True)
+            Wz = np.linalg.inv(Rz)
+        except np.linalg.LinAlgError:
+            return False
+        best = None
+        for ts, Rs in starts:
+            x = self._state_delta(ts, Rs)
+            x[[3, 4, 5, 9, 10, 11]] = x_pred[[3, 4, 5, 9, 10, 11]]
+            for _ in range(IEKF_MAX_ITER):
+                t, R = x[0:3], self.R_ref @ _exp(x[6:9])
+                h = project(bi, t, R, self.h_ap_mm).reshape(-1)
+                if not np.all(np.isfinite(h)):
+                    break
+                H = np.zeros((2 * n, 12))
+                G = image_jacobian_rotvec(bi, t, R, self.h_ap_mm).reshape(-1, 6)
+                H[:, _POSE] = G
+                H[:, 6:9] = G[:, 3:] @ _right_jacobian(x[6:9])
+                S = H @ P @ H.T + Rz
+                try:
+                    K = np.linalg.solve(S, H @ P).T
+                except np.linalg.LinAlgError:
+                    return False
+                x_new = x_pred + K @ (zi.reshape(-1) - h - H @ (x_pred - x))
+                step = np.max(np.abs(x_new - x))
+                x = x_new
+                if step < 1e-10:
+                    break
+            t, R = x[0:3], self.R_ref @ _exp(x[6:9])
+            r = zi.reshape(-1) - project(bi, t, R, self.h_ap_mm).reshape(-1)
+            if not np.all(np.isfinite(r)):
+                continue
+            dx = x - x_pred
+            cost = float(r @ Wz @ r + dx @ Pi @ dx)
+            if best is None or cost < best[0]:
+                best = (cost, x, H, K)
+        if best is None:
+            return False
+        _, x, H, K = best
+        IKH = np.eye(12) - K @ H
+        ekf.x = x.reshape(12, 1)
+        ekf.P = IKH @ P @ IKH.T + K @ Rz @ K.T
+        self._fold()
+        return True
+
+    def _honest(self, b, p, used, sigma_mm, t, R, cov, fix=None):
         """The 6-DoF filter's covariance with this frame's non-Gaussian widening applied.
 
         The EKF linearises in the tilt/position valley (lps.pose.uncertainty) and was overconfident there
@@ -252,7 +378,8 @@ class PoseTracker:
 
         pp = np.where(used[:, None], p, np.nan)
         s = np.asarray(sigma_mm, float)
-        fix = solve(b, pp, self.h_ap_mm, method="ml", sigma_mm=s, prior=(t, R))
+        if fix is None:     # the frame's fix on the used beacons (the update's own when they are all used)
+            fix = solve(b, pp, self.h_ap_mm, method="ml", sigma_mm=s, prior=(t, R))
         if not fix.has_pose or fix.covariance is None:
             return cov
         try:
@@ -318,26 +445,61 @@ class PoseTracker:
                                                  "state kept"), used=np.zeros(n_all, dtype=bool), method="ekf")
         self._pending = []
         ekf = self.ekf
-        ekf.F, ekf.Q = self._F_Q(dt)
-        ekf.predict()
+        F, Q0 = self._F_Q(dt)
+        ekf.F, ekf.Q = F, np.zeros((12, 12))
+        ekf.predict()                       # P0 = F P F.T: the prediction without process noise
         self._fold()
         self.t_s = float(t_s)
+        P0 = ekf.P.copy()
 
         idx = np.flatnonzero(det)
         t_pred, R_pred = self._pose(ekf.x)
+        # the frame's own ML fix (started at the prediction): the second start of the update, and what the
+        # process-noise scale is estimated from (module docstring, "Process noise")
+        fix = None
+        if len(idx) >= 3:
+            from lps.pose import solve
+
+            pp = np.where(det[:, None], p, np.nan)
+            fix = solve(b, pp, self.h_ap_mm, method="ml", sigma_mm=sigma_mm, prior=(t_pred, R_pred),
+                        constraints={"level": True} if self.level else None)
+            if not fix.has_pose or fix.covariance is None:
+                fix = None
+        Qt, Qr = Q0.copy(), Q0.copy()       # the translational and the rotational parts of the process noise
+        Qt[6:, :] = Qt[:, 6:] = 0.0
+        Qr[:6, :] = Qr[:, :6] = 0.0
+        lam = self._process_scale(P0, (Qt, Qr), t_pred, R_pred, fix)
+        self.last_process_scale = lam
+        ekf.Q = lam[0] * Qt + lam[1] * Qr
+        ekf.P = P0 + ekf.Q
+
         z_pred = project(b[idx], t_pred, R_pred, self.h_ap_mm)
         accepted, rejected = [], []
         if len(idx):
-            G = image_jacobian_rotvec(b[idx], t_pred, R_pred, self.h_ap_mm)
+            # the gate at the best of the two starts (prediction, frame fix): a manoeuvre the linearisation at
+            # the prediction cannot follow is not an outlier when the frame's own fix explains it
+            starts = [(t_pred, R_pred)] + ([(fix.position_m, fix.R)] if fix is not None else [])
+            best_nis = None
+            for ts, Rs in starts:
+                zs = project(b[idx], ts, Rs, self.h_ap_mm)
+                G = image_jacobian_rotvec(b[idx], ts, Rs, self.h_ap_mm)
+                dx = self._state_delta(ts, Rs)
+                nis = np.full(len(idx), np.inf)
+                for k in range(len(idx)):
+                    if not np.all(np.isfinite(zs[k])):
+                        continue
+                    H = np.zeros((2, 12))
+                    H[:, _POSE] = G[k]
+                    S = H @ ekf.P @ H.T + Rm[k]
+                    nu = p[idx[k]] - (zs[k] + H @ (ekf.x.ravel() - dx))   # linearised about the start
+                    try:
+                        nis[k] = float(nu @ np.linalg.solve(S, nu))
+                    except np.linalg.LinAlgError:
+                        pass
+                if best_nis is None or np.sum(np.minimum(nis, 1e6)) < np.sum(np.minimum(best_nis, 1e6)):
+                    best_nis = nis
             for k, i in enumerate(idx):
-                if not np.all(np.isfinite(z_pred[k])):
-                    rejected.append(int(i))
-                    continue
-                H = np.zeros((2, 12))
-                H[:, _POSE] = G[k]
-                S = H @ ekf.P @ H.T + Rm[k]
-                nu = p[i] - z_pred[k]
-                if float(nu @ np.linalg.solve(S, nu)) <= GATE_CHI2_2DOF_99:
+                if np.isfinite(z_pred[k]).all() and best_nis[k] <= GATE_CHI2_2DOF_99:
                     accepted.append(k)
                 else:
                     rejected.append(int(i))
@@ -347,24 +509,11 @@ class PoseTracker:
         if accepted:
             self._all_rejected_run = 0
             acc = np.array(accepted)
-            bi = b[idx[acc]]
-            z = p[idx[acc]].reshape(-1, 1)
-            Rz = np.zeros((2 * len(acc), 2 * len(acc)))
-            for m, k in enumerate(acc):
-                Rz[2 * m:2 * m + 2, 2 * m:2 * m + 2] = Rm[k]
-
-            def hx(x):
-                t, R = self._pose(x)
-                return project(bi, t, R, self.h_ap_mm).reshape(-1, 1)
-
-            def Hj(x):
-                t, R = self._pose(x)
-                H = np.zeros((2 * len(acc), 12))
-                H[:, _POSE] = image_jacobian_rotvec(bi, t, R, self.h_ap_mm).reshape(-1, 6)
-                return H
-
-            ekf.update(z, Hj, hx, R=Rz)
-            self._fold()
+            starts = [(t_pred, R_pred)] + ([(fix.position_m, fix.R)] if fix is not None else [])
+            if not self._iterated_update(b[idx[acc]], p[idx[acc]], Rm[acc], starts):
+                self.ekf = None
+                return no_fix("the filter's update failed (singular innovation covariance); it will "
+                              "re-initialise", used, "ekf")
             used[idx[acc]] = True
         elif len(idx):
             self._all_rejected_run += 1
@@ -394,7 +543,7 @@ class PoseTracker:
         resid = (reprojection_rms_mm(b[used], p[used], t, R, self.h_ap_mm) if used.any() else None)
         cov = self._pose_covariance(R)
         if not self.level and used.sum() >= 3:
-            cov = self._honest(b, p, used, sigma_mm, t, R, cov)
+            cov = self._honest(b, p, used, sigma_mm, t, R, cov, fix if bool(np.all(used == det)) else None)
         return PoseResult(status="ok", position_m=t.copy(), R=R, rotation_rad=euler_from_rotation(R),
                           covariance=cov, reason="; ".join(notes), used=used,
                           residual_rms_mm=resid, method="ekf")
