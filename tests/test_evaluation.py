@@ -331,3 +331,17 @@ def test_fig_4_26_numbers_reached_at_20_db_common_mode():
     assert p90["x"] < 10 and p90["y"] < 10 and p90["z"] < 3
     assert p90["alpha"] < 1.5 and p90["beta"] < 1.5 and p90["gamma"] < 0.2
     assert ml["e2d"]["p90_abs_cm"] < ippe["e2d"]["p90_abs_cm"] and ml["z"]["p90_abs_cm"] < ippe["z"]["p90_abs_cm"]
+
+
+def test_monte_carlo_trials_do_not_share_a_track():
+    """Each trial is an independent frame: the trackers are cleared before it (lps.evaluation.runner), so
+    ``track`` answers every trial from its own frame -- its initialisation, that frame's ``ml`` fix. A track
+    carried across trials would average them and differ from ``ml`` from the second trial on."""
+    s = dataclasses.replace(_small(SCN / "beyond-ls4-tilted-4.0m.toml", points=((1.4, 1.4, 0.0),),
+                                   rotations=((0.0, 0.0, 300.0),)), methods=["ml", "track"])
+    s = dataclasses.replace(s, variants=s.variants[:1])
+    res = run_scenario(s, trials=4, seed=3, jobs=1, progress=False, keep_messages=False)
+    ok = res.has_pose[0, 0, 0]
+    assert ok.all()
+    np.testing.assert_allclose(res.estimates[0, 0, 0, :, 1, :3], res.estimates[0, 0, 0, :, 0, :3], atol=1e-6)
+    assert np.ptp(res.estimates[0, 0, 0, :, 0, 0]) > 1e-5      # the trials differ (noise), so the test can fail
