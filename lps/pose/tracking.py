@@ -65,7 +65,7 @@ _POSE = [0, 1, 2, 6, 7, 8]  # state indices of (x, y, z, dtheta)
 _TILT = [6, 7, 9, 10]       # body-x, body-y parts of dtheta and of the rate (held at zero by a level tracker)
 _EPS = 1e-7                 # finite-difference step (rad) of the Euler <-> dtheta conversions
 MAX_PROCESS_SCALE = 1e6     # upper bound of the estimated process-noise scale (numerical guard only)
-IEKF_MAX_ITER = 10          # Gauss-Newton iterations of the iterated update (converges in 2-4)
+IEKF_MAX_ITER = 100         # Gauss-Newton iterations of the iterated update (a cap; it stops when converged)
 
 
 def _exp(w) -> np.ndarray:
@@ -302,14 +302,17 @@ class PoseTracker:
         hi = np.log(MAX_PROCESS_SCALE)
         best = (n0, np.zeros(2))
         for x0 in ([0.0, 0.0], [0.5 * hi, 0.5 * hi]):     # the likelihood may have a shelf at lambda = 1
-            r = minimize(nll, np.array(x0), method="L-BFGS-B", bounds=[(0.0, hi)] * 2)
+            # converged tightly: the scales are then a smooth function of the frame (a loose stop would let
+            # last-bit differences of the fix change the optimiser's path and the track by ~1e-7 m)
+            r = minimize(nll, np.array(x0), method="L-BFGS-B", bounds=[(0.0, hi)] * 2,
+                         options={"ftol": 1e-15, "gtol": 1e-10, "maxiter": 200})
             if np.isfinite(r.fun) and r.fun < best[0]:
                 best = (float(r.fun), r.x)
         return float(np.exp(best[1][0])), float(np.exp(best[1][1]))
 
     def _iterated_update(self, bi, zi, Rm, starts) -> bool:
-        """Iterated EKF update (Gauss-Newton on the MAP cost, Bell & Cathey 1993) from each start; the
-        lowest MAP cost wins. Sets the state and the Joseph-form covariance at the solution; False when the
+        """Iterated EKF update (Gauss-Newton on the MAP cost, Bell & Cathey 1993, each step halved until the
+        cost does not rise) from each start, iterated to convergence; the lowest MAP cost wins. Sets the state and the Joseph-form covariance at the solution; False when the
         innovation covariance is singular."""
         ekf = self.ekf
         x_pred = ekf.x.ravel().copy()
@@ -323,37 +326,51 @@ class PoseTracker:
             Wz = np.linalg.inv(Rz)
         except np.linalg.LinAlgError:
             return False
+        z = zi.reshape(-1)
+
+        def map_cost(x):
+            r = z - project(bi, x[0:3], self.R_ref @ _exp(x[6:9]), self.h_ap_mm).reshape(-1)
+            dx = x - x_pred
+            return float(r @ Wz @ r + dx @ Pi @ dx) if np.all(np.isfinite(r)) else np.inf
+
+        def linearise(x):
+            t, R = x[0:3], self.R_ref @ _exp(x[6:9])
+            h = project(bi, t, R, self.h_ap_mm).reshape(-1)
+            H = np.zeros((2 * n, 12))
+            G = image_jacobian_rotvec(bi, t, R, self.h_ap_mm).reshape(-1, 6)
+            H[:, _POSE] = G
+            H[:, 6:9] = G[:, 3:] @ _right_jacobian(x[6:9])
+            S = H @ P @ H.T + Rz
+            K = np.linalg.solve(S, H @ P).T
+            return h, H, K
+
         best = None
         for ts, Rs in starts:
             x = self._state_delta(ts, Rs)
             x[[3, 4, 5, 9, 10, 11]] = x_pred[[3, 4, 5, 9, 10, 11]]
-            for _ in range(IEKF_MAX_ITER):
-                t, R = x[0:3], self.R_ref @ _exp(x[6:9])
-                h = project(bi, t, R, self.h_ap_mm).reshape(-1)
-                if not np.all(np.isfinite(h)):
-                    break
-                H = np.zeros((2 * n, 12))
-                G = image_jacobian_rotvec(bi, t, R, self.h_ap_mm).reshape(-1, 6)
-                H[:, _POSE] = G
-                H[:, 6:9] = G[:, 3:] @ _right_jacobian(x[6:9])
-                S = H @ P @ H.T + Rz
-                try:
-                    K = np.linalg.solve(S, H @ P).T
-                except np.linalg.LinAlgError:
-                    return False
-                x_new = x_pred + K @ (zi.reshape(-1) - h - H @ (x_pred - x))
-                step = np.max(np.abs(x_new - x))
-                x = x_new
-                if step < 1e-10:
-                    break
-            t, R = x[0:3], self.R_ref @ _exp(x[6:9])
-            r = zi.reshape(-1) - project(bi, t, R, self.h_ap_mm).reshape(-1)
-            if not np.all(np.isfinite(r)):
+            c = map_cost(x)
+            if not np.isfinite(c):
                 continue
-            dx = x - x_pred
-            cost = float(r @ Wz @ r + dx @ Pi @ dx)
-            if best is None or cost < best[0]:
-                best = (cost, x, H, K)
+            try:
+                for _ in range(IEKF_MAX_ITER):
+                    h, H, K = linearise(x)
+                    step = x_pred + K @ (z - h - H @ (x_pred - x)) - x     # the Gauss-Newton step
+                    a = 1.0
+                    while a > 1e-6:         # halve it until the MAP cost does not rise (the flat valley)
+                        c_new = map_cost(x + a * step)
+                        if c_new <= c:
+                            break
+                        a *= 0.5
+                    if a <= 1e-6:
+                        break
+                    x, c_prev, c = x + a * step, c, c_new
+                    if np.max(np.abs(a * step)) < 1e-12 or c_prev - c <= 1e-12 * max(c, 1.0):
+                        break
+                h, H, K = linearise(x)
+            except np.linalg.LinAlgError:
+                return False
+            if best is None or c < best[0]:
+                best = (c, x, H, K)
         if best is None:
             return False
         _, x, H, K = best
