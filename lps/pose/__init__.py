@@ -451,7 +451,7 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
             if not np.all(conv[k]):
                 continue
             used = masks[f]
-            bu, pu = b[used], P[f, used]
+            bu, pu, su = b[used], P[f, used], sig[f][used]
             cands = [candidate(bu, pu, ts[i], Rs[i], h_ap_mm, "ml") for i in k]
             best, others, status, reason = choose(cands, priors[f], costs=_costs(cands, bu, pu, h_ap_mm, su),
                                                   dof=pose_dof("ml", constraints), n_points=len(bu))

@@ -268,7 +268,7 @@ class PoseTracker:
         ``d = (t_f - t_pred, Log(R_pred' R_f))``, distributed as ``N(0, C_f + P0 + lambda_t Q_t + lambda_r Q_r)``
         (pose blocks) when the motion model with the translational and rotational process noises ``Q_t``,
         ``Q_r`` scaled so holds; the lambdas are the maximum-likelihood values of that two-parameter family
-        (bounded quasi-Newton on their logarithms), at least 1 (the nominal noise).
+        (a coarse-to-fine grid over their logarithms), at least 1 (the nominal noise).
         """
         if fix is None:
             return 1.0, 1.0
@@ -285,30 +285,36 @@ class PoseTracker:
         keep = np.diag(A) + np.diag(Bt) + np.diag(Br) > 0     # a level tracker's fixed tilt rows are all zero
         A, Bt, Br, d = A[np.ix_(keep, keep)], Bt[np.ix_(keep, keep)], Br[np.ix_(keep, keep)], d[keep]
 
-        def nll(log_lam):
-            S = A + np.exp(log_lam[0]) * Bt + np.exp(log_lam[1]) * Br
-            try:
-                L = np.linalg.cholesky(0.5 * (S + S.T))
-            except np.linalg.LinAlgError:
-                return np.inf
-            y = np.linalg.solve(L, d)
-            return float(2.0 * np.sum(np.log(np.diag(L))) + y @ y)
+        def nll(log_lams: np.ndarray) -> np.ndarray:
+            """-2 log-likelihood (less a constant) at each row of log-scales (k, 2), vectorised."""
+            lam = np.exp(log_lams)
+            S = A[None] + lam[:, 0, None, None] * Bt[None] + lam[:, 1, None, None] * Br[None]
+            sign, logdet = np.linalg.slogdet(S)
+            with np.errstate(all="ignore"):
+                q = np.einsum("i,kij,j->k", d, np.linalg.inv(S), d)
+            out = logdet + q
+            return np.where((sign > 0) & np.isfinite(out), out, np.inf)
 
-        from scipy.optimize import minimize
-
-        n0 = nll(np.zeros(2))
+        # The maximum over a deterministic coarse-to-fine grid of the log-scales (steps 1 then 1/8, i.e.
+        # the scales to 6 %): cheap (two vectorised passes of a few hundred 6x6 determinants) and a smooth,
+        # path-free function of the frame — a quasi-Newton search cost ~140 ms per update and its path
+        # moved with the fix's last bits.
+        hi = np.log(MAX_PROCESS_SCALE)
+        n0 = nll(np.zeros((1, 2)))[0]
         if not np.isfinite(n0):
             return 1.0, 1.0
-        hi = np.log(MAX_PROCESS_SCALE)
-        best = (n0, np.zeros(2))
-        for x0 in ([0.0, 0.0], [0.5 * hi, 0.5 * hi]):     # the likelihood may have a shelf at lambda = 1
-            # converged tightly: the scales are then a smooth function of the frame (a loose stop would let
-            # last-bit differences of the fix change the optimiser's path and the track by ~1e-7 m)
-            r = minimize(nll, np.array(x0), method="L-BFGS-B", bounds=[(0.0, hi)] * 2,
-                         options={"ftol": 1e-15, "gtol": 1e-10, "maxiter": 200})
-            if np.isfinite(r.fun) and r.fun < best[0]:
-                best = (float(r.fun), r.x)
-        return float(np.exp(best[1][0])), float(np.exp(best[1][1]))
+        best = np.zeros(2)
+        for step, half in ((1.0, hi), (0.125, 1.0)):
+            axes = [np.clip(np.arange(c - half, c + half + step / 2, step), 0.0, hi) for c in
+                    ((0.0, 0.0) if step == 1.0 else best)]
+            grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
+            if step == 1.0:
+                grid = np.vstack([grid, [[hi, hi]]])
+            vals = nll(grid)
+            k = int(np.argmin(vals))
+            if np.isfinite(vals[k]) and vals[k] <= n0:
+                best = grid[k]
+        return float(np.exp(best[0])), float(np.exp(best[1]))
 
     def _iterated_update(self, bi, zi, Rm, starts) -> bool:
         """Iterated EKF update (Gauss-Newton on the MAP cost, Bell & Cathey 1993, each step halved until the
