@@ -69,14 +69,15 @@ def _planarity(b: np.ndarray) -> float:
     return float(s[2] / s[0]) if s[0] > 0 else 0.0
 
 
-def _costs(cands, b, p, h_ap_mm, sigma) -> list | None:
-    """Mahalanobis reprojection costs of candidate poses (None without the image noise): what
-    :func:`lps.pose._result.choose` tests ties with."""
-    if sigma is None or not cands:
+def _costs(cands, b, p, h_ap_mm, sigma, W=None) -> list | None:
+    """Mahalanobis reprojection costs of candidate poses (None without the image noise, or for a single
+    candidate, which has nothing to tie with): what :func:`lps.pose._result.choose` tests ties with.
+    ``W``: the points' information matrices when already at hand (else from ``sigma``)."""
+    if (sigma is None and W is None) or len(cands) < 2:
         return None
     from lps.pose.fast import batch_cost
 
-    W = information_matrices(sigma, len(b))
+    W = information_matrices(sigma, len(b)) if W is None else W
     k = len(cands)
     return list(batch_cost(np.broadcast_to(b, (k,) + b.shape), np.broadcast_to(p, (k,) + p.shape),
                            np.broadcast_to(W, (k,) + W.shape), np.array([c.position_m for c in cands]),
@@ -451,9 +452,10 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
             if not np.all(conv[k]):
                 continue
             used = masks[f]
-            bu, pu, su = b[used], P[f, used], sig[f][used]
+            bu, pu = b[used], P[f, used]
             cands = [candidate(bu, pu, ts[i], Rs[i], h_ap_mm, "ml") for i in k]
-            best, others, status, reason = choose(cands, priors[f], costs=_costs(cands, bu, pu, h_ap_mm, su),
+            best, others, status, reason = choose(cands, priors[f], costs=_costs(cands, bu, pu, h_ap_mm, None,
+                                                                                         Wall[f][used]),
                                                   dof=pose_dof("ml", constraints), n_points=len(bu))
             if best is None:
                 continue

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import math
 from dataclasses import dataclass, field
 
@@ -162,6 +164,7 @@ def prior_pose(prior):
     return t, R
 
 
+@functools.lru_cache(maxsize=256)     # scipy's quantiles cost ~0.1 ms; choose() asks for a few (dof, n) only
 def ambiguity_limits(dof: int, n_points: int) -> tuple[float, float]:
     """``(delta_cost, rms_ratio)``: the tie limits of :func:`choose` for a ``dof``-unknown pose from
     ``n_points`` image points (module constants): the chi-square quantile of the Mahalanobis cost difference,
