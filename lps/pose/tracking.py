@@ -47,6 +47,8 @@ uncertain by decimetres (the alpha-x / beta-y trade-off). Initialised from ``ml`
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.spatial.transform import Rotation
@@ -69,7 +71,17 @@ IEKF_MAX_ITER = 100         # Gauss-Newton iterations of the iterated update (a 
 
 
 def _exp(w) -> np.ndarray:
-    return Rotation.from_rotvec(np.asarray(w, dtype=float)).as_matrix()
+    """Rodrigues' formula for one rotation vector (scalar maths: a scipy Rotation per call cost ~45 us,
+    called ~40 times per update)."""
+    x, y, z = (float(v) for v in np.asarray(w, dtype=float).reshape(3))
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-12:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + a * K + b * (K @ K)
 
 
 def image_jacobian_rotvec(beacons_m, position_m, R, h_ap_mm: float) -> np.ndarray:
