@@ -145,8 +145,13 @@ def _closed_candidates(b, p, h_ap_mm) -> list[PoseCandidate]:
         r = P.polyroots(c)
         roots = kern.polish_roots(np.ascontiguousarray(r.real[np.abs(r.imag) <= 1e-6 * (1.0 + np.abs(r.real))]), c)
     ts, Rs = kern.rpnp_poses(roots, v, i0, j0, c12, d12, b)
+    return _finite_candidates(b, p, h_ap_mm, zip(ts, Rs))
+
+
+def _finite_candidates(b, p, h_ap_mm, poses) -> list[PoseCandidate]:
+    """The finite poses ``(t, R)`` that reproject to finite residuals, as candidates; LpsError if none."""
     cands = []
-    for t, R in zip(ts, Rs):
+    for t, R in poses:
         if np.all(np.isfinite(t)) and np.all(np.isfinite(R)):
             c = candidate(b, p, t, R, h_ap_mm, "rpnp")
             if np.isfinite(c.residual_rms_mm):
@@ -186,16 +191,7 @@ def _closed_candidates_numpy(b, p, h_ap_mm) -> list[PoseCandidate]:
             dF[:8] += 2.0 * P.polymul(f, P.polyder(f))[:8]
         roots = _real_roots(dF)
     roots = roots[roots > 0]  # depth ratio of the axis pair is positive
-    cands = []
-    for x in roots:
-        t, R = _pose_for_root(x, i0, j0, v, b, d12, c12)
-        if np.all(np.isfinite(t)) and np.all(np.isfinite(R)):
-            c = candidate(b, p, t, R, h_ap_mm, "rpnp")
-            if np.isfinite(c.residual_rms_mm):
-                cands.append(c)
-    if not cands:
-        raise LpsError("rpnp: no candidate pose has every beacon in front of the receiver")
-    return cands
+    return _finite_candidates(b, p, h_ap_mm, (_pose_for_root(x, i0, j0, v, b, d12, c12) for x in roots))
 
 
 def solve_rpnp(beacons_m, image_points_mm, h_ap_mm, refine: bool = True) -> list[PoseCandidate]:
