@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import OrderedDict, defaultdict, deque
@@ -83,7 +84,7 @@ class RecorderOptions:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not isinstance(v, int)):
                 raise ConfigError(f"recorder.{key}", f"must be {'an integer' if integer else 'a number'}, got {v!r}",
                                   source)
-            if not (v == v and abs(v) != float("inf")) or (positive and v <= 0):
+            if not math.isfinite(v) or (positive and v <= 0):
                 raise ConfigError(f"recorder.{key}", f"must be a finite number > 0, got {v!r}", source)
             return v
 
