@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Re-run every simulated result of the thesis' chapters 3-6 (deploy/scenarios/thesis-*.toml) and write the
 # reproduction report beside the thesis' values (lps/evaluation/reproduce.py). --jobs N steps run at a time,
-# longest first, one worker each; about 2050-2150 CPU seconds in all, i.e. 17-18 min on 2 idle cores (the
+# longest first, one worker each; about 900 CPU seconds in all, i.e. 7-8 min on 2 idle cores (the
 # summary prints each step's wall and CPU seconds and the estimated idle-machine wall).
 #   bash deploy/reproduce.sh OUT_DIR [--update-docs] [--jobs N] [--full] [--only a,b] [--heartbeat S] [--report-only]
 # OUT_DIR gets one folder per scenario, their logs, reproduce.json and reproduction.md; --update-docs also
