@@ -257,6 +257,37 @@ class PoseStage:
         self.priors: dict[str, object] = {}
         self.trackers: dict[str, object] = {}
 
+    def warm_up(self, n_frames: int = 2) -> int:
+        """Run a throwaway copy of this stage on ``n_frames`` synthetic frames; returns its ``ok`` fixes.
+
+        A process's first frame pays every first call of the methods (lazy imports, OpenCV, scipy, the
+        numba dispatchers' type resolution, the trackers' start): ~1.5 s in a fresh process, which
+        queued and dropped the first real frames. The frames are the ideal image points (plus 1 µm of
+        seeded noise) of up to six of the cell's beacons from a level receiver 2.5 m below their
+        centroid; this stage's own state (priors, trackers) is untouched.
+        """
+        from lps.conventions import project
+        from lps.qada.geometry import Intrinsics
+
+        stage = PoseStage(self.cell, self.methods, self.h_ap_override, self.tracker_options)
+        ids = self.cell.beacon_ids()[:6]
+        b = self.cell.beacon_positions_m()[:len(ids)]
+        h = float(self.h_ap_override or Intrinsics().h_ap_mm)
+        t = np.array([b[:, 0].mean(), b[:, 1].mean(), b[:, 2].min() - 2.5])
+        rng = np.random.default_rng(0)
+        made = 0
+        for k in range(int(n_frames)):
+            pts = project(b, t + [0.01 * k, 0.0, 0.0], np.eye(3), h) + 1e-3 * rng.standard_normal((len(ids), 2))
+            msg = pb.ImagePoints(model="linear")
+            msg.frame.receiver_id, msg.frame.frame_seq, msg.frame.acq_time_ns = "warm-up", k, k * 500_000_000
+            msg.intrinsics.h_ap_mm = h
+            for bid, (x, y) in zip(ids, pts):
+                if np.isfinite(x) and np.isfinite(y):
+                    msg.points.add(beacon_id=bid, x_mm=float(x), y_mm=float(y), cov_xx_mm2=1e-6, cov_yy_mm2=1e-6,
+                                   valid=True, code=pb.IMAGE_POINT_USED, model="linear")
+            made += sum(f.fix.status == pb.FIX_OK for f in stage.process(msg))
+        return made
+
     def set_cell(self, cell: CellConfig) -> None:
         self.cell = cell
         self.priors.clear()

@@ -9,6 +9,8 @@ usable beacons or a degenerate geometry give a ``no_fix`` with the reason — ne
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 
@@ -86,7 +88,18 @@ class PoseService(Service):
         from lps.bus.service import log
         from lps.pose import warm_up  # compile/load the pose kernels now, not on the first real frame
 
-        warm_up(background=True, on_done=lambda s: log.info("pose kernels ready in %.2f s", s))
+        def stages_ready(seconds: float) -> None:
+            # then the methods' own first calls, on a throwaway stage (PoseStage.warm_up), off the loop
+            log.info("pose kernels ready in %.2f s", seconds)
+            t0 = time.perf_counter()
+            try:
+                PoseStage(self.cell, self.methods, self.h_ap_mm).warm_up()
+            except Exception as exc:  # noqa: BLE001 - a warm-up failure only costs the first frame's time
+                log.warning("pose warm-up frames failed: %s: %s", type(exc).__name__, exc)
+            else:
+                log.info("pose methods warmed up in %.2f s", time.perf_counter() - t0)
+
+        warm_up(background=True, on_done=stages_ready)
         self.serve_receivers(self.assign, self.release)
 
     def assign(self, rx: str) -> None:

@@ -140,3 +140,16 @@ def test_aoa_batch_equals_solve_aoa(geometry):
     for p in Ps[:5]:
         loop = aoa_covariance(b, p, F, S, lambda *a: solve_aoa(*a))     # one solve per perturbation
         assert np.allclose(aoa_covariance(b, p, F, S, solve_aoa), loop, rtol=1e-6, atol=1e-6 * np.abs(loop).max())
+
+
+def test_stage_warm_up_solves_synthetic_frames_and_leaves_the_stage_untouched():
+    """PoseStage.warm_up (the pose service's start, off its loop): every default method answers the
+    synthetic frames, and the stage it was called on keeps no prior or track from them."""
+    from lps.beacons.cell import default_cell
+    from lps.pipeline import PoseStage
+
+    methods = ["aoa", "ml-level", "ml", "ippe", "track", "track-level"]
+    stage = PoseStage(default_cell(), methods)
+    made = stage.warm_up(n_frames=2)
+    assert len(methods) <= made <= 2 * len(methods)
+    assert stage.priors == {} and stage.trackers == {} and stage._last_seq is None
