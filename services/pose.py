@@ -89,7 +89,7 @@ class PoseService(Service):
         from lps.pose import warm_up  # compile/load the pose kernels now, not on the first real frame
 
         def stages_ready(seconds: float) -> None:
-            # then the methods' own first calls, on a throwaway stage (PoseStage.warm_up), off the loop
+            # then the methods' own first calls, on a throwaway stage (PoseStage.warm_up)
             log.info("pose kernels ready in %.2f s", seconds)
             t0 = time.perf_counter()
             try:
@@ -99,7 +99,9 @@ class PoseService(Service):
             else:
                 log.info("pose methods warmed up in %.2f s", time.perf_counter() - t0)
 
-        warm_up(background=True, on_done=stages_ready)
+        # before serving: a stage is up when it can keep its rate (kernels from the cache ~0.3 s, the
+        # methods' first calls ~1-2 s; a cold numba cache compiles first, ~15 s, deploy/bootstrap.sh fills it)
+        stages_ready(warm_up())
         self.serve_receivers(self.assign, self.release)
 
     def assign(self, rx: str) -> None:
