@@ -360,11 +360,11 @@ class Launcher:
         return on_sample
 
     @staticmethod
-    def _tally_callback(cls, handle):
+    def _tally_callback(msg_cls, handle):
         """A zenoh callback feeding the tally; what does not decode is not the launcher's to count."""
         def on_sample(sample) -> None:
             try:
-                rec = decode_sample(sample, cls)
+                rec = decode_sample(sample, msg_cls)
             except DecodeError:
                 return
             handle(rec.msg, rec.key)
