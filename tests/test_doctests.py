@@ -22,7 +22,7 @@ def test_modules_found():
 @pytest.mark.parametrize("name", MODULES)
 def test_docstring_examples(name):
     mod = importlib.import_module(name)
-    runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS)
+    runner = doctest.DocTestRunner(verbose=False, optionflags=doctest.ELLIPSIS)  # not -v: verbose would report every example
     failed = []
     for t in doctest.DocTestFinder().find(mod, name):
         if t.examples:
