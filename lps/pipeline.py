@@ -357,13 +357,52 @@ class PoseStage:
                 if isinstance(j, _Failed):
                     out[i] = j.exc
             ok = [i for i in idx if not isinstance(jobs[i], _Failed)]
+            pre = PoseStage._level_batch(items, jobs, ok) if PoseStage.level_batch else {}
             res = guard(solve_frames, [(jobs[i]["memo"], jobs[i]["fns"]) for i in ok])
             if isinstance(res, _Failed):   # find the frame that raises: each alone
                 res = [guard(solve_frames, [(jobs[i]["memo"], jobs[i]["fns"])]) for i in ok]
                 res = [r if isinstance(r, _Failed) else r[0] for r in res]
             for i, r in zip(ok, res):
+                if i in pre and not isinstance(r, _Failed):
+                    r = {**r, **pre[i]}
                 r = r if isinstance(r, _Failed) else guard(items[i][0]._finish, items[i][1], jobs[i], r)
                 out[i] = r.exc if isinstance(r, _Failed) else r
+        return out
+
+    # aoa and ml-level of every frame of a round solved together (lps.pose.batch.solve_level_frames); False:
+    # each frame's lps.pose.solve (the reference, the same answers)
+    level_batch = True
+
+    @staticmethod
+    def _level_batch(items, jobs, idx) -> dict:
+        """aoa / ml-level of the frames ``idx`` of a round, vectorised: {item index: {method: result}}; the
+        methods taken are removed from the jobs' closures (the rest, and the frames the batch leaves to
+        lps.pose.solve, run as before)."""
+        from lps.pose.batch import solve_level_frames
+
+        groups: dict = {}
+        for i in idx:
+            st, job = items[i][0], jobs[i]
+            if "ml-level" not in job["fns"] or st.specs.get("ml-level") != ("ml", {"level": True}):
+                continue
+            key = (float(job["h_ap"]), job["beacons"].shape, job["beacons"].tobytes())
+            groups.setdefault(key, []).append(i)
+        out: dict = {}
+        for (h, _, _), g in groups.items():
+            aoa = all("aoa" in jobs[i]["fns"] and items[i][0].specs.get("aoa") == ("aoa", None) for i in g)
+            try:
+                ml, ao = solve_level_frames(jobs[g[0]]["beacons"], np.array([jobs[i]["pts"] for i in g]), h,
+                                            np.array([jobs[i]["cov"] for i in g]),
+                                            [items[i][0].priors.get("ml-level") for i in g],
+                                            [items[i][0].priors.get("aoa") for i in g], aoa=aoa)
+            except Exception:     # noqa: BLE001 - the frames go through lps.pose.solve, which reports
+                continue
+            for i, rm, ra in zip(g, ml, ao):
+                got = {m: r for m, r in (("ml-level", rm), ("aoa", ra)) if r is not None}
+                for m in got:
+                    del jobs[i]["fns"][m]
+                if got:
+                    out[i] = got
         return out
 
     def _begin(self, msg: pb.ImagePoints) -> dict:

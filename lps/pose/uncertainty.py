@@ -517,3 +517,140 @@ def ml_covariances_batch(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, u
         if np.all(np.isfinite(C)):
             out[f] = C
     return out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The same analysis for a stack of frames (issue 15: the pose service's batches). Each function is its
+# one-frame counterpart's arithmetic vectorised over a leading frame axis (the same numbers to rounding;
+# tests/test_pose_fleet.py); nothing is decided differently.
+
+def profile_plans_batch(positions_m, P_tts, free=(0, 1, 2), rot_basis=None) -> dict:
+    """:func:`_profile_plan` of F estimates: the same keys, each with a leading frame axis (``T`` is
+    (F * n, 3), frame-major) except the shared ``free``, ``k``, ``m``, ``U``, ``rho``, ``n_r``, ``n_p``."""
+    free = list(free)
+    k = len(free)
+    t_hat = np.asarray(positions_m, float).reshape(-1, 3)
+    F = len(t_hat)
+    P = np.asarray(P_tts, float)[:, free][:, :, free]
+    lam, V = np.linalg.eigh(0.5 * (P + np.swapaxes(P, 1, 2)))
+    lam = np.maximum(lam, 0.0)
+    m = min(2, k)
+    Vw, lw = V[:, :, k - m:], lam[:, k - m:]
+    Vs, ls = V[:, :, :k - m], lam[:, :k - m]
+    U = ray_design(m)
+    rho = np.asarray(RAY_RADII)
+    steps = (U[None] * np.sqrt(lw)[:, None, :]) @ np.swapaxes(Vw, 1, 2)          # (F, rays, k)
+    X = rho[None, None, :, None] * steps[:, :, None, :]
+    n_r, n_p = X.shape[1:3]
+    T = np.repeat(t_hat[:, None], n_r * n_p, axis=1)
+    T[:, :, free] += X.reshape(F, -1, k)
+    rot_basis = np.eye(6)[:, 3:] if rot_basis is None else np.asarray(rot_basis, float)
+    Bs = np.zeros((F, 6, k - m))
+    Bs[:, free, :] = Vs
+    basis = np.concatenate([Bs, np.broadcast_to(rot_basis, (F,) + rot_basis.shape)], axis=2)
+    return dict(free=free, k=k, m=m, t_hat=t_hat, Vs=Vs, ls=ls, U=U, rho=rho, n_r=n_r, n_p=n_p,
+                T=T.reshape(-1, 3), basis=basis)
+
+
+def profile_finish_batch(plan: dict, t_opt, c, c_min, extras=None):
+    """:func:`_profile_finish` of the F frames of :func:`profile_plans_batch`: ``t_opt`` (F * n, 3), ``c``
+    (F * n,), ``c_min`` (F,), ``extras`` one list of (position_m, delta_cost) per frame. Returns the (F, 3, 3)
+    position covariances."""
+    free, k, m, t_hat, Vs, ls, U, rho, n_r, n_p = (plan[x] for x in ("free", "k", "m", "t_hat", "Vs", "ls", "U",
+                                                                    "rho", "n_r", "n_p"))
+    F = len(t_hat)
+    dc = (np.asarray(c, float).reshape(F, -1) - np.asarray(c_min, float)[:, None]).reshape(F, n_r, n_p)
+    dc = np.where(np.isfinite(dc), dc, np.inf)
+    path = (np.asarray(t_opt, float).reshape(F, n_r * n_p, 3)[:, :, free] - t_hat[:, None, free]).reshape(F, n_r, n_p, k)
+    path = np.concatenate([np.zeros((F, n_r, 1, k)), path], axis=2)
+    r_all = np.concatenate([[0.0], rho])
+    l95, l5 = LEVEL_95[k], LEVEL_5SIGMA[k]
+    # _crossing, every frame and ray at once (searchsorted on a non-decreasing row: the count below)
+    s = np.sqrt(np.maximum.accumulate(np.maximum(dc, 0.0), axis=2))
+    s = np.concatenate([np.zeros((F, n_r, 1)), s], axis=2)
+    target = np.sqrt(l95)
+    i = np.sum(s < target, axis=2)
+    reached = i < len(r_all)
+    ic = np.minimum(i, len(r_all) - 1)
+    s0 = np.take_along_axis(s, (ic - 1)[..., None], axis=2)[..., 0]
+    s1 = np.take_along_axis(s, ic[..., None], axis=2)[..., 0]
+    r_in = r_all[ic - 1] + (r_all[ic] - r_all[ic - 1]) * (target - s0) / np.maximum(s1 - s0, 1e-300)
+    r_out = r_all[-1] * target / np.maximum(s[..., -1], 1e-12)
+    r = np.where(reached, r_in, r_out)                                                 # (F, n_r)
+    # boundary(): the traced path at those radii
+    j = np.minimum(np.sum(r_all < r[..., None], axis=2), len(r_all) - 1)
+    fr = (r - r_all[j - 1]) / (r_all[j] - r_all[j - 1])
+    p0 = np.take_along_axis(path, (j - 1)[..., None, None], axis=2)[:, :, 0]
+    p1 = np.take_along_axis(path, j[..., None, None], axis=2)[:, :, 0]
+    B95 = p0 + fr[..., None] * (p1 - p0)                                               # (F, n_r, k)
+    sp = [sg * np.sqrt(l95 * ls[:, q])[:, None] * Vs[:, :, q] for q in range(k - m) for sg in (1.0, -1.0)]
+    S95 = np.stack(sp, axis=1) if sp else np.zeros((F, 0, k))
+    Bt = np.swapaxes(B95, 1, 2)
+    S = (m / len(U)) * (Bt @ B95) / l95
+    if S95.shape[1]:
+        S = S + 0.5 * (np.swapaxes(S95, 1, 2) @ S95) / l95
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    Si = np.linalg.inv(S)
+    kappa = np.ones(F)
+    for pts in (B95, S95):
+        if pts.shape[1]:
+            kappa = np.maximum(kappa, np.max(np.einsum("fui,fij,fuj->fu", pts, Si, pts), axis=1) / l95)
+    for f, ex in enumerate(extras or ()):
+        for t_alt, dcost in ex:
+            if dcost <= l5:
+                x = (np.asarray(t_alt, float) - t_hat[f])[free]
+                lev = l95 if dcost <= l95 else l5
+                kappa[f] = max(kappa[f], float(x @ Si[f] @ x) / lev)
+    C = np.zeros((F, 3, 3))
+    C[:, np.array(free)[:, None], np.array(free)[None, :]] = kappa[:, None, None] * S
+    return C
+
+
+def with_position_blocks(C6, C_tt_new, free=(0, 1, 2)) -> np.ndarray:
+    """:func:`with_position_block` of a stack (F, 6, 6) and (F, 3, 3); raises ``LinAlgError`` if any fails."""
+    free = list(free)
+    C6 = np.asarray(C6, float)
+    ix = (slice(None), np.array(free)[:, None], np.array(free)[None, :])
+    A = C6[ix]
+    Bn = np.asarray(C_tt_new, float)[ix]
+    La = np.linalg.cholesky(0.5 * (A + np.swapaxes(A, 1, 2)))
+    Lb = np.linalg.cholesky(0.5 * (Bn + np.swapaxes(Bn, 1, 2)))
+    M = Lb @ np.linalg.inv(La)
+    T = np.tile(np.eye(6), (len(C6), 1, 1))
+    T[ix] = M
+    out = T @ C6 @ np.swapaxes(T, 1, 2)
+    return 0.5 * (out + np.swapaxes(out, 1, 2))
+
+
+def aoa_covariances_batch(beacons_m, image_points_mm, h_ap_mm: float, sigma_p) -> np.ndarray:
+    """:func:`aoa_covariance` (solver :func:`lps.pose.aoa.solve_aoa`) of F frames of the same used beacons:
+    ``image_points_mm`` (F, n, 2), ``sigma_p`` (F, n, 2, 2); every frame's 4n perturbed solves in one
+    :func:`lps.pose.aoa.solve_aoa_batch` call. Returns (F, 6, 6); raises ``LpsError`` as it does."""
+    from lps.pose.aoa import solve_aoa_batch
+
+    P = np.asarray(image_points_mm, float)
+    F, n = P.shape[:2]
+    Sp = np.asarray(sigma_p, float)
+    spread = np.sqrt(np.mean(np.sum((P - P.mean(axis=1, keepdims=True)) ** 2, axis=2), axis=1))
+    eps = 1e-6 * np.maximum(spread, 1e-6)
+    D = np.concatenate([np.eye(2 * n), -np.eye(2 * n)])[None] * eps[:, None, None]   # (F, 4n, 2n)
+    t_, g_ = solve_aoa_batch(beacons_m, (P[:, None] + D.reshape(F, 4 * n, n, 2)).reshape(-1, n, 2), h_ap_mm)
+    G = np.concatenate([t_, g_[:, None]], axis=1).reshape(F, 4 * n, 4)
+    diff = G[:, :2 * n] - G[:, 2 * n:]
+    diff[..., 3] = np.arctan2(np.sin(diff[..., 3]), np.cos(diff[..., 3]))
+    J = np.swapaxes(diff / (2 * eps)[:, None, None], 1, 2)                              # (F, 4, 2n)
+    Sig = np.zeros((F, 2 * n, 2 * n))
+    for i in range(n):
+        Sig[:, 2 * i:2 * i + 2, 2 * i:2 * i + 2] = Sp[:, i]
+    C4 = J @ Sig @ np.swapaxes(J, 1, 2)
+    C = np.zeros((F, 6, 6))
+    idx = np.array([0, 1, 2, 5])
+    C[:, idx[:, None], idx[None, :]] = 0.5 * (C4 + np.swapaxes(C4, 1, 2))
+    return C
+
+
+def cover_batch(A, B) -> np.ndarray:
+    """:func:`_cover` of stacks (F, 6, 6)."""
+    D = B - A
+    w, V = np.linalg.eigh(0.5 * (D + np.swapaxes(D, 1, 2)))
+    return A + (V * np.maximum(w, 0.0)[:, None, :]) @ np.swapaxes(V, 1, 2)
