@@ -183,11 +183,16 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     g_aoa = np.full(F, np.nan)
     for mask, fr in groups:
         try:
-            t_aoa[fr], g_aoa[fr] = solve_aoa_batch(b[mask], P[fr][:, mask], h)
+            # (a stack of one frame takes other numpy code paths, ~1e-15 apart: padded to two, a frame's
+            # start, and so its answer, does not depend on how many frames it was batched with)
+            Pf = P[fr][:, mask] if len(fr) > 1 else np.repeat(P[fr][:, mask], 2, axis=0)
+            ta, ga = solve_aoa_batch(b[mask], Pf, h)
+            t_aoa[fr], g_aoa[fr] = ta[:len(fr)], ga[:len(fr)]
         except LpsError:
             for f in fr:
                 try:
-                    t_aoa[f], g_aoa[f] = solve_aoa_batch(b[mask], P[f, mask][None], h)
+                    ta, ga = solve_aoa_batch(b[mask], np.repeat(P[f, mask][None], 2, axis=0), h)
+                    t_aoa[f], g_aoa[f] = ta[0], ga[0]
                 except LpsError:
                     take[f] = False
     frames = [int(f) for _, fr in groups for f in fr if take[f]]
