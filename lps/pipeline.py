@@ -10,6 +10,7 @@ Nothing here knows zenoh.
 from __future__ import annotations
 
 import copy
+import math
 import time
 from dataclasses import dataclass
 
@@ -417,9 +418,10 @@ class PoseStage:
             if i is None or not ip.valid:
                 continue
             pts[i] = (ip.x_mm, ip.y_mm)
-            c = np.array([[ip.cov_xx_mm2, ip.cov_xy_mm2], [ip.cov_xy_mm2, ip.cov_yy_mm2]])
-            if np.all(np.isfinite(c)) and c[0, 0] > 0 and np.linalg.det(c) > 0:
-                cov[i] = c
+            cxx, cxy, cyy = ip.cov_xx_mm2, ip.cov_xy_mm2, ip.cov_yy_mm2
+            # finite, positive definite (the 2 x 2 determinant written out: no array per point)
+            if math.isfinite(cxx) and math.isfinite(cxy) and math.isfinite(cyy) and cxx > 0 and cxx * cyy - cxy * cxy > 0:
+                cov[i] = ((cxx, cxy), (cxy, cyy))
         h_ap = self.h_ap_override or msg.intrinsics.h_ap_mm or 2.6
         beacons = self.cell.beacon_positions_m()
         seq = int(msg.frame.frame_seq)

@@ -126,13 +126,15 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     :func:`lps.pose.solve` (fewer than 4 points, invalid noise, degenerate geometry, a refusal, a start that
     fails: solve() words the reason); ``aoa_results`` is all None when ``aoa`` is False.
     """
+    import math
+
     import numpy as np
 
     from lps.conventions import euler_from_rotation, rot_z
     from lps.errors import LpsError
     from lps.pose import (FIT_FAIL_RATIO, FIT_FAIL_SIGMAS, PoseResult, _degenerate_frames, _valid_noise,
                           pose_dof)
-    from lps.pose._result import candidate, choose, prior_pose, rotation_distance_rad, same_pose
+    from lps.pose._result import candidate, choose, prior_pose, rotation_distance_rad
     from lps.pose.aoa import solve_aoa_batch
     from lps.pose.crb import image_jacobians, invert_free_batch
     from lps.pose.fast import _lm_refine, basis_for, batch_cost
@@ -326,10 +328,9 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
         used = masks[f]
         bu, pu = b[used], P[f, used]
         Ra = rot_z(g_aoa[f])
-        cand = candidate(bu, pu, t_aoa[f], Ra, h, "aoa")
-        best, others, status, reason = choose([cand], priors_aoa[f], costs=None, dof=pose_dof("aoa"),
-                                              n_points=int(used.sum()))
-        if best is None or not np.isfinite(best.residual_rms_mm) or best.residual_rms_mm > limit[f]:
+        # choose() of one candidate: that one, "ok", no reason (a prior has no tie to break)
+        best, status, reason = candidate(bu, pu, t_aoa[f], Ra, h, "aoa"), "ok", ""
+        if not np.isfinite(best.residual_rms_mm) or best.residual_rms_mm > limit[f]:
             continue
         if not (np.all(np.isfinite(best.position_m)) and np.all(np.isfinite(best.R))):
             continue
@@ -342,14 +343,14 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
         mc = [m_ for m_ in mc if np.isfinite(m_[2])]
         mc.sort(key=lambda m_: m_[2])
         uniq = []
-        for m_ in mc:
-            cm = candidate(bu, pu, m_[0], m_[1], h)
-            if not any(same_pose(cm, u_, 1e-6 * max(1.0, np.linalg.norm(u_.position_m)), 1e-6) for u_, _ in uniq):
-                uniq.append((cm, m_[2]))
+        for m_ in mc:     # same_pose() of the minima, lowest cost first
+            if not any(math.sqrt(float((m_[0] - u_[0]) @ (m_[0] - u_[0]))) <= 1e-6 * max(1.0, np.linalg.norm(u_[0]))
+                       and rotation_distance_rad(m_[1], u_[1]) <= 1e-6 for u_ in uniq):
+                uniq.append(m_)
         if not uniq:
             continue
-        t_m, R_m = uniq[0][0].position_m, uniq[0][0].R
-        minima = [candidate(bu, pu, u_.position_m, u_.R, h, "ml") for u_, _ in uniq[1:]]
+        t_m, R_m = uniq[0][0], uniq[0][1]
+        minima = [candidate(bu, pu, u_[0], u_[1], h, "ml") for u_ in uniq[1:]]
         # the memo's rule: the same minimum as ml-level's analysed one
         sd = float(np.sqrt(max(np.min(np.diag(C6[j])[free]), 0.0)))
         same = (np.max(np.abs(T_ml[j] - t_m)) <= 1e-3 * sd and rotation_distance_rad(R_ml[j], R_m) <= 1e-6)
@@ -393,7 +394,17 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
                             np.array([o.R for o in others]), h)
             ex = [(o.position_m, max(float(x) - a_cmin[k], 0.0)) for o, x in zip(others, ca) if np.isfinite(x)]
         a_extras.append(ex)
-    a_covs = finish(np.array(sel_ok), a_cmin, a_C6, a_plan, np.concatenate(sel_topt), np.concatenate(sel_c), a_extras)
+    # ml-level's analysis with nothing else to enclose for either: its covariance is the same computation
+    reuse = [d[8] is not None and not a_extras[k] and not extras[d[8]] for k, d in enumerate(a_done)]
+    a_covs = [covs[d[8]] if r else None for d, r in zip(a_done, reuse)]
+    rest = [k for k, r in enumerate(reuse) if not r]
+    if rest:
+        sub = dict(a_plan, **{kk: a_plan[kk][rest] for kk in keys})
+        got = finish(np.array(sel_ok)[rest], a_cmin[rest], a_C6[rest], sub,
+                     np.concatenate([sel_topt[k] for k in rest]), np.concatenate([sel_c[k] for k in rest]),
+                     [a_extras[k] for k in rest])
+        for k, cv in zip(rest, got):
+            a_covs[k] = cv
     # + d d.T for AoA's offset from the ML point, AoA's propagated covariance, the cover
     C = np.array([x if x is not None else np.eye(6) for x in a_covs])
     dd = np.array([d[2].position_m for d in a_done]) - a_tml
