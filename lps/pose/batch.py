@@ -183,7 +183,18 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     # AoA's own minimum (fix_covariance: budget 30)
     t_aoa = np.zeros((F, 3))
     g_aoa = np.full(F, np.nan)
+    Ca_all = np.full((F, 6, 6), np.nan)      # AoA's propagated covariance (aoa_covariance), when asked
     for mask, fr in groups:
+        if aoa and equal_heights:   # the frames' AoA and the 4n perturbed solves of their covariances in one call
+            try:
+                sets, eps = unc.aoa_perturbed_sets(P[fr][:, mask])
+                ta, ga = solve_aoa_batch(b[mask], np.concatenate([P[fr][:, mask], sets]), h)
+                t_aoa[fr], g_aoa[fr] = ta[:len(fr)], ga[:len(fr)]
+                Ca_all[fr] = unc.aoa_covariances_from(ta[len(fr):], ga[len(fr):], eps,
+                                                      np.linalg.inv(Winv[fr][:, mask]))
+                continue
+            except LpsError:
+                pass      # a frame AoA cannot solve: as below, and its covariance frame by frame
         try:
             # (a stack of one frame takes other numpy code paths, ~1e-15 apart: padded to two, a frame's
             # start, and so its answer, does not depend on how many frames it was batched with)
@@ -409,10 +420,10 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     C = np.array([x if x is not None else np.eye(6) for x in a_covs])
     dd = np.array([d[2].position_m for d in a_done]) - a_tml
     C[:, :3, :3] += dd[:, :, None] * dd[:, None, :]
-    Ca = np.full((len(a_done), 6, 6), np.nan)
     afr_arr = np.array(afr)
+    Ca = Ca_all[afr_arr]
     for mask, _ in groups:
-        ks = np.flatnonzero(np.all(masks[afr_arr] == mask, axis=1))
+        ks = np.flatnonzero(np.all(masks[afr_arr] == mask, axis=1) & np.isnan(Ca[:, 0, 0]))
         if not len(ks):
             continue
         fk = afr_arr[ks]

@@ -628,13 +628,27 @@ def aoa_covariances_batch(beacons_m, image_points_mm, h_ap_mm: float, sigma_p) -
     :func:`lps.pose.aoa.solve_aoa_batch` call. Returns (F, 6, 6); raises ``LpsError`` as it does."""
     from lps.pose.aoa import solve_aoa_batch
 
+    sets, eps = aoa_perturbed_sets(image_points_mm)
+    t_, g_ = solve_aoa_batch(beacons_m, sets, h_ap_mm)
+    return aoa_covariances_from(t_, g_, eps, sigma_p)
+
+
+def aoa_perturbed_sets(image_points_mm):
+    """The 4n image-point sets per frame (F * 4n, n, 2) that :func:`aoa_covariance` solves (central differences,
+    step ``eps`` (F,) = 1e-6 of the spread), and ``eps``."""
     P = np.asarray(image_points_mm, float)
     F, n = P.shape[:2]
-    Sp = np.asarray(sigma_p, float)
     spread = np.sqrt(np.mean(np.sum((P - P.mean(axis=1, keepdims=True)) ** 2, axis=2), axis=1))
     eps = 1e-6 * np.maximum(spread, 1e-6)
     D = np.concatenate([np.eye(2 * n), -np.eye(2 * n)])[None] * eps[:, None, None]   # (F, 4n, 2n)
-    t_, g_ = solve_aoa_batch(beacons_m, (P[:, None] + D.reshape(F, 4 * n, n, 2)).reshape(-1, n, 2), h_ap_mm)
+    return (P[:, None] + D.reshape(F, 4 * n, n, 2)).reshape(-1, n, 2), eps
+
+
+def aoa_covariances_from(t_, g_, eps, sigma_p) -> np.ndarray:
+    """:func:`aoa_covariance` (F, 6, 6) from the AoA solutions (t (F * 4n, 3), gamma (F * 4n,)) of
+    :func:`aoa_perturbed_sets`."""
+    Sp = np.asarray(sigma_p, float)
+    F, n = Sp.shape[:2]
     G = np.concatenate([t_, g_[:, None]], axis=1).reshape(F, 4 * n, 4)
     diff = G[:, :2 * n] - G[:, 2 * n:]
     diff[..., 3] = np.arctan2(np.sin(diff[..., 3]), np.cos(diff[..., 3]))
