@@ -152,8 +152,12 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     take = (masks.sum(axis=1) >= 4) & np.all(np.isnan(P[:, :, 1]) == ~masks, axis=1) & np.all(np.isfinite(b))
     take &= _valid_noise(sig, masks) & np.all(np.isfinite(np.where(masks[..., None], P, 0.0)), axis=(1, 2))
     groups = []
-    for mask in np.unique(masks[take], axis=0):
-        fr = np.flatnonzero(take & np.all(masks == mask, axis=1))
+    by_mask: dict = {}
+    for f in np.flatnonzero(take).tolist():     # the frames by their detected beacons (np.unique, without its sort)
+        by_mask.setdefault(masks[f].tobytes(), []).append(f)
+    for fl in by_mask.values():
+        fr = np.array(fl)
+        mask = masks[fr[0]]
         bad = _degenerate_frames(b[mask], P[fr][:, mask], h)
         take[fr[bad]] = False
         if np.any(~bad):
