@@ -51,7 +51,6 @@ import math
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
-from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from lps.conventions import euler_from_rotation, project, rotation_from_euler, wrap_angle
@@ -82,6 +81,31 @@ def _exp(w) -> np.ndarray:
         a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
     K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     return np.eye(3) + a * K + b * (K @ K)
+
+
+def _log(R) -> np.ndarray:
+    """Rotation vector of one rotation matrix: scipy's ``Rotation.from_matrix(R).as_rotvec()`` written out in
+    scalar maths (the same quaternion branch and series; a scipy object per call cost ~0.7 ms of an update)."""
+    m = np.asarray(R, dtype=float).tolist()
+    dec = (m[0][0], m[1][1], m[2][2], m[0][0] + m[1][1] + m[2][2])
+    c = max(range(4), key=lambda i: (dec[i], -i))      # argmax, the first of equal ones
+    q = [0.0, 0.0, 0.0, 0.0]
+    if c != 3:
+        i, j, k = c, (c + 1) % 3, (c + 2) % 3
+        q[i] = 1.0 - dec[3] + 2.0 * m[i][i]
+        q[j] = m[j][i] + m[i][j]
+        q[k] = m[k][i] + m[i][k]
+        q[3] = m[k][j] - m[j][k]
+    else:
+        q = [m[2][1] - m[1][2], m[0][2] - m[2][0], m[1][0] - m[0][1], 1.0 + dec[3]]
+    n = math.sqrt(sum(v * v for v in q))
+    x, y, z, w = (v / n for v in q)
+    if w < 0:
+        x, y, z, w = -x, -y, -z, -w
+    angle = 2.0 * math.atan2(math.sqrt(x * x + y * y + z * z), w)
+    scale = (2.0 + angle * angle / 12.0 + 7.0 * angle ** 4 / 2880.0 if angle <= 1e-3
+             else angle / math.sin(angle / 2.0))
+    return np.array([scale * x, scale * y, scale * z])
 
 
 def image_jacobian_rotvec(beacons_m, position_m, R, h_ap_mm: float) -> np.ndarray:
@@ -123,8 +147,8 @@ def _dtheta_of_euler(angles) -> np.ndarray:
     for i in range(3):
         e = np.zeros(3)
         e[i] = _EPS
-        up = Rotation.from_matrix(R.T @ rotation_from_euler(*(np.asarray(angles) + e))).as_rotvec()
-        dn = Rotation.from_matrix(R.T @ rotation_from_euler(*(np.asarray(angles) - e))).as_rotvec()
+        up = _log(R.T @ rotation_from_euler(*(np.asarray(angles) + e)))
+        dn = _log(R.T @ rotation_from_euler(*(np.asarray(angles) - e)))
         J[:, i] = (up - dn) / (2 * _EPS)
     return J
 
@@ -270,7 +294,7 @@ class PoseTracker:
         """The 12-state vector whose pose is ``(t, R)`` (dtheta relative to R_ref), other states as now."""
         x = self.ekf.x.ravel().copy()
         x[0:3] = t
-        x[6:9] = Rotation.from_matrix(self.R_ref.T @ np.asarray(R, float)).as_rotvec()
+        x[6:9] = _log(self.R_ref.T @ np.asarray(R, float))
         return x
 
     def _process_scale(self, P0, Qs, t_pred, R_pred, fix) -> tuple[float, float]:
@@ -285,7 +309,7 @@ class PoseTracker:
         if fix is None:
             return 1.0, 1.0
         d = np.concatenate([np.asarray(fix.position_m, float) - t_pred,
-                            Rotation.from_matrix(R_pred.T @ np.asarray(fix.R, float)).as_rotvec()])
+                            _log(R_pred.T @ np.asarray(fix.R, float))])
         T = np.eye(6)
         try:
             T[3:, 3:] = _dtheta_of_euler(fix.rotation_rad)
