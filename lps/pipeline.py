@@ -358,7 +358,7 @@ class PoseStage:
                 if isinstance(j, _Failed):
                     out[i] = j.exc
             ok = [i for i in idx if not isinstance(jobs[i], _Failed)]
-            pre = PoseStage._level_batch(items, jobs, ok) if PoseStage.level_batch else {}
+            pre = PoseStage._level_batch(items, jobs, ok, errors) if PoseStage.level_batch else {}
             res = guard(solve_frames, [(jobs[i]["memo"], jobs[i]["fns"]) for i in ok])
             if isinstance(res, _Failed):   # find the frame that raises: each alone
                 res = [guard(solve_frames, [(jobs[i]["memo"], jobs[i]["fns"])]) for i in ok]
@@ -374,11 +374,14 @@ class PoseStage:
     # each frame's lps.pose.solve (the reference, the same answers)
     level_batch = True
 
+    level_batch_failures = 0     # batches whose vectorised solve raised (errors="return": solved frame by frame)
+
     @staticmethod
-    def _level_batch(items, jobs, idx) -> dict:
+    def _level_batch(items, jobs, idx, errors: str = "raise") -> dict:
         """aoa / ml-level of the frames ``idx`` of a round, vectorised: {item index: {method: result}}; the
         methods taken are removed from the jobs' closures (the rest, and the frames the batch leaves to
-        lps.pose.solve, run as before)."""
+        lps.pose.solve, run as before). With ``errors="return"`` a batch that raises is counted
+        (``level_batch_failures``) and its frames go through lps.pose.solve one by one."""
         from lps.pose.batch import solve_level_frames
 
         groups: dict = {}
@@ -397,6 +400,9 @@ class PoseStage:
                                             [items[i][0].priors.get("ml-level") for i in g],
                                             [items[i][0].priors.get("aoa") for i in g], aoa=aoa)
             except Exception:     # noqa: BLE001 - the frames go through lps.pose.solve, which reports
+                if errors != "return":
+                    raise
+                PoseStage.level_batch_failures += 1
                 continue
             for i, rm, ra in zip(g, ml, ao):
                 got = {m: r for m, r in (("ml-level", rm), ("aoa", ra)) if r is not None}

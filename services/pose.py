@@ -169,7 +169,11 @@ class PoseService(Service):
         if not work:
             return
         self.heartbeat()                      # a long batch must not look like a hung process
+        failed = PoseStage.level_batch_failures
         fixes = PoseStage.process_many([(st, msg) for _, st, msg, _ in work], errors="return")
+        if PoseStage.level_batch_failures > failed:   # the frames were solved one by one: counted, said
+            self.count_error("core", f"the vectorised aoa/ml-level solve of {len(work)} frames raised; "
+                                     "solved frame by frame")
         for (rx, _, _, rec), mfs in zip(work, fixes):
             if isinstance(mfs, Exception):    # one bad frame must not lose the rest of the batch
                 self.count_error("invalid" if isinstance(mfs, LpsError) else "core",

@@ -141,3 +141,29 @@ def test_frames_left_to_solve():
     ref = _run(cell, streams, batched=True, fast=False)
     counts = _compare(fast, ref, 1e-8, 1e-6)
     assert counts["ok"] > 0
+
+
+def test_a_failing_batch_falls_back_counted(fleet, monkeypatch):
+    """The vectorised solve raising: with errors="return" (the service) the frames are solved one by one by
+    lps.pose.solve (the reference answers) and the failure is counted; with errors="raise" it propagates."""
+    from lps.pose import batch
+
+    cell, streams = fleet
+    sub = {rx: s[:2] for rx, s in list(streams.items())[:3]}
+    ref = _run(cell, sub, batched=True, fast=False)
+
+    def boom(*a, **k):
+        raise RuntimeError("vectorised solve failed")
+
+    monkeypatch.setattr(batch, "solve_level_frames", boom)
+    stages = {rx: PoseStage(cell, METHODS) for rx in sub}
+    with pytest.raises(RuntimeError, match="vectorised solve failed"):
+        PoseStage.process_many([(stages[rx], s[0]) for rx, s in sub.items()])
+    stages = {rx: PoseStage(cell, METHODS) for rx in sub}
+    n0 = PoseStage.level_batch_failures
+    got = {rx: [] for rx in sub}
+    for k in range(2):
+        for rx, mfs in zip(sub, PoseStage.process_many([(stages[rx], s[k]) for rx, s in sub.items()], errors="return")):
+            got[rx].append(mfs)
+    assert PoseStage.level_batch_failures == n0 + 2
+    _compare(got, ref, 0.0, 0.0)
