@@ -133,6 +133,12 @@ def _normal1(b, p, W, t, R, h, A, newton, H, g, Cc, J0, J1, C6):
     JA1 = np.empty(k)
     Sv = np.empty(6)
     r2 = np.empty(6)
+    # the increments' rows the basis uses: a zero row adds exact zeros to J A and to A.T C A (skipped)
+    act = np.zeros(6, np.bool_)
+    for m in range(6):
+        for a in range(k):
+            if A[m, a] != 0.0:
+                act[m] = True
     for i in range(p.shape[0]):
         d0, d1, d2 = b[i, 0] - t[0], b[i, 1] - t[1], b[i, 2] - t[2]
         X = d0 * R[0, 0] + d1 * R[1, 0] + d2 * R[2, 0]
@@ -153,8 +159,10 @@ def _normal1(b, p, W, t, R, h, A, newton, H, g, Cc, J0, J1, C6):
             s0 = 0.0
             s1 = 0.0
             for m in range(6):
-                s0 += J0[m] * A[m, a]
-                s1 += J1[m] * A[m, a]
+                am = A[m, a]
+                if am != 0.0:
+                    s0 += J0[m] * am
+                    s1 += J1[m] * am
             JA0[a] = s0
             JA1[a] = s1
         for a in range(k):
@@ -178,8 +186,10 @@ def _normal1(b, p, W, t, R, h, A, newton, H, g, Cc, J0, J1, C6):
             Sv[0], Sv[1], Sv[2], Sv[3], Sv[4], Sv[5] = Sv0, Sv1, Sv2, Sv3, Sv4, Sv5
             r2[0], r2[1], r2[2], r2[3], r2[4], r2[5] = r2_0, r2_1, r2_2, r2_3, r2_4, 0.0
             for a in range(6):
-                for c in range(6):
-                    C6[a, c] += Sv[a] * r2[c] + r2[a] * Sv[c]
+                if act[a]:
+                    for c in range(6):
+                        if act[c]:
+                            C6[a, c] += Sv[a] * r2[c] + r2[a] * Sv[c]
             vq0, vq1 = we0 * gz, we1 * gz
             vq2 = -(we0 * u + we1 * v) * gz
             vs0 += vq0
