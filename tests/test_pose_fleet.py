@@ -167,3 +167,21 @@ def test_a_failing_batch_falls_back_counted(fleet, monkeypatch):
             got[rx].append(mfs)
     assert PoseStage.level_batch_failures == n0 + 2
     _compare(got, ref, 0.0, 0.0)
+
+
+def test_tracker_rotation_vector_is_scipys():
+    """lps.pose.tracking._log (the tracker's rotation vectors without a scipy object per call) gives scipy's
+    ``Rotation.from_matrix(R).as_rotvec()`` on tiny, ordinary and near-pi rotations."""
+    from scipy.spatial.transform import Rotation
+
+    from lps.pose.tracking import _log
+
+    rng = np.random.default_rng(5)
+    for k in range(3000):
+        v = rng.normal(size=3)
+        if k % 3 == 0:
+            v *= 10 ** rng.uniform(-9, -2) / np.linalg.norm(v)
+        elif k % 3 == 1:
+            v *= (np.pi - 10 ** rng.uniform(-8, -1)) / np.linalg.norm(v)
+        R = Rotation.from_rotvec(v).as_matrix()
+        assert np.max(np.abs(_log(R) - Rotation.from_matrix(R).as_rotvec())) <= 1e-15
