@@ -10,6 +10,7 @@ Nothing here knows zenoh.
 from __future__ import annotations
 
 import copy
+import math
 import time
 from dataclasses import dataclass
 
@@ -357,13 +358,58 @@ class PoseStage:
                 if isinstance(j, _Failed):
                     out[i] = j.exc
             ok = [i for i in idx if not isinstance(jobs[i], _Failed)]
+            pre = PoseStage._level_batch(items, jobs, ok, errors) if PoseStage.level_batch else {}
             res = guard(solve_frames, [(jobs[i]["memo"], jobs[i]["fns"]) for i in ok])
             if isinstance(res, _Failed):   # find the frame that raises: each alone
                 res = [guard(solve_frames, [(jobs[i]["memo"], jobs[i]["fns"])]) for i in ok]
                 res = [r if isinstance(r, _Failed) else r[0] for r in res]
             for i, r in zip(ok, res):
+                if i in pre and not isinstance(r, _Failed):
+                    r = {**r, **pre[i]}
                 r = r if isinstance(r, _Failed) else guard(items[i][0]._finish, items[i][1], jobs[i], r)
                 out[i] = r.exc if isinstance(r, _Failed) else r
+        return out
+
+    # aoa and ml-level of every frame of a round solved together (lps.pose.batch.solve_level_frames); False:
+    # each frame's lps.pose.solve (the reference, the same answers)
+    level_batch = True
+
+    level_batch_failures = 0     # batches whose vectorised solve raised (errors="return": solved frame by frame)
+
+    @staticmethod
+    def _level_batch(items, jobs, idx, errors: str = "raise") -> dict:
+        """aoa / ml-level of the frames ``idx`` of a round, vectorised: {item index: {method: result}}; the
+        methods taken are removed from the jobs' closures (the rest, and the frames the batch leaves to
+        lps.pose.solve, run as before). With ``errors="return"`` a batch that raises is counted
+        (``level_batch_failures``) and its frames go through lps.pose.solve one by one."""
+        from lps.pose.batch import solve_level_frames
+
+        groups: dict = {}
+        for i in idx:
+            st, job = items[i][0], jobs[i]
+            if "ml-level" not in job["fns"] or st.specs.get("ml-level") != ("ml", {"level": True}):
+                continue
+            key = (float(job["h_ap"]), job["beacons"].shape, job["beacons"].tobytes())
+            groups.setdefault(key, []).append(i)
+        out: dict = {}
+        for (h, _, _), g in groups.items():
+            aoa = all("aoa" in jobs[i]["fns"] and items[i][0].specs.get("aoa") == ("aoa", None) for i in g)
+            try:
+                ml, ao = solve_level_frames(jobs[g[0]]["beacons"], np.array([jobs[i]["pts"] for i in g]), h,
+                                            np.array([jobs[i]["cov"] for i in g]),
+                                            [items[i][0].priors.get("ml-level") for i in g],
+                                            [items[i][0].priors.get("aoa") for i in g], aoa=aoa)
+            except Exception:     # noqa: BLE001 - the frames go through lps.pose.solve, which reports
+                if errors != "return":
+                    raise
+                PoseStage.level_batch_failures += 1
+                continue
+            for i, rm, ra in zip(g, ml, ao):
+                got = {m: r for m, r in (("ml-level", rm), ("aoa", ra)) if r is not None}
+                for m in got:
+                    del jobs[i]["fns"][m]
+                if got:
+                    out[i] = got
         return out
 
     def _begin(self, msg: pb.ImagePoints) -> dict:
@@ -378,9 +424,10 @@ class PoseStage:
             if i is None or not ip.valid:
                 continue
             pts[i] = (ip.x_mm, ip.y_mm)
-            c = np.array([[ip.cov_xx_mm2, ip.cov_xy_mm2], [ip.cov_xy_mm2, ip.cov_yy_mm2]])
-            if np.all(np.isfinite(c)) and c[0, 0] > 0 and np.linalg.det(c) > 0:
-                cov[i] = c
+            cxx, cxy, cyy = ip.cov_xx_mm2, ip.cov_xy_mm2, ip.cov_yy_mm2
+            # finite, positive definite (the 2 x 2 determinant written out: no array per point)
+            if math.isfinite(cxx) and math.isfinite(cxy) and math.isfinite(cyy) and cxx > 0 and cxx * cyy - cxy * cxy > 0:
+                cov[i] = ((cxx, cxy), (cxy, cyy))
         h_ap = self.h_ap_override or msg.intrinsics.h_ap_mm or 2.6
         beacons = self.cell.beacon_positions_m()
         seq = int(msg.frame.frame_seq)
