@@ -386,3 +386,20 @@ class FrontEnd:
                              adc_full_scale=float(o.adc_full_scale), max_value=mv, steps=steps,
                              clipped_samples=self.clipped_counts(codes) if saturated.any()
                              else np.zeros(3, dtype=np.int64))
+
+    def acquire_digitised(self, codes: np.ndarray, code_max, code_min, clipped) -> AcquiredFrame:
+        """The rest of :meth:`acquire_filtered` from codes (3, n) int16 already digitised at :attr:`gains`
+        (:meth:`digitise`), with their largest and smallest code and clipped-sample count per channel (3,)
+        (the simulator's compiled fast path computes them in the same pass): saturation, maxValue, AGC."""
+        o = self.options
+        gains = self.gains.copy()
+        steps = self.steps.copy()
+        code_max, code_min = np.asarray(code_max), np.asarray(code_min)
+        saturated = (code_max >= o.adc_full_scale) | (code_min <= 0)
+        mv = o.adc_offset + np.maximum(code_max - o.adc_offset, o.adc_offset - code_min)
+        if o.fixed_gains is None:
+            self.agc_update(mv, saturated, codes.shape[1])
+        return AcquiredFrame(samples=codes, gains=gains, adc_offset=float(o.adc_offset),
+                             codes_per_volt=float(o.codes_per_volt), saturated=saturated,
+                             adc_full_scale=float(o.adc_full_scale), max_value=mv, steps=steps,
+                             clipped_samples=np.asarray(clipped, dtype=np.int64).copy())

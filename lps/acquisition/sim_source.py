@@ -520,13 +520,12 @@ def _acquire_many(items) -> list[tuple[AcquiredFrame, Rendered, np.ndarray, np.n
             sigs[i] = dataclasses.replace(sig, los_v=np.where(hide[:, None], 0.0, sig.los_v),
                                           reflected_v=np.where(hide[:, None], 0.0, sig.reflected_v),
                                           visible=sig.visible & ~hide)
-    clean, rendered, rows = [], [], []        # rows: (item index, channel rows, input (r, pre + n))
-    for i, ((rx, k), pose, w, sig) in enumerate(zip(items, poses, worlds, sigs)):
+    rendered, specs, groups = [], [], {}
+    for i, ((rx, k), w, sig) in enumerate(zip(items, worlds, sigs)):
         o = w.options
         pre, n = rx.n_preroll, int(rx.cell.frame_samples)
         ef, gram = rx._filtered_emission(w, rx._start_sample(k), pre, n)
         a = _COMBINE @ sig.total_v.T                                   # (3, K) channel amplitudes
-        clean.append(a @ ef)
         p_sum = float(a[0] @ gram @ a[0])
         common = o.noise_model in ("sum", "thesis")
         k_sum = {"quadrant": 4.0, "sum": 16.0, "thesis": 1.0}[o.noise_model]
@@ -540,50 +539,93 @@ def _acquire_many(items) -> list[tuple[AcquiredFrame, Rendered, np.ndarray, np.n
                else float(10.0 * np.log10(p_sum / (k_sum * sigma**2))))
         rendered.append(Rendered(quadrant_volts=None, signals=sig, sigma_q_v=sigma, snr_db=snr,
                                  signal_power_v2=p_sum, n_preroll=pre, noise_model=o.noise_model))
-        x = None
-        if sigma > 0:
-            gen = frame_rng(rx.seed, rx.receiver_id, k)
-            if common:   # one common sample per step: 4·σ_c on v_sum, nothing on the differences; the
-                # reference path's very draws (one float64 row: cheap, and the same frames)
-                x = gen.standard_normal(pre + n)[None, :]
-                x *= 4.0 * sigma
-            else:        # four iid quadrant noises of σ_q: three iid channel noises of 2·σ_q
-                x = gen.standard_normal((3, pre + n), dtype=np.float32)
-                x *= np.float32(2.0 * sigma)
         amb = o.ambient
-        if amb.steady_w_m2 > 0 or (amb.flicker_depth > 0 and amb.dc_w_m2 > 0):
-            tt = rx.frame_time_s(k) + (np.arange(pre + n) - pre) / w.sample_rate_hz
-            i_amb = amb.photocurrent_a(tt, w.area_m2, float(np.mean(w.resp)))
-            x = np.zeros((1, pre + n)) if x is None else x.astype(np.float64)   # a large DC: float64
-            x[0] += o.transimpedance_v_per_a * i_amb                      # 4 quadrants x G/4: v_sum only
-        if x is not None:
-            rows.append((i, x))
-    # one band-pass per (filter, length, dtype) over every receiver's noise rows
-    groups: dict[tuple, list] = {}
-    for i, x in rows:
-        fe = items[i][0].frontend
-        key = (fe._sos.tobytes() if fe.options.bandpass else None, x.shape[1], x.dtype.str)
-        groups.setdefault(key, []).append((i, x))
-    for key, members in groups.items():
-        X = np.concatenate([x for _, x in members], axis=0)
-        if key[0] is not None:
-            fe = items[members[0][0]][0].frontend
-            sos, zi = fe._sos.astype(X.dtype), fe._zi.astype(X.dtype)
-            X, _ = signal.sosfilt(sos, X, axis=-1, zi=zi[:, None, :] * X[None, :, 0:1])
+        ambient = amb.steady_w_m2 > 0 or (amb.flicker_depth > 0 and amb.dc_w_m2 > 0)
+        # the noise rows the channels get, band-passed from their first sample (module docstring):
+        # quadrant noise: three float32 rows; common mode: one float64 row (the reference's draws); ambient
+        # light (a large DC on v_sum): float64
+        m = 0 if sigma <= 0 and not ambient else 3 if sigma > 0 and not common else 1
+        dtype = np.float32 if m == 3 and not ambient else np.float64
+        spec = (a, ef, sigma, common, ambient, m, dtype, pre, n)
+        specs.append(spec)
+        if m:
+            fe = rx.frontend
+            gkey = (fe._sos.tobytes() if fe.options.bandpass else None, pre + n, np.dtype(dtype).str)
+            groups.setdefault(gkey, []).append(i)
+    noise_rows: list = [None] * len(items)          # (group buffer, first row) per receiver
+    for gkey, members in groups.items():
+        L, dtype = gkey[1], np.dtype(gkey[2])
+        X = np.empty((sum(specs[i][5] for i in members), L), dtype)
+        scale = np.ones(X.shape[0], dtype)
         r0 = 0
-        for i, x in members:
-            pre = items[i][0].n_preroll
-            clean[i][: x.shape[0]] += X[r0:r0 + x.shape[0], pre:]
-            r0 += x.shape[0]
+        for i in members:
+            rx, k = items[i]
+            a, ef, sigma, common, ambient, m, _dt, pre, n = specs[i]
+            x = X[r0:r0 + m]
+            if sigma > 0:
+                gen = frame_rng(rx.seed, rx.receiver_id, k)
+                if common:   # one common sample per step: 4·σ_c on v_sum, nothing on the differences; the
+                    # reference path's very draws (one float64 row: cheap, and the same frames)
+                    gen.standard_normal(out=x)
+                    x *= 4.0 * sigma
+                elif not ambient:   # four iid quadrant noises of σ_q: three iid channel noises of 2·σ_q,
+                    gen.standard_normal(dtype=np.float32, out=x)    # scaled in float32 by the band-pass kernel
+                    scale[r0:r0 + m] = 2.0 * sigma
+                else:
+                    w32 = gen.standard_normal((3, L), dtype=np.float32)
+                    w32 *= np.float32(2.0 * sigma)
+                    x[...] = w32
+            else:
+                x[...] = 0.0
+            if ambient:
+                w = worlds[i]
+                amb = w.options.ambient
+                tt = rx.frame_time_s(k) + (np.arange(L) - pre) / w.sample_rate_hz
+                i_amb = amb.photocurrent_a(tt, w.area_m2, float(np.mean(w.resp)))
+                x[0] += w.options.transimpedance_v_per_a * i_amb              # 4 quadrants x G/4: v_sum only
+            noise_rows[i] = (X, r0)
+            r0 += m
+        fe = items[members[0]][0].frontend
+        if gkey[0] is not None:     # one band-pass over every receiver's noise rows (lps.acquisition._sim_kernels)
+            _kernels().bandpass_rows(X, scale, fe._sos.astype(dtype), fe._zi.astype(dtype))
+        elif np.any(scale != 1):
+            X *= scale[:, None]
     out = []
+    K = _kernels()
+    none32 = np.zeros((0, 1), np.float32)
     for i, (rx, k) in enumerate(items):
+        a, ef, sigma, common, ambient, m, dtype, pre, n = specs[i]
+        fe = rx.frontend
         if not rx.fixed_gains:
-            rx.frontend.steps = rx._steps_before[k].copy()
-        acq = rx.frontend.acquire_filtered(clean[i])
+            fe.steps = rx._steps_before[k].copy()
+        o = fe.options
+        gains = fe.gains.copy()
+        codes = np.empty((3, n), np.int16)
+        cmax, cmin, clipped = np.empty(3, np.int64), np.empty(3, np.int64), np.empty(3, np.int64)
+        noise, off = none32, 0
+        if m:
+            X, r0 = noise_rows[i]
+            noise, off = X[r0:r0 + m], pre
+        gcpv = np.asarray(gains, dtype=float) * o.codes_per_volt
+        if ef.shape[0] == 4:
+            K.adc_frame4(a, ef, noise, off, gcpv, float(o.adc_offset), float(o.adc_full_scale),
+                         codes, cmax, cmin, clipped)
+        else:
+            K.adc_frame(a @ ef, noise, off, gcpv, float(o.adc_offset), float(o.adc_full_scale),
+                        codes, cmax, cmin, clipped)
+        acq = fe.acquire_digitised(codes, cmax, cmin, clipped)
         if not rx.fixed_gains and len(rx._steps_before) == k + 1:
-            rx._steps_before.append(rx.frontend.steps.copy())
+            rx._steps_before.append(fe.steps.copy())
         out.append((acq, rendered[i], poses[i].position_m, poses[i].R))
     return out
+
+
+def _kernels():
+    """:mod:`lps.acquisition._sim_kernels`, imported on first use (numba is not loaded by ``import
+    lps.acquisition.sim_source``)."""
+    from lps.acquisition import _sim_kernels
+
+    return _sim_kernels
 
 
 def simulate_frames(items) -> list[tuple[RawFrameData, Truth]]:
