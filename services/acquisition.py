@@ -88,6 +88,9 @@ class AcquisitionService(Service):
             self.raw_pub = self.sims[0][2]
             self.tick_period_s = self.sim.frame_period_s
             self.gauges["receivers"] = float(len(self.sims))
+            from lps.acquisition import _sim_kernels      # compile/load the simulator's kernels before frame 0
+
+            self.gauges["kernels_warm_up_s"] = _sim_kernels.warm_up()
         elif self.source_kind == "serial":
             self.raw_pub = self.publisher(keys.raw(self.instance), pb.RawFrame)
             from lps.acquisition.serial_source import SerialReceiver

@@ -135,3 +135,23 @@ def adc_frame(clean, noise, offset, gcpv, adc_offset, full_scale, codes, code_ma
             for t in range(n):
                 codes[c, t] = np.int16(min(max(np.rint(g * clean[c, t] + adc_offset), 0.0), full_scale))
         _digitise_row(codes, c, g, adc_offset, full_scale, code_max, code_min, clipped)
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's cache) every kernel with the argument types the simulator uses; returns
+    the seconds taken. The acquisition service calls it before its first frame, so that the first frames do
+    not pay the compilation (a few seconds) behind the sync."""
+    import time
+
+    t0 = time.perf_counter()
+    n, L = 8, 10
+    codes = np.empty((3, n), np.int16)
+    stats = [np.empty(3, np.int64) for _ in range(3)]
+    a, ef, gcpv = np.zeros((3, 4)), np.zeros((4, n)), np.ones(3)
+    sos = np.array([[1.0, 0.0, -1.0, 1.0, 0.1, 0.2]])
+    for dtype in (np.float32, np.float64):
+        X = np.zeros((3, L), dtype)
+        bandpass_rows(X, np.ones(3, dtype), sos.astype(dtype), np.zeros((1, 2), dtype))
+        adc_frame4(a, ef, X, 2, gcpv, 2000.0, 4000.0, codes, *stats)
+        adc_frame(np.zeros((3, n)), X, 2, gcpv, 2000.0, 4000.0, codes, *stats)
+    return time.perf_counter() - t0

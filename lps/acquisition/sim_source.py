@@ -102,6 +102,8 @@ PATHS = ("channels", "quadrants")
 _COMBINE = np.array([[1.0, 1.0, 1.0, 1.0], [-1.0, 1.0, 1.0, -1.0], [-1.0, -1.0, 1.0, 1.0]])
 
 DEFAULT_PREROLL = 500
+# band-passed unit emissions and Gram matrices shared by the receivers of a cell (SimulatedReceiver._filtered_emission)
+_SHARED_EMISSIONS: dict[tuple, tuple] = {}
 
 
 @dataclass
@@ -331,13 +333,26 @@ class SimulatedReceiver:
         key = (s0, total)
         hit = self._emission_cache.get(key)
         if hit is None:
-            E = world.emission(total, s0)
-            tail = E[:, n_preroll:]
-            gram = tail @ tail.T / float(n)
-            ef = np.ascontiguousarray(self.frontend.filter(E)[:, n_preroll:])
+            # receivers of one cell with the same band-pass share them (a fleet in one process: one copy
+            # stays in cache instead of one per receiver); the cell is held so that its id stays its own
+            fo = self.frontend.options
+            shared_key = (id(self.cell), s0, total, int(n_preroll), fo.bandpass, self.frontend._sos.tobytes())
+            shared = _SHARED_EMISSIONS.get(shared_key)
+            if shared is not None and shared[0] is self.cell:
+                hit = shared[1]
+            else:
+                E = world.emission(total, s0)
+                tail = E[:, n_preroll:]
+                gram = tail @ tail.T / float(n)
+                ef = np.ascontiguousarray(self.frontend.filter(E)[:, n_preroll:])
+                ef.flags.writeable = gram.flags.writeable = False
+                hit = (ef, gram)
+                if len(_SHARED_EMISSIONS) >= 16:
+                    _SHARED_EMISSIONS.pop(next(iter(_SHARED_EMISSIONS)))
+                _SHARED_EMISSIONS[shared_key] = (self.cell, hit)
             if len(self._emission_cache) >= 4:
                 self._emission_cache.pop(next(iter(self._emission_cache)))
-            hit = self._emission_cache[key] = (ef, gram)
+            self._emission_cache[key] = hit
         return hit
 
     def target_truth(self, k: int) -> dict:
