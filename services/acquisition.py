@@ -5,7 +5,10 @@ period (or per emission in back-to-back mode), for every simulated receiver this
 the one named by its instance (one process per receiver), or, for ``main`` / ``r<i>`` of
 ``[deployment] replicas.acquisition = N``, every N-th receiver of the deployment in name order
 starting at the i-th (a fixed share: the frames of a receiver come from one process, so its
-``frame_seq`` and AGC state never restart). Source ``serial``: a real STM32-style board, or
+``frame_seq`` and AGC state never restart). Every process starts its frames on the cell's sync grid
+(:func:`sync_start_ns`: the multiples of the frame period since the Unix epoch), so the receivers of all
+replicas are acquired on the same syncs; ``frame_seq`` counts each receiver's frames from its process'
+first (0, 1, 2, … without gaps). Source ``serial``: a real STM32-style board, or
 the pty emulator, over pyserial (``[acquisition] source = "serial"``, ``port = "/dev/ttyACM0"``).
 """
 
@@ -19,6 +22,16 @@ from lps.config import reject_unknown, take
 from lps.errors import ConfigError
 from lps.msg import pb
 from services._common import default_stage_instance, fetch_cell
+
+
+def sync_start_ns(now_ns: int, period_s: float) -> int:
+    """The first sync of the cell at or after ``now_ns``: the cell's syncs are the multiples of the frame period
+    since the Unix epoch, so every acquisition process (the replicas of the stage, or one per receiver) puts
+    its frames on the same syncs whenever it starts, as receivers under one beacon controller do."""
+    period_ns = int(round(float(period_s) * 1e9))
+    if period_ns <= 0:
+        raise ConfigError("cell.sync.period_s", f"the frame period must be positive, got {period_s!r} s")
+    return -(-int(now_ns) // period_ns) * period_ns
 
 
 class AcquisitionService(Service):
@@ -114,9 +127,10 @@ class AcquisitionService(Service):
         if self.source_kind == "sim":
             for _rx, _sim, raw_pub, *_ in self.sims[1:]:
                 raw_pub.wait_for_subscribers(take(t, "start_wait_s", float, 10.0, where="acquisition"))
-            t0 = time.time_ns()
+            t0 = sync_start_ns(time.time_ns(), self.tick_period_s)
             for _rx, sim, *_ in self.sims:  # frame k is acquired at start + k * period (one sync for the cell)
                 sim.start_time_ns = t0
+            self.gauges["sync_start_s"] = t0 * 1e-9
 
     def tick(self, now_s: float) -> None:
         if self.max_frames is not None and self.k >= self.max_frames:

@@ -1,18 +1,42 @@
-"""The simulator's cost per receiver frame (``lps bench``): the default cell, receivers on circles (a new pose
-every frame: the geometry is not cached), SNR 10 dB, no multipath, the AGC on. ``simulator_ms``: one
-receiver's frames one by one (``SimulatedReceiver.frame``, the channel-domain fast path);
-``simulator_batch_ms``: ``simulate_frames`` over a fleet of receivers per call, per receiver frame;
-``simulator_reference_ms``: the reference path (four quadrants through ``OpticalWorld.render`` and
-``FrontEnd.acquire``), measured in the same run; ``simulator_multipath_ms``: ``simulator_ms`` with the first
-reflections on (896 wall patches of 0.25 m). Medians over frames (batch: over calls)."""
+"""The simulator's cost per receiver frame.
+
+:func:`simulator_costs` (``lps bench``): the default cell, receivers on circles (a new pose every frame: the
+geometry is not cached), SNR 10 dB, no multipath, the AGC on. ``simulator_ms``: one receiver's frames one by
+one (``SimulatedReceiver.frame``, the channel-domain fast path); ``simulator_batch_ms``: ``simulate_frames``
+over a fleet of receivers per call, per receiver frame; ``simulator_reference_ms``: the reference path (four
+quadrants through ``OpticalWorld.render`` and ``FrontEnd.acquire``), measured in the same run;
+``simulator_multipath_ms``: ``simulator_ms`` with the first reflections on (896 wall patches of 0.25 m).
+Medians over frames (batch: over calls), wall clock.
+
+:func:`fleet_costs` (``python -m lps.acquisition.sim_bench``): CPU time (``time.process_time``) per receiver
+frame of a deployment's simulated receivers (default ``deploy/fleet.toml``: 20 receivers) in one process, as
+the acquisition service computes them (``simulate_frames`` over all of them per sync), and where it goes:
+
+* ``total_ms``: ``simulate_frames`` plus the protobuf encoding of each frame and its truth (``encode_ms``,
+  ``RawFrameData.to_proto`` and ``truth_to_proto``, serialised), measured as a whole;
+* the pieces, each timed on its own with the same inputs: ``geometry_ms`` (trajectory poses and the
+  line-of-sight amplitudes, ``beacon_signals_many``), ``noise_draws_ms`` (the per-frame generators and three
+  float32 rows of standard normals per receiver), ``bandpass_ms`` (the band-pass of those rows: the compiled
+  kernel, and ``bandpass_scipy_ms``, ``scipy.signal.sosfilt`` as before it), ``adc_ms`` (clean channels, noise,
+  gains, ADC codes and the AGC's statistics: the compiled kernel, and ``adc_numpy_ms``, ``A @ BP(E)``,
+  ``FrontEnd.digitise`` and ``max_value`` as before it). What the pieces leave of ``total_ms`` is the Python
+  around them (per receiver: amplitudes, SNR, AGC update, frame and truth objects).
+
+CPU time, not wall time, so that other processes on the machine inflate it much less (they still do: shared
+caches and cores); the minimum over ``repeats`` runs is reported.
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["simulator_costs"]
+__all__ = ["fleet_costs", "simulator_costs"]
 
 
 def simulator_costs(n_frames: int = 50, n_receivers: int = 20, seed: int = 0) -> dict:
@@ -48,3 +72,130 @@ def simulator_costs(n_frames: int = 50, n_receivers: int = 20, seed: int = 0) ->
     return {"simulator_multipath_ms": multipath,"simulator_ms": single, "simulator_batch_ms": float(np.median(times) * 1e3),
             "simulator_batch_receivers": int(n_receivers), "simulator_reference_ms": reference,
             "simulator_speedup": reference / single}
+
+
+def _fleet(config: str | Path):
+    from lps.acquisition.sim_source import SimulatedReceiver
+    from lps.beacons.cell import CellConfig
+    from lps.config import load_deployment
+
+    dep = load_deployment(config)
+    cell = CellConfig.from_proto(CellConfig.from_dict(dep.table("cell"), source=str(dep.path)).to_proto())  # as fetched
+    receivers = dep.table("receivers")
+    return [SimulatedReceiver.from_config(receivers[r], cell, receiver_id=r, source=str(dep.path))
+            for r in sorted(receivers)]
+
+
+def fleet_costs(config: str | Path = "deploy/fleet.toml", n_frames: int = 40, repeats: int = 3) -> dict:
+    """CPU ms per receiver frame of a deployment's simulated receivers, total and by piece (module docstring)."""
+    from scipy import signal
+
+    from lps.acquisition.sim_source import frame_rng, simulate_frames, truth_to_proto
+    from lps.world.simulator import beacon_signals_many
+
+    sims = _fleet(config)
+    R = len(sims)
+    for k in range(3):        # warm: kernels loaded, caches filled, the AGC past its first frames
+        simulate_frames([(s, k) for s in sims])
+    state = {"k": 3}
+
+    def best(fn) -> float:
+        """Minimum over the repeats of the CPU ms per receiver frame of ``fn(k)`` over n_frames frames."""
+        out = []
+        for _ in range(repeats):
+            t = time.process_time()
+            for _j in range(n_frames):
+                fn(state["k"])
+                state["k"] += 1
+            out.append((time.process_time() - t) / (n_frames * R) * 1e3)
+        return float(min(out))
+
+    enc = []
+
+    def total(k):
+        frames = simulate_frames([(s, k) for s in sims])
+        t = time.process_time()
+        for raw, truth in frames:
+            raw.to_proto().SerializeToString()
+            truth_to_proto(truth).SerializeToString()
+        enc.append(time.process_time() - t)
+
+    res = {"config": str(config), "receivers": R, "frames_per_receiver": n_frames * repeats}
+    res["total_ms"] = best(total)
+    res["encode_ms"] = float(np.sum(enc) / (len(enc) * R) * 1e3)
+
+    def geometry(k):
+        poses = [s.trajectory.pose(s.frame_time_s(k)) for s in sims]
+        beacon_signals_many([s.world for s in sims], [p.position_m for p in poses], [p.R for p in poses])
+
+    res["geometry_ms"] = best(geometry)
+    pre, n = sims[0].n_preroll, int(sims[0].cell.frame_samples)
+    X = np.empty((3 * R, pre + n), np.float32)
+
+    def draws(k):
+        for i, s in enumerate(sims):
+            frame_rng(s.seed, s.receiver_id, k).standard_normal(dtype=np.float32, out=X[3 * i:3 * i + 3])
+
+    res["noise_draws_ms"] = best(draws)
+    fe = sims[0].frontend
+    sos32, zi32 = fe._sos.astype(np.float32), fe._zi.astype(np.float32)
+    scale = np.full(3 * R, 1e-3, np.float32)
+
+    def scipy_bp(_k):
+        Y = X * scale[:, None]
+        signal.sosfilt(sos32, Y, axis=-1, zi=zi32[:, None, :] * Y[None, :, 0:1])
+
+    res["bandpass_scipy_ms"] = best(scipy_bp)
+    ef, _gram = sims[0]._filtered_emission(sims[0].world, 0, pre, n)
+    a = np.random.default_rng(0).normal(0.0, 2e-4, (3, ef.shape[0]))
+    gains = np.array([30.0, 120.0, 120.0])
+
+    def numpy_adc(_k):
+        for i in range(R):
+            v = a @ ef
+            v += X[3 * i:3 * i + 3, pre:]
+            codes, _sat = fe.digitise(v, gains)
+            fe.max_value(codes)
+
+    res["adc_numpy_ms"] = best(numpy_adc)
+    try:
+        from lps.acquisition import _sim_kernels as K
+    except ImportError:       # before the compiled fast path
+        return res
+    K.warm_up()
+    res["bandpass_ms"] = best(lambda _k: K.bandpass_rows(X, scale, sos32, zi32))
+    codes = np.empty((3, n), np.int16)
+    stats = [np.empty(3, np.int64) for _ in range(3)]
+    gcpv = gains * fe.options.codes_per_volt
+
+    def adc(_k):
+        for i in range(R):
+            K.adc_frame4(a, ef, X[3 * i:3 * i + 3], pre, gcpv, 2000.0, 4000.0, codes, *stats)
+
+    if ef.shape[0] == 4:
+        res["adc_ms"] = best(adc)
+    return res
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m lps.acquisition.sim_bench",
+                                description="CPU ms per receiver frame of a deployment's simulated receivers")
+    p.add_argument("--config", default="deploy/fleet.toml", help="deployment TOML (default deploy/fleet.toml)")
+    p.add_argument("--frames", type=int, default=40, help="frames per receiver per repeat (default 40)")
+    p.add_argument("--repeats", type=int, default=3, help="repeats; the minimum is reported (default 3)")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    args = p.parse_args(argv)
+    res = fleet_costs(args.config, args.frames, args.repeats)
+    if args.json:
+        print(json.dumps(res, indent=1))
+        return 0
+    print(f"{res['config']}: {res['receivers']} receivers, CPU ms per receiver frame (min of {args.repeats} runs)")
+    for key in ("total_ms", "encode_ms", "geometry_ms", "noise_draws_ms", "bandpass_ms", "bandpass_scipy_ms",
+                "adc_ms", "adc_numpy_ms"):
+        if key in res:
+            print(f"  {key:18s} {res[key]:7.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
