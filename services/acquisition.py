@@ -101,9 +101,9 @@ class AcquisitionService(Service):
             self.raw_pub = self.sims[0][2]
             self.tick_period_s = self.sim.frame_period_s
             self.gauges["receivers"] = float(len(self.sims))
-            from lps.acquisition import _sim_kernels      # compile/load the simulator's kernels before frame 0
+            from lps.acquisition.sim_source import warm_up      # compile/load the simulator's kernels before frame 0
 
-            self.gauges["kernels_warm_up_s"] = _sim_kernels.warm_up()
+            self.gauges["kernels_warm_up_s"] = warm_up()
         elif self.source_kind == "serial":
             self.raw_pub = self.publisher(keys.raw(self.instance), pb.RawFrame)
             from lps.acquisition.serial_source import SerialReceiver
@@ -142,12 +142,15 @@ class AcquisitionService(Service):
             # which starts at the frame's acquisition time).
             k = self.k
             self.k += 1
+            c0 = time.thread_time()
             try:      # the simulator's batch API: every receiver's frame k in one vectorised call
                 from lps.acquisition.sim_source import simulate_frames
             except ImportError:
                 frames = [sim.frame(k) for _rx, sim, *_ in self.sims]
             else:
                 frames = simulate_frames([(sim, k) for _rx, sim, *_ in self.sims])
+            c1 = time.thread_time()      # this thread's CPU: simulating, then encoding and publishing
+            self.gauges["simulate_cpu_s"] = self.gauges.get("simulate_cpu_s", 0.0) + (c1 - c0)
             # A board can send a frame only once its last sample is taken: hold the frames until the end of
             # the acquisition window (acq_time + n_samples / f_s), so that the latency measured from
             # acq_time means what it would on hardware (docs/architecture.md, "Latency").
@@ -174,6 +177,7 @@ class AcquisitionService(Service):
                 self.gauges["lag_ms"] = (time.time_ns() - end_ns) * 1e-6     # behind a board (0: in time)
                 if len(self.sims) == 1:
                     self.gauges.update({f"gain_{i}": float(g) for i, g in enumerate(frame.gains)})
+            self.gauges["publish_cpu_s"] = self.gauges.get("publish_cpu_s", 0.0) + (time.thread_time() - c1)
         else:
             frames = self.serial.poll(timeout=0.005)
             imu = self.serial.poll_imu()
@@ -191,6 +195,13 @@ class AcquisitionService(Service):
                 self.gauges[k] = float(v)
 
     def teardown(self) -> None:
+        if self.source_kind == "sim" and self.frames_out:
+            g = self.gauges
+            self.event(f"simulated {self.frames_out} receiver frames of {len(self.sims)} receivers: CPU per receiver "
+                       f"frame {1e3 * g.get('simulate_cpu_s', 0.0) / self.frames_out:.3f} ms simulating, "
+                       f"{1e3 * g.get('publish_cpu_s', 0.0) / self.frames_out:.3f} ms encoding and publishing "
+                       f"(the service thread; zenoh's own threads not included); ended {g.get('lag_ms', 0.0):.0f} ms "
+                       f"behind the sync")
         if self.source_kind == "serial" and getattr(self, "serial", None) is not None:
             self.serial.close()
 

@@ -77,6 +77,7 @@ reference's to float rounding.
 
 from __future__ import annotations
 
+import os
 import zlib
 from dataclasses import dataclass, field
 
@@ -635,12 +636,59 @@ def _acquire_many(items) -> list[tuple[AcquiredFrame, Rendered, np.ndarray, np.n
     return out
 
 
-def _kernels():
-    """:mod:`lps.acquisition._sim_kernels`, imported on first use (numba is not loaded by ``import
-    lps.acquisition.sim_source``)."""
+# "numba": the compiled kernels (lps.acquisition._sim_kernels, ~100 MB of RSS for numba and LLVM in the process);
+# "numpy": scipy's sosfilt and numpy (the same frames, 0.5 ms more CPU per receiver frame; no numba)
+BACKEND = os.environ.get("LPS_SIM_BACKEND", "numba")
+if BACKEND not in ("numba", "numpy"):
+    raise ConfigError("LPS_SIM_BACKEND", f"expected 'numba' or 'numpy', got {BACKEND!r}")
+
+
+class _NumpyKernels:
+    """The functions of :mod:`lps.acquisition._sim_kernels` in scipy and numpy (the reference; ``LPS_SIM_BACKEND
+    = "numpy"``): :meth:`FrontEnd.filter`'s ``sosfilt`` from each row's first-sample steady state, ``A @ BP(E)``,
+    :meth:`FrontEnd.digitise`."""
+
+    @staticmethod
+    def warm_up() -> float:
+        return 0.0
+
+    @staticmethod
+    def bandpass_rows(X, scale, sos, zi):
+        X *= scale[:, None]
+        X[...], _ = signal.sosfilt(sos, X, axis=-1, zi=zi[:, None, :] * X[None, :, 0:1])
+
+    @staticmethod
+    def adc_frame(clean, noise, offset, gcpv, adc_offset, full_scale, codes, code_max, code_min, clipped):
+        v = np.array(clean, dtype=np.float64)
+        m = noise.shape[0]
+        if m:
+            v[:m] += noise[:, offset:offset + v.shape[1]]
+        v *= gcpv[:, None]
+        v += adc_offset
+        np.rint(v, out=v)
+        np.clip(v, 0.0, full_scale, out=v)
+        codes[...] = v.astype(np.int16)
+        code_max[...], code_min[...] = codes.max(axis=1), codes.min(axis=1)
+        clipped[...] = ((codes >= full_scale) | (codes <= 0)).sum(axis=1)
+
+    @classmethod
+    def adc_frame4(cls, a, ef, noise, offset, gcpv, adc_offset, full_scale, codes, code_max, code_min, clipped):
+        cls.adc_frame(a @ ef, noise, offset, gcpv, adc_offset, full_scale, codes, code_max, code_min, clipped)
+
+
+def _kernels(backend: str | None = None):
+    """The fast path's kernels: :mod:`lps.acquisition._sim_kernels` (imported on first use: numba is not loaded
+    by ``import lps.acquisition.sim_source``), or their scipy/numpy reference (``BACKEND``)."""
+    if (backend or BACKEND) == "numpy":
+        return _NumpyKernels
     from lps.acquisition import _sim_kernels
 
     return _sim_kernels
+
+
+def warm_up() -> float:
+    """Compile (or load) the fast path's kernels now (:func:`lps.acquisition._sim_kernels.warm_up`); seconds taken."""
+    return _kernels().warm_up()
 
 
 def simulate_frames(items) -> list[tuple[RawFrameData, Truth]]:
