@@ -20,3 +20,4 @@ fi
 # compile them here, once, so that the first `lps up` does not spend its first seconds compiling
 # (a no-op costing ~0.3 s when the cache is current).
 .venv/bin/python -c "from lps.pose import warm_up; warm_up()"
+.venv/bin/python -c "from lps.acquisition.sim_source import warm_up; warm_up()"   # the simulator's (~11 s)

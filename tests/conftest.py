@@ -12,9 +12,11 @@ ROOT = Path(__file__).resolve().parents[1]
 def pytest_sessionstart(session):
     """Compile the pose kernels once (lps.pose.warm_up) before any test: in a fresh clone it writes numba's
     cache, so that the service subprocesses the tests start load it instead of compiling for seconds."""
+    from lps.acquisition.sim_source import warm_up as sim_warm_up
     from lps.pose import warm_up
 
     warm_up()
+    sim_warm_up()      # the simulator's kernels too (lps.acquisition._sim_kernels)
 
 
 @pytest.fixture
