@@ -107,6 +107,31 @@ DEFAULT_PREROLL = 500
 _SHARED_EMISSIONS: dict[tuple, tuple] = {}
 
 
+class _StepLog:
+    """The potentiometer steps (3,) before every frame produced so far, k = 0, 1, …: ``len``, ``log[k]`` (a new
+    int64 array) and ``append(steps)``. One int32 row per frame in a growing array (12 bytes a frame, not the
+    ~120 of a list of arrays: a receiver at 20.8 Hz logs 0.9 MB a day)."""
+
+    def __init__(self, steps):
+        self._a = np.empty((64, 3), np.int32)
+        self._n = 0
+        self.append(steps)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        if not 0 <= k < self._n:
+            raise IndexError(k)
+        return self._a[k].astype(np.int64)
+
+    def append(self, steps) -> None:
+        if self._n == self._a.shape[0]:
+            self._a = np.concatenate([self._a, np.empty_like(self._a)])
+        self._a[self._n] = steps
+        self._n += 1
+
+
 @dataclass
 class Truth:
     """Ground truth of one simulated frame."""
@@ -233,7 +258,7 @@ class SimulatedReceiver:
         self.start_time_ns = int(start_time_ns)
         self.n_preroll = int(n_preroll)
         self.fixed_gains = frontend.fixed_gains is not None
-        self._steps_before: list[np.ndarray] = [self.frontend.steps.copy()]   # steps before frame k
+        self._steps_before = _StepLog(self.frontend.steps)      # the AGC's steps before frame k
         self.last_render: Rendered | None = None
         if path not in PATHS:
             raise ConfigError("path", f"must be one of {', '.join(PATHS)}, got {path!r}")
@@ -292,7 +317,7 @@ class SimulatedReceiver:
                                      start_sample=self._start_sample(k), n_preroll=self.n_preroll, t0_s=t,
                                      rng=frame_rng(self.seed, self.receiver_id, k))
         if not self.fixed_gains:
-            self.frontend.steps = self._steps_before[k].copy()
+            self.frontend.steps = self._steps_before[k]
         acq = self.frontend.acquire(rendered.quadrant_volts, n_preroll=self.n_preroll)
         if not self.fixed_gains and len(self._steps_before) == k + 1:
             self._steps_before.append(self.frontend.steps.copy())
@@ -613,7 +638,7 @@ def _acquire_many(items) -> list[tuple[AcquiredFrame, Rendered, np.ndarray, np.n
         a, ef, sigma, common, ambient, m, dtype, pre, n = specs[i]
         fe = rx.frontend
         if not rx.fixed_gains:
-            fe.steps = rx._steps_before[k].copy()
+            fe.steps = rx._steps_before[k]
         o = fe.options
         gains = fe.gains.copy()
         codes = np.empty((3, n), np.int16)
