@@ -72,7 +72,14 @@ same seed, same frames, but not the reference path's draws (four float64 quadran
 models draw the reference path's very row (one float64 row per frame), so their frames are the
 reference's to float rounding.
 :func:`simulate_frames` computes many receivers' frames in one call (the areas in one
-``quadrant_areas`` call, the noise of all of them in one ``sosfilt``).
+``quadrant_areas`` call, the noise of all of them in one band-pass). The receivers of one cell share the
+band-passed emissions (one copy for a fleet). The band-pass of the noise rows and the ADC (codes, their
+extremes and clipped counts for the AGC) run in compiled kernels (:mod:`lps.acquisition._sim_kernels`: scipy's
+``sosfilt`` recursion stepping all rows side by side, then one pass per channel), loaded at first use;
+``LPS_SIM_BACKEND=numpy`` runs ``sosfilt`` and numpy instead (no numba in the process): the same frames (the
+clean channels ``A·BP(E)`` are summed in another order than BLAS's, so a code may differ on an exact .5).
+``python -m lps.acquisition.sim_bench`` measures the CPU per receiver frame and its pieces; half of it is
+drawing the noise (three rows of float32 standard normals per frame, numpy's ziggurat).
 """
 
 from __future__ import annotations
