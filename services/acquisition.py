@@ -195,7 +195,7 @@ class AcquisitionService(Service):
                 self.gauges[k] = float(v)
 
     def teardown(self) -> None:
-        if self.source_kind == "sim" and self.frames_out:
+        if getattr(self, "source_kind", None) == "sim" and self.frames_out:
             g = self.gauges
             self.event(f"simulated {self.frames_out} receiver frames of {len(self.sims)} receivers: CPU per receiver "
                        f"frame {1e3 * g.get('simulate_cpu_s', 0.0) / self.frames_out:.3f} ms simulating, "
