@@ -286,6 +286,13 @@ class SimulatedReceiver:
         """Seconds since the start of frame k's acquisition."""
         return int(k) * self.frame_period_s
 
+    def _frame_samples(self) -> int:
+        """``cell.frame_samples``, computed once per cell object (a property summing several others)."""
+        c = self.__dict__.get("_frame_samples_of")
+        if c is None or c[0] is not self.cell:
+            c = self._frame_samples_of = (self.cell, int(self.cell.frame_samples))
+        return c[1]
+
     def _start_sample(self, k: int) -> int:
         return int(k) * int(self.cell.repetition_samples) if self.cell.sync.back_to_back else 0
 
@@ -350,7 +357,8 @@ class SimulatedReceiver:
         truth = Truth(receiver_id=self.receiver_id, frame_seq=k, acq_time_ns=t_ns,
                       position_m=np.array(position, dtype=float), R=np.array(R, dtype=float),
                       rotation_rad=euler_from_rotation(R), beacon_ids=self.cell.beacon_ids(),
-                      image_points_mm=np.array(sig.image_points_mm), visible=np.array(sig.visible) & ~self.blanked(k),
+                      image_points_mm=np.array(sig.image_points_mm),
+                      visible=np.array(sig.visible) & ~self.blanked(k) if self.blank else np.array(sig.visible),
                       snr_db=float(rendered.snr_db), saturated=acq.saturated.copy())
         return raw, truth
 
@@ -571,7 +579,7 @@ def _acquire_many(items) -> list[tuple[AcquiredFrame, Rendered, np.ndarray, np.n
     rendered, specs, groups = [], [], {}
     for i, ((rx, k), w, sig) in enumerate(zip(items, worlds, sigs)):
         o = w.options
-        pre, n = rx.n_preroll, int(rx.cell.frame_samples)
+        pre, n = rx.n_preroll, rx._frame_samples()
         ef, gram = rx._filtered_emission(w, rx._start_sample(k), pre, n)
         a = _COMBINE @ sig.total_v.T                                   # (3, K) channel amplitudes
         p_sum = float(a[0] @ gram @ a[0])
