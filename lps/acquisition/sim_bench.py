@@ -24,6 +24,11 @@ the acquisition service computes them (``simulate_frames`` over all of them per 
 
 CPU time, not wall time, so that other processes on the machine inflate it much less (they still do: shared
 caches and cores); the minimum over ``repeats`` runs is reported.
+
+:func:`bus_costs` (``--bus [--replicas N] [--duration S]``): the acquisition service itself, alone on a loopback
+bus (beacon control, the acquisition processes, one subscriber to every raw frame): frames per second against
+the sync's, CPU per receiver frame of the whole processes (encoding, publication, zenoh threads included), and
+whether the frames come out in time.
 """
 
 from __future__ import annotations
@@ -177,6 +182,94 @@ def fleet_costs(config: str | Path = "deploy/fleet.toml", n_frames: int = 40, re
     return res
 
 
+def bus_costs(config: str | Path = "deploy/fleet.toml", duration_s: float = 15.0, replicas: int = 1,
+              settle_s: float = 3.0) -> dict:
+    """The acquisition service alone on a bus (``--bus``): a loopback zenoh router (no security), beacon control,
+    ``replicas`` acquisition processes with the deployment's receivers and a subscriber to every raw frame.
+    After ``settle_s`` s, over ``duration_s`` s: receiver frames per second delivered (against the sync's),
+    CPU ms per receiver frame of the acquisition processes (``/proc/<pid>/stat``, zenoh's threads included)
+    and how long after its window's end each receiver's last frames arrived (a simulator in time publishes at
+    the end; one behind the sync falls further behind every second)."""
+    import os
+    import re
+    import subprocess
+    import tempfile
+
+    from lps.bus import keys
+    from lps.bus.session import free_tcp_port, loopback_endpoint, open_router
+    from lps.bus.typed import decode_sample
+    from lps.config import REPO_ROOT, load_deployment
+    from lps.msg import pb
+
+    dep = load_deployment(config)
+    rxs = sorted(dep.receivers)
+    period_s = _fleet(config)[0].frame_period_s
+    work = Path(tempfile.mkdtemp(prefix="lps-sim-bus-"))
+    text = Path(config).read_text().replace('zenoh_config = "zenoh/peer.json5"',
+                                            f'zenoh_config = "{REPO_ROOT / "deploy" / "zenoh" / "peer.json5"}"')
+    text = re.sub(r"(?m)^replicas = .*$", f"replicas = {{ acquisition = {int(replicas)} }}", text, count=1)
+    cfg = work / "deployment.toml"
+    cfg.write_text(text)
+    endpoint = loopback_endpoint(free_tcp_port())
+    router = open_router(listen=[endpoint])
+    env = dict(os.environ, LPS_ZENOH_CONNECT=endpoint, LPS_BUS_SECURITY="none")
+    got: dict[str, list] = {rx: [] for rx in rxs}
+
+    def on_raw(sample):
+        m = decode_sample(sample, pb.RawFrame).msg
+        got[m.frame.receiver_id].append((m.frame.acq_time_ns + round(m.n_samples * 1e9 / m.sample_rate_hz),
+                                         time.time_ns()))
+
+    def start(service, instance):
+        return subprocess.Popen([sys.executable, "-m", "lps", "service", service, "--config", str(cfg),
+                                 "--instance", instance], env=env, cwd=REPO_ROOT,
+                                stdout=open(work / f"{service}-{instance}.log", "wb"), stderr=subprocess.STDOUT)
+
+    def alive(service, instance, proc, timeout_s=120.0):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and proc.poll() is None:
+            if any(r.ok is not None for r in router.liveliness().get(keys.alive(service, instance), timeout=0.5)):
+                return True
+            time.sleep(0.2)
+        raise RuntimeError(f"{service}/{instance} did not come up: see {work / f'{service}-{instance}.log'}")
+
+    def cpu_s(pid):
+        st = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(st[11]) + int(st[12])) / os.sysconf("SC_CLK_TCK")
+
+    subs = [router.declare_subscriber(keys.raw(rx), on_raw) for rx in rxs]
+    procs = []
+    try:
+        procs.append(start("beacon_control", str(dep.table("cell").get("id", "cell0"))))
+        alive("beacon_control", str(dep.table("cell").get("id", "cell0")), procs[0])
+        insts = ["main"] if replicas == 1 else [f"r{i}" for i in range(int(replicas))]
+        acqs = [start("acquisition", i) for i in insts]
+        procs += acqs
+        for i, p in zip(insts, acqs):
+            alive("acquisition", i, p)
+        time.sleep(settle_s)
+        n0, c0, t0 = sum(map(len, got.values())), sum(cpu_s(p.pid) for p in acqs), time.monotonic()
+        time.sleep(duration_s)
+        n1, c1, t1 = sum(map(len, got.values())), sum(cpu_s(p.pid) for p in acqs), time.monotonic()
+        late = [(r - end) * 1e-6 for v in got.values() for end, r in v[-5:]]
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for s_ in subs:
+            s_.undeclare()
+        router.close()
+    frames = n1 - n0
+    return {"config": str(config), "receivers": len(rxs), "acquisition_processes": int(replicas),
+            "measured_s": t1 - t0, "load_average": os.getloadavg()[0],
+            "frames_per_s": frames / (t1 - t0), "frames_per_s_wanted": len(rxs) / period_s,
+            "cpu_ms_per_frame": 1e3 * (c1 - c0) / max(frames, 1), "cpu_cores": (c1 - c0) / (t1 - t0),
+            "last_frames_after_end_ms": [float(min(late)), float(max(late))], "work_dir": str(work)}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m lps.acquisition.sim_bench",
                                 description="CPU ms per receiver frame of a deployment's simulated receivers")
@@ -184,7 +277,21 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=40, help="frames per receiver per repeat (default 40)")
     p.add_argument("--repeats", type=int, default=3, help="repeats; the minimum is reported (default 3)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.add_argument("--bus", action="store_true", help="the acquisition service alone on a loopback bus (bus_costs)")
+    p.add_argument("--duration", type=float, default=15.0, help="--bus: measured seconds (default 15)")
+    p.add_argument("--replicas", type=int, default=1, help="--bus: acquisition processes (default 1)")
     args = p.parse_args(argv)
+    if args.bus:
+        res = bus_costs(args.config, args.duration, args.replicas)
+        if args.json:
+            print(json.dumps(res, indent=1))
+        else:
+            lo, hi = res["last_frames_after_end_ms"]
+            print(f"{res['config']}: acquisition x{res['acquisition_processes']} alone on a bus, {res['measured_s']:.0f} s, "
+                  f"load {res['load_average']:.1f}: {res['frames_per_s']:.0f} receiver frames/s (the sync: "
+                  f"{res['frames_per_s_wanted']:.0f}), CPU {res['cpu_ms_per_frame']:.3f} ms per receiver frame "
+                  f"({res['cpu_cores']:.2f} cores), last frames {lo:.0f}..{hi:.0f} ms after their window's end")
+        return 0
     res = fleet_costs(args.config, args.frames, args.repeats)
     if args.json:
         print(json.dumps(res, indent=1))
