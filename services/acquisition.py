@@ -5,7 +5,10 @@ period (or per emission in back-to-back mode), for every simulated receiver this
 the one named by its instance (one process per receiver), or, for ``main`` / ``r<i>`` of
 ``[deployment] replicas.acquisition = N``, every N-th receiver of the deployment in name order
 starting at the i-th (a fixed share: the frames of a receiver come from one process, so its
-``frame_seq`` and AGC state never restart). Source ``serial``: a real STM32-style board, or
+``frame_seq`` and AGC state never restart). Every process starts its frames on the cell's sync grid
+(:func:`sync_start_ns`: the multiples of the frame period since the Unix epoch), so the receivers of all
+replicas are acquired on the same syncs; ``frame_seq`` counts each receiver's frames from its process'
+first (0, 1, 2, … without gaps). Source ``serial``: a real STM32-style board, or
 the pty emulator, over pyserial (``[acquisition] source = "serial"``, ``port = "/dev/ttyACM0"``).
 """
 
@@ -19,6 +22,16 @@ from lps.config import reject_unknown, take
 from lps.errors import ConfigError
 from lps.msg import pb
 from services._common import default_stage_instance, fetch_cell
+
+
+def sync_start_ns(now_ns: int, period_s: float) -> int:
+    """The first sync of the cell at or after ``now_ns``: the cell's syncs are the multiples of the frame period
+    since the Unix epoch, so every acquisition process (the replicas of the stage, or one per receiver) puts
+    its frames on the same syncs whenever it starts, as receivers under one beacon controller do."""
+    period_ns = int(round(float(period_s) * 1e9))
+    if period_ns <= 0:
+        raise ConfigError("cell.sync.period_s", f"the frame period must be positive, got {period_s!r} s")
+    return -(-int(now_ns) // period_ns) * period_ns
 
 
 class AcquisitionService(Service):
@@ -88,6 +101,9 @@ class AcquisitionService(Service):
             self.raw_pub = self.sims[0][2]
             self.tick_period_s = self.sim.frame_period_s
             self.gauges["receivers"] = float(len(self.sims))
+            from lps.acquisition.sim_source import warm_up      # compile/load the simulator's kernels before frame 0
+
+            self.gauges["kernels_warm_up_s"] = warm_up()
         elif self.source_kind == "serial":
             self.raw_pub = self.publisher(keys.raw(self.instance), pb.RawFrame)
             from lps.acquisition.serial_source import SerialReceiver
@@ -111,9 +127,10 @@ class AcquisitionService(Service):
         if self.source_kind == "sim":
             for _rx, _sim, raw_pub, *_ in self.sims[1:]:
                 raw_pub.wait_for_subscribers(take(t, "start_wait_s", float, 10.0, where="acquisition"))
-            t0 = time.time_ns()
+            t0 = sync_start_ns(time.time_ns(), self.tick_period_s)
             for _rx, sim, *_ in self.sims:  # frame k is acquired at start + k * period (one sync for the cell)
                 sim.start_time_ns = t0
+            self.gauges["sync_start_s"] = t0 * 1e-9
 
     def tick(self, now_s: float) -> None:
         if self.max_frames is not None and self.k >= self.max_frames:
@@ -125,12 +142,15 @@ class AcquisitionService(Service):
             # which starts at the frame's acquisition time).
             k = self.k
             self.k += 1
+            c0 = time.thread_time()
             try:      # the simulator's batch API: every receiver's frame k in one vectorised call
                 from lps.acquisition.sim_source import simulate_frames
             except ImportError:
                 frames = [sim.frame(k) for _rx, sim, *_ in self.sims]
             else:
                 frames = simulate_frames([(sim, k) for _rx, sim, *_ in self.sims])
+            c1 = time.thread_time()      # this thread's CPU: simulating, then encoding and publishing
+            self.gauges["simulate_cpu_s"] = self.gauges.get("simulate_cpu_s", 0.0) + (c1 - c0)
             # A board can send a frame only once its last sample is taken: hold the frames until the end of
             # the acquisition window (acq_time + n_samples / f_s), so that the latency measured from
             # acq_time means what it would on hardware (docs/architecture.md, "Latency").
@@ -157,6 +177,7 @@ class AcquisitionService(Service):
                 self.gauges["lag_ms"] = (time.time_ns() - end_ns) * 1e-6     # behind a board (0: in time)
                 if len(self.sims) == 1:
                     self.gauges.update({f"gain_{i}": float(g) for i, g in enumerate(frame.gains)})
+            self.gauges["publish_cpu_s"] = self.gauges.get("publish_cpu_s", 0.0) + (time.thread_time() - c1)
         else:
             frames = self.serial.poll(timeout=0.005)
             imu = self.serial.poll_imu()
@@ -174,6 +195,13 @@ class AcquisitionService(Service):
                 self.gauges[k] = float(v)
 
     def teardown(self) -> None:
+        if getattr(self, "source_kind", None) == "sim" and self.frames_out:
+            g = self.gauges
+            self.event(f"simulated {self.frames_out} receiver frames of {len(self.sims)} receivers: CPU per receiver "
+                       f"frame {1e3 * g.get('simulate_cpu_s', 0.0) / self.frames_out:.3f} ms simulating, "
+                       f"{1e3 * g.get('publish_cpu_s', 0.0) / self.frames_out:.3f} ms encoding and publishing "
+                       f"(the service thread; zenoh's own threads not included); ended {g.get('lag_ms', 0.0):.0f} ms "
+                       f"behind the sync")
         if self.source_kind == "serial" and getattr(self, "serial", None) is not None:
             self.serial.close()
 

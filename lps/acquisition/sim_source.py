@@ -72,11 +72,19 @@ same seed, same frames, but not the reference path's draws (four float64 quadran
 models draw the reference path's very row (one float64 row per frame), so their frames are the
 reference's to float rounding.
 :func:`simulate_frames` computes many receivers' frames in one call (the areas in one
-``quadrant_areas`` call, the noise of all of them in one ``sosfilt``).
+``quadrant_areas`` call, the noise of all of them in one band-pass). The receivers of one cell share the
+band-passed emissions (one copy for a fleet). The band-pass of the noise rows and the ADC (codes, their
+extremes and clipped counts for the AGC) run in compiled kernels (:mod:`lps.acquisition._sim_kernels`: scipy's
+``sosfilt`` recursion stepping all rows side by side, then one pass per channel), loaded at first use;
+``LPS_SIM_BACKEND=numpy`` runs ``sosfilt`` and numpy instead (no numba in the process): the same frames (the
+clean channels ``A·BP(E)`` are summed in another order than BLAS's, so a code may differ on an exact .5).
+``python -m lps.acquisition.sim_bench`` measures the CPU per receiver frame and its pieces; half of it is
+drawing the noise (three rows of float32 standard normals per frame, numpy's ziggurat).
 """
 
 from __future__ import annotations
 
+import os
 import zlib
 from dataclasses import dataclass, field
 
@@ -102,6 +110,33 @@ PATHS = ("channels", "quadrants")
 _COMBINE = np.array([[1.0, 1.0, 1.0, 1.0], [-1.0, 1.0, 1.0, -1.0], [-1.0, -1.0, 1.0, 1.0]])
 
 DEFAULT_PREROLL = 500
+# band-passed unit emissions and Gram matrices shared by the receivers of a cell (SimulatedReceiver._filtered_emission)
+_SHARED_EMISSIONS: dict[tuple, tuple] = {}
+
+
+class _StepLog:
+    """The potentiometer steps (3,) before every frame produced so far, k = 0, 1, …: ``len``, ``log[k]`` (a new
+    int64 array) and ``append(steps)``. One int32 row per frame in a growing array (12 bytes a frame, not the
+    ~120 of a list of arrays: a receiver at 20.8 Hz logs 0.9 MB a day)."""
+
+    def __init__(self, steps):
+        self._a = np.empty((64, 3), np.int32)
+        self._n = 0
+        self.append(steps)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        if not 0 <= k < self._n:
+            raise IndexError(k)
+        return self._a[k].astype(np.int64)
+
+    def append(self, steps) -> None:
+        if self._n == self._a.shape[0]:
+            self._a = np.concatenate([self._a, np.empty_like(self._a)])
+        self._a[self._n] = steps
+        self._n += 1
 
 
 @dataclass
@@ -230,7 +265,7 @@ class SimulatedReceiver:
         self.start_time_ns = int(start_time_ns)
         self.n_preroll = int(n_preroll)
         self.fixed_gains = frontend.fixed_gains is not None
-        self._steps_before: list[np.ndarray] = [self.frontend.steps.copy()]   # steps before frame k
+        self._steps_before = _StepLog(self.frontend.steps)      # the AGC's steps before frame k
         self.last_render: Rendered | None = None
         if path not in PATHS:
             raise ConfigError("path", f"must be one of {', '.join(PATHS)}, got {path!r}")
@@ -250,6 +285,13 @@ class SimulatedReceiver:
     def frame_time_s(self, k: int) -> float:
         """Seconds since the start of frame k's acquisition."""
         return int(k) * self.frame_period_s
+
+    def _frame_samples(self) -> int:
+        """``cell.frame_samples``, computed once per cell object (a property summing several others)."""
+        c = self.__dict__.get("_frame_samples_of")
+        if c is None or c[0] is not self.cell:
+            c = self._frame_samples_of = (self.cell, int(self.cell.frame_samples))
+        return c[1]
 
     def _start_sample(self, k: int) -> int:
         return int(k) * int(self.cell.repetition_samples) if self.cell.sync.back_to_back else 0
@@ -289,7 +331,7 @@ class SimulatedReceiver:
                                      start_sample=self._start_sample(k), n_preroll=self.n_preroll, t0_s=t,
                                      rng=frame_rng(self.seed, self.receiver_id, k))
         if not self.fixed_gains:
-            self.frontend.steps = self._steps_before[k].copy()
+            self.frontend.steps = self._steps_before[k]
         acq = self.frontend.acquire(rendered.quadrant_volts, n_preroll=self.n_preroll)
         if not self.fixed_gains and len(self._steps_before) == k + 1:
             self._steps_before.append(self.frontend.steps.copy())
@@ -315,7 +357,8 @@ class SimulatedReceiver:
         truth = Truth(receiver_id=self.receiver_id, frame_seq=k, acq_time_ns=t_ns,
                       position_m=np.array(position, dtype=float), R=np.array(R, dtype=float),
                       rotation_rad=euler_from_rotation(R), beacon_ids=self.cell.beacon_ids(),
-                      image_points_mm=np.array(sig.image_points_mm), visible=np.array(sig.visible) & ~self.blanked(k),
+                      image_points_mm=np.array(sig.image_points_mm),
+                      visible=np.array(sig.visible) & ~self.blanked(k) if self.blank else np.array(sig.visible),
                       snr_db=float(rendered.snr_db), saturated=acq.saturated.copy())
         return raw, truth
 
@@ -331,13 +374,26 @@ class SimulatedReceiver:
         key = (s0, total)
         hit = self._emission_cache.get(key)
         if hit is None:
-            E = world.emission(total, s0)
-            tail = E[:, n_preroll:]
-            gram = tail @ tail.T / float(n)
-            ef = np.ascontiguousarray(self.frontend.filter(E)[:, n_preroll:])
+            # receivers of one cell with the same band-pass share them (a fleet in one process: one copy
+            # stays in cache instead of one per receiver); the cell is held so that its id stays its own
+            fo = self.frontend.options
+            shared_key = (id(self.cell), s0, total, int(n_preroll), fo.bandpass, self.frontend._sos.tobytes())
+            shared = _SHARED_EMISSIONS.get(shared_key)
+            if shared is not None and shared[0] is self.cell:
+                hit = shared[1]
+            else:
+                E = world.emission(total, s0)
+                tail = E[:, n_preroll:]
+                gram = tail @ tail.T / float(n)
+                ef = np.ascontiguousarray(self.frontend.filter(E)[:, n_preroll:])
+                ef.flags.writeable = gram.flags.writeable = False
+                hit = (ef, gram)
+                if len(_SHARED_EMISSIONS) >= 16:
+                    _SHARED_EMISSIONS.pop(next(iter(_SHARED_EMISSIONS)))
+                _SHARED_EMISSIONS[shared_key] = (self.cell, hit)
             if len(self._emission_cache) >= 4:
                 self._emission_cache.pop(next(iter(self._emission_cache)))
-            hit = self._emission_cache[key] = (ef, gram)
+            self._emission_cache[key] = hit
         return hit
 
     def target_truth(self, k: int) -> dict:
@@ -520,13 +576,12 @@ def _acquire_many(items) -> list[tuple[AcquiredFrame, Rendered, np.ndarray, np.n
             sigs[i] = dataclasses.replace(sig, los_v=np.where(hide[:, None], 0.0, sig.los_v),
                                           reflected_v=np.where(hide[:, None], 0.0, sig.reflected_v),
                                           visible=sig.visible & ~hide)
-    clean, rendered, rows = [], [], []        # rows: (item index, channel rows, input (r, pre + n))
-    for i, ((rx, k), pose, w, sig) in enumerate(zip(items, poses, worlds, sigs)):
+    rendered, specs, groups = [], [], {}
+    for i, ((rx, k), w, sig) in enumerate(zip(items, worlds, sigs)):
         o = w.options
-        pre, n = rx.n_preroll, int(rx.cell.frame_samples)
+        pre, n = rx.n_preroll, rx._frame_samples()
         ef, gram = rx._filtered_emission(w, rx._start_sample(k), pre, n)
         a = _COMBINE @ sig.total_v.T                                   # (3, K) channel amplitudes
-        clean.append(a @ ef)
         p_sum = float(a[0] @ gram @ a[0])
         common = o.noise_model in ("sum", "thesis")
         k_sum = {"quadrant": 4.0, "sum": 16.0, "thesis": 1.0}[o.noise_model]
@@ -540,50 +595,140 @@ def _acquire_many(items) -> list[tuple[AcquiredFrame, Rendered, np.ndarray, np.n
                else float(10.0 * np.log10(p_sum / (k_sum * sigma**2))))
         rendered.append(Rendered(quadrant_volts=None, signals=sig, sigma_q_v=sigma, snr_db=snr,
                                  signal_power_v2=p_sum, n_preroll=pre, noise_model=o.noise_model))
-        x = None
-        if sigma > 0:
-            gen = frame_rng(rx.seed, rx.receiver_id, k)
-            if common:   # one common sample per step: 4·σ_c on v_sum, nothing on the differences; the
-                # reference path's very draws (one float64 row: cheap, and the same frames)
-                x = gen.standard_normal(pre + n)[None, :]
-                x *= 4.0 * sigma
-            else:        # four iid quadrant noises of σ_q: three iid channel noises of 2·σ_q
-                x = gen.standard_normal((3, pre + n), dtype=np.float32)
-                x *= np.float32(2.0 * sigma)
         amb = o.ambient
-        if amb.steady_w_m2 > 0 or (amb.flicker_depth > 0 and amb.dc_w_m2 > 0):
-            tt = rx.frame_time_s(k) + (np.arange(pre + n) - pre) / w.sample_rate_hz
-            i_amb = amb.photocurrent_a(tt, w.area_m2, float(np.mean(w.resp)))
-            x = np.zeros((1, pre + n)) if x is None else x.astype(np.float64)   # a large DC: float64
-            x[0] += o.transimpedance_v_per_a * i_amb                      # 4 quadrants x G/4: v_sum only
-        if x is not None:
-            rows.append((i, x))
-    # one band-pass per (filter, length, dtype) over every receiver's noise rows
-    groups: dict[tuple, list] = {}
-    for i, x in rows:
-        fe = items[i][0].frontend
-        key = (fe._sos.tobytes() if fe.options.bandpass else None, x.shape[1], x.dtype.str)
-        groups.setdefault(key, []).append((i, x))
-    for key, members in groups.items():
-        X = np.concatenate([x for _, x in members], axis=0)
-        if key[0] is not None:
-            fe = items[members[0][0]][0].frontend
-            sos, zi = fe._sos.astype(X.dtype), fe._zi.astype(X.dtype)
-            X, _ = signal.sosfilt(sos, X, axis=-1, zi=zi[:, None, :] * X[None, :, 0:1])
+        ambient = amb.steady_w_m2 > 0 or (amb.flicker_depth > 0 and amb.dc_w_m2 > 0)
+        # the noise rows the channels get, band-passed from their first sample (module docstring):
+        # quadrant noise: three float32 rows; common mode: one float64 row (the reference's draws); ambient
+        # light (a large DC on v_sum): float64
+        m = 0 if sigma <= 0 and not ambient else 3 if sigma > 0 and not common else 1
+        dtype = np.float32 if m == 3 and not ambient else np.float64
+        spec = (a, ef, sigma, common, ambient, m, dtype, pre, n)
+        specs.append(spec)
+        if m:
+            fe = rx.frontend
+            gkey = (fe._sos.tobytes() if fe.options.bandpass else None, pre + n, np.dtype(dtype).str)
+            groups.setdefault(gkey, []).append(i)
+    noise_rows: list = [None] * len(items)          # (group buffer, first row) per receiver
+    for gkey, members in groups.items():
+        L, dtype = gkey[1], np.dtype(gkey[2])
+        X = np.empty((sum(specs[i][5] for i in members), L), dtype)
+        scale = np.ones(X.shape[0], dtype)
         r0 = 0
-        for i, x in members:
-            pre = items[i][0].n_preroll
-            clean[i][: x.shape[0]] += X[r0:r0 + x.shape[0], pre:]
-            r0 += x.shape[0]
+        for i in members:
+            rx, k = items[i]
+            a, ef, sigma, common, ambient, m, _dt, pre, n = specs[i]
+            x = X[r0:r0 + m]
+            if sigma > 0:
+                gen = frame_rng(rx.seed, rx.receiver_id, k)
+                if common:   # one common sample per step: 4·σ_c on v_sum, nothing on the differences; the
+                    # reference path's very draws (one float64 row: cheap, and the same frames)
+                    gen.standard_normal(out=x)
+                    x *= 4.0 * sigma
+                elif not ambient:   # four iid quadrant noises of σ_q: three iid channel noises of 2·σ_q,
+                    gen.standard_normal(dtype=np.float32, out=x)    # scaled in float32 by the band-pass kernel
+                    scale[r0:r0 + m] = 2.0 * sigma
+                else:
+                    w32 = gen.standard_normal((3, L), dtype=np.float32)
+                    w32 *= np.float32(2.0 * sigma)
+                    x[...] = w32
+            else:
+                x[...] = 0.0
+            if ambient:
+                w = worlds[i]
+                amb = w.options.ambient
+                tt = rx.frame_time_s(k) + (np.arange(L) - pre) / w.sample_rate_hz
+                i_amb = amb.photocurrent_a(tt, w.area_m2, float(np.mean(w.resp)))
+                x[0] += w.options.transimpedance_v_per_a * i_amb              # 4 quadrants x G/4: v_sum only
+            noise_rows[i] = (X, r0)
+            r0 += m
+        fe = items[members[0]][0].frontend
+        if gkey[0] is not None:     # one band-pass over every receiver's noise rows (lps.acquisition._sim_kernels)
+            _kernels().bandpass_rows(X, scale, fe._sos.astype(dtype), fe._zi.astype(dtype))
+        elif np.any(scale != 1):
+            X *= scale[:, None]
     out = []
+    K = _kernels()
+    none32 = np.zeros((0, 1), np.float32)
     for i, (rx, k) in enumerate(items):
+        a, ef, sigma, common, ambient, m, dtype, pre, n = specs[i]
+        fe = rx.frontend
         if not rx.fixed_gains:
-            rx.frontend.steps = rx._steps_before[k].copy()
-        acq = rx.frontend.acquire_filtered(clean[i])
+            fe.steps = rx._steps_before[k]
+        o = fe.options
+        gains = fe.gains.copy()
+        codes = np.empty((3, n), np.int16)
+        cmax, cmin, clipped = np.empty(3, np.int64), np.empty(3, np.int64), np.empty(3, np.int64)
+        noise, off = none32, 0
+        if m:
+            X, r0 = noise_rows[i]
+            noise, off = X[r0:r0 + m], pre
+        gcpv = np.asarray(gains, dtype=float) * o.codes_per_volt
+        if ef.shape[0] == 4:
+            K.adc_frame4(a, ef, noise, off, gcpv, float(o.adc_offset), float(o.adc_full_scale),
+                         codes, cmax, cmin, clipped)
+        else:
+            K.adc_frame(a @ ef, noise, off, gcpv, float(o.adc_offset), float(o.adc_full_scale),
+                        codes, cmax, cmin, clipped)
+        acq = fe.acquire_digitised(codes, cmax, cmin, clipped)
         if not rx.fixed_gains and len(rx._steps_before) == k + 1:
-            rx._steps_before.append(rx.frontend.steps.copy())
+            rx._steps_before.append(fe.steps.copy())
         out.append((acq, rendered[i], poses[i].position_m, poses[i].R))
     return out
+
+
+# "numba": the compiled kernels (lps.acquisition._sim_kernels, ~100 MB of RSS for numba and LLVM in the process);
+# "numpy": scipy's sosfilt and numpy (the same frames, 0.5 ms more CPU per receiver frame; no numba)
+BACKEND = os.environ.get("LPS_SIM_BACKEND", "numba")
+if BACKEND not in ("numba", "numpy"):
+    raise ConfigError("LPS_SIM_BACKEND", f"expected 'numba' or 'numpy', got {BACKEND!r}")
+
+
+class _NumpyKernels:
+    """The functions of :mod:`lps.acquisition._sim_kernels` in scipy and numpy (the reference; ``LPS_SIM_BACKEND
+    = "numpy"``): :meth:`FrontEnd.filter`'s ``sosfilt`` from each row's first-sample steady state, ``A @ BP(E)``,
+    :meth:`FrontEnd.digitise`."""
+
+    @staticmethod
+    def warm_up() -> float:
+        return 0.0
+
+    @staticmethod
+    def bandpass_rows(X, scale, sos, zi):
+        X *= scale[:, None]
+        X[...], _ = signal.sosfilt(sos, X, axis=-1, zi=zi[:, None, :] * X[None, :, 0:1])
+
+    @staticmethod
+    def adc_frame(clean, noise, offset, gcpv, adc_offset, full_scale, codes, code_max, code_min, clipped):
+        v = np.array(clean, dtype=np.float64)
+        m = noise.shape[0]
+        if m:
+            v[:m] += noise[:, offset:offset + v.shape[1]]
+        v *= gcpv[:, None]
+        v += adc_offset
+        np.rint(v, out=v)
+        np.clip(v, 0.0, full_scale, out=v)
+        codes[...] = v.astype(np.int16)
+        code_max[...], code_min[...] = codes.max(axis=1), codes.min(axis=1)
+        clipped[...] = ((codes >= full_scale) | (codes <= 0)).sum(axis=1)
+
+    @classmethod
+    def adc_frame4(cls, a, ef, noise, offset, gcpv, adc_offset, full_scale, codes, code_max, code_min, clipped):
+        cls.adc_frame(a @ ef, noise, offset, gcpv, adc_offset, full_scale, codes, code_max, code_min, clipped)
+
+
+def _kernels(backend: str | None = None):
+    """The fast path's kernels: :mod:`lps.acquisition._sim_kernels` (imported on first use: numba is not loaded
+    by ``import lps.acquisition.sim_source``), or their scipy/numpy reference (``BACKEND``)."""
+    if (backend or BACKEND) == "numpy":
+        return _NumpyKernels
+    from lps.acquisition import _sim_kernels
+
+    return _sim_kernels
+
+
+def warm_up() -> float:
+    """Compile (or load) the fast path's kernels now (:func:`lps.acquisition._sim_kernels.warm_up`); seconds taken."""
+    return _kernels().warm_up()
 
 
 def simulate_frames(items) -> list[tuple[RawFrameData, Truth]]:
