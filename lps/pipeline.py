@@ -148,7 +148,8 @@ class ImagePointStage:
             copy_frame(out.frame, msg.frame)
             out.intrinsics.CopyFrom(self.intr_msg)
             outs.append(out)
-            rows.extend((pk.p_x, pk.p_y, pk.sigma_p_x, pk.sigma_p_y, pk.cov_p_xy, pk.detected) for pk in msg.peaks)
+            rows.extend((pk.p_x, pk.p_y, pk.sigma_p_x, pk.sigma_p_y, pk.cov_p_xy, pk.detected, pk.noise_dof)
+                        for pk in msg.peaks)
         if not rows:
             return outs
         a = np.array(rows, dtype=float)
@@ -156,6 +157,10 @@ class ImagePointStage:
         cov_p = np.empty((a.shape[0], 2, 2))
         cov_p[:, 0, 0], cov_p[:, 0, 1], cov_p[:, 1, 0], cov_p[:, 1, 1] = a[:, 2] ** 2, a[:, 4], a[:, 4], a[:, 3] ** 2
         detected = (a[:, 5] != 0.0) & np.all(np.isfinite(p), axis=1)
+        # the ratio covariance rests on the frame's own noise estimate (noise_dof degrees of freedom)
+        from lps.pose.uncertainty import noise_estimate_factor
+
+        cov_p *= noise_estimate_factor(a[:, 6])[:, None, None]
         est = estimate_image_points(np.where(detected[:, None], p, 0.0), self.intr, model=self.model,
                                     cov_p=np.where(detected[:, None, None], cov_p, 0.0), gate_alpha=self.gate_alpha)
         model = getattr(est, "model", self.model)

@@ -171,6 +171,7 @@ class BeaconPeakData:
     sigma_p_x: float
     sigma_p_y: float
     cov_p_xy: float
+    noise_dof: float = 0.0      # effective degrees of freedom of the noise estimate behind sigma_p (0: unknown)
 
     @property
     def cov_p(self) -> np.ndarray:
@@ -183,7 +184,8 @@ class BeaconPeakData:
         msg = msg or pb.BeaconPeak()
         msg.beacon_id = str(self.beacon_id)
         msg.lag_samples = int(self.lag_samples)
-        for name in ("s", "r", "t", "p_x", "p_y", "psr_db", "snr_db", "sigma_p_x", "sigma_p_y", "cov_p_xy"):
+        for name in ("s", "r", "t", "p_x", "p_y", "psr_db", "snr_db", "sigma_p_x", "sigma_p_y", "cov_p_xy",
+                     "noise_dof"):
             setattr(msg, name, float(getattr(self, name)))
         msg.saturated = bool(self.saturated)
         msg.detected = bool(self.detected)
@@ -194,7 +196,7 @@ class BeaconPeakData:
     def from_proto(cls, msg) -> BeaconPeakData:
         return cls(msg.beacon_id, int(msg.lag_samples), msg.s, msg.r, msg.t, msg.p_x, msg.p_y, msg.psr_db,
                    msg.snr_db, bool(msg.saturated), bool(msg.detected), msg.reason, msg.sigma_p_x,
-                   msg.sigma_p_y, msg.cov_p_xy)
+                   msg.sigma_p_y, msg.cov_p_xy, msg.noise_dof)
 
 
 def _db(num: float, den: float) -> float:
@@ -231,6 +233,40 @@ def _ratio_residual_moments(result: CorrelationResult, idx: np.ndarray, mask: np
     n = np.maximum(mask.sum(axis=1), 1)
     return (np.sum(w * e_r * e_r, axis=1) / n, np.sum(w * e_t * e_t, axis=1) / n,
             np.sum(w * e_r * e_t, axis=1) / n)
+
+
+def _impulse_response(sos, n: int) -> np.ndarray:
+    import scipy.signal
+
+    imp = np.zeros(n)
+    imp[0] = 1.0
+    return imp if sos is None else scipy.signal.sosfilt(sos, imp)
+
+
+def noise_dof_terms(result: CorrelationResult, mask: np.ndarray, ct=None) -> tuple[np.ndarray, np.ndarray]:
+    """Per row k of ``mask`` (K, n_lags): the lag count ``n_k`` and ``S_k = Σ_{a,b} ρ_k(τ_a − τ_b)²`` over its
+    lags, with ``ρ_k`` the correlation of beacon k's correlator output in white channel noise from lag to
+    lag: the normalised autocorrelation ``R_xx`` of its template through the band-pass, from the crosstalk
+    table, ``R_xx(d) = Σ_j h[j] X_kk(d + j)`` (``x = h * w``), over ``|d| <= 2 samples_per_chip`` (beyond,
+    sidelobes of order ``1/sqrt(E)``). A mean of squares over those lags has the variance of a chi-square
+    with ``ν = n² / S`` degrees of freedom (Isserlis; pooled rows: ``(Σ n_k)² / Σ S_k``). ``S`` is zero
+    without a crosstalk table (unknown)."""
+    m = np.asarray(mask, dtype=np.float64)
+    n = m.sum(axis=1)
+    ct = ct if ct is not None else result.crosstalk()
+    if ct is None:
+        return n, np.zeros_like(n)
+    K = m.shape[0]
+    D = min(2 * int(result.samples_per_chip), m.shape[1] - 1)
+    J = max(int(ct.delta[-1]) - D + 1, 1)
+    h = _impulse_response(getattr(result.bank, "template_sos", None) if ct.filtered else None, J)
+    d = np.arange(-D, D + 1)
+    k = np.arange(K)
+    X = ct.at(k[:, None, None], k[:, None, None], d[None, :, None] + np.arange(J)[None, None, :])   # (K, 2D+1, J)
+    R = X @ h                                                                        # (K, 2D+1)
+    rho = R / np.where(R[:, D:D + 1] != 0.0, R[:, D:D + 1], 1.0)
+    c = np.stack([np.sum(m[:, :m.shape[1] - abs(v)] * m[:, abs(v):], axis=1) for v in d], axis=1)   # pair counts
+    return n, np.sum(c * rho * rho, axis=1)
 
 
 def noise_covariance(result: CorrelationResult, peak_index=None, side=None) -> tuple[np.ndarray, int]:
@@ -649,6 +685,13 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
             if k in joint.failed:
                 signal_reasons[k].append(joint.failed[k])
 
+    # degrees of freedom of each beacon's noise estimate (noise_dof_terms): its own lags, or all rows pooled
+    try:
+        n_k, S_k = noise_dof_terms(result, noise_lags, crosstalk)
+    except ConfigError:             # a lag window the crosstalk table does not cover: unknown
+        n_k, S_k = np.zeros(K), np.zeros(K)
+    nu_own = np.divide(n_k * n_k, S_k, out=np.zeros(K), where=S_k > 0.0)
+    nu_pool = float(n_k.sum() ** 2 / S_k.sum()) if S_k.sum() > 0.0 else 0.0
     out = []
     for k in range(K):
         lag = int(peak_lags[k])
@@ -679,7 +722,10 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
             s2 = s * s
             if n_res[k] >= MIN_RESIDUAL_LAGS:   # measured numerators of J Σ Jᵀ: free of the signal
                 vx, vy, cxy = f * mrr / s2, f * mtt / s2, f * mrt / s2
+                pooled_here = jk is not None and getattr(crosstalk or result.crosstalk(), "filtered", False)
+                nu = nu_pool if pooled_here else float(nu_own[k])
             else:                   # J Σ Jᵀ with the pooled Σ, written out
+                nu = nu_pool
                 (ss, sr, st), (_, rr, rt), (_, _, tt) = sig3.tolist()
                 vx = (rr - 2.0 * p_x * sr + p_x * p_x * ss) / s2
                 vy = (tt - 2.0 * p_y * st + p_y * p_y * ss) / s2
@@ -689,6 +735,7 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
             p_x = p_y = 0.0
             sx = sy = math.inf
             cxy = 0.0
+            nu = 0.0
         out.append(BeaconPeakData(ids[k], lag, s, r, t, p_x, p_y, float(psr[k]), float(snr[k]), bool(sat.any()),
-                                  detected, "; ".join(reasons), sx, sy, cxy))
+                                  detected, "; ".join(reasons), sx, sy, cxy, nu))
     return out

@@ -203,7 +203,8 @@ def format_table(results: dict) -> str:
         for name, s in series.items():
             miss = check_goals(name, s)
             verdict = "; ".join(miss) if miss else (
-                f"too few fixes to judge ({s['n_nees']} < {min_fixes_to_judge()})" if too_few_to_judge(s) else "met")
+                f"too few fixes to judge ({s['n_nees']} < {min_fixes_to_judge()})" if too_few_to_judge(s) else
+                "no fix to judge" if not s["fixes"] else "met")
             av = s.get("availability")
             L.append(f"| {rec} | {name} | {_f(s.get('snr_db'), 'g')} | {s['fixes']} | {s['no_fix']} | "
                      f"{_f(None if av is None else 100 * av, '.1f')} | "

@@ -47,7 +47,8 @@ from scipy.stats import chi2, norm
 
 from lps.pose.fast import lm_refine
 
-__all__ = ["LEVEL_95", "LEVEL_5SIGMA", "enclose_alternatives", "profile_position_covariance", "ray_design"]
+__all__ = ["LEVEL_95", "LEVEL_5SIGMA", "enclose_alternatives", "noise_estimate_factor", "profile_position_covariance",
+           "ray_design"]
 
 # two-sided 5 sigma tail probability (5.7e-7), as a chi-square quantile per dimension
 _P5 = 2.0 * norm.sf(5.0)
@@ -56,6 +57,30 @@ LEVEL_5SIGMA = {k: float(chi2.isf(_P5, k)) for k in (1, 2, 3)}
 # profile radii, in units of the Laplace radius along each ray (a Gaussian reaches chi2 level L at sqrt(L))
 RAY_RADII = (1.0, 2.0, 3.0, 4.5, 6.5, 9.0, 13.0, 19.0)
 # (the 95 % level of chi2_k is reached at sqrt(7.81) = 2.8 Laplace radii for k = 3; a flat valley further out)
+
+
+def noise_estimate_factor(nu, k: int = 3, level: float = 0.95) -> np.ndarray:
+    """Inflation of a covariance computed from an *estimated* noise covariance with ``nu`` degrees of freedom
+    (``BeaconPeak.noise_dof``), so that its ``level`` ellipsoid keeps its coverage.
+
+    The frame's noise covariance is one estimate shared by every beacon, so to first order the fix
+    covariance is the true one times ``s ~ χ²_ν / ν``; the NEES against it is then ``k·F(k, ν)``-distributed
+    (Hotelling), not ``χ²_k``, and the factor that puts the ``level`` quantile back is
+    ``k·F⁻¹_{k,ν}(level) / χ²⁻¹_k(level)`` (1.052 for ν = 67, k = 3 at 95 %; 1.0 for ν → ∞). ``nu <= 0``
+    (unknown) or not finite gives 1.
+
+    >>> noise_estimate_factor([0.0, 67.0, 1e9]).round(3).tolist()
+    [1.0, 1.052, 1.0]
+    """
+    from scipy.stats import f as fdist
+
+    nu = np.asarray(nu, dtype=float)
+    out = np.ones(nu.shape)
+    ok = np.isfinite(nu) & (nu > 0.0)
+    if ok.any():
+        uniq, inv = np.unique(nu[ok], return_inverse=True)
+        out[ok] = (k * fdist.ppf(level, k, uniq) / chi2.ppf(level, k))[inv]
+    return out
 
 
 def ray_design(k: int) -> np.ndarray:
