@@ -6,6 +6,10 @@
 # Environment: TRIALS (trials per point and rotation; default: each scenario's), SEED (default 1) or SEEDS
 # (several, e.g. "1 2": one run per seed, OUT/<scenario>-s<seed>/), JOBS (2), PY (the interpreter; default
 # .venv/bin/python). Writes OUT/<scenario>/ and OUT/trust.md, OUT/trust.json.
+# Held-out scenarios of the same kinds, drawn from a seed (nobody designed the chain on them):
+#   python deploy/gen_scenarios.py GEN --seed 7 --count 8 && bash deploy/check-trust.sh OUT GEN/*.toml
+# A series with fewer fixes than lps.evaluation.trust.min_fixes_to_judge() (20) is reported "too few fixes
+# to judge" with its availability, not as a miss (unless a fix lies beyond 5 sigma).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:?usage: bash deploy/check-trust.sh OUT [SCENARIO.toml ...]}"
