@@ -19,6 +19,9 @@ Examples
 ...     paths = write_scenarios(d, seed=3, count=2)
 ...     [load_scenario(p).name == p.stem for p in paths]
 [True, True]
+>>> import tomllib
+>>> tomllib.loads(to_toml(draw_scenario(3, 0))) == draw_scenario(3, 0)
+True
 """
 
 from __future__ import annotations
@@ -28,9 +31,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import tomli_w
 
-__all__ = ["draw_scenario", "write_scenarios"]
+__all__ = ["draw_scenario", "to_toml", "write_scenarios"]
 
 #: Ranges of issue 14, "Show" (the held-out scenarios are "of the same kinds").
 N_BEACONS = (4, 8)
@@ -73,6 +75,7 @@ def draw_scenario(seed: int, index: int) -> dict:
     if mixed:
         z = np.round(ceiling - rng.uniform(0.0, 0.6, n), 1)
         z = np.maximum(z, CEILING_M[0])
+        mixed = bool(z.min() < z.max())          # all clipped to the lowest ceiling: a flat one after all
     # receivers under the layout (inside the beacons' convex hull)
     pts = []
     while len(pts) < N_POINTS:
@@ -94,7 +97,8 @@ def draw_scenario(seed: int, index: int) -> dict:
     gamma = [float(np.round(rng.uniform(0, 360), 0))]
     tilt_max = max(float(np.hypot(x, y)) for x in alpha for y in beta)
     code = ("kasami", 1023, 5) if family == "kasami" else ("ls", 1151, 10)
-    name = (f"gen-s{seed}-{index}-{family}{n}-{ceiling:.1f}m{'-mixed' if mixed else ''}"
+    height = f"{z.min():.1f}-{z.max():.1f}m-mixed" if mixed else f"{ceiling:.1f}m"
+    name = (f"gen-s{seed}-{index}-{family}{n}-{height}"
             f"{'-level' if level else f'-tilt{tilt_max:.0f}'}")
     desc = (f"Random {'mixed-height ' if mixed else ''}{n}-beacon layout at {z.min():.1f}-{z.max():.1f} m, "
             f"{family.upper() if family == 'ls' else 'Kasami'}-{code[1]} shift {code[2]}, receivers "
@@ -121,6 +125,54 @@ def draw_scenario(seed: int, index: int) -> dict:
     }
 
 
+def _value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_value(x)}" for k, x in v.items()) + " }"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    return repr(float(v)) if isinstance(v, float) else str(int(v))
+
+
+def to_toml(d: dict) -> str:
+    """The scenario dictionary in the layout of ``deploy/scenarios/beyond-*.toml`` (tables, then arrays of
+    tables; inline arrays)."""
+    out = []
+
+    def table(name, t):
+        out.append(f"[{name}]")
+        subs = []
+        for k, v in t.items():
+            if isinstance(v, dict) and k in ("sync", "intrinsics"):
+                subs.append((f"{name}.{k}", v))
+            elif isinstance(v, list) and v and isinstance(v[0], dict):
+                subs.append((f"{name}.{k}", v))
+            else:
+                out.append(f"{k} = {_value(v)}")
+        out.append("")
+        for sub, v in subs:
+            if isinstance(v, dict):
+                table(sub, v)
+            else:
+                for item in v:
+                    out.append(f"[[{sub}]]")
+                    out.extend(f"{k} = {_value(x)}" for k, x in item.items())
+                    out.append("")
+
+    for k, v in d.items():
+        if isinstance(v, list):
+            for item in v:
+                out.append(f"[[{k}]]")
+                out.extend(f"{kk} = {_value(x)}" for kk, x in item.items())
+                out.append("")
+        else:
+            table(k, v)
+    return "\n".join(out)
+
+
 def write_scenarios(outdir: str | Path, seed: int, count: int) -> list[Path]:
     """Write scenarios ``0 .. count-1`` of the series ``seed`` into ``outdir``; return their paths."""
     outdir = Path(outdir)
@@ -130,7 +182,7 @@ def write_scenarios(outdir: str | Path, seed: int, count: int) -> list[Path]:
         d = draw_scenario(seed, i)
         p = outdir / f"{d['scenario']['name']}.toml"
         p.write_text(f"# {d['scenario']['description']}\n# Drawn at random, held out: not used to design the "
-                     f"chain (issue 14).\n" + tomli_w.dumps(d))
+                     f"chain (issue 14).\n" + to_toml(d))
         paths.append(p)
     return paths
 
