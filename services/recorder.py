@@ -38,6 +38,7 @@ from lps.recording.policy import FairQueue, RecorderCore, RecorderOptions, Recor
 from lps.recording.writer import McapRecorder
 
 TOP_TOPICS = 8          # per-topic drop counters reported in ServiceStatus (the worst ones)
+_TYPES: dict[str, str | None] = {}   # zenoh encoding -> message type name
 
 
 def _key_of(item) -> str:
@@ -69,7 +70,8 @@ class RecorderService(Service):
             metadata={METADATA_NAME: recording_metadata(self.deployment)},
             attachments=deployment_attachments(self.deployment))
         deriver = FoxgloveDeriver(room_m=self._room(), trail=opts.foxglove_trail,
-                                   trail_rate_hz=opts.foxglove_trail_rate_hz) if opts.foxglove else None
+                                   trail_rate_hz=opts.foxglove_trail_rate_hz,
+                                   pose_rate_hz=opts.foxglove_rate_hz) if opts.foxglove else None
         self.core = RecorderCore(recorder, RecordPolicy(opts.raw_every, int(opts.max_message_kb * 1024)),
                                  queue_size=opts.queue_size, foxglove=deriver)
         self.recorder = recorder
@@ -160,7 +162,14 @@ class RecorderService(Service):
                 log_ns = int(ts.get_time().timestamp() * 1e9)
             except Exception:
                 log_ns = None
-        why = self.core.record(key, type_from_encoding(str(sample.encoding)), sample.payload.to_bytes(), log_ns)
+        enc = str(sample.encoding)
+        type_name = _TYPES.get(enc)
+        if type_name is None:
+            type_name = type_from_encoding(enc)
+            if len(_TYPES) < 1024:          # bounded: made-up encodings cannot grow it
+                _TYPES[enc] = type_name
+        # the payload as zenoh holds it: the core copies it out only when it records it (not a decimated raw frame)
+        why = self.core.record(key, type_name, sample.payload, log_ns)
         if why is None:
             self.published += 1
         elif why in ("decode", "unknown_type"):

@@ -245,3 +245,49 @@ def test_recorder_take_serves_a_batch_taking_loop(tmp_path):
     svc.stop()
     rest = svc._take(0.1)
     assert rest[-1][0] is _STOP and len(rest) == 300 + 1 - RecorderService.TAKE_MAX + 1
+
+
+def test_foxglove_pose_rate_limit_keeps_every_fix_status_change_and_trail_point():
+    """``foxglove_rate_hz``: at most that many tf/odom/scene per second per receiver and method (by stamp);
+    every status change still gives its log line and the ellipsoid deletion, every fix joins the trail,
+    and the recording's own Fix messages are untouched (RecorderCore records every one)."""
+    import tempfile
+
+    import numpy as np
+
+    from lps.recording.foxglove import FoxgloveDeriver
+    from lps.recording.policy import RecorderCore
+    from lps.recording.reader import RecordReader
+    from lps.recording.writer import McapRecorder
+
+    with pytest.raises(ConfigError, match="recorder.foxglove_rate_hz"):
+        RecorderOptions.from_table({"foxglove_rate_hz": -1})
+    assert RecorderOptions.from_table({"foxglove_rate_hz": 5}).foxglove_rate_hz == 5.0
+    period_ns, rate_hz = 48_000_000, 5.0
+    statuses = [pb.FIX_OK] * 30 + [pb.FIX_NO_FIX] * 3 + [pb.FIX_OK] * 10
+    with tempfile.TemporaryDirectory() as d:
+        rec = McapRecorder(path=Path(d) / "x.mcap")
+        fox = FoxgloveDeriver(trail=100, trail_rate_hz=0.0, pose_rate_hz=rate_hz)
+        core = RecorderCore(rec, RecordPolicy(), foxglove=fox)
+        for i, status in enumerate(statuses):
+            fix = pb.Fix(method="aoa", status=status)
+            fix.frame.receiver_id, fix.frame.frame_seq, fix.frame.acq_time_ns = "rx0", i, (i + 1) * period_ns
+            fix.header.topic_seq = i
+            fix.position_m.x, fix.position_m.y = 1.0 + 0.01 * i, 1.0
+            fix.covariance.extend(np.eye(6).ravel().tolist())
+            assert core.record("lps/v1/rx/rx0/fix/aoa", "lps.v1.Fix", fix.SerializeToString(), None) is None
+        rec.close()
+        topics = [r.topic for r in RecordReader(Path(d) / "x.mcap").records()]
+    # the rule, by stamp: sent when at least 1/rate after the last one sent (no-fix frames send nothing)
+    expected, last = 0, None
+    for i, status in enumerate(statuses):
+        t = (i + 1) * period_ns
+        if status == pb.FIX_OK and (last is None or t - last >= 1e9 / rate_hz):
+            expected, last = expected + 1, t
+    assert topics.count("lps/v1/rx/rx0/fix/aoa") == len(statuses)
+    assert topics.count("foxglove/rx/rx0/tf/aoa") == expected == topics.count("foxglove/rx/rx0/odom/aoa")
+    assert expected < len(statuses) / 3
+    assert topics.count("foxglove/log") == 2                       # lost, then back: both logged
+    assert topics.count("foxglove/rx/rx0/scene") == expected + 1   # + the deletion when the fix was lost
+    assert topics.count("foxglove/rx/rx0/trail/aoa") == 40         # every fix with a pose: one trail cloud each
+    assert fox.skipped == 40 - expected

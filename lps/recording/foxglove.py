@@ -181,6 +181,7 @@ def _sample_segment(a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
 class _RxState:
     trails: dict[str, deque] = field(default_factory=dict)
     trail_sent_ns: dict[str, int] = field(default_factory=dict)
+    pose_sent_ns: dict[str, int] = field(default_factory=dict)
     status: dict[str, int] = field(default_factory=dict)
     ambiguous: set[str] = field(default_factory=set)
 
@@ -199,15 +200,25 @@ class FoxgloveDeriver:
         At most this many trail clouds per second per method and receiver, by message stamp (every fix
         still joins the trail). A cloud re-sends the whole trail, so one per fix costs O(trail) per
         message: at fleet rates that was most of the recorder's time; 0: one per fix.
+    pose_rate_hz : float
+        At most this many ``tf`` / ``odom`` / ``scene`` messages per second per method and receiver (and
+        ``tf/truth`` per receiver), by message stamp; 0 (default): one per fix. A fleet's fixes at 20 Hz
+        derive ~7 messages per receiver frame, most of the recorder's time; the ``lps.v1`` fixes are recorded
+        whole either way (a recording made with ``[recorder] foxglove = false`` gets one per fix afterwards
+        from ``lps export --foxglove``, :func:`add_foxglove_channels`).
+        Status changes (``foxglove/log``), a lost fix's ellipsoid deletion and the alternatives of an
+        ambiguous fix are never skipped.
 
     ``derive(topic, msg, log_ns)`` returns ``[(topic, message), …]`` to write beside ``msg``
     (any ``lps.v1`` message; the ones it does not use give ``[]``).
     """
 
-    def __init__(self, room_m=None, trail: int = 120, trail_rate_hz: float = 0.0):
+    def __init__(self, room_m=None, trail: int = 120, trail_rate_hz: float = 0.0, pose_rate_hz: float = 0.0):
         self.room_m = None if room_m is None else (np.asarray(room_m[0], float), np.asarray(room_m[1], float))
         self.trail = int(trail)
         self.trail_period_ns = int(1e9 / trail_rate_hz) if trail_rate_hz > 0 else 0
+        self.pose_period_ns = int(1e9 / pose_rate_hz) if pose_rate_hz > 0 else 0
+        self.skipped = 0          # fixes / truths whose pose channels the rate limit skipped
         self.n_sigma = _ellipsoid_scale()
         self._rx: dict[str, _RxState] = {}
         self._outline_version: dict[str, int] = {}
@@ -338,6 +349,17 @@ class FoxgloveDeriver:
         rgb = METHOD_COLORS.get(name, (200, 200, 200))
         return [(f"foxglove/{kind}/{rx}/trail/{name}", point_cloud_xyz(WORLD, np.array(tr), [(*rgb, 255)], stamp))]
 
+    def _due(self, st: _RxState, name: str, stamp: int) -> bool:
+        """Whether ``name``'s pose channels are due at ``stamp`` (``pose_rate_hz``); marks them sent."""
+        if not self.pose_period_ns:
+            return True
+        last = st.pose_sent_ns.get(name)
+        if last is not None and 0 <= stamp - last < self.pose_period_ns:
+            self.skipped += 1
+            return False
+        st.pose_sent_ns[name] = stamp
+        return True
+
     def _fix(self, topic: str, msg) -> list[tuple[str, object]]:
         kind, rx, method = self._rx_method(topic, msg)
         st = self._state(f"{kind}/{rx}")
@@ -353,17 +375,20 @@ class FoxgloveDeriver:
             log.timestamp.FromNanoseconds(stamp)
             out.append((LOG_TOPIC, log))
         st.status[method] = status
-        position = _vec(msg.position_m)
-        rot = _vec(msg.rotation_rad)
+        pm, rm = msg.position_m, msg.rotation_rad
+        xyz, abg = (pm.x, pm.y, pm.z), (rm.x, rm.y, rm.z)   # plain floats first: most fixes end here at fleet rates
         scene_topic = f"foxglove/{kind}/{rx}/scene"
         ent_id = f"{rx}/{method}/covariance"
-        if status not in (_FIX_OK, _FIX_AMBIGUOUS) or not (np.all(np.isfinite(position)) and np.all(np.isfinite(rot))):
+        if status not in (_FIX_OK, _FIX_AMBIGUOUS) or not all(map(math.isfinite, xyz + abg)):
             if prev in (_FIX_OK, _FIX_AMBIGUOUS):          # the method lost its fix: clear its ellipsoid
                 upd = SceneUpdate()
                 dele = upd.deletions.add(id=ent_id, type=0)   # MATCHING_ID
                 dele.timestamp.FromNanoseconds(stamp)
                 out.append((scene_topic, upd))
             return out
+        if not (len(msg.alternatives) or method in st.ambiguous) and not self._due(st, method, stamp):
+            return out + self._trail(st, rx, method, xyz, stamp, kind)
+        position, rot = np.array(xyz), np.array(abg)
         R = rotation_from_euler(*rot)
         q = quaternion_xyzw(R)
         child = f"{rx}/{method}"
@@ -416,15 +441,20 @@ class FoxgloveDeriver:
         if len(parts) < 4 or parts[2] != "rx":
             return []                        # targets' truth (centralized): not a receiver frame
         rx = msg.frame.receiver_id or parts[3]
-        position, rot = _vec(msg.position_m), _vec(msg.rotation_rad)
-        if not (np.all(np.isfinite(position)) and np.all(np.isfinite(rot))):
+        pm, rm = msg.position_m, msg.rotation_rad
+        xyz, abg = (pm.x, pm.y, pm.z), (rm.x, rm.y, rm.z)
+        if not all(map(math.isfinite, xyz + abg)):
             return []
         stamp = int(msg.frame.acq_time_ns or msg.header.stamp_ns)
+        st = self._state(f"rx/{rx}")
+        if not self._due(st, "truth", stamp):
+            return self._trail(st, rx, "truth", xyz, stamp)
+        position, rot = np.array(xyz), np.array(abg)
         tf = FrameTransform(parent_frame_id=WORLD, child_frame_id=f"{rx}/truth")
         tf.timestamp.FromNanoseconds(stamp)
         tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in position)
         tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = quaternion_xyzw(rotation_from_euler(*rot))
-        return [(f"foxglove/rx/{rx}/tf/truth", tf), *self._trail(self._state(f"rx/{rx}"), rx, "truth", position, stamp)]
+        return [(f"foxglove/rx/{rx}/tf/truth", tf), *self._trail(st, rx, "truth", position, stamp)]
 
     # -- events ----------------------------------------------------------------------------------
 

@@ -30,7 +30,7 @@ __all__ = ["FairQueue", "RecordPolicy", "RecorderCore", "RecorderOptions", "pars
 RAW_SUFFIX = "/raw"
 OPTION_KEYS = ("dir", "prefix", "rotate_mb", "rotate_s", "chunk_kb", "compression", "raw_frames", "max_message_kb",
                "flush_s", "queue_size", "foxglove", "foxglove_trail",
-               "foxglove_trail_rate_hz")
+               "foxglove_trail_rate_hz", "foxglove_rate_hz")
 COMPRESSIONS = ("zstd", "lz4", "none")
 
 
@@ -69,6 +69,7 @@ class RecorderOptions:
     foxglove: bool = True          # derived Foxglove channels beside ours (lps.recording.foxglove)
     foxglove_trail: int = 60       # positions per method in the foxglove trail point clouds (0: none)
     foxglove_trail_rate_hz: float = 2.0   # trail clouds per second per method (0: one per fix)
+    foxglove_rate_hz: float = 0.0  # tf / odom / scene messages per second per method and receiver (0: one per fix)
 
     @classmethod
     def from_table(cls, t: dict | None, source: str | None = None) -> RecorderOptions:
@@ -105,7 +106,10 @@ class RecorderOptions:
         if isinstance(trail_rate, bool) or not isinstance(trail_rate, (int, float)) or not 0 <= trail_rate < float("inf"):
             raise ConfigError("recorder.foxglove_trail_rate_hz", f"must be a finite number >= 0, got {trail_rate!r}",
                               source)
-        return cls(foxglove=fox, foxglove_trail=trail, foxglove_trail_rate_hz=float(trail_rate), dir=t.get("dir"), prefix=t.get("prefix"), rotate_mb=num("rotate_mb", None),
+        pose_rate = t.get("foxglove_rate_hz", 0.0)
+        if isinstance(pose_rate, bool) or not isinstance(pose_rate, (int, float)) or not 0 <= pose_rate < float("inf"):
+            raise ConfigError("recorder.foxglove_rate_hz", f"must be a finite number >= 0, got {pose_rate!r}", source)
+        return cls(foxglove_rate_hz=float(pose_rate), foxglove=fox, foxglove_trail=trail, foxglove_trail_rate_hz=float(trail_rate), dir=t.get("dir"), prefix=t.get("prefix"), rotate_mb=num("rotate_mb", None),
                    rotate_s=num("rotate_s", None), chunk_kb=float(num("chunk_kb", 256.0)), compression=comp,
                    raw_every=raw_every, max_message_kb=float(num("max_message_kb", 4096.0)),
                    flush_s=float(num("flush_s", 0.5)), queue_size=int(num("queue_size", 4096, integer=True)))
@@ -231,11 +235,15 @@ class RecorderCore:
         self.foxglove = foxglove          # a lps.recording.foxglove.FoxgloveDeriver, or None
         self.foxglove_errors = 0
 
-    def record(self, key: str, type_name: str | None, payload: bytes, log_ns: int | None) -> str | None:
+    def record(self, key: str, type_name: str | None, payload, log_ns: int | None) -> str | None:
+        """``payload``: the bytes, or a zenoh ``ZBytes`` (copied out only when it is recorded: the policy
+        decides from its length, so a decimated raw frame is never copied)."""
         why = self.policy.admit(key, len(payload))
         if why is not None:         # not a loss on the way: the gap it leaves is ours
             self.seq.note_local_drop(key)
             return why
+        if not isinstance(payload, (bytes, bytearray, memoryview)):
+            payload = payload.to_bytes()
         cls = message_class(type_name) if type_name else None
         if cls is None:
             self.last_error = f"{key}: encoding names no known protobuf type ({type_name!r}); not recorded"

@@ -23,6 +23,37 @@ PROFILE = ""  # no ROS profile: plain protobuf
 LIBRARY = "lps-qada"
 
 
+class _CountingFile:
+    """The output file, counting its ``write`` calls: the chunked MCAP writer writes to it only when a
+    chunk (or the file's start or end) is done, so a changed count after a message says a chunk was written,
+    without a ``tell()`` per message."""
+
+    __slots__ = ("_fh", "writes")
+
+    def __init__(self, fh):
+        self._fh = fh
+        self.writes = 0
+
+    def write(self, data) -> int:
+        self.writes += 1
+        return self._fh.write(data)
+
+    def tell(self) -> int:
+        return self._fh.tell()
+
+    def seek(self, *args):
+        return self._fh.seek(*args)
+
+    def flush(self) -> None:
+        self._fh.flush()
+
+    def close(self) -> None:
+        self._fh.close()
+
+    def __getattr__(self, name):
+        return getattr(self._fh, name)
+
+
 class McapRecorder:
     """Write (topic, message type, payload) records to MCAP files under ``directory``.
 
@@ -83,7 +114,7 @@ class McapRecorder:
             while path.exists():
                 path = self.directory / f"{self.prefix}-{stamp}-{n}.mcap"
                 n += 1
-        self._fh = open(path, "wb")
+        self._fh = _CountingFile(open(path, "wb"))
         self._writer = Writer(self._fh, chunk_size=self.chunk_size, compression=self.compression)
         self._writer.start(profile=PROFILE, library=LIBRARY)
         now = time.time_ns()
@@ -131,13 +162,13 @@ class McapRecorder:
             self.unknown_types += 1
             return False
         now = time.time_ns()
-        before = self._fh.tell()
+        before = self._fh.writes
         self._writer.add_message(channel_id=cid, log_time=log_time_ns or now,
                                  publish_time=publish_time_ns or log_time_ns or now, data=payload,
                                  sequence=self._seq & 0xFFFFFFFF)
         self._seq += 1
         self.messages += 1
-        if self._fh.tell() != before:  # a chunk was written (this message closed it): push it to the OS now
+        if self._fh.writes != before:  # a chunk was written (this message closed it): push it to the OS now
             self._fh.flush()
             self._pending_since = None
             return True
