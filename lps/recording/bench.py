@@ -194,6 +194,7 @@ def recorder_service_costs(receivers: int = 20, rate_hz: float = 1 / 0.048, dura
             th.join(10)
             n = max(1, f1 - f0)
             time.sleep(1.5)
+            out["recording_mb"] = sum(f.stat().st_size for f in (Path(d) / "rec").glob("*.mcap")) / 1e6
             out.update(frames=n, frames_per_s=n / (w1 - w0), frames_per_s_wanted=receivers * rate_hz,
                        recorder_cpu_ms_per_frame=(r1 - r0) * 1e3 / n, router_cpu_ms_per_frame=(q1 - q0) * 1e3 / n,
                        publisher_cpu_ms_per_frame=(c1 - c0) * 1e3 / n)
