@@ -222,7 +222,8 @@ def run_layout(n: int, rate_hz: float, layout: str, duration_s: float, warmup_s:
         "fixes": {m: {k: v for k, v in r.items() if k in ("frames", "with_fix", "missing", "missing_in_last_0.5_s",
                                                          "p50_ms", "p99_ms", "max_ms", "from_frame_end")}
                   for m, r in lat.get("methods", {}).items()},
-        "hops_ms": lat.get("hops", {}), "frame_duration_ms": lat.get("frame_duration_ms", {}),
+        "hops_ms": lat.get("hops", {}), "stage_shares": lat.get("stage_shares", {}),
+        "frame_duration_ms": lat.get("frame_duration_ms", {}),
         "config": str(cfg), "log": str(log_path), "recording": str(mcaps[-1]) if mcaps else None,
     }
 

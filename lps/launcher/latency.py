@@ -13,7 +13,9 @@ services/acquisition.py) can publish it sooner, so the latency from ``acq_time``
 duration. The figures are given both ways: from ``acq_time`` (the issue's definition, the sync) and
 from the frame's end (what processing adds). ``hops`` gives, per topic kind (``raw``, ``peaks``,
 ``image_points``, ``fix/<method>``), ``header.stamp_ns − acq_time_ns`` of its messages: where along
-the chain the time goes.
+the chain the time goes; ``stage_shares`` the same per frame, as increments between its consecutive
+publications (each stage's bus transport, queue wait and work), and their means over the slowest 1 % of
+frames: what makes the p99.
 
 ``python -m lps.launcher.latency FILE.mcap [--json]`` prints the figures.
 """
@@ -52,6 +54,7 @@ def analyse(path: str | Path, warmup_s: float = 0.0) -> dict:
     fixes: dict[str, dict[str, set[int]]] = defaultdict(lambda: defaultdict(set))
     lat: dict[str, list[tuple[int, int]]] = defaultdict(list)
     hops: dict[str, list[tuple[int, int]]] = defaultdict(list)
+    stamps: dict[tuple[str, int], dict[str, int]] = defaultdict(dict)   # (rx, seq) -> hop -> header.stamp_ns
     duration_ns: dict[str, int] = {}        # per receiver: a frame's acquisition window
     for rec, msg in RecordReader(path).messages():
         parts = rec.topic.split("/")
@@ -61,6 +64,7 @@ def analyse(path: str | Path, warmup_s: float = 0.0) -> dict:
         if rec.type_name in _HOP_TYPES and msg.frame.acq_time_ns:
             hop = "fix/" + parts[5] if kind == "fix" and len(parts) > 5 else kind
             hops[hop].append((msg.frame.acq_time_ns, msg.header.stamp_ns - msg.frame.acq_time_ns))
+            stamps[(rx, msg.frame.frame_seq)][hop] = msg.header.stamp_ns
         if kind == "raw" and rec.type_name == "lps.v1.RawFrame":
             if msg.sample_rate_hz > 0:
                 duration_ns.setdefault(rx, round(msg.n_samples * 1e9 / msg.sample_rate_hz))
@@ -98,7 +102,53 @@ def analyse(path: str | Path, warmup_s: float = 0.0) -> dict:
     out["all_methods"] = percentiles_ms(all_lat)
     out["frame_duration_ms"] = {rx: d * 1e-6 for rx, d in sorted(duration_ns.items())}
     out["hops"] = {h: percentiles_ms(d for t, d in v if t >= t_cut) for h, v in sorted(hops.items(), key=_hop_order)}
+    out["stage_shares"] = stage_shares(stamps, acq, duration_ns, t_cut, sorted(fixes))
     return out
+
+
+def stage_shares(stamps: dict, acq: dict, duration_ns: dict, t_cut: int, methods: list[str]) -> dict:
+    """Where each frame's fix latency goes, per stage: for every frame with a fix of ``method``, the
+    increments between consecutive publications of that frame — ``frame`` (acq_time to the frame's end: the
+    samples), ``acquisition`` (the frame's end to its RawFrame: generation or read-out, and the handoff),
+    ``correlation`` (RawFrame to CorrelationPeaks), ``image_points``, ``pose`` (ImagePoints to this method's
+    Fix); each increment is the next stage's bus transport, queue wait and work. A stage whose message is
+    missing (raw frames decimated in the recording) is merged into the next increment.
+
+    Per method: p50 / p99 of each increment over the frames, and ``p99_frames``: the mean increments over
+    the frames whose total latency is at or above its 99th percentile (what makes the p99)."""
+    order = ["raw", "peaks", "image_points"]
+    out = {}
+    for m in methods:
+        rows = []
+        for (rx, seq), st in stamps.items():
+            t0 = acq.get((rx, seq))
+            fix_t = st.get("fix/" + m)
+            if t0 is None or fix_t is None or t0 < t_cut:
+                continue
+            end = t0 + duration_ns.get(rx, 0)
+            row = {"frame": end - t0}
+            prev, label = end, "acquisition"
+            for hop in order:
+                if hop in st:
+                    row[label] = st[hop] - prev
+                    prev, label = st[hop], _NEXT_STAGE[hop]
+                else:                       # not recorded: merged with the next stage ("acquisition+correlation")
+                    label = f"{label}+{_NEXT_STAGE[hop]}"
+            row[label] = fix_t - prev
+            row["total"] = fix_t - t0
+            rows.append(row)
+        if not rows:
+            continue
+        stages = list(dict.fromkeys(k for r in rows for k in r if k != "total"))
+        tot = np.array([r["total"] for r in rows], dtype=float)
+        cut = np.percentile(tot, 99)
+        top = [r for r in rows if r["total"] >= cut]
+        out[m] = {"n": len(rows), "stages": {s: percentiles_ms(r[s] for r in rows if s in r) for s in stages},
+                  "p99_frames": {s: float(np.mean([r.get(s, 0) for r in top])) * 1e-6 for s in [*stages, "total"]}}
+    return out
+
+
+_NEXT_STAGE = {"raw": "correlation", "peaks": "image_points", "image_points": "pose"}
 
 
 _HOP_TYPES = {"lps.v1.RawFrame", "lps.v1.CorrelationPeaks", "lps.v1.ImagePoints", "lps.v1.Fix"}
@@ -134,6 +184,12 @@ def main(argv: list[str] | None = None) -> int:
             if f["n"]:
                 print(f"  hop {h:<18} published after acq_time: p50 {f['p50_ms']:7.1f} ms  p99 {f['p99_ms']:7.1f} ms"
                       f"  (n={f['n']})")
+        for m, sh in r.get("stage_shares", {}).items():
+            parts = [f"{s} {f['p50_ms']:.1f}/{f['p99_ms']:.1f}" for s, f in sh["stages"].items() if f["n"]]
+            top = sh["p99_frames"]
+            print(f"  {m:<12} per stage p50/p99 ms: " + ", ".join(parts))
+            print(f"  {'':<12} its slowest 1 % of frames (mean total {top['total']:.1f} ms): "
+                  + ", ".join(f"{s} {top[s]:.1f}" for s in sh["stages"]))
     return 0
 
 
