@@ -82,3 +82,28 @@ def test_sigkill_leaves_a_readable_file(router, tmp_path):
     assert reader.truncated  # no footer: cut
     assert len(recs) > 200   # everything up to the last complete chunk
     assert [r.decode().header.topic_seq for r in recs] == list(range(len(recs)))
+
+
+def test_fast_message_records_are_the_mcap_librarys_bytes():
+    """lps.recording.writer._FastWriter packs each Message record at once: the whole file (chunks, indexes,
+    statistics, summary) must be byte for byte what mcap's own Writer writes, for every compression."""
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    from lps.recording.writer import _FastWriter
+
+    def write(cls, compression):
+        out = io.BytesIO()
+        w = cls(out, chunk_size=4096, compression=compression)
+        w.start(profile="", library="t")
+        sid = w.register_schema(name="s", encoding="protobuf", data=b"\x00")
+        cids = [w.register_channel(topic=f"t{i}", message_encoding="protobuf", schema_id=sid) for i in range(4)]
+        for i in range(3000):       # log times out of order, sizes across chunk boundaries
+            w.add_message(channel_id=cids[i % 4], log_time=10_000 + 7 * i - 13 * (i % 5), data=bytes([i % 251]) * (i % 700),
+                          publish_time=i, sequence=i)
+        w.finish()
+        return out.getvalue()
+
+    for comp in (CompressionType.NONE, CompressionType.LZ4, CompressionType.ZSTD):
+        assert write(_FastWriter, comp) == write(Writer, comp)

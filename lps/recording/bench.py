@@ -100,13 +100,14 @@ def _proc_cpu_s(pid: int) -> float:
 def recorder_service_costs(receivers: int = 20, rate_hz: float = 1 / 0.048, duration_s: float = 10.0,
                            warmup_s: float = 3.0, raw_frames: str = "every:10", compression: str = "zstd",
                            foxglove: bool = True, foxglove_rate_hz: float | None = None,
-                           methods=("aoa", "ml-level"), extra: str = "") -> dict:
+                           methods=("aoa", "ml-level"), extra: str = "", raw: bool = True) -> dict:
     """The real recorder service (``lps service recorder``, its own process) and a standalone zenoh router
     (``python -m lps.bus.router``, its own process) on fleet traffic published from this process:
     ``receivers`` x ``rate_hz`` receiver frames per second, each the messages of :func:`_fleet_messages`.
     Returns CPU ms per receiver frame of the recorder and of the router (``/proc/<pid>/stat`` over the
     steady ``duration_s`` after ``warmup_s``), of this publisher, and the recorder's counters from its
-    last ``ServiceStatus`` (dropped, messages, decimated)."""
+    last ``ServiceStatus`` (dropped, messages, decimated). ``raw=False``: the traffic without its raw frames
+    (what receiving them costs the recorder, decimated or not)."""
     import os
     import subprocess
     import sys
@@ -121,11 +122,13 @@ def recorder_service_costs(receivers: int = 20, rate_hz: float = 1 / 0.048, dura
 
     rng = np.random.default_rng(0)
     n_samples = default_cell().frame_samples
-    raw_bytes = (2000 + rng.normal(0, 300, (3, n_samples))).astype(np.int16).tobytes()
+    # distinct raw frames (more than a chunk holds): the same bytes again would compress to nothing
+    pool = [(2000 + rng.normal(0, 300, (3, n_samples))).astype(np.int16).tobytes() for _ in range(64)]
+    raw_bytes = pool[0]
     rxs = [f"rx{i:02d}" for i in range(receivers)]
     endpoint = loopback_endpoint(free_tcp_port())
     env = dict(os.environ, LPS_ZENOH_CONNECT=endpoint, LPS_BUS_SECURITY="none", PYTHONUNBUFFERED="1")
-    out: dict = {"receivers": receivers, "rate_hz": rate_hz, "raw_frames": raw_frames, "compression": compression,
+    out: dict = {"receivers": receivers, "rate_hz": rate_hz, "raw_frames": raw_frames if raw else "not published", "compression": compression,
                  "foxglove": foxglove, "foxglove_rate_hz": foxglove_rate_hz, "methods": list(methods)}
     with tempfile.TemporaryDirectory() as d:
         cfg = Path(d) / "recbench.toml"
@@ -160,7 +163,8 @@ def recorder_service_costs(receivers: int = 20, rate_hz: float = 1 / 0.048, dura
                 if recorder.poll() is not None or time.monotonic() > deadline + 60:
                     raise RuntimeError("the recorder did not come up: " + (Path(d) / "recorder.log").read_text()[-2000:])
                 time.sleep(0.1)
-            frames = [_fleet_messages(rx, 0, raw_bytes, n_samples, methods, rng) for rx in rxs]
+            frames = [[(k, m) for k, m in _fleet_messages(rx, 0, raw_bytes, n_samples, methods, rng)
+                       if raw or not k.endswith("/raw")] for rx in rxs]
             pubs = {key: TypedPublisher(session, key, type(msg), "bench/fleet") for fr in frames for key, msg in fr}
             for p in pubs.values():
                 p.wait_for_subscribers(5.0)
@@ -171,10 +175,12 @@ def recorder_service_costs(receivers: int = 20, rate_hz: float = 1 / 0.048, dura
                 t0 = time.perf_counter()
                 k = 0
                 while not stop.is_set():
-                    for fr in frames:
+                    for j, fr in enumerate(frames):
                         for key, msg in fr:
                             if hasattr(msg, "frame"):
                                 msg.frame.frame_seq, msg.frame.acq_time_ns = k, time.time_ns()
+                            if key.endswith("/raw"):
+                                msg.samples = pool[(k + 7 * j) % len(pool)]
                             pubs[key].put(msg)
                         sent[0] += 1
                     k += 1
@@ -234,10 +240,11 @@ def main(argv=None) -> int:
     p.add_argument("--compression", default="zstd", choices=("zstd", "lz4", "none"))
     p.add_argument("--no-foxglove", action="store_true")
     p.add_argument("--foxglove-rate", type=float, default=None, help="[recorder] foxglove_rate_hz")
+    p.add_argument("--no-raw", action="store_true", help="publish no raw frames (what receiving them costs)")
     p.add_argument("--core", action="store_true", help="also the per-message core costs (no zenoh)")
     a = p.parse_args(argv)
     r = recorder_service_costs(a.receivers, a.rate, a.duration, a.warmup, a.raw_frames, a.compression,
-                               not a.no_foxglove, a.foxglove_rate)
+                               not a.no_foxglove, a.foxglove_rate, raw=not a.no_raw)
     if a.core:
         r["core_us_per_message"] = recorder_costs()
     print(json.dumps(r, indent=2))

@@ -15,12 +15,54 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import struct
+
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from lps.msg import file_descriptor_set, message_class
 
 PROFILE = ""  # no ROS profile: plain protobuf
 LIBRARY = "lps-qada"
+
+
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")   # opcode 0x05, record length, channel id, sequence, log time, publish time
+
+
+class _FastWriter(Writer):
+    """``mcap.writer.Writer`` whose ``add_message`` into a chunk packs the Message record in one
+    ``struct.pack`` (the library writes it field by field: ~5.5 µs per message against ~2.3, a fleet's
+    recorder writes ~12 a receiver frame). The bytes are the library's exactly (tests/test_recorder.py
+    compares whole files); its statistics, chunk bounds and message indexes are kept as it keeps them.
+    Without a chunk builder, or when the library's private state is not where mcap 1.6 keeps it, the
+    library's own ``add_message`` is used."""
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0):
+        cb = getattr(self, "_Writer__chunk_builder", None)
+        st = getattr(self, "_Writer__statistics", None)
+        if not cb or st is None or not hasattr(cb, "record_writer"):
+            return super().add_message(channel_id=channel_id, log_time=log_time, data=data,
+                                       publish_time=publish_time, sequence=sequence)
+        if st.message_count == 0 or log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        if cb.num_messages == 0 or log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        idx = cb.message_indices.get(channel_id)
+        if not idx:
+            idx = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        buf = cb.record_writer._buffer
+        idx.records.append((log_time, buf.tell()))
+        cb.num_messages += 1
+        buf.write(_MESSAGE_HEAD.pack(0x05, 22 + len(data), channel_id, sequence, log_time, publish_time))
+        buf.write(data)
+        self._Writer__maybe_finalize_chunk()
+        return None
 
 
 class _CountingFile:
@@ -115,7 +157,7 @@ class McapRecorder:
                 path = self.directory / f"{self.prefix}-{stamp}-{n}.mcap"
                 n += 1
         self._fh = _CountingFile(open(path, "wb"))
-        self._writer = Writer(self._fh, chunk_size=self.chunk_size, compression=self.compression)
+        self._writer = _FastWriter(self._fh, chunk_size=self.chunk_size, compression=self.compression)
         self._writer.start(profile=PROFILE, library=LIBRARY)
         now = time.time_ns()
         for name, data in self.metadata.items():
