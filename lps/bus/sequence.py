@@ -80,6 +80,9 @@ class SequenceTracker:
             self._streams[sid] = (_Track(seq, now_s, seq, now_s), None)
             return 0, False
         main, old = state
+        if 0 <= seq - main.last_seq - 1 <= local:   # the common case: next in order (or the gap is our own drops)
+            main.last_seq, main.last_s = seq, now_s
+            return 0, False
         for i, tr in enumerate((main, old)):
             if tr is None:
                 continue

@@ -220,6 +220,9 @@ class FairQueue:
         return sum(self.dropped.values())
 
 
+_HAS_HEADER: dict = {}     # message class -> has a lps.v1.Header
+
+
 class RecorderCore:
     """The recorder's work per message, without zenoh (also what ``lps bench`` times).
 
@@ -253,7 +256,10 @@ class RecorderCore:
         except Exception as exc:
             self.last_error = f"{key}: {len(payload)} bytes do not decode as {type_name} ({exc}); not recorded"
             return "decode"
-        if "header" in msg.DESCRIPTOR.fields_by_name:
+        has = _HAS_HEADER.get(cls)
+        if has is None:
+            has = _HAS_HEADER[cls] = "header" in cls.DESCRIPTOR.fields_by_name
+        if has:
             h = msg.header
             self.seq.observe(key, h.source, h.epoch, h.topic_seq, time.monotonic())
         if not self.recorder.write(key, type_name, payload, log_ns):
