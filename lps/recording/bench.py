@@ -2,7 +2,12 @@
 raw-frame rate, protobuf parse check, loss accounting, MCAP write (zstd, 256 kB chunks, 0.5 s flush) — into
 a temporary file, per message kind: a ``Fix`` (a few hundred bytes) and a default-cell ``RawFrame``
 (3 × 11560 int16 samples, ~70 kB), recorded whole and at ``raw_frames = "every:10"``. The zenoh side
-(one callback and one queue hop per message) is not in it."""
+(one callback and one queue hop per message) is not in it.
+
+:func:`recorder_service_costs` (``python -m lps.recording.bench``) is the whole recorder: the service in its own
+process, fed a fleet's traffic over a real router (also its own process), its CPU per receiver frame from
+``/proc`` — zenoh's receive, the fair queue, the loop, the policy, the parse check, the loss accounting, the
+Foxglove channels, the MCAP writer and the compression."""
 
 from __future__ import annotations
 
