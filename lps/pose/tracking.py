@@ -60,7 +60,7 @@ from lps.pose._result import PoseResult, no_fix, reprojection_rms_mm
 from lps.pose.crb import information_matrices
 from lps.pose.ml import _right_jacobian
 
-__all__ = ["GATE_CHI2_2DOF_99", "PoseTracker", "image_jacobian_rotvec"]
+__all__ = ["GATE_CHI2_2DOF_99", "PoseTracker", "image_jacobian_rotvec", "widen_valley"]
 
 GATE_CHI2_2DOF_99 = float(chi2.ppf(0.99, 2))  # 9.21
 _POSE = [0, 1, 2, 6, 7, 8]  # state indices of (x, y, z, dtheta)
@@ -104,6 +104,32 @@ def image_jacobian_rotvec(beacons_m, position_m, R, h_ap_mm: float) -> np.ndarra
     dq[:, 1, 3], dq[:, 1, 5] = Z, -X
     dq[:, 2, 3], dq[:, 2, 4] = -Y, X
     return dp_dq @ dq
+
+
+def widen_valley(P, C_tt_new, pos=(0, 1, 2), rot=(6, 7, 8)) -> np.ndarray:
+    """``P`` with its position block replaced by ``C_tt_new`` along the position/rotation valley.
+
+    ``t' = M t`` with ``M = chol(C_tt_new) chol(P_tt)^-1``, and the rotation moved with it along its
+    regression on the position, ``r' = r + K (M - I) t``, ``K = P_rt P_tt^-1``: the rotation's regression
+    on the position (``K``, the valley's slope: a receiver displaced sideways by ``d`` is tilted back by
+    ~``d / h``) and its residual covariance (``P_rr - K P_tr``) are kept, so a position valley widened to
+    the likelihood's extent is the same valley, with its tilt widened with it. (Replacing the position
+    block alone, rotation kept, cut that slope by ``M``: a fix displaced along its valley then looked like a
+    rotation ``M`` times too large.) Other states keep their covariance with the rotation and are carried
+    with the position (``T P T.T``). Equal to ``P`` when ``C_tt_new = P_tt``.
+    """
+    P = np.asarray(P, float)
+    pos, rot = list(pos), list(rot)
+    A = 0.5 * (P[np.ix_(pos, pos)] + P[np.ix_(pos, pos)].T)
+    La = np.linalg.cholesky(A)
+    Lb = np.linalg.cholesky(0.5 * (C_tt_new + np.asarray(C_tt_new).T))
+    M = Lb @ np.linalg.inv(La)
+    K = np.linalg.solve(A, P[np.ix_(pos, rot)]).T
+    T = np.eye(P.shape[0])
+    T[np.ix_(pos, pos)] = M
+    T[np.ix_(rot, pos)] = K @ (M - np.eye(len(pos)))
+    out = T @ P @ T.T
+    return 0.5 * (out + out.T)
 
 
 def _euler_of_dtheta(R) -> np.ndarray:
@@ -245,9 +271,7 @@ class PoseTracker:
         self.R_ref = np.asarray(fix.R, dtype=float).copy()
         P = np.diag([0.1**2] * 3 + [self.init_velocity_var] * 3 + [0.1**2] * 3 + [self.init_rate_var] * 3)
         if fix.covariance is not None:
-            T = np.eye(6)
-            T[3:, 3:] = _dtheta_of_euler(fix.rotation_rad)
-            C = T @ fix.covariance @ T.T
+            C = self._fix_covariance(np.asarray(beacons_m, float), sigma_mm, fix)
             P[np.ix_(_POSE, _POSE)] = 0.5 * (C + C.T) + np.diag([1e-12] * 6)
         if self.level:
             P[_TILT, :] = 0.0
@@ -266,6 +290,35 @@ class PoseTracker:
                           used=fix.used, residual_rms_mm=fix.residual_rms_mm, method="ekf",
                           alternatives=fix.alternatives)
 
+    def _fix_covariance(self, b, sigma_mm, fix) -> np.ndarray:
+        """(6, 6) covariance of a fix in the filter's (t, dtheta) coordinates at ``fix.R``, its rotation
+        widened along the position valley with its position block (:func:`widen_valley`).
+
+        A 6-DoF fix's covariance is honest in its position block (the likelihood's extent,
+        lps.pose.uncertainty) but keeps the Laplace rotation block, so the tilt that goes with a
+        displacement along the valley looks ``M`` times too unlikely; the filter would start (or estimate
+        its process noise) from a pose whose position is uncertain by decimetres but whose tilt is known
+        to a fraction of a degree. The Laplace covariance at the fix, ``inv(G.T W G)`` (``G``:
+        :func:`image_jacobian_rotvec` of the used beacons), is widened to the fix's position block instead.
+        A level fix has no valley: its covariance is only converted.
+        """
+        T = np.eye(6)
+        T[3:, 3:] = _dtheta_of_euler(fix.rotation_rad)
+        Cf = T @ np.asarray(fix.covariance, float) @ T.T
+        if self.level or fix.used is None:
+            return Cf
+        used = np.asarray(fix.used, bool)
+        s = np.asarray(sigma_mm, float)
+        if s.shape[:1] == (len(b),) and s.ndim >= 1:
+            s = s[used]
+        try:
+            W = information_matrices(s, int(used.sum()))
+            G = image_jacobian_rotvec(b[used], fix.position_m, fix.R, self.h_ap_mm)
+            L = np.linalg.inv(np.einsum("nai,nab,nbj->ij", G, W, G))
+            return widen_valley(L, Cf[:3, :3], pos=(0, 1, 2), rot=(3, 4, 5))
+        except (np.linalg.LinAlgError, LpsError):
+            return Cf
+
     def _state_delta(self, t, R) -> np.ndarray:
         """The 12-state vector whose pose is ``(t, R)`` (dtheta relative to R_ref), other states as now."""
         x = self.ekf.x.ravel().copy()
@@ -273,7 +326,7 @@ class PoseTracker:
         x[6:9] = Rotation.from_matrix(self.R_ref.T @ np.asarray(R, float)).as_rotvec()
         return x
 
-    def _process_scale(self, P0, Qs, t_pred, R_pred, fix) -> tuple[float, float]:
+    def _process_scale(self, P0, Qs, t_pred, R_pred, fix, b, sigma_mm) -> tuple[float, float]:
         """The process-noise scales ``(lambda_t, lambda_r) >= 1`` of this step (module docstring, "Process noise").
 
         The frame's own fix ``(t_f, R_f)`` with its honest covariance ``C_f`` differs from the prediction by
@@ -286,12 +339,10 @@ class PoseTracker:
             return 1.0, 1.0
         d = np.concatenate([np.asarray(fix.position_m, float) - t_pred,
                             Rotation.from_matrix(R_pred.T @ np.asarray(fix.R, float)).as_rotvec()])
-        T = np.eye(6)
         try:
-            T[3:, 3:] = _dtheta_of_euler(fix.rotation_rad)
+            Cf = self._fix_covariance(b, sigma_mm, fix)
         except Exception:   # noqa: BLE001 - a gimbal-locked fix: no scale estimate from it
             return 1.0, 1.0
-        Cf = T @ np.asarray(fix.covariance, float) @ T.T
         A = Cf + P0[np.ix_(_POSE, _POSE)]
         Bt, Br = (Q[np.ix_(_POSE, _POSE)] for Q in Qs)
         keep = np.diag(A) + np.diag(Bt) + np.diag(Br) > 0     # a level tracker's fixed tilt rows are all zero
@@ -503,7 +554,7 @@ class PoseTracker:
         Qt, Qr = Q0.copy(), Q0.copy()       # the translational and the rotational parts of the process noise
         Qt[6:, :] = Qt[:, 6:] = 0.0
         Qr[:6, :] = Qr[:, :6] = 0.0
-        lam = self._process_scale(P0, (Qt, Qr), t_pred, R_pred, fix)
+        lam = self._process_scale(P0, (Qt, Qr), t_pred, R_pred, fix, b, sigma_mm)
         self.last_process_scale = lam
         ekf.Q = lam[0] * Qt + lam[1] * Qr
         ekf.P = P0 + ekf.Q
