@@ -17,10 +17,30 @@ Each step therefore scales them, ``Q = lambda_t Q_t + lambda_r Q_r``, by the max
 (``>= 1``) given this frame: its own ``ml`` fix (started at the prediction) differs from the prediction by
 ``d ~ N(0, C_fix + F P F' + Q)`` on the pose block when the model holds (:meth:`PoseTracker._process_scale`;
 ``last_process_scale``). Without a fix of the frame (fewer than 3 beacons) the nominal noise is kept.
+The same likelihood also scales the propagated covariance ``F P F'`` by a fading factor ``mu >= 1``
+(``last_prior_scale``): a filter whose prior is more certain than the fixes it meets (the valley, below) is
+widened as a whole (Xia, Rao, Ying & Shen 1994, adaptive fading Kalman filter), where inflating the
+process noise would have widened mostly the velocity (50 ms of ``Q`` is ~1e-6 of its position block).
 
 Update: the iterated EKF (Gauss-Newton on the MAP cost, Bell & Cathey 1993), started at the prediction and
-at the frame's fix, the lower MAP cost winning; the covariance in Joseph form at the solution. The one-step
+at the frame's fix, the lower MAP cost winning (the other, when it found another minimum, is enclosed by
+the posterior's extent below within the 5-sigma level); the covariance in Joseph form at the solution. The one-step
 EKF update linearised at the prediction is wrong by decimetres in the tilt/position valley.
+
+Posterior extent (issue 14). The update's Joseph covariance is the curvature of the MAP cost at its
+minimum, and in the tilt/position valley (lps.pose.uncertainty) that is narrower than the posterior's real
+extent: carried on, the filter's prior was too sure of its pose, its error wandered along the valley for
+~1 s at a time while the covariance claimed decimetres less (20 Hz default deployment: 75.6 % of fixes
+inside the 95 % ellipsoid, 6.5 % beyond 5 sigma; per-frame ``ml`` errors are not correlated frame to frame,
+the filter's are, 0.98 at 50 ms). The 6-DoF tracker therefore replaces the position block by the extent of
+its posterior (:meth:`PoseTracker._posterior_extent`: the profile of the MAP cost -- this frame's
+likelihood and the predicted prior -- over the position, traced as lps.pose.uncertainty traces a frame's
+likelihood, its chi-square(3) 95 % likelihood-ratio region enclosed) and widens the rotation along the
+valley with it (:func:`widen_valley`); the state keeps that covariance, so the next prior is the honest
+one. A Gaussian posterior gives back the Joseph covariance: nothing changes where the model is linear
+(the level tracker, four beacons determining 4 DoF to centimetres, is left as it is). The frame's fix
+enters the filter (initialisation, the process-noise estimate) the same way: its honest position block
+with its rotation widened along the valley (:meth:`PoseTracker._fix_covariance`).
 
 Per-point gating: a beacon whose innovation ``nu_i`` (linearised about the better of the two starts, with the
 scaled process noise) has ``nu_i.T inv(S_i) nu_i`` above the chi-square(2) 99 % quantile (9.21) is rejected
@@ -67,6 +87,8 @@ _POSE = [0, 1, 2, 6, 7, 8]  # state indices of (x, y, z, dtheta)
 _TILT = [6, 7, 9, 10]       # body-x, body-y parts of dtheta and of the rate (held at zero by a level tracker)
 _EPS = 1e-7                 # finite-difference step (rad) of the Euler <-> dtheta conversions
 MAX_PROCESS_SCALE = 1e6     # upper bound of the estimated process-noise scale (numerical guard only)
+PROFILE_MAX_ITER = 15      # Levenberg-Marquardt iterations of the posterior's profile (lps.pose.uncertainty: 10)
+PROFILE_COST_TOL = 1e-4    # stop when no point's MAP cost fell by more (chi-square units; the 95 % level is 7.8)
 IEKF_MAX_ITER = 100         # Gauss-Newton iterations of the iterated update (a cap; it stops when converged)
 
 
@@ -82,6 +104,38 @@ def _exp(w) -> np.ndarray:
         a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
     K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     return np.eye(3) + a * K + b * (K @ K)
+
+
+def _skew_batch(w: np.ndarray) -> np.ndarray:
+    """Cross-product matrices (n, 3, 3) of rotation vectors (n, 3)."""
+    K = np.zeros(w.shape[:1] + (3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    return K
+
+
+def _exp_batch(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula for rotation vectors (n, 3): (n, 3, 3)."""
+    th2 = np.einsum("ni,ni->n", w, w)
+    th = np.sqrt(th2)
+    small = th2 < 1e-12
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ths)) / ths**2)
+    K = _skew_batch(w)
+    return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
+def _right_jacobian_batch(w: np.ndarray) -> np.ndarray:
+    """The right Jacobian of SO(3) (lps.pose.ml._right_jacobian) for rotation vectors (n, 3)."""
+    th2 = np.einsum("ni,ni->n", w, w)
+    th = np.sqrt(th2)
+    small = th < 1e-6
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
+    b = np.where(small, 1.0 / 6.0, (ths - np.sin(ths)) / ths**3)
+    K = _skew_batch(w)
+    return np.eye(3)[None] - a[:, None, None] * K + b[:, None, None] * (K @ K)
 
 
 def image_jacobian_rotvec(beacons_m, position_m, R, h_ap_mm: float) -> np.ndarray:
@@ -195,6 +249,7 @@ class PoseTracker:
         self.t_s: float | None = None
         self.rejections = 0           # beacons rejected by the gate, in total
         self.last_process_scale = (1.0, 1.0)   # (lambda_t, lambda_r) of the last step (module docstring)
+        self.last_prior_scale = 1.0            # mu, the prior's fading factor of the last step
         self.last_rejected: list[int] = []
         self._all_rejected_run = 0
         if not (np.isfinite(max_coast_s) and max_coast_s > 0):
@@ -326,32 +381,38 @@ class PoseTracker:
         x[6:9] = Rotation.from_matrix(self.R_ref.T @ np.asarray(R, float)).as_rotvec()
         return x
 
-    def _process_scale(self, P0, Qs, t_pred, R_pred, fix, b, sigma_mm) -> tuple[float, float]:
-        """The process-noise scales ``(lambda_t, lambda_r) >= 1`` of this step (module docstring, "Process noise").
+    def _process_scale(self, P0, Qs, t_pred, R_pred, fix, b, sigma_mm) -> tuple[float, float, float]:
+        """The scales ``(lambda_t, lambda_r, mu) >= 1`` of this step (module docstring, "Process noise").
 
-        The frame's own fix ``(t_f, R_f)`` with its honest covariance ``C_f`` differs from the prediction by
-        ``d = (t_f - t_pred, Log(R_pred' R_f))``, distributed as ``N(0, C_f + P0 + lambda_t Q_t + lambda_r Q_r)``
-        (pose blocks) when the motion model with the translational and rotational process noises ``Q_t``,
-        ``Q_r`` scaled so holds; the lambdas are the maximum-likelihood values of that two-parameter family
-        (a coarse-to-fine grid over their logarithms), at least 1 (the nominal noise).
+        The frame's own fix ``(t_f, R_f)`` with its covariance ``C_f`` (:meth:`_fix_covariance`) differs from
+        the prediction by ``d = (t_f - t_pred, Log(R_pred' R_f))``, distributed as
+        ``N(0, C_f + mu P0 + lambda_t Q_t + lambda_r Q_r)`` (pose blocks) when the motion model with the
+        translational and rotational process noises ``Q_t``, ``Q_r`` and the propagated covariance ``P0``
+        scaled so holds; the scales are the maximum-likelihood values of that three-parameter family (a
+        coarse-to-fine grid over their logarithms), at least 1 (the nominal model). ``mu`` is the fading
+        factor of the prior (Xia et al. 1994's adaptive fading filter): a prior more certain than the fixes
+        it meets is widened as a whole, where the process noise would widen mostly the velocity.
         """
         if fix is None:
-            return 1.0, 1.0
+            return 1.0, 1.0, 1.0
         d = np.concatenate([np.asarray(fix.position_m, float) - t_pred,
                             Rotation.from_matrix(R_pred.T @ np.asarray(fix.R, float)).as_rotvec()])
         try:
             Cf = self._fix_covariance(b, sigma_mm, fix)
         except Exception:   # noqa: BLE001 - a gimbal-locked fix: no scale estimate from it
-            return 1.0, 1.0
-        A = Cf + P0[np.ix_(_POSE, _POSE)]
-        Bt, Br = (Q[np.ix_(_POSE, _POSE)] for Q in Qs)
-        keep = np.diag(A) + np.diag(Bt) + np.diag(Br) > 0     # a level tracker's fixed tilt rows are all zero
-        A, Bt, Br, d = A[np.ix_(keep, keep)], Bt[np.ix_(keep, keep)], Br[np.ix_(keep, keep)], d[keep]
+            return 1.0, 1.0, 1.0
+        Bp = P0[np.ix_(_POSE, _POSE)]
+        Bs = [Q[np.ix_(_POSE, _POSE)] for Q in Qs] + [Bp]
+        A = Cf
+        keep = np.diag(Cf) + sum(np.diag(B) for B in Bs) > 0   # a level tracker's fixed tilt rows are all zero
+        A, d = A[np.ix_(keep, keep)], d[keep]
+        Bs = np.array([B[np.ix_(keep, keep)] for B in Bs])
+        m = len(Bs)
 
         def nll(log_lams: np.ndarray) -> np.ndarray:
-            """-2 log-likelihood (less a constant) at each row of log-scales (k, 2), vectorised."""
+            """-2 log-likelihood (less a constant) at each row of log-scales (k, m), vectorised."""
             lam = np.exp(log_lams)
-            S = A[None] + lam[:, 0, None, None] * Bt[None] + lam[:, 1, None, None] * Br[None]
+            S = A[None] + np.einsum("km,mij->kij", lam, Bs)
             sign, logdet = np.linalg.slogdet(S)
             with np.errstate(all="ignore"):
                 q = np.einsum("i,kij,j->k", d, np.linalg.inv(S), d)
@@ -363,21 +424,21 @@ class PoseTracker:
         # path-free function of the frame — a quasi-Newton search cost ~140 ms per update and its path
         # moved with the fix's last bits.
         hi = np.log(MAX_PROCESS_SCALE)
-        n0 = nll(np.zeros((1, 2)))[0]
+        n0 = nll(np.zeros((1, m)))[0]
         if not np.isfinite(n0):
-            return 1.0, 1.0
-        best = np.zeros(2)
-        for step, half in ((1.0, hi), (0.125, 1.0)):
+            return (1.0,) * m
+        best = np.zeros(m)
+        for step, half in ((1.0, hi), (0.25, 1.0)):
             axes = [np.clip(np.arange(c - half, c + half + step / 2, step), 0.0, hi) for c in
-                    ((0.0, 0.0) if step == 1.0 else best)]
-            grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
+                    ((0.0,) * m if step == 1.0 else best)]
+            grid = np.unique(np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, m), axis=0)
             if step == 1.0:
-                grid = np.vstack([grid, [[hi, hi]]])
+                grid = np.vstack([grid, [[hi] * m]])
             vals = nll(grid)
             k = int(np.argmin(vals))
             if np.isfinite(vals[k]) and vals[k] <= n0:
                 best = grid[k]
-        return float(np.exp(best[0])), float(np.exp(best[1]))
+        return tuple(float(v) for v in np.exp(best))
 
     def _iterated_update(self, bi, zi, Rm, starts) -> bool:
         """Iterated EKF update (Gauss-Newton on the MAP cost, Bell & Cathey 1993, each step halved until the
@@ -414,6 +475,7 @@ class PoseTracker:
             return h, H, K
 
         best = None
+        sols = []
         for ts, Rs in starts:
             x = self._state_delta(ts, Rs)
             x[[3, 4, 5, 9, 10, 11]] = x_pred[[3, 4, 5, 9, 10, 11]]
@@ -438,44 +500,127 @@ class PoseTracker:
                 h, H, K = linearise(x)
             except np.linalg.LinAlgError:
                 return False
+            sols.append((c, x[0:3].copy()))
             if best is None or c < best[0]:
                 best = (c, x, H, K)
         if best is None:
             return False
-        _, x, H, K = best
+        c_best, x, H, K = best
+        # the other local minima the starts reached: (position, MAP-cost rise), enclosed by the extent
+        others = [(t, c - c_best) for c, t in sols if c > c_best]
         IKH = np.eye(12) - K @ H
         ekf.x = x.reshape(12, 1)
         ekf.P = IKH @ P @ IKH.T + K @ Rz @ K.T
+        if not self.level:
+            try:
+                C_tt = self._posterior_extent(bi, zi, np.linalg.inv(Rm), x, x_pred, P, others)
+                if C_tt is not None:
+                    ekf.P = widen_valley(ekf.P, C_tt)
+            except (np.linalg.LinAlgError, ValueError):
+                pass
         self._fold()
         return True
 
-    def _honest(self, b, p, used, sigma_mm, t, R, cov, fix=None):
-        """The 6-DoF filter's covariance with this frame's non-Gaussian widening applied.
+    def _posterior_extent(self, bi, zi, Wm, x_map, x_pred, P, others=()) -> np.ndarray | None:
+        """The posterior's position covariance covering its likelihood-ratio region (module docstring,
+        "Posterior extent"); None when the profile is not usable.
 
-        The EKF linearises in the tilt/position valley (lps.pose.uncertainty) and was overconfident there
-        (default deployment: 66 % of fixes inside the 95 % ellipsoid). The frame's ML fix gives both its
-        Laplace (curvature) covariance ``L`` and its honest one ``H``; ``M = chol(H) chol(L)^-1`` maps one onto
-        the other, and the filter's position block is mapped the same way (``M P M.T``): the likelihood's
-        extent beyond its curvature, measured on this frame, is carried to the filter.
+        The profile of the MAP cost ``c(t, theta) = sum_i r_i.T W_i r_i + d.T Pp^-1 d`` (``d`` the pose's
+        deviation from the prediction, ``Pp`` the predicted pose block: minimising over the velocities and
+        rates, which enter the cost only through the Gaussian prior, leaves the marginal) over the position,
+        traced as :func:`lps.pose.uncertainty.profile_position_covariance` traces a frame's likelihood: rays
+        along the two widest directions of the filter's Laplace covariance, at fixed multiples of its radii,
+        the third position direction and the rotation optimised at every point (Levenberg-Marquardt,
+        vectorised over the points); the covariance is the scatter of the chi-square(3) 95 % boundary,
+        enlarged to enclose it and the other local minimum ``others`` (position, cost rise) the update's
+        second start reached, within the 5-sigma level (``_profile_finish``, as a fix encloses its twin).
+        For a Gaussian posterior it is the Laplace covariance.
         """
-        from lps.pose import solve
-        from lps.pose.crb import fisher_information, invert_free
-        from lps.pose.uncertainty import with_position_block
+        from lps.pose.uncertainty import _profile_finish, _profile_plan
 
-        pp = np.where(used[:, None], p, np.nan)
-        s = np.asarray(sigma_mm, float)
-        if fix is None:     # the frame's fix on the used beacons (the update's own when they are all used)
-            fix = solve(b, pp, self.h_ap_mm, method="ml", sigma_mm=s, prior=(t, R))
-        if not fix.has_pose or fix.covariance is None:
-            return cov
-        try:
-            ss = s[used] if s.shape[:1] == (len(b),) else s
-            Lc = invert_free(fisher_information(b[used], fix.position_m, fix.R, self.h_ap_mm, ss))[:3, :3]
-            M = np.linalg.cholesky(fix.covariance[:3, :3]) @ np.linalg.inv(np.linalg.cholesky(Lc))
-            Cp = M @ cov[:3, :3] @ M.T
-            return with_position_block(cov, Cp)
-        except (np.linalg.LinAlgError, LpsError):
-            return cov
+        Pp = P[np.ix_(_POSE, _POSE)]
+        Ppi = np.linalg.pinv(0.5 * (Pp + Pp.T), hermitian=True)
+        tp, thp = x_pred[0:3], x_pred[6:9]
+        plan = _profile_plan(x_map[0:3], self.ekf.P[:3, :3])
+        T0, Vs = plan["T"], plan["Vs"]            # (n, 3) ray points, (3, 1) the optimised position direction
+        npt, kv = len(T0), Vs.shape[1]
+        z = np.asarray(zi, float)
+        b = np.asarray(bi, float)
+
+        Lw = np.swapaxes(np.linalg.cholesky(Wm), 1, 2)              # Lw.T Lw = W: whitened residuals
+        lp, Vp = np.linalg.eigh(0.5 * (Ppi + Ppi.T))
+        Lp = np.sqrt(np.clip(lp, 0.0, None))[:, None] * Vp.T         # Lp.T Lp = Pp^-1
+        Jd = np.zeros((6, kv + 3))
+        Jd[:3, :kv] = Vs
+        Jd[3:, kv:] = np.eye(3)
+        LJd = Lp @ Jd
+
+        def cost_jac(u, want_jac=True):
+            """MAP cost (n,) at the points' parameters u = (position along Vs, rotation vector); with the
+            Gauss-Newton normal matrix (n, m, m) and gradient half (n, m) of the whitened residuals."""
+            t = T0 + u[:, :kv] @ Vs.T
+            th = u[:, kv:]
+            R = self.R_ref[None] @ _exp_batch(th)
+            q = (b[None] - t[:, None, :]) @ R                               # (n, N, 3) receiver frame
+            Z = q[..., 2]
+            h = -self.h_ap_mm * q[..., :2] / Z[..., None]
+            e_img = (Lw[None] @ (z[None] - h)[..., None])[..., 0].reshape(npt, -1)
+            e_pri = np.concatenate([t - tp, th - thp], axis=1) @ Lp.T
+            E = np.concatenate([e_img, e_pri], axis=1)
+            c = np.einsum("ni,ni->n", E, E)
+            c = np.where((Z > 0).all(axis=1) & np.isfinite(c), c, np.inf)
+            if not want_jac:
+                return c, None, None
+            X, Y = q[..., 0], q[..., 1]
+            dp_dq = np.zeros(q.shape[:2] + (2, 3))
+            dp_dq[..., 0, 0] = dp_dq[..., 1, 1] = 1.0
+            dp_dq[..., 0, 2], dp_dq[..., 1, 2] = -X / Z, -Y / Z
+            dp_dq *= (-self.h_ap_mm / Z)[..., None, None]
+            dq = np.zeros(q.shape[:2] + (3, 6))
+            dq[..., :3] = -np.swapaxes(R, 1, 2)[:, None]
+            dq[..., 0, 4], dq[..., 0, 5] = -Z, Y
+            dq[..., 1, 3], dq[..., 1, 5] = Z, -X
+            dq[..., 2, 3], dq[..., 2, 4] = -Y, X
+            G = dp_dq @ dq                                                  # (n, N, 2, 6) image_jacobian_rotvec
+            Jh = np.concatenate([G[..., :3] @ Vs, G[..., 3:] @ _right_jacobian_batch(th)[:, None]], axis=-1)
+            JE = np.concatenate([-(Lw[None] @ Jh).reshape(npt, -1, kv + 3),
+                                 np.broadcast_to(LJd, (npt,) + LJd.shape)], axis=1)
+            JEt = np.swapaxes(JE, 1, 2)
+            return c, JEt @ JE, -(JEt @ E[..., None])[..., 0]
+
+        # start every point on the Gaussian valley: the rotation (and the optimised position direction)
+        # regressed on the ray's position offset with the filter's Laplace covariance
+        Pl = self.ekf.P
+        dt = T0 - x_map[0:3]
+        Kr = np.linalg.solve(Pl[:3, :3], Pl[:3, 6:9]).T        # (3, 3) rotation on position
+        u = np.zeros((npt, kv + 3))
+        u[:, kv:] = x_map[6:9] + dt @ Kr.T
+        c, A, g = cost_jac(u)
+        mu = np.full(npt, 1e-3)
+        for _ in range(PROFILE_MAX_ITER):
+            D = np.einsum("nii->ni", A)
+            step = np.linalg.solve(A + (mu[:, None] * np.maximum(D, 1e-30))[:, :, None] * np.eye(kv + 3),
+                                   g[..., None])[..., 0]
+            c_new, _, _ = cost_jac(u + step, want_jac=False)
+            ok = c_new < c
+            if not ok.any() and np.all(mu > 1e6):
+                break
+            gain = np.where(ok, c - np.where(ok, c_new, c), 0.0)
+            u = np.where(ok[:, None], u + step, u)
+            mu = np.where(ok, mu * 0.3, mu * 10.0)
+            c, A, g = cost_jac(u)
+            if np.max(gain) < PROFILE_COST_TOL:
+                break
+        d0 = np.concatenate([x_map[0:3] - tp, x_map[6:9] - thp])
+        r0 = z - project(b, x_map[0:3], self.R_ref @ _exp(x_map[6:9]), self.h_ap_mm)
+        c0 = float(np.einsum("bi,bij,bj->", r0, Wm, r0) + d0 @ Ppi @ d0)   # the profile's zero
+        if not np.isfinite(c0):
+            return None
+        t_opt = T0 + u[:, :kv] @ Vs.T
+        C, _diag = _profile_finish(plan, t_opt, c, min(c0, float(np.min(c))), others)
+        if not np.all(np.isfinite(C)):
+            return None
+        return C
 
     # -- public --------------------------------------------------------------------------------
     def update(self, t_s: float, beacons_m, image_points_mm, sigma_mm) -> PoseResult:
@@ -555,9 +700,11 @@ class PoseTracker:
         Qt[6:, :] = Qt[:, 6:] = 0.0
         Qr[:6, :] = Qr[:, :6] = 0.0
         lam = self._process_scale(P0, (Qt, Qr), t_pred, R_pred, fix, b, sigma_mm)
+        mu, lam = lam[2], lam[:2]
         self.last_process_scale = lam
+        self.last_prior_scale = mu
         ekf.Q = lam[0] * Qt + lam[1] * Qr
-        ekf.P = P0 + ekf.Q
+        ekf.P = mu * P0 + ekf.Q
 
         z_pred = project(b[idx], t_pred, R_pred, self.h_ap_mm)
         accepted, rejected = [], []
@@ -628,8 +775,6 @@ class PoseTracker:
             notes.append(f"prediction only (no beacon accepted; coasting {coast:.3g} s of {self.max_coast_s:g} s)")
         resid = (reprojection_rms_mm(b[used], p[used], t, R, self.h_ap_mm) if used.any() else None)
         cov = self._pose_covariance(R)
-        if not self.level and used.sum() >= 3:
-            cov = self._honest(b, p, used, sigma_mm, t, R, cov, fix if bool(np.all(used == det)) else None)
         return PoseResult(status="ok", position_m=t.copy(), R=R, rotation_rad=euler_from_rotation(R),
                           covariance=cov, reason="; ".join(notes), used=used,
                           residual_rms_mm=resid, method="ekf")
