@@ -137,3 +137,55 @@ def test_tracks_through_beta_90_degrees():
             ang_err.append(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
     print("max errors through beta = 90 deg (m, deg):", max(pos_err), max(ang_err))
     assert max(pos_err) < 0.03 and max(ang_err) < 1.0, (max(pos_err), max(ang_err))   # Euler state: 2.5 deg
+
+
+def test_widen_valley_sets_the_position_block_and_keeps_the_valley():
+    """widen_valley: the position block becomes the given one; the rotation's regression on the position
+    (the valley's slope) and its residual covariance are kept; nothing changes for the same block."""
+    from lps.pose.tracking import widen_valley
+
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(12, 12))
+    P = A @ A.T + 0.1 * np.eye(12)
+    G = rng.normal(size=(3, 3))
+    C_new = 4.0 * (G @ G.T + 0.5 * np.eye(3))
+    pos, rot = [0, 1, 2], [6, 7, 8]
+    Q = widen_valley(P, C_new)
+    np.testing.assert_allclose(Q[np.ix_(pos, pos)], C_new, rtol=1e-10, atol=1e-12)
+    slope = lambda M: np.linalg.solve(M[np.ix_(pos, pos)], M[np.ix_(pos, rot)]).T   # noqa: E731
+    resid = lambda M: M[np.ix_(rot, rot)] - slope(M) @ M[np.ix_(pos, rot)]           # noqa: E731
+    np.testing.assert_allclose(slope(Q), slope(P), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(resid(Q), resid(P), rtol=1e-9, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(Q) > 0)
+    np.testing.assert_allclose(widen_valley(P, P[np.ix_(pos, pos)]), P, rtol=1e-10, atol=1e-12)
+
+
+def _circle_nees(seed: int, n: int, period_s: float) -> np.ndarray:
+    """The 6-DoF tracker on the default deployment's circle (thesis Table 3.1 beacons, receiver level on the
+    floor, r = 0.25 m in 60 s), pin-hole image points with the SNR-10-dB noise (9 um); position NEES."""
+    b = B[:4]
+    sig = 0.009
+    rng = np.random.default_rng(seed)
+    trk = PoseTracker(2.6)
+    out = []
+    for k in range(n):
+        ts = k * period_s
+        a = 2 * np.pi * ts / 60.0
+        pos = np.array([1.0 + 0.25 * np.cos(a), 1.0 + 0.25 * np.sin(a), 0.0])
+        R = rotation_from_euler(0.0, 0.0, a + np.pi / 6)
+        r = trk.update(ts, b, project(b, pos, R, 2.6) + rng.normal(0.0, sig, (4, 2)), sig)
+        assert r.status == "ok"
+        e = r.position_m - pos
+        out.append(float(e @ np.linalg.solve(r.covariance[:3, :3], e)))
+    return np.array(out)
+
+
+def test_6dof_track_is_consistent_at_20hz_in_the_tilt_position_valley():
+    """Issue 14: at 20 frames/s the 6-DoF track was overconfident (its Joseph covariance, the MAP cost's
+    curvature, is narrower than the valley's extent; the error then wandered along the valley with a
+    covariance decimetres too small: 77.5 % inside the 95 % ellipsoid, 5.5 % beyond 5 sigma on this run). The
+    posterior's extent and the prior's fading factor bring it to the issue's goals."""
+    nees = _circle_nees(seed=4, n=200, period_s=0.05)
+    assert 1.0 <= np.median(nees) <= 4.5
+    assert np.mean(nees < 7.815) >= 0.85
+    assert np.mean(nees > 25.0) <= 0.02
