@@ -429,9 +429,9 @@ class PoseTracker:
             return (1.0,) * m
         best = np.zeros(m)
         for step, half in ((1.0, hi), (0.25, 1.0)):
-            axes = [np.clip(np.arange(c - half, c + half + step / 2, step), 0.0, hi) for c in
+            axes = [np.unique(np.clip(np.arange(c - half, c + half + step / 2, step), 0.0, hi)) for c in
                     ((0.0,) * m if step == 1.0 else best)]
-            grid = np.unique(np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, m), axis=0)
+            grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, m)
             if step == 1.0:
                 grid = np.vstack([grid, [[hi] * m]])
             vals = nll(grid)
