@@ -43,11 +43,11 @@ Examples
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.fft
-from numpy.lib.stride_tricks import as_strided
 
 from lps.errors import ConfigError, DecodeError
 
@@ -310,6 +310,15 @@ class CorrelationBank:
         self._n_phase_blocks = -(-m // self._P)                       # A = ceil(m / P) lags per residue
         self._n_blocks = self._n_phase_blocks + n_chips - 1           # y holds n_blocks · P samples
         self._direct_seg_len = self._n_blocks * self._P + self._P - 1
+        # The chip sums of every lag as one product with a banded (Toeplitz) matrix of the chips,
+        # T[b, a·K + k] = chips[b − a, k] (zero outside 0 <= b − a < L): the polyphase rows (C·P, nb) of the
+        # pulse-filtered channels times T (nb, A·K) give every lag a·P + r of every beacon, one GEMM
+        # reading each input sample once (no (A·P, L) Hankel copy per channel).
+        A, nb = self._n_phase_blocks, self._n_blocks
+        band = np.zeros((nb, A, K), dtype=self.dtype)
+        for a in range(A):
+            band[a:a + n_chips, a, :] = self._chips_T
+        self._chips_band = band.reshape(nb, A * K)
         # FFT path: conjugate code spectra at one fast size.
         self._nfft = scipy.fft.next_fast_len(self._seg_len, real=True)
         cost_fft = (3 + 3 * K) * self._nfft * np.log2(self._nfft)
@@ -324,8 +333,22 @@ class CorrelationBank:
                                                   f"got shape {template_sos.shape}")
         self.template_sos = template_sos
         self._crosstalk = None
+        self._work = threading.local()      # per-thread scratch arrays of the direct path (``_buffer``)
         if self.method == "fft":
             self._build_fft()
+
+    def _buffer(self, name: str, shape: tuple) -> np.ndarray:
+        """A scratch array of this thread, reused from call to call (grown when a call needs more rows).
+
+        The direct path's intermediates of a batch are MBs (3 channels × F frames × ~11.6k samples): fresh
+        arrays that size are mmap'ed and page-faulted in by the allocator at every call, which cost more than
+        the arithmetic (measured on the fleet's batches: ~0.4 ms of 0.9 per frame)."""
+        store = self._work.__dict__
+        buf = store.get(name)
+        size = int(np.prod(shape))
+        if buf is None or buf.size < size:
+            buf = store[name] = np.empty(size, dtype=self.dtype)
+        return buf[:size].reshape(shape)
 
     def _build_fft(self) -> None:
         if self._wspec is None:
@@ -380,11 +403,60 @@ class CorrelationBank:
         vs = [self._check(v) for v in frames]
         if self.method != "direct" or len(vs) < 2:
             return [self.correlate(v) for v in vs]
-        seg = np.concatenate([self._segment(v, self._direct_seg_len) for v in vs], axis=0)   # (3F, len)
-        corr = self._direct(seg)                                                              # (3F, K, m)
+        L = self._direct_seg_len
+        seg = self._buffer("seg", (3 * len(vs), L))
+        for i, v in enumerate(vs):
+            seg[3 * i:3 * i + 3] = self._segment(v, L)
+        return self._results(self._direct(seg))
+
+    def correlate_codes(self, codes, adc_offsets, scales) -> list[CorrelationResult]:
+        """``correlate_many`` of ADC frames given as codes: frame i's volts are
+        ``(codes[i] − adc_offsets[i]) / scales[i][:, None]`` in float32 (``RawFrameData.volts``: the scale is
+        codes per volt × each channel's AGC gain), converted straight into the direct path's segment
+        buffer. The same numbers as ``correlate_many`` of those volts, without the per-frame volts arrays.
+        A frame longer than ``n_samples`` is cut, a shorter one zero padded (as ``CorrelationStage`` does).
+
+        Parameters
+        ----------
+        codes : sequence of (3, n_i) integer arrays
+        adc_offsets : sequence of float
+        scales : sequence of (3,) float
+        """
+        F = len(codes)
+        if len(adc_offsets) != F or len(scales) != F:
+            raise DecodeError(f"correlate_codes: {F} frames, {len(adc_offsets)} offsets, {len(scales)} scales")
+        for x in codes:
+            if np.ndim(x) != 2 or np.shape(x)[0] != 3 or np.asarray(x).dtype.kind not in "iu":
+                raise DecodeError(f"correlate_codes: expected (3, n) integer codes [v_sum, v_LR, v_BT], got "
+                                  f"{np.shape(x)} {np.asarray(x).dtype}")
+        if self.method != "direct" or F < 2:
+            return [self.correlate(self._volts(x, off, sc)) for x, off, sc in zip(codes, adc_offsets, scales)]
+        L, lo = self._direct_seg_len, self._lo
+        seg = self._buffer("seg", (3 * F, L))
+        for i, (x, off, sc) in enumerate(zip(codes, adc_offsets, scales)):
+            rows = seg[3 * i:3 * i + 3]
+            a, b = max(lo, 0), min(lo + L, min(x.shape[1], self.n_samples))
+            if b <= a:
+                rows[:] = 0.0
+                continue
+            rows[:, :a - lo] = 0.0
+            rows[:, b - lo:] = 0.0
+            dst = rows[:, a - lo:b - lo]
+            np.subtract(x[:, a:b], np.float32(off), out=dst, dtype=np.float32)
+            np.divide(dst, np.asarray(sc, dtype=np.float32).reshape(3, 1), out=dst)
+        return self._results(self._direct(seg))
+
+    def _volts(self, x, off, sc) -> np.ndarray:
+        """One frame's float32 volts from its codes (``correlate_codes``), cut or padded to ``n_samples``."""
+        v = (np.asarray(x).astype(np.float32) - np.float32(off)) / np.asarray(sc, dtype=np.float32).reshape(3, 1)
+        n = self.n_samples
+        return v[:, :n] if v.shape[1] >= n else np.pad(v, ((0, 0), (0, n - v.shape[1])))
+
+    def _results(self, corr: np.ndarray) -> list[CorrelationResult]:
+        """Per-frame results of a stacked (3F, K, m) direct correlation (views of it)."""
         return [CorrelationResult(self.lags, corr[3 * i:3 * i + 3], self.energy, self.coverage, self.samples_per_chip,
                                   self.expected_lags, self.search_halfwidth, "direct", bank=self)
-                for i in range(len(vs))]
+                for i in range(corr.shape[0] // 3)]
 
     def subset(self, rows) -> CorrelationBank:
         """A bank of some of this bank's beacons (``rows``, in that order) over the same lags, sharing its
@@ -416,8 +488,12 @@ class CorrelationBank:
         b.coverage = self.coverage[r]
         b.expected_lags = None if self.expected_lags is None else self.expected_lags[r]
         b._chips_T = np.ascontiguousarray(self._chips_T[:, r])
+        nb = self._chips_band.shape[0]
+        b._chips_band = np.ascontiguousarray(
+            self._chips_band.reshape(nb, -1, self.n_beacons)[:, :, r].reshape(nb, -1))
         b._wspec = None if self._wspec is None else self._wspec[r]
         b._waveforms = None                       # not needed: spectra and crosstalk are the parent's
+        b._work = threading.local()
         b._crosstalk = CrosstalkView(ct, r)
         return b
 
@@ -440,15 +516,16 @@ class CorrelationBank:
         boxes = {}
         for width in sorted({w for _, w, _ in self._runs}):
             n_box = ny + P - width
-            b = seg[:, 0:n_box].copy()
+            b = self._buffer(f"box{width}", (seg.shape[0], n_box))
+            np.copyto(b, seg[:, 0:n_box])
             for i in range(1, width):
                 b += seg[:, i:i + n_box]
             boxes[width] = b
-        y = None
-        for start, width, value in self._runs:
+        y = self._buffer("y", (seg.shape[0], ny))
+        for j, (start, width, value) in enumerate(self._runs):
             part = boxes[width][:, start:start + ny]
-            if y is None:
-                y = part * value if value != 1.0 else part.copy()
+            if j == 0:
+                np.multiply(part, value, out=y) if value != 1.0 else np.copyto(y, part)
             elif value == 1.0:
                 y += part
             elif value == -1.0:
@@ -459,19 +536,16 @@ class CorrelationBank:
 
     def _direct(self, seg: np.ndarray) -> np.ndarray:
         """``seg`` (C, len): C = 3 channels of one frame, or 3F of F frames stacked (``correlate_many``)."""
-        P, m = self._P, self.lags.size
-        L = self.waveform_samples // P
+        P, m, K = self._P, self.lags.size, self._chips_T.shape[1]
         A, nb = self._n_phase_blocks, self._n_blocks
         C = seg.shape[0]
         y = self._pulse_filter(seg, nb * P)                     # (C, nb·P)
-        # Polyphase: yp[c, r, b] = y[c, b·P + r]; the chip-rate samples for lag a·P + r are the
-        # contiguous run yp[c, r, a : a + L], so the Hankel matrix below is a fast row copy.
-        yp = np.ascontiguousarray(y.reshape(C, nb, P).transpose(0, 2, 1))
-        it = yp.itemsize
-        H = as_strided(yp, shape=(C, A, P, L), strides=(P * nb * it, it, nb * it, it))
-        Y = np.ascontiguousarray(H).reshape(C, A * P, L)       # Y[c, j, i] = y[c, j + i·P]
-        out = Y @ self._chips_T                                  # (C, A·P, K)
-        return np.ascontiguousarray(out[:, :m, :].transpose(0, 2, 1))
+        # Polyphase: yp[c, r, b] = y[c, b·P + r]; lag a·P + r of beacon k is Σ_i chips[i, k]·yp[c, r, a + i],
+        # i.e. row (c, r) of yp times column (a, k) of the banded chip matrix.
+        yp = self._buffer("yp", (C, P, nb))
+        np.copyto(yp, y.reshape(C, nb, P).transpose(0, 2, 1))
+        out = (yp.reshape(C * P, nb) @ self._chips_band).reshape(C, P, A, K)   # out[c, r, a, k]: lag a·P + r
+        return np.ascontiguousarray(out.transpose(0, 3, 2, 1).reshape(C, K, A * P)[:, :, :m])
 
     def _fft(self, seg: np.ndarray) -> np.ndarray:
         m, nf = self.lags.size, self._nfft
