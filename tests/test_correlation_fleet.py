@@ -206,3 +206,12 @@ def test_stage_batch_publishes_the_reference_peaks(fleet):
         for p, m in zip(peaks, pk.peaks, strict=True):
             assert m.beacon_id == p.beacon_id and m.detected == p.detected
             assert m.p_x == p.p_x and (m.sigma_p_x == p.sigma_p_x or math.isinf(p.sigma_p_x))
+
+
+def test_stage_bench_reports_both_stages():
+    from lps.correlation.stage_bench import stage_costs
+
+    r = stage_costs(n_ticks=2, n_receivers=3, batch=2, warmup=1)
+    assert r["stage_bench_frames"] == 6 and r["correlation_method"] == "direct" and r["lags_searched"] == 71
+    assert r["correlation_ms"] > 0 and r["image_points_ms"] > 0
+    assert set(r["correlation_parts_ms"]) == {"decode", "correlate", "detect", "encode"}

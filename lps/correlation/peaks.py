@@ -148,9 +148,10 @@ PSR_THRESHOLD_DB = 3.0    # peak >= 1.41x anything outside its main lobe: LS cod
                           # the whole sequence (Fig. 3.11), which a full-range search sees
 MIN_COVERAGE = 0.9        # noise lags must overlap the frame by >= 90 % of the waveform energy
 MIN_RESIDUAL_LAGS = 8     # fewer ratio-residual lags than this: use the pooled covariance instead
-DETECT_CHUNK_FRAMES = 8   # detect_many's frames per pass: its (F, 3, K, n_lags) float64 arrays stay below the
-                          # allocator's mmap threshold (128 kB: 8 × 3 × 4 × 71 × 8 B = 55 kB), else each one is
-                          # mapped and page-faulted in anew at every call, which costs more than the arithmetic
+DETECT_CHUNK_FRAMES = 20  # detect_many's frames per pass (one fleet tick). Per frame it costs less the more
+                          # frames share a pass, until its (F, 3, K, n_lags) float64 intermediates grow past what
+                          # the allocator keeps on its heap and are mapped and page-faulted in at every call:
+                          # measured on fleet frames 0.14 ms (8), 0.08 (20), 0.08 (24), 0.13 (32)
 RATIOS = ("peak", "lobe")  # how the ratios are read (module docstring)
 MAI = ("joint", "none")    # multiple-access interference: cancelled jointly, or the thesis' single-code reading
 
