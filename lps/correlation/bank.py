@@ -16,7 +16,8 @@ Two exact computations, picked by a cost rule (``method="auto"``):
     that factorisation once. Then ``corr[τ] = Σ_i c[i]·y[τ + i·P]`` with ``y[q] = Σ_p p[p]·v[q + p]``:
     the pulse filter costs ``n·P`` and the lags ``n_lags·L`` per beacon instead of ``n_lags·L·P``
     (10× fewer operations than plain dot products for M = 10). The chip sums of all beacons and
-    lags are one matrix product over a strided view.
+    lags are matrix products of the pulse-filtered samples, in place, with a banded (Toeplitz) matrix of
+    the chips (templates × lags), every frame of a batch in the same product.
 ``"fft"``
     Code spectra computed once (``scipy.fft.rfft`` at ``next_fast_len``), one forward transform per
     channel, the products with all K conjugate spectra batched, one batched inverse transform.
@@ -307,18 +308,18 @@ class CorrelationBank:
         self._pulse = pulse.astype(self.dtype)
         self._runs = _pulse_runs(self._pulse)
         n_chips = Lw // self._P
-        self._n_phase_blocks = -(-m // self._P)                       # A = ceil(m / P) lags per residue
+        # The chip sums of every lag as products with a banded (Toeplitz) matrix of the chips,
+        # T[b, a·K + k] = chips[b − a, k] (zero outside 0 <= b − a < L), for a block of B lags per residue:
+        # the polyphase rows (C·P, B + L − 1) of the pulse-filtered channels, from block j's first sample on,
+        # times T (B + L − 1, B·K) give lags (j·B + a)·P + r of every beacon — one GEMM per block reading the
+        # input in place (no (A·P, L) Hankel copy per channel); B·K <= 128 columns bounds T's size.
+        A = -(-m // self._P)                                          # ceil(m / P) lags per residue
+        self._band_lags = max(1, min(A, 128 // K))                    # B
+        self._n_lag_blocks = -(-A // self._band_lags)
+        self._n_phase_blocks = self._n_lag_blocks * self._band_lags   # A rounded up to whole blocks
         self._n_blocks = self._n_phase_blocks + n_chips - 1           # y holds n_blocks · P samples
         self._direct_seg_len = self._n_blocks * self._P + self._P - 1
-        # The chip sums of every lag as one product with a banded (Toeplitz) matrix of the chips,
-        # T[b, a·K + k] = chips[b − a, k] (zero outside 0 <= b − a < L): the polyphase rows (C·P, nb) of the
-        # pulse-filtered channels times T (nb, A·K) give every lag a·P + r of every beacon, one GEMM
-        # reading each input sample once (no (A·P, L) Hankel copy per channel).
-        A, nb = self._n_phase_blocks, self._n_blocks
-        band = np.zeros((nb, A, K), dtype=self.dtype)
-        for a in range(A):
-            band[a:a + n_chips, a, :] = self._chips_T
-        self._chips_band = band.reshape(nb, A * K)
+        self._chips_band = None                                       # T, built at the first direct call
         # FFT path: conjugate code spectra at one fast size.
         self._nfft = scipy.fft.next_fast_len(self._seg_len, real=True)
         cost_fft = (3 + 3 * K) * self._nfft * np.log2(self._nfft)
@@ -342,13 +343,24 @@ class CorrelationBank:
 
         The direct path's intermediates of a batch are MBs (3 channels × F frames × ~11.6k samples): fresh
         arrays that size are mmap'ed and page-faulted in by the allocator at every call, which cost more than
-        the arithmetic (measured on the fleet's batches: ~0.4 ms of 0.9 per frame)."""
+        the arithmetic (the correlation stage on the fleet's batches of 20 frames: 0.86 → 0.52 ms per frame
+        with the buffers reused)."""
         store = self._work.__dict__
         buf = store.get(name)
         size = int(np.prod(shape))
         if buf is None or buf.size < size:
             buf = store[name] = np.empty(size, dtype=self.dtype)
         return buf[:size].reshape(shape)
+
+    def _band(self) -> np.ndarray:
+        """The banded chip matrix T (B + L − 1, B·K) of the direct path (see ``__init__``)."""
+        if self._chips_band is None:
+            B, (L, K) = self._band_lags, self._chips_T.shape
+            band = np.zeros((B + L - 1, B, K), dtype=self.dtype)
+            for a in range(B):
+                band[a:a + L, a, :] = self._chips_T
+            self._chips_band = band.reshape(B + L - 1, B * K)
+        return self._chips_band
 
     def _build_fft(self) -> None:
         if self._wspec is None:
@@ -488,9 +500,7 @@ class CorrelationBank:
         b.coverage = self.coverage[r]
         b.expected_lags = None if self.expected_lags is None else self.expected_lags[r]
         b._chips_T = np.ascontiguousarray(self._chips_T[:, r])
-        nb = self._chips_band.shape[0]
-        b._chips_band = np.ascontiguousarray(
-            self._chips_band.reshape(nb, -1, self.n_beacons)[:, :, r].reshape(nb, -1))
+        b._chips_band = None                      # its own T, from its chips, at its first direct call
         b._wspec = None if self._wspec is None else self._wspec[r]
         b._waveforms = None                       # not needed: spectra and crosstalk are the parent's
         b._work = threading.local()
@@ -537,15 +547,21 @@ class CorrelationBank:
     def _direct(self, seg: np.ndarray) -> np.ndarray:
         """``seg`` (C, len): C = 3 channels of one frame, or 3F of F frames stacked (``correlate_many``)."""
         P, m, K = self._P, self.lags.size, self._chips_T.shape[1]
-        A, nb = self._n_phase_blocks, self._n_blocks
+        B, J, nb = self._band_lags, self._n_lag_blocks, self._n_blocks
+        L = self.waveform_samples // P
         C = seg.shape[0]
         y = self._pulse_filter(seg, nb * P)                     # (C, nb·P)
         # Polyphase: yp[c, r, b] = y[c, b·P + r]; lag a·P + r of beacon k is Σ_i chips[i, k]·yp[c, r, a + i],
-        # i.e. row (c, r) of yp times column (a, k) of the banded chip matrix.
+        # i.e. row (c, r) of yp, from sample j·B of block j on, times column (a − j·B, k) of the band.
         yp = self._buffer("yp", (C, P, nb))
         np.copyto(yp, y.reshape(C, nb, P).transpose(0, 2, 1))
-        out = (yp.reshape(C * P, nb) @ self._chips_band).reshape(C, P, A, K)   # out[c, r, a, k]: lag a·P + r
-        return np.ascontiguousarray(out.transpose(0, 3, 2, 1).reshape(C, K, A * P)[:, :, :m])
+        rows, band = yp.reshape(C * P, nb), self._band()
+        out = np.empty((J, C * P, B * K), dtype=self.dtype)
+        for j in range(J):
+            np.matmul(rows[:, j * B:j * B + B + L - 1], band, out=out[j])
+        # out[j, c·P + r, a·K + k]: lag (j·B + a)·P + r
+        out = out.reshape(J, C, P, B, K).transpose(1, 4, 0, 3, 2).reshape(C, K, J * B * P)
+        return np.ascontiguousarray(out[:, :, :m])
 
     def _fft(self, seg: np.ndarray) -> np.ndarray:
         m, nf = self.lags.size, self._nfft
