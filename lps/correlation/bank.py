@@ -409,11 +409,11 @@ class CorrelationBank:
 
     def correlate_many(self, frames) -> list[CorrelationResult]:
         """``correlate`` of many frames (a list of (3, n_samples) volts, e.g. one per receiver of a sync tick)
-        in one pass of the direct method over their stacked channels: the same numbers as frame by frame
-        (one matrix product per channel either way), without the per-call overhead. The FFT method, or a
-        bank whose method was overridden, correlates frame by frame."""
+        in one pass of the direct method over their stacked channels, in the bank's reused buffers: the same
+        numbers as frame by frame to float32 rounding (the same sums; BLAS may block a taller product
+        differently), without the per-call overhead. The FFT method correlates frame by frame."""
         vs = [self._check(v) for v in frames]
-        if self.method != "direct" or len(vs) < 2:
+        if self.method != "direct" or not vs:
             return [self.correlate(v) for v in vs]
         L = self._direct_seg_len
         seg = self._buffer("seg", (3 * len(vs), L))
@@ -441,7 +441,7 @@ class CorrelationBank:
             if np.ndim(x) != 2 or np.shape(x)[0] != 3 or np.asarray(x).dtype.kind not in "iu":
                 raise DecodeError(f"correlate_codes: expected (3, n) integer codes [v_sum, v_LR, v_BT], got "
                                   f"{np.shape(x)} {np.asarray(x).dtype}")
-        if self.method != "direct" or F < 2:
+        if self.method != "direct" or F == 0:
             return [self.correlate(self._volts(x, off, sc)) for x, off, sc in zip(codes, adc_offsets, scales)]
         L, lo = self._direct_seg_len, self._lo
         seg = self._buffer("seg", (3 * F, L))
