@@ -7,7 +7,8 @@ the channel rejects the beacons). Checked:
 
 * ``detect_many`` = ``detect`` frame by frame, every field, to 1e-12 relative (``ratio`` peak and lobe);
   the common case really takes the vectorised path;
-* ``CorrelationBank.correlate_codes`` = ``correlate_many`` of the frames' volts, exactly; the banded-GEMM
+* ``CorrelationBank.correlate_codes`` = ``correlate_many`` of the frames' volts = one frame at a time, exactly
+  (replay determinism: a recording reprocessed frame by frame = the live batches); the banded-GEMM
   direct path in float64 = ``scipy.signal.correlate`` to 1e-12 of the peak, a subset bank's too;
 * float32 costs nothing measurable: its error at every lag is below 0.1 of the correlation's ADC
   quantisation noise σ_q = Δ / sqrt(12 E) (Δ = one code in volts, E the waveform energy), i.e. adds at most
@@ -153,7 +154,7 @@ def test_correlate_codes_is_correlate_many_of_the_volts(fleet):
     for ra, rb in zip(a, b, strict=True):
         assert np.array_equal(ra.corr, rb.corr)
     one = bank.correlate_codes([batch[0].samples], [batch[0].adc_offset], _scales(batch[:1]))[0]
-    assert np.allclose(one.corr, a[0].corr, rtol=0, atol=1e-6 * np.max(np.abs(a[0].corr)))
+    assert np.array_equal(one.corr, a[0].corr)               # a frame's numbers do not depend on its batch
 
 
 def test_direct_path_float64_matches_scipy_and_subsets(fleet):
@@ -197,8 +198,7 @@ def test_stage_batch_publishes_the_reference_peaks(fleet):
     ids, lags = cell.beacon_ids(), cell.expected_lags()
     for msg, f, (pk, result, peaks) in zip(msgs, frames, out, strict=True):
         assert pk.frame.receiver_id == msg.frame.receiver_id and pk.frame.frame_seq == msg.frame.frame_seq
-        ref_res = stage.bank.correlate(f.volts())             # frame by frame: the same to float32 rounding
-        assert np.allclose(ref_res.corr, result.corr, rtol=0, atol=1e-6 * np.max(np.abs(result.corr)))
+        assert np.array_equal(stage.bank.correlate(f.volts()).corr, result.corr)     # frame by frame: the same
         sat = f.saturation()
         ref = detect(result, ids, lags, saturated=sat, clip_excess_v=clip_excess_bound(f)[0] if sat.any() else None,
                      **stage.detect_kwargs)

@@ -555,11 +555,16 @@ class CorrelationBank:
         # i.e. row (c, r) of yp, from sample j·B of block j on, times column (a − j·B, k) of the band.
         yp = self._buffer("yp", (C, P, nb))
         np.copyto(yp, y.reshape(C, nb, P).transpose(0, 2, 1))
-        rows, band = yp.reshape(C * P, nb), self._band()
-        out = np.empty((J, C * P, B * K), dtype=self.dtype)
+        # One (3·P, B + L − 1) × (B + L − 1, B·K) product per frame (stacked; C = 3 channels per frame): a
+        # frame's numbers are then the same in any batch (one taller product could be blocked differently by
+        # BLAS), as replay determinism needs (a recording reprocessed frame by frame = the live batches).
+        band = self._band()
+        F = C // 3
+        rows = yp.reshape(F, 3 * P, nb)
+        out = np.empty((J, F, 3 * P, B * K), dtype=self.dtype)
         for j in range(J):
-            np.matmul(rows[:, j * B:j * B + B + L - 1], band, out=out[j])
-        # out[j, c·P + r, a·K + k]: lag (j·B + a)·P + r
+            np.matmul(rows[:, :, j * B:j * B + B + L - 1], band, out=out[j])
+        # out[j, c, r, a·K + k]: lag (j·B + a)·P + r
         out = out.reshape(J, C, P, B, K).transpose(1, 4, 0, 3, 2).reshape(C, K, J * B * P)
         return np.ascontiguousarray(out[:, :, :m])
 
