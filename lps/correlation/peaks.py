@@ -795,7 +795,8 @@ def detect_many(results, beacon_ids, expected_lags=None, saturated=None, clip_ex
     # noise_covariance: z = corr · sqrt(E / coverage) on the noise lags (in the bank's dtype, as there)
     unit = np.zeros(cov.shape)
     np.sqrt(energy[:, None] / cov, out=unit, where=covered)
-    z = (corr32 * (unit[None] * noise_lags).astype(corr32.dtype)[:, None]).reshape(rest.size, 3, -1).astype(np.float64)
+    unit_noise = unit[None] * noise_lags                                        # sqrt(E / coverage) on the noise lags
+    z = (corr32 * unit_noise.astype(corr32.dtype)[:, None]).reshape(rest.size, 3, -1).astype(np.float64)
     sigma_w = np.matmul(z, z.transpose(0, 2, 1)) / np.maximum(count, 1)[:, None, None]
     has_side = side.any(axis=2)
     sidelobes = np.max(np.abs(s32) * side, axis=2).astype(np.float64)
@@ -849,9 +850,7 @@ def detect_many(results, beacon_ids, expected_lags=None, saturated=None, clip_ex
     safe = np.where(ok, c_pk[:, 0], 1.0)
     px, py = np.where(ok, c_pk[:, 1] / safe, 0.0), np.where(ok, c_pk[:, 2] / safe, 0.0)
     n_res = noise_lags.sum(axis=2)
-    scale = np.zeros(noise_lags.shape)     # the white-equivalent Σ_w of the model residuals
-    np.sqrt(np.broadcast_to(energy[:, None] / cov, noise_lags.shape), out=scale, where=noise_lags)
-    zj = (e * scale[:, None]).reshape(rest.size, 3, -1)
+    zj = (e * unit_noise[:, None]).reshape(rest.size, 3, -1)     # the white-equivalent Σ_w of the model residuals
     Sw = np.matmul(zj, zj.transpose(0, 2, 1)) / np.maximum(count, 1)[:, None, None]
     if getattr(ct, "filtered", False):      # one pooled Σ_w of the model residuals (see _joint_amplitudes)
         pooled = np.stack([Sw[:, 1, 1, None] - 2 * px * Sw[:, 0, 1, None] + px * px * Sw[:, 0, 0, None],
