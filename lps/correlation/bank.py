@@ -320,6 +320,7 @@ class CorrelationBank:
         self._n_blocks = self._n_phase_blocks + n_chips - 1           # y holds n_blocks · P samples
         self._direct_seg_len = self._n_blocks * self._P + self._P - 1
         self._chips_band = None                                       # T, built at the first direct call
+        self._keep_band = True                                        # kept for the next calls (not by subsets)
         # FFT path: conjugate code spectra at one fast size.
         self._nfft = scipy.fft.next_fast_len(self._seg_len, real=True)
         cost_fft = (3 + 3 * K) * self._nfft * np.log2(self._nfft)
@@ -353,14 +354,18 @@ class CorrelationBank:
         return buf[:size].reshape(shape)
 
     def _band(self) -> np.ndarray:
-        """The banded chip matrix T (B + L − 1, B·K) of the direct path (see ``__init__``)."""
-        if self._chips_band is None:
-            B, (L, K) = self._band_lags, self._chips_T.shape
-            band = np.zeros((B + L - 1, B, K), dtype=self.dtype)
-            for a in range(B):
-                band[a:a + L, a, :] = self._chips_T
-            self._chips_band = band.reshape(B + L - 1, B * K)
-        return self._chips_band
+        """The banded chip matrix T (B + L − 1, B·K) of the direct path (see ``__init__``). A subset bank builds
+        it at each call instead of keeping it (a site has ~130 of them: up to 0.6 MB each kept, ~20 µs to build)."""
+        if self._chips_band is not None:
+            return self._chips_band
+        B, (L, K) = self._band_lags, self._chips_T.shape
+        band = np.zeros((B + L - 1, B, K), dtype=self.dtype)
+        for a in range(B):
+            band[a:a + L, a, :] = self._chips_T
+        band = band.reshape(B + L - 1, B * K)
+        if self._keep_band:
+            self._chips_band = band
+        return band
 
     def _build_fft(self) -> None:
         if self._wspec is None:
@@ -500,7 +505,7 @@ class CorrelationBank:
         b.coverage = self.coverage[r]
         b.expected_lags = None if self.expected_lags is None else self.expected_lags[r]
         b._chips_T = np.ascontiguousarray(self._chips_T[:, r])
-        b._chips_band = None                      # its own T, from its chips, at its first direct call
+        b._chips_band, b._keep_band = None, False     # its own T, from its chips, at each direct call
         b._wspec = None if self._wspec is None else self._wspec[r]
         b._waveforms = None                       # not needed: spectra and crosstalk are the parent's
         b._work = threading.local()
