@@ -59,6 +59,7 @@ METHODS = ("auto", "direct", "fft")
 # Measured ratio (cost of one MAC of the direct path) / (cost of one N·log2 N unit of a transform):
 # 0.33 ns / 0.59 ns on the development machine; the rule only needs the order of magnitude.
 _FFT_TO_DIRECT_COST = 1.8
+_KEEP_BAND_BYTES = 256 << 10   # a subset bank keeps its chip band up to this size (a 4-beacon bank's is 144 kB)
 
 
 @dataclass(frozen=True)
@@ -354,8 +355,8 @@ class CorrelationBank:
         return buf[:size].reshape(shape)
 
     def _band(self) -> np.ndarray:
-        """The banded chip matrix T (B + L − 1, B·K) of the direct path (see ``__init__``). A subset bank builds
-        it at each call instead of keeping it (a site has ~130 of them: up to 0.6 MB each kept, ~20 µs to build)."""
+        """The banded chip matrix T (B + L − 1, B·K) of the direct path (see ``__init__``). A subset bank (a site
+        has ~130) keeps it only up to ``_KEEP_BAND_BYTES`` and else builds it at each call (0.3 ms for 0.6 MB)."""
         if self._chips_band is not None:
             return self._chips_band
         B, (L, K) = self._band_lags, self._chips_T.shape
@@ -363,7 +364,7 @@ class CorrelationBank:
         for a in range(B):
             band[a:a + L, a, :] = self._chips_T
         band = band.reshape(B + L - 1, B * K)
-        if self._keep_band:
+        if self._keep_band or band.nbytes <= _KEEP_BAND_BYTES:
             self._chips_band = band
         return band
 
