@@ -321,7 +321,7 @@ class CorrelationBank:
         self._n_blocks = self._n_phase_blocks + n_chips - 1           # y holds n_blocks · P samples
         self._direct_seg_len = self._n_blocks * self._P + self._P - 1
         self._chips_band = None                                       # T, built at the first direct call
-        self._keep_band = True                                        # kept for the next calls (not by subsets)
+        self._keep_band = True                                        # kept for the next calls (subsets: if small)
         # FFT path: conjugate code spectra at one fast size.
         self._nfft = scipy.fft.next_fast_len(self._seg_len, real=True)
         cost_fft = (3 + 3 * K) * self._nfft * np.log2(self._nfft)
@@ -506,7 +506,7 @@ class CorrelationBank:
         b.coverage = self.coverage[r]
         b.expected_lags = None if self.expected_lags is None else self.expected_lags[r]
         b._chips_T = np.ascontiguousarray(self._chips_T[:, r])
-        b._chips_band, b._keep_band = None, False     # its own T, from its chips, at each direct call
+        b._chips_band, b._keep_band = None, False     # its own T, from its chips (``_band``)
         b._wspec = None if self._wspec is None else self._wspec[r]
         b._waveforms = None                       # not needed: spectra and crosstalk are the parent's
         b._work = threading.local()
