@@ -259,9 +259,8 @@ def run(n_frames: int = 50, seed: int = 0) -> dict:
         out["image_points_error"] = ip_errors[0]
     # the simulator's and the recorder's costs (lps.acquisition.sim_bench, lps.recording.bench), same run
     from lps.acquisition.sim_bench import simulator_costs
-    from lps.recording.bench import recorder_costs
-
     from lps.correlation.stage_bench import stage_costs
+    from lps.recording.bench import recorder_costs
 
     with _thread_limit()[0]:
         out.update(simulator_costs(n_frames, seed=seed))

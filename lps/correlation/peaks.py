@@ -749,9 +749,9 @@ def detect_many(results, beacon_ids, expected_lags=None, saturated=None, clip_ex
     if len(sats) != F or len(clips) != F:
         raise ConfigError("saturated", f"expected one entry per frame ({F}), got {len(sats)} saturation flags "
                                        f"and {len(clips)} clipping bounds")
-    kw = dict(snr_threshold_db=snr_threshold_db, psr_threshold_db=psr_threshold_db, reject_saturated=reject_saturated,
-              min_snr_db=min_snr_db, min_psr_db=min_psr_db, ratio=ratio, lobe_halfwidth=lobe_halfwidth, mai=mai,
-              crosstalk=crosstalk)
+    kw = {"snr_threshold_db": snr_threshold_db, "psr_threshold_db": psr_threshold_db,
+          "reject_saturated": reject_saturated, "min_snr_db": min_snr_db, "min_psr_db": min_psr_db, "ratio": ratio,
+          "lobe_halfwidth": lobe_halfwidth, "mai": mai, "crosstalk": crosstalk}
     out: list = [None] * F
 
     def one(i: int) -> None:
