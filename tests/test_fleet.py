@@ -137,6 +137,51 @@ def test_skipped_frames_do_not_fill_the_queue(tmp_path):
             s.close()
 
 
+def test_gather_window_takes_a_whole_tick_in_one_wake_up(tmp_path):
+    """With ``gather_ms`` a wake-up lingers until every receiver of a tick is waiting: the first tick (its size
+    not yet known) waits out the window and learns 2 keys; the next returns as soon as both receivers' frames
+    are in, long before the window ends; without a second receiver's frame it gives up at the window."""
+    import threading
+
+    ep = loopback_endpoint(free_tcp_port())
+    router = open_router(listen=[ep])
+    s_pub, s_svc = open_peer(connect=[ep]), open_peer(connect=[ep])
+    try:
+        svc = _Probe(_dep(tmp_path, "gather_ms = 100"), "main", session=s_svc)
+        svc.setup()
+        pubs = {rx: TypedPublisher(s_pub, keys.peaks(rx), pb.CorrelationPeaks, "test") for rx in ("a", "b")}
+        assert all(p.wait_for_subscribers(5) for p in pubs.values())
+
+        def tick(seq, rxs, gap_s=0.02):
+            for rx in rxs:
+                m = pb.CorrelationPeaks()
+                m.frame.frame_seq = seq
+                pubs[rx].put(m)
+                time.sleep(gap_s)
+
+        def timed_take(seq, rxs):
+            th = threading.Thread(target=tick, args=(seq, rxs))
+            th.start()
+            t0 = time.monotonic()
+            items = svc._take(5.0)
+            dt = time.monotonic() - t0
+            th.join()
+            return items, dt
+
+        items, dt = timed_take(0, ("a", "b"))
+        assert len(items) == 2 and svc._tick_keys == 2
+        items, dt = timed_take(1, ("a", "b"))
+        assert len(items) == 2 and dt < 0.09       # both in: no need to wait out the 100 ms window
+        items, dt = timed_take(2, ("a",))
+        assert len(items) == 1 and dt >= 0.09      # b is dark: the window bounds the wait
+        with pytest.raises(ConfigError) as e:
+            _Probe(_dep(tmp_path, "gather_ms = 500"), "main", session=s_svc)
+        assert "gather_ms" in str(e.value)
+    finally:
+        for s in (s_pub, s_svc, router):
+            s.close()
+
+
 def test_pose_quaternion_matches_scipy():
     from scipy.spatial.transform import Rotation
 

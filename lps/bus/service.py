@@ -128,6 +128,12 @@ class Service:
             from lps.errors import ConfigError
 
             raise ConfigError("deployment.realtime_depth", f"must be at least 1, got {self.realtime_depth}")
+        self.gather_s = take(deployment.table("deployment"), "gather_ms", float, 0.0, where="deployment") / 1e3
+        if not 0.0 <= self.gather_s <= 0.1:
+            from lps.errors import ConfigError
+
+            raise ConfigError("deployment.gather_ms", f"must be within 0-100 ms, got {self.gather_s * 1e3:g}")
+        self._tick_keys = 0     # the most real-time keys one gathered wake-up has held (a sync tick's receivers)
         self.late_dropped = 0
         self._late_reported = 0
         self._late_reported_at = -1e9
@@ -371,11 +377,32 @@ class Service:
         with self._cv:
             if not self._fifo:
                 self._cv.wait(timeout_s)
+            if self.gather_s > 0.0 and any(w for w in self._waiting.values()):   # real-time inputs only
+                self._gather()
             items = list(self._fifo)
             self._fifo.clear()
             for w in self._waiting.values():
                 w.clear()
         return items
+
+    def _gather(self) -> None:
+        """Linger (lock held by the caller, released while waiting) up to ``gather_s`` after the first item,
+        until every real-time key of a sync tick is waiting: the receivers' frames of one sync come as a
+        burst, and one wake-up for the whole burst lets a batch core vectorise over all of them (a stage's
+        fixed cost per call is paid once per tick instead of once per frame). The tick's size is learnt: the
+        most distinct keys one gathered wake-up has held. Control items end the wait at once."""
+        end = time.monotonic() + self.gather_s
+        while True:
+            waiting = sum(1 for w in self._waiting.values() if w)
+            if self._tick_keys and waiting >= self._tick_keys:
+                break
+            if any(it[0] is _STOP or it[0] is _CALL for it in self._fifo):
+                break
+            rest = end - time.monotonic()
+            if rest <= 0.0:
+                break
+            self._cv.wait(rest)
+        self._tick_keys = max(self._tick_keys, sum(1 for w in self._waiting.values() if w))
 
     def _decode(self, sample: zenoh.Sample, msg_cls) -> Received | None:
         self.received += 1
