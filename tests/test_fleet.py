@@ -262,3 +262,11 @@ def test_correlation_of_many_frames_in_one_pass_is_the_frames_one_by_one():
     assert [a[0].SerializeToString() for a in one] == [b[0].SerializeToString() for b in many]
     assert all(np.array_equal(a[1].corr, b[1].corr) for a, b in zip(one, many))
     assert sum(p.detected for a in one for p in a[2]) >= 30
+
+
+def test_sources_run_less_nice_than_stages_and_sinks():
+    """The simulated hardware keeps the sync clock when the CPU is short: the stages skip frames instead."""
+    from lps.launcher.up import SINKS, SOURCES, service_nice
+
+    assert all(service_nice(s) == 0 for s in SOURCES)
+    assert 0 < service_nice("correlation") == service_nice("pose") < min(service_nice(s) for s in SINKS)

@@ -47,6 +47,19 @@ SINKS = ("recorder", "viewer")            # record / show everything: stop last
 # latency), and the sinks' queues absorb the burst (their lag does not enter any latency: the recorder logs
 # each message with its publisher's stamp). Small, so that they still keep up (counted: recorder "dropped").
 SINK_NICE = 3
+# The sources stand in for hardware that samples on the sync clock whatever the host does: they run this much
+# less nice than the stages, so a short CPU is met by the stages skipping frames (latest-frame semantics,
+# counted late_dropped) and not by every frame of the deployment coming out late. One CFS nice step is a
+# 1.25x weight; 2 gives a source 1.56x a stage's share, enough for the simulated fleet's ~0.4 core.
+STAGE_NICE = 2
+
+
+def service_nice(service: str) -> int:
+    """The niceness the launcher adds to a service process: 0 for sources, STAGE_NICE for the stages and
+    the rest, STAGE_NICE + SINK_NICE for the sinks."""
+    if service in SOURCES:
+        return 0
+    return STAGE_NICE + (SINK_NICE if service in SINKS else 0)
 
 
 PR_SET_PDEATHSIG = 1          # <linux/prctl.h>
@@ -112,7 +125,7 @@ class Child:
         self.proc = subprocess.Popen(self.cmd, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None,
                                      stdin=subprocess.DEVNULL, start_new_session=True,
                                      preexec_fn=_die_with_parent(os.getpid(),
-                                                                 nice=SINK_NICE if self.service in SINKS else 0))
+                                                                 nice=service_nice(self.service)))
         self.started_at = time.monotonic()
         self.restart_at = None
         self.last_status_s = None
