@@ -225,6 +225,9 @@ METHOD_VARIANTS = {
 TRACKERS = ("track", "track-level")     # track-level: alpha = beta = 0 held (the thesis' robot case)
 # IMU-aided tracking (lps.pose.imu_tracker, issue 18): needs the receiver's lps.v1.ImuSamples (PoseStage.add_imu)
 IMU_TRACKERS = ("track-imu",)
+# A tracker's update solves its frame's ML fix (lps.pose.tracking): the method of the same stage that solves
+# it too (same points, noise, constraints) shares it (PoseStage.share_frame_fix, lps.pose.memo.shared_frame_fix)
+FRAME_FIX_OF = {"track": ("ml", ("ml", None)), "track-level": ("ml-level", ("ml", {"level": True}))}
 
 
 def method_spec(name: str) -> tuple[str, dict | None]:
@@ -381,6 +384,18 @@ class PoseStage:
 
     level_batch_failures = 0     # batches whose vectorised solve raised (errors="return": solved frame by frame)
 
+    share_frame_fix = True     # trackers take the frame's ml / ml-level fix (FRAME_FIX_OF); False: solve their own
+
+    def _frame_fix(self, m: str, h_ap: float, trk, results=None):
+        """The frame's fix that tracker ``m`` may share (FRAME_FIX_OF), from ``results`` or the frame memo."""
+        from lps.pose import memo
+
+        partner = FRAME_FIX_OF.get(m)
+        if (not self.share_frame_fix or partner is None or self.specs.get(partner[0]) != partner[1]
+                or trk is None or trk.h_ap_mm != float(h_ap)):
+            return None
+        return results.get(partner[0]) if results is not None else memo.result_of(partner[0])
+
     @staticmethod
     def _level_batch(items, jobs, idx, errors: str = "raise") -> dict:
         """aoa / ml-level of the frames ``idx`` of a round, vectorised: {item index: {method: result}}; the
@@ -418,7 +433,7 @@ class PoseStage:
         return out
 
     def _begin(self, msg: pb.ImagePoints) -> dict:
-        from lps.pose import solve
+        from lps.pose import memo, solve
 
         ids = self.cell.beacon_ids()
         index = {b: i for i, b in enumerate(ids)}
@@ -447,16 +462,16 @@ class PoseStage:
         for m in self.methods:
             solver, constraints = self.specs[m]
             if solver not in TRACKERS and solver not in IMU_TRACKERS:
-                fns[m] = (lambda solver=solver, constraints=constraints, prior=self.priors.get(m):
-                          solve(beacons, pts, h_ap, method=solver, sigma_mm=cov, prior=prior,
-                                constraints=constraints))
+                fns[m] = (lambda solver=solver, constraints=constraints, prior=self.priors.get(m), m=m:
+                          memo.store_result(m, solve(beacons, pts, h_ap, method=solver, sigma_mm=cov, prior=prior,
+                                                     constraints=constraints)))
             elif m == "track" and m in self.trackers:
                 # the 6-DoF tracker's update solves an ml fix near its pose (its honest widening): run it on a
                 # copy in the batched passes, from the second (its refinement joins the others), and keep
                 # the copy that finished — the tracker's state after exactly one update
                 def update_copy(m=m, t_s=msg.frame.acq_time_ns * 1e-9):
                     trk = copy.deepcopy(self.trackers[m])
-                    return trk, trk.update(t_s, beacons, pts, cov)
+                    return trk, trk.update(t_s, beacons, pts, cov, frame_fix=self._frame_fix(m, h_ap, trk))
 
                 update_copy.first_pass = 2
                 fns[m] = update_copy
@@ -484,7 +499,8 @@ class PoseStage:
                     trk = self.trackers.get(m)
                     if trk is None:
                         trk = self.trackers[m] = PoseTracker(h_ap, level=(m == "track-level"), **self.tracker_options)
-                    result = trk.update(msg.frame.acq_time_ns * 1e-9, beacons, pts, cov)
+                    result = trk.update(msg.frame.acq_time_ns * 1e-9, beacons, pts, cov,
+                                        frame_fix=self._frame_fix(m, h_ap, trk, results))
                 else:
                     result = results[m]
                 fix = fix_to_proto(result, m)

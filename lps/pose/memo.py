@@ -24,7 +24,7 @@ import contextvars
 
 import numpy as np
 
-__all__ = ["Deferred", "collect", "frame_memo", "key_of", "lm_rows", "lookup", "store", "use"]
+__all__ = ["Deferred", "collect", "frame_memo", "key_of", "lm_rows", "lookup", "shared_frame_fix", "store", "use"]
 
 _MEMO: contextvars.ContextVar[dict | None] = contextvars.ContextVar("lps_pose_frame_memo", default=None)
 _COLLECT: contextvars.ContextVar[list | None] = contextvars.ContextVar("lps_pose_collect", default=None)
@@ -203,3 +203,47 @@ def cached(tag: str, fn, *args):
         raise
     store(key, (True, list(val) if isinstance(val, list) else val))
     return val
+
+
+# A method's final result within a frame memo, by method name (PoseStage stores it for the trackers, below)
+RESULT_TAG = "method-result"
+
+
+def store_result(method: str, result):
+    """Keep ``method``'s final result in the active frame memo (not in collect mode: a pass there may queue
+    rows and return a provisional value); returns it."""
+    if _MEMO.get() is not None and _COLLECT.get() is None:
+        store((RESULT_TAG, method), result)
+    return result
+
+
+def result_of(method: str):
+    """``method``'s final result stored this frame (:func:`store_result`), or None."""
+    hit = lookup((RESULT_TAG, method))
+    return None if hit is _MISSING else hit
+
+
+def shared_frame_fix(result, prior):
+    """``result`` (another method's ML fix of this frame, same points, noise and constraints) when it is the
+    one ``lps.pose.solve(..., method="ml", prior=prior)`` gives, else None (issue 15: the tracker's update
+    then solves it itself).
+
+    The two solves differ only in the prior: one more start (refined to a minimum the closed-form starts
+    reach too, ~1e-10 m apart) and the tie-break of :func:`lps.pose._result.choose`, which picks the tied
+    candidate whose rotation is closest to the prior. So the fix is shared when it is ``ok`` with a
+    covariance and either no tie was broken or its pose is the closest to ``prior`` of it and every
+    alternative (a superset of the tied ones); an ``ambiguous`` fix (no prior) is not shared: a prior
+    would have broken its tie.
+    """
+    from lps.pose._result import prior_pose, rotation_distance_rad
+
+    if result is None or result.status != "ok" or result.covariance is None or result.R is None:
+        return None
+    if result.alternatives and "fit equally well" in (result.reason or ""):
+        pp = prior_pose(prior)
+        if pp is None:
+            return None
+        d = rotation_distance_rad(result.R, pp[1])
+        if any(rotation_distance_rad(c.R, pp[1]) < d for c in result.alternatives):
+            return None
+    return result

@@ -451,11 +451,14 @@ class PoseTracker:
             return cov
 
     # -- public --------------------------------------------------------------------------------
-    def update(self, t_s: float, beacons_m, image_points_mm, sigma_mm) -> PoseResult:
+    def update(self, t_s: float, beacons_m, image_points_mm, sigma_mm, frame_fix=None) -> PoseResult:
         """Predict to ``t_s`` and update with the detected beacons' image points (NaN rows: missing).
 
         ``sigma_mm``: scalar, (N,) or (N, 2, 2) image-point noise. Returns the filtered pose; its
         ``used`` mask marks the beacons that passed the gate, ``reason`` names the rejected ones.
+        ``frame_fix``: this frame's ML fix from the same points, noise and constraints, already solved by
+        another method (``ml`` / ``ml-level`` in :class:`lps.pipeline.PoseStage`): used as the update's own
+        frame fix when :func:`lps.pose.memo.shared_frame_fix` says it is the one solved here (issue 15).
         """
         b = np.asarray(beacons_m, float)
         p = np.asarray(image_points_mm, float)
@@ -518,10 +521,13 @@ class PoseTracker:
         fix = None
         if len(idx) >= 3:
             from lps.pose import solve
+            from lps.pose.memo import shared_frame_fix
 
-            pp = np.where(det[:, None], p, np.nan)
-            fix = solve(b, pp, self.h_ap_mm, method="ml", sigma_mm=sigma_mm, prior=(t_pred, R_pred),
-                        constraints={"level": True} if self.level else None)
+            fix = shared_frame_fix(frame_fix, (t_pred, R_pred))
+            if fix is None:
+                pp = np.where(det[:, None], p, np.nan)
+                fix = solve(b, pp, self.h_ap_mm, method="ml", sigma_mm=sigma_mm, prior=(t_pred, R_pred),
+                            constraints={"level": True} if self.level else None)
             if not fix.has_pose or fix.covariance is None:
                 fix = None
         Qt, Qr = Q0.copy(), Q0.copy()       # the translational and the rotational parts of the process noise
