@@ -330,15 +330,17 @@ class PoseStage:
             for trk in trackers:
                 trk.add_imu(batch)
 
-    def process(self, msg: pb.ImagePoints) -> list[MethodFix]:
-        return PoseStage.process_many([(self, msg)])[0]
+    def process(self, msg: pb.ImagePoints, on_fix=None) -> list[MethodFix]:
+        return PoseStage.process_many([(self, msg)], on_fix=None if on_fix is None else (lambda _i, mf: on_fix(mf)))[0]
 
     @staticmethod
-    def process_many(items, errors: str = "raise") -> list:
+    def process_many(items, errors: str = "raise", on_fix=None) -> list:
         """:meth:`process` of (stage, ImagePoints) pairs: the frames of different stages (receivers) share
         the batched refinements of every method (lps.pose.batch); a stage's own frames go in order.
         ``errors="return"``: a frame whose processing raises gets the exception in its place (the others
-        are unaffected)."""
+        are unaffected). ``on_fix(item index, MethodFix)``: called with each method's fix as soon as it is
+        final (issue 15: aoa and ml-level of a round first, then each frame's other methods in turn), once
+        per method and frame; the lists returned hold the same MethodFix objects."""
         from lps.pose.batch import solve_frames
 
         if errors == "return":
@@ -361,12 +363,16 @@ class PoseStage:
             rounds[r].append(i)
         out: list = [None] * len(items)
         for idx in rounds:
-            jobs = {i: guard(items[i][0]._begin, items[i][1]) for i in idx}
+            jobs = {i: guard(items[i][0]._begin, items[i][1], None if on_fix is None else
+                             (lambda mf, i=i: on_fix(i, mf))) for i in idx}
             for i, j in jobs.items():
                 if isinstance(j, _Failed):
                     out[i] = j.exc
             ok = [i for i in idx if not isinstance(jobs[i], _Failed)]
             pre = PoseStage._level_batch(items, jobs, ok, errors) if PoseStage.level_batch else {}
+            for i, got in (pre.items() if on_fix is not None else ()):   # the cheapest fixes out first
+                for m in (m for m in items[i][0].methods if m in got):
+                    items[i][0]._done(items[i][1], jobs[i], m, got[m])
             res = guard(solve_frames, [(jobs[i]["memo"], jobs[i]["fns"]) for i in ok])
             if isinstance(res, _Failed):   # find the frame that raises: each alone
                 res = [guard(solve_frames, [(jobs[i]["memo"], jobs[i]["fns"])]) for i in ok]
@@ -432,7 +438,22 @@ class PoseStage:
                     out[i] = got
         return out
 
-    def _begin(self, msg: pb.ImagePoints) -> dict:
+    def _done(self, msg: pb.ImagePoints, job: dict, m: str, result) -> MethodFix:
+        """Method ``m``'s MethodFix of this frame (made once; its prior kept), handed to the job's ``on_fix``."""
+        mf = job["done"].get(m)
+        if mf is None:
+            fix = fix_to_proto(result, m)
+            copy_frame(fix.frame, msg.frame)
+            if result.used is not None:
+                fix.beacons_used.extend(b for b, u in zip(job["ids"], result.used) if u)
+            if result.status in ("ok", "ambiguous"):
+                self.priors[m] = result
+            mf = job["done"][m] = MethodFix(m, fix, result)
+            if job["on_fix"] is not None:
+                job["on_fix"](mf)
+        return mf
+
+    def _begin(self, msg: pb.ImagePoints, on_fix=None) -> dict:
         from lps.pose import memo, solve
 
         ids = self.cell.beacon_ids()
@@ -459,24 +480,31 @@ class PoseStage:
                 trk.reset()
         self._last_seq = seq
         fns = {}
+        job = dict(memo={}, fns=fns, ids=ids, pts=pts, cov=cov, h_ap=h_ap, beacons=beacons, done={}, on_fix=on_fix)
+
+        def final(m, r):     # a method's final answer (not a collect pass' provisional one) goes out now
+            if on_fix is not None and not memo.collecting():
+                self._done(msg, job, m, r[1] if m in TRACKERS else r)
+            return r
+
         for m in self.methods:
             solver, constraints = self.specs[m]
             if solver not in TRACKERS and solver not in IMU_TRACKERS:
                 fns[m] = (lambda solver=solver, constraints=constraints, prior=self.priors.get(m), m=m:
-                          memo.store_result(m, solve(beacons, pts, h_ap, method=solver, sigma_mm=cov, prior=prior,
-                                                     constraints=constraints)))
+                          final(m, memo.store_result(m, solve(beacons, pts, h_ap, method=solver, sigma_mm=cov,
+                                                              prior=prior, constraints=constraints))))
             elif m == "track" and m in self.trackers:
                 # the 6-DoF tracker's update solves an ml fix near its pose (its honest widening): run it on a
                 # copy in the batched passes, from the second (its refinement joins the others), and keep
                 # the copy that finished — the tracker's state after exactly one update
                 def update_copy(m=m, t_s=msg.frame.acq_time_ns * 1e-9):
                     trk = copy.deepcopy(self.trackers[m])
-                    return trk, trk.update(t_s, beacons, pts, cov, frame_fix=self._frame_fix(m, h_ap, trk))
+                    return final(m, (trk, trk.update(t_s, beacons, pts, cov, frame_fix=self._frame_fix(m, h_ap, trk))))
 
                 update_copy.first_pass = 2
                 fns[m] = update_copy
         # the methods of this frame share its closed forms and likelihood analyses (lps.pose.memo)
-        return dict(memo={}, fns=fns, ids=ids, pts=pts, cov=cov, h_ap=h_ap, beacons=beacons)
+        return job
 
     def _finish(self, msg: pb.ImagePoints, job: dict, results: dict) -> list[MethodFix]:
         from lps.pose import memo
@@ -503,11 +531,5 @@ class PoseStage:
                                         frame_fix=self._frame_fix(m, h_ap, trk, results))
                 else:
                     result = results[m]
-                fix = fix_to_proto(result, m)
-                copy_frame(fix.frame, msg.frame)
-                if result.used is not None:
-                    fix.beacons_used.extend(b for b, u in zip(ids, result.used) if u)
-                if result.status in ("ok", "ambiguous"):
-                    self.priors[m] = result
-                out.append(MethodFix(m, fix, result))
+                out.append(self._done(msg, job, m, result))
         return out

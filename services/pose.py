@@ -170,7 +170,11 @@ class PoseService(Service):
             return
         self.heartbeat()                      # a long batch must not look like a hung process
         failed = PoseStage.level_batch_failures
-        fixes = PoseStage.process_many([(st, msg) for _, st, msg, _ in work], errors="return")
+
+        def publish_fix(i, mf):               # each method's fix as soon as it is final (issue 15)
+            self.publish(self.pub_for(keys.fix(work[i][0], mf.method), pb.Fix), mf.fix)
+
+        fixes = PoseStage.process_many([(st, msg) for _, st, msg, _ in work], errors="return", on_fix=publish_fix)
         if PoseStage.level_batch_failures > failed:   # the frames were solved one by one: counted, said
             self.count_error("core", f"the vectorised aoa/ml-level solve of {len(work)} frames raised; "
                                      "solved frame by frame")
@@ -179,14 +183,14 @@ class PoseService(Service):
                 self.count_error("invalid" if isinstance(mfs, LpsError) else "core",
                                  f"{rec.key}: {type(mfs).__name__}: {mfs}")
             else:
-                self.publish_fixes(rx, mfs)
+                self.publish_fixes(rx, mfs, fixes_published=True)
 
     def on_image_points(self, rx: str, stage: PoseStage, msg: pb.ImagePoints) -> None:
         self.publish_fixes(rx, stage.process(msg))
 
-    def publish_fixes(self, rx: str, fixes) -> None:
-        for mf in fixes:      # the fixes first (their latency is the figure), then the views and events
-            self.publish(self.pub_for(keys.fix(rx, mf.method), pb.Fix), mf.fix)
+    def publish_fixes(self, rx: str, fixes, fixes_published: bool = False) -> None:
+        for mf in (() if fixes_published else fixes):   # the fixes first (their latency is the figure), then
+            self.publish(self.pub_for(keys.fix(rx, mf.method), pb.Fix), mf.fix)   # the views and events
         for mf in fixes:
             if mf.result.status in ("ok", "ambiguous"):
                 self.publish(self.pub_for(keys.pose(rx, mf.method), PoseInFrame), pose_in_frame(mf.fix, mf.result.R))
