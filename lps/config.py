@@ -144,4 +144,37 @@ def stage_instances(dep: Deployment, service: str) -> list[str]:
     if layout == "per-receiver" or serial:
         return list(dep.receivers)
     n = replicas.get(service, 1)
+    groups = pose_groups(dep) if service == "pose" else None
+    if groups is not None:
+        if layout == "per-receiver" or n > 1:
+            raise ConfigError("deployment.pose_groups", "pose groups serve every receiver each: not with "
+                              "layout = \"per-receiver\" or replicas.pose > 1", str(dep.path))
+        return list(groups)
     return ["main"] if n == 1 else [f"r{i}" for i in range(n)]
+
+
+def pose_groups(dep: Deployment) -> dict[str, list[str]] | None:
+    """``[deployment] pose_groups`` (issue 15): the ``[pose] methods`` split over pose processes, as
+    {instance: methods} with instances ``g0``, ``g1``, … in the order given; each serves every receiver with
+    its own methods. Every method of ``[pose] methods`` in exactly one group. None when not set."""
+    groups = take(dep.table("deployment"), "pose_groups", list, None, where="deployment")
+    if groups is None:
+        return None
+    methods = take(dict(dep.table("pose")), "methods", list, ["aoa", "ml-level", "ml"], where="pose")
+    seen: dict[str, int] = {}
+    for i, g in enumerate(groups):
+        if not isinstance(g, list) or not g or not all(isinstance(m, str) for m in g):
+            raise ConfigError(f"deployment.pose_groups[{i}]", f"expected a non-empty list of method names, got {g!r}",
+                              str(dep.path))
+        for m in g:
+            if m not in methods:
+                raise ConfigError(f"deployment.pose_groups[{i}]", f"{m!r} is not one of pose.methods {methods}",
+                                  str(dep.path))
+            if m in seen:
+                raise ConfigError(f"deployment.pose_groups[{i}]", f"{m!r} is already in group {seen[m]}",
+                                  str(dep.path))
+            seen[m] = i
+    missing = [m for m in methods if m not in seen]
+    if missing:
+        raise ConfigError("deployment.pose_groups", f"pose.methods {missing} are in no group", str(dep.path))
+    return {f"g{i}": list(g) for i, g in enumerate(groups)}

@@ -76,6 +76,15 @@ class PoseService(Service):
         primary = take(t, "primary", str, None, where="pose")
         if primary is not None and primary not in methods:
             raise ConfigError("pose.primary", f"{primary!r} is not one of pose.methods {methods}")
+        from lps.config import pose_groups
+
+        groups = pose_groups(self.deployment)   # issue 15: this process solves its group's methods only
+        if groups is not None:
+            if self.instance not in groups:
+                raise ConfigError("deployment.pose_groups", f"instance {self.instance!r} is not a pose group "
+                                  f"({', '.join(groups)})")
+            methods = groups[self.instance]
+        self.groups = groups
         self.methods = methods
         self.h_ap_mm = take(t, "h_ap_mm", float, None, where="pose")
         self.cell = fetch_cell(self)
@@ -102,7 +111,7 @@ class PoseService(Service):
         # before serving: a stage is up when it can keep its rate (kernels from the cache ~0.3 s, the
         # methods' first calls ~1-2 s; a cold numba cache compiles first, ~15 s, deploy/bootstrap.sh fills it)
         stages_ready(warm_up())
-        self.serve_receivers(self.assign, self.release)
+        self.serve_receivers(self.assign, self.release, every=groups is not None)
 
     def assign(self, rx: str) -> None:
         # a receiver taken over starts afresh: its priors and tracks were the previous replica's

@@ -249,14 +249,19 @@ class Service:
         return pub
 
     # ---- receivers served by this process --------------------------------------------------------
-    def serve_receivers(self, assign: Callable[[str], None], release: Callable[[str], None]) -> None:
+    def serve_receivers(self, assign: Callable[[str], None], release: Callable[[str], None],
+                        every: bool = False) -> None:
         """Serve receivers: ``assign(rx)`` when this process takes one (subscribe, build its state),
         ``release(rx)`` when it hands one over. An instance named after a receiver serves that one
         receiver; any other instance is a replica of the stage and serves the receivers of the
         deployment that rendezvous hashing over the live replicas gives it, following the replicas'
-        liveliness tokens (lps.bus.replicas)."""
+        liveliness tokens (lps.bus.replicas). ``every``: serve every receiver (a pose group,
+        ``[deployment] pose_groups``: its methods of every receiver)."""
         self._assign, self._release = assign, release
         receivers = self.deployment.receivers
+        if every:
+            self._set_assigned(list(receivers))
+            return
         if self.instance in receivers or not receivers:
             self._set_assigned([self.instance] if self.instance in receivers else [])
             return
