@@ -70,3 +70,40 @@ def test_each_group_has_its_identity_and_every_receivers_pose_grants():
         for rx in dep.receivers:
             assert keys.image_points(rx) in g.subscribe
             assert f"lps/v1/rx/{rx}/fix/*" in g.publish
+
+
+def test_two_pose_groups_on_a_secured_bus(tmp_path):
+    """``lps up`` with two pose groups (mTLS, one identity each): every frame's fix of every method, each
+    method's fixes published by its own group's process only."""
+    import os
+    import subprocess
+    import sys
+    from collections import defaultdict
+
+    from lps.recording.reader import RecordReader
+
+    text = (ROOT / "deploy" / "realtime-20hz.toml").read_text().replace(
+        'name = "realtime-20hz"\n',
+        'name = "groups"\npose_groups = [["aoa", "ml-level", "track-level"], ["ml", "ippe", "track"]]\n', 1)
+    text = text.replace('zenoh_config = "zenoh/peer.json5"', f'zenoh_config = "{ROOT / "deploy" / "zenoh" / "peer.json5"}"')
+    cfg = tmp_path / "groups.toml"
+    cfg.write_text(text)
+    res = subprocess.run([sys.executable, "-m", "lps", "up", "--config", str(cfg), "--duration", "6", "--record",
+                          str(tmp_path / "rec"), "--view", "none"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=240, env={**os.environ, "LPS_CREDENTIALS": str(tmp_path / "credentials")})
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "pose/g0 up" in res.stderr + res.stdout and "pose/g1 up" in res.stderr + res.stdout
+    sources, frames = defaultdict(set), defaultdict(set)
+    (mcap,) = (tmp_path / "rec").glob("*.mcap")
+    for rec, msg in RecordReader(mcap).messages():
+        if rec.type_name == "lps.v1.Fix":
+            sources[msg.method].add(msg.header.source)
+            frames[msg.method].add(msg.frame.frame_seq)
+    g = {"aoa": "pose/g0", "ml-level": "pose/g0", "track-level": "pose/g0", "ml": "pose/g1", "ippe": "pose/g1",
+         "track": "pose/g1"}
+    assert {m: s for m, s in sources.items()} == {m: {s} for m, s in g.items()}
+    # both groups solve the frames (6 s at 20 Hz, less start-up); a loaded machine may drop a few late
+    # (counted as late_dropped: this test is about the groups' routing and identities, not their speed)
+    n = max(len(f) for f in frames.values())
+    assert n >= 40
+    assert all(len(f) >= 0.9 * n for f in frames.values()), {m: len(f) for m, f in frames.items()}
