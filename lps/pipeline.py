@@ -228,6 +228,9 @@ IMU_TRACKERS = ("track-imu",)
 # A tracker's update solves its frame's ML fix (lps.pose.tracking): the method of the same stage that solves
 # it too (same points, noise, constraints) shares it (PoseStage.share_frame_fix, lps.pose.memo.shared_frame_fix)
 FRAME_FIX_OF = {"track": ("ml", ("ml", None)), "track-level": ("ml-level", ("ml", {"level": True}))}
+# The order a frame's methods are solved in, cheapest first (each fix is published when final, issue 15):
+# the others as listed, then track-level (~6 ms a frame, lps.launcher.pose_replay), then track (~11 ms)
+SOLVE_LAST = {"track-level": 1, "track": 2}
 
 
 def method_spec(name: str) -> tuple[str, dict | None]:
@@ -341,6 +344,7 @@ class PoseStage:
         are unaffected). ``on_fix(item index, MethodFix)``: called with each method's fix as soon as it is
         final (issue 15: aoa and ml-level of a round first, then each frame's other methods in turn), once
         per method and frame; the lists returned hold the same MethodFix objects."""
+        from lps.pose import memo
         from lps.pose.batch import solve_frames
 
         if errors == "return":
@@ -370,9 +374,11 @@ class PoseStage:
                     out[i] = j.exc
             ok = [i for i in idx if not isinstance(jobs[i], _Failed)]
             pre = PoseStage._level_batch(items, jobs, ok, errors) if PoseStage.level_batch else {}
-            for i, got in (pre.items() if on_fix is not None else ()):   # the cheapest fixes out first
+            for i, got in pre.items():
                 for m in (m for m in items[i][0].methods if m in got):
-                    items[i][0]._done(items[i][1], jobs[i], m, got[m])
+                    jobs[i]["memo"][(memo.RESULT_TAG, m)] = got[m]      # for the trackers (FRAME_FIX_OF)
+                    if on_fix is not None:                               # the cheapest fixes out first
+                        items[i][0]._done(items[i][1], jobs[i], m, got[m])
             res = guard(solve_frames, [(jobs[i]["memo"], jobs[i]["fns"]) for i in ok])
             if isinstance(res, _Failed):   # find the frame that raises: each alone
                 res = [guard(solve_frames, [(jobs[i]["memo"], jobs[i]["fns"])]) for i in ok]
@@ -487,16 +493,16 @@ class PoseStage:
                 self._done(msg, job, m, r[1] if m in TRACKERS else r)
             return r
 
-        for m in self.methods:
+        for m in sorted(self.methods, key=lambda m: SOLVE_LAST.get(m, 0)):
             solver, constraints = self.specs[m]
             if solver not in TRACKERS and solver not in IMU_TRACKERS:
                 fns[m] = (lambda solver=solver, constraints=constraints, prior=self.priors.get(m), m=m:
                           final(m, memo.store_result(m, solve(beacons, pts, h_ap, method=solver, sigma_mm=cov,
                                                               prior=prior, constraints=constraints))))
-            elif m == "track" and m in self.trackers:
-                # the 6-DoF tracker's update solves an ml fix near its pose (its honest widening): run it on a
-                # copy in the batched passes, from the second (its refinement joins the others), and keep
-                # the copy that finished — the tracker's state after exactly one update
+            elif m in TRACKERS and m in self.trackers:
+                # a tracker's update solves an ml fix near its pose (its process noise, its start; track's honest
+                # widening): run it on a copy in the batched passes, from the second (its refinement joins the
+                # others), and keep the copy that finished — the tracker's state after exactly one update
                 def update_copy(m=m, t_s=msg.frame.acq_time_ns * 1e-9):
                     trk = copy.deepcopy(self.trackers[m])
                     return final(m, (trk, trk.update(t_s, beacons, pts, cov, frame_fix=self._frame_fix(m, h_ap, trk))))
@@ -512,7 +518,7 @@ class PoseStage:
         ids, pts, cov, h_ap, beacons = (job[k] for k in ("ids", "pts", "cov", "h_ap", "beacons"))
         out = []
         with memo.use(job["memo"]):
-            for m in self.methods:
+            for m in sorted(self.methods, key=lambda m: SOLVE_LAST.get(m, 0)):     # cheapest first
                 solver, constraints = self.specs[m]
                 if solver in IMU_TRACKERS:
                     self.imu_trackers()
@@ -532,4 +538,4 @@ class PoseStage:
                 else:
                     result = results[m]
                 out.append(self._done(msg, job, m, result))
-        return out
+        return sorted(out, key=lambda mf: self.methods.index(mf.method))

@@ -51,7 +51,7 @@ def test_process_on_fix_one_frame():
     for msg in frames(cell, 4, seed=2):
         got = []
         out = st.process(msg, on_fix=got.append)
-        assert [mf.method for mf in got] == ["aoa", "ml-level", "ml", "ippe", "track", "track-level"]
+        assert [mf.method for mf in got] == ["aoa", "ml-level", "ml", "ippe", "track-level", "track"]   # cheapest first
         assert sorted(id(x) for x in got) == sorted(id(x) for x in out)
         assert [x.method for x in out] == METHODS
         assert all(np.isfinite(x.fix.position_m.x) for x in out)
