@@ -233,6 +233,12 @@ METHOD_VARIANTS = {
 TRACKERS = ("track", "track-level")     # track-level: alpha = beta = 0 held (the thesis' robot case)
 # IMU-aided tracking (lps.pose.imu_tracker, issue 18): needs the receiver's lps.v1.ImuSamples (PoseStage.add_imu)
 IMU_TRACKERS = ("track-imu",)
+# A tracker's update solves its frame's ML fix (lps.pose.tracking): the method of the same stage that solves
+# it too (same points, noise, constraints) shares it (PoseStage.share_frame_fix, lps.pose.memo.shared_frame_fix)
+FRAME_FIX_OF = {"track": ("ml", ("ml", None)), "track-level": ("ml-level", ("ml", {"level": True}))}
+# The order a frame's methods are solved in, cheapest first (each fix is published when final, issue 15):
+# the others as listed, then track-level (~6 ms a frame, lps.launcher.pose_replay), then track (~11 ms)
+SOLVE_LAST = {"track-level": 1, "track": 2}
 
 
 def method_spec(name: str) -> tuple[str, dict | None]:
@@ -335,15 +341,18 @@ class PoseStage:
             for trk in trackers:
                 trk.add_imu(batch)
 
-    def process(self, msg: pb.ImagePoints) -> list[MethodFix]:
-        return PoseStage.process_many([(self, msg)])[0]
+    def process(self, msg: pb.ImagePoints, on_fix=None) -> list[MethodFix]:
+        return PoseStage.process_many([(self, msg)], on_fix=None if on_fix is None else (lambda _i, mf: on_fix(mf)))[0]
 
     @staticmethod
-    def process_many(items, errors: str = "raise") -> list:
+    def process_many(items, errors: str = "raise", on_fix=None) -> list:
         """:meth:`process` of (stage, ImagePoints) pairs: the frames of different stages (receivers) share
         the batched refinements of every method (lps.pose.batch); a stage's own frames go in order.
         ``errors="return"``: a frame whose processing raises gets the exception in its place (the others
-        are unaffected)."""
+        are unaffected). ``on_fix(item index, MethodFix)``: called with each method's fix as soon as it is
+        final (issue 15: aoa and ml-level of a round first, then each frame's other methods in turn), once
+        per method and frame; the lists returned hold the same MethodFix objects."""
+        from lps.pose import memo
         from lps.pose.batch import solve_frames
 
         if errors == "return":
@@ -366,12 +375,18 @@ class PoseStage:
             rounds[r].append(i)
         out: list = [None] * len(items)
         for idx in rounds:
-            jobs = {i: guard(items[i][0]._begin, items[i][1]) for i in idx}
+            jobs = {i: guard(items[i][0]._begin, items[i][1], None if on_fix is None else
+                             (lambda mf, i=i: on_fix(i, mf))) for i in idx}
             for i, j in jobs.items():
                 if isinstance(j, _Failed):
                     out[i] = j.exc
             ok = [i for i in idx if not isinstance(jobs[i], _Failed)]
             pre = PoseStage._level_batch(items, jobs, ok, errors) if PoseStage.level_batch else {}
+            for i, got in pre.items():
+                for m in (m for m in items[i][0].methods if m in got):
+                    jobs[i]["memo"][(memo.RESULT_TAG, m)] = got[m]      # for the trackers (FRAME_FIX_OF)
+                    if on_fix is not None:                               # the cheapest fixes out first
+                        items[i][0]._done(items[i][1], jobs[i], m, got[m])
             res = guard(solve_frames, [(jobs[i]["memo"], jobs[i]["fns"]) for i in ok])
             if isinstance(res, _Failed):   # find the frame that raises: each alone
                 res = [guard(solve_frames, [(jobs[i]["memo"], jobs[i]["fns"])]) for i in ok]
@@ -388,6 +403,18 @@ class PoseStage:
     level_batch = True
 
     level_batch_failures = 0     # batches whose vectorised solve raised (errors="return": solved frame by frame)
+
+    share_frame_fix = True     # trackers take the frame's ml / ml-level fix (FRAME_FIX_OF); False: solve their own
+
+    def _frame_fix(self, m: str, h_ap: float, trk, results=None):
+        """The frame's fix that tracker ``m`` may share (FRAME_FIX_OF), from ``results`` or the frame memo."""
+        from lps.pose import memo
+
+        partner = FRAME_FIX_OF.get(m)
+        if (not self.share_frame_fix or partner is None or self.specs.get(partner[0]) != partner[1]
+                or trk is None or trk.h_ap_mm != float(h_ap)):
+            return None
+        return results.get(partner[0]) if results is not None else memo.result_of(partner[0])
 
     @staticmethod
     def _level_batch(items, jobs, idx, errors: str = "raise") -> dict:
@@ -425,8 +452,23 @@ class PoseStage:
                     out[i] = got
         return out
 
-    def _begin(self, msg: pb.ImagePoints) -> dict:
-        from lps.pose import solve
+    def _done(self, msg: pb.ImagePoints, job: dict, m: str, result) -> MethodFix:
+        """Method ``m``'s MethodFix of this frame (made once; its prior kept), handed to the job's ``on_fix``."""
+        mf = job["done"].get(m)
+        if mf is None:
+            fix = fix_to_proto(result, m)
+            copy_frame(fix.frame, msg.frame)
+            if result.used is not None:
+                fix.beacons_used.extend(b for b, u in zip(job["ids"], result.used) if u)
+            if result.status in ("ok", "ambiguous"):
+                self.priors[m] = result
+            mf = job["done"][m] = MethodFix(m, fix, result)
+            if job["on_fix"] is not None:
+                job["on_fix"](mf)
+        return mf
+
+    def _begin(self, msg: pb.ImagePoints, on_fix=None) -> dict:
+        from lps.pose import memo, solve
 
         ids = self.cell.beacon_ids()
         index = {b: i for i, b in enumerate(ids)}
@@ -452,24 +494,31 @@ class PoseStage:
                 trk.reset()
         self._last_seq = seq
         fns = {}
-        for m in self.methods:
+        job = dict(memo={}, fns=fns, ids=ids, pts=pts, cov=cov, h_ap=h_ap, beacons=beacons, done={}, on_fix=on_fix)
+
+        def final(m, r):     # a method's final answer (not a collect pass' provisional one) goes out now
+            if on_fix is not None and not memo.collecting():
+                self._done(msg, job, m, r[1] if m in TRACKERS else r)
+            return r
+
+        for m in sorted(self.methods, key=lambda m: SOLVE_LAST.get(m, 0)):
             solver, constraints = self.specs[m]
             if solver not in TRACKERS and solver not in IMU_TRACKERS:
-                fns[m] = (lambda solver=solver, constraints=constraints, prior=self.priors.get(m):
-                          solve(beacons, pts, h_ap, method=solver, sigma_mm=cov, prior=prior,
-                                constraints=constraints))
-            elif m == "track" and m in self.trackers:
-                # the 6-DoF tracker's update solves an ml fix near its pose (its honest widening): run it on a
-                # copy in the batched passes, from the second (its refinement joins the others), and keep
-                # the copy that finished — the tracker's state after exactly one update
+                fns[m] = (lambda solver=solver, constraints=constraints, prior=self.priors.get(m), m=m:
+                          final(m, memo.store_result(m, solve(beacons, pts, h_ap, method=solver, sigma_mm=cov,
+                                                              prior=prior, constraints=constraints))))
+            elif m in TRACKERS and m in self.trackers:
+                # a tracker's update solves an ml fix near its pose (its process noise, its start; track's honest
+                # widening): run it on a copy in the batched passes, from the second (its refinement joins the
+                # others), and keep the copy that finished — the tracker's state after exactly one update
                 def update_copy(m=m, t_s=msg.frame.acq_time_ns * 1e-9):
                     trk = copy.deepcopy(self.trackers[m])
-                    return trk, trk.update(t_s, beacons, pts, cov)
+                    return final(m, (trk, trk.update(t_s, beacons, pts, cov, frame_fix=self._frame_fix(m, h_ap, trk))))
 
                 update_copy.first_pass = 2
                 fns[m] = update_copy
         # the methods of this frame share its closed forms and likelihood analyses (lps.pose.memo)
-        return dict(memo={}, fns=fns, ids=ids, pts=pts, cov=cov, h_ap=h_ap, beacons=beacons)
+        return job
 
     def _finish(self, msg: pb.ImagePoints, job: dict, results: dict) -> list[MethodFix]:
         from lps.pose import memo
@@ -477,7 +526,7 @@ class PoseStage:
         ids, pts, cov, h_ap, beacons = (job[k] for k in ("ids", "pts", "cov", "h_ap", "beacons"))
         out = []
         with memo.use(job["memo"]):
-            for m in self.methods:
+            for m in sorted(self.methods, key=lambda m: SOLVE_LAST.get(m, 0)):     # cheapest first
                 solver, constraints = self.specs[m]
                 if solver in IMU_TRACKERS:
                     self.imu_trackers()
@@ -492,14 +541,9 @@ class PoseStage:
                     trk = self.trackers.get(m)
                     if trk is None:
                         trk = self.trackers[m] = PoseTracker(h_ap, level=(m == "track-level"), **self.tracker_options)
-                    result = trk.update(msg.frame.acq_time_ns * 1e-9, beacons, pts, cov)
+                    result = trk.update(msg.frame.acq_time_ns * 1e-9, beacons, pts, cov,
+                                        frame_fix=self._frame_fix(m, h_ap, trk, results))
                 else:
                     result = results[m]
-                fix = fix_to_proto(result, m)
-                copy_frame(fix.frame, msg.frame)
-                if result.used is not None:
-                    fix.beacons_used.extend(b for b, u in zip(ids, result.used) if u)
-                if result.status in ("ok", "ambiguous"):
-                    self.priors[m] = result
-                out.append(MethodFix(m, fix, result))
-        return out
+                out.append(self._done(msg, job, m, result))
+        return sorted(out, key=lambda mf: self.methods.index(mf.method))

@@ -76,6 +76,15 @@ class PoseService(Service):
         primary = take(t, "primary", str, None, where="pose")
         if primary is not None and primary not in methods:
             raise ConfigError("pose.primary", f"{primary!r} is not one of pose.methods {methods}")
+        from lps.config import pose_groups
+
+        groups = pose_groups(self.deployment)   # issue 15: this process solves its group's methods only
+        if groups is not None:
+            if self.instance not in groups:
+                raise ConfigError("deployment.pose_groups", f"instance {self.instance!r} is not a pose group "
+                                  f"({', '.join(groups)})")
+            methods = groups[self.instance]
+        self.groups = groups
         self.methods = methods
         self.h_ap_mm = take(t, "h_ap_mm", float, None, where="pose")
         self.cell = fetch_cell(self)
@@ -102,7 +111,7 @@ class PoseService(Service):
         # before serving: a stage is up when it can keep its rate (kernels from the cache ~0.3 s, the
         # methods' first calls ~1-2 s; a cold numba cache compiles first, ~15 s, deploy/bootstrap.sh fills it)
         stages_ready(warm_up())
-        self.serve_receivers(self.assign, self.release)
+        self.serve_receivers(self.assign, self.release, every=groups is not None)
 
     def assign(self, rx: str) -> None:
         # a receiver taken over starts afresh: its priors and tracks were the previous replica's
@@ -170,7 +179,11 @@ class PoseService(Service):
             return
         self.heartbeat()                      # a long batch must not look like a hung process
         failed = PoseStage.level_batch_failures
-        fixes = PoseStage.process_many([(st, msg) for _, st, msg, _ in work], errors="return")
+
+        def publish_fix(i, mf):               # each method's fix as soon as it is final (issue 15)
+            self.publish(self.pub_for(keys.fix(work[i][0], mf.method), pb.Fix), mf.fix)
+
+        fixes = PoseStage.process_many([(st, msg) for _, st, msg, _ in work], errors="return", on_fix=publish_fix)
         if PoseStage.level_batch_failures > failed:   # the frames were solved one by one: counted, said
             self.count_error("core", f"the vectorised aoa/ml-level solve of {len(work)} frames raised; "
                                      "solved frame by frame")
@@ -179,14 +192,14 @@ class PoseService(Service):
                 self.count_error("invalid" if isinstance(mfs, LpsError) else "core",
                                  f"{rec.key}: {type(mfs).__name__}: {mfs}")
             else:
-                self.publish_fixes(rx, mfs)
+                self.publish_fixes(rx, mfs, fixes_published=True)
 
     def on_image_points(self, rx: str, stage: PoseStage, msg: pb.ImagePoints) -> None:
         self.publish_fixes(rx, stage.process(msg))
 
-    def publish_fixes(self, rx: str, fixes) -> None:
-        for mf in fixes:      # the fixes first (their latency is the figure), then the views and events
-            self.publish(self.pub_for(keys.fix(rx, mf.method), pb.Fix), mf.fix)
+    def publish_fixes(self, rx: str, fixes, fixes_published: bool = False) -> None:
+        for mf in (() if fixes_published else fixes):   # the fixes first (their latency is the figure), then
+            self.publish(self.pub_for(keys.fix(rx, mf.method), pb.Fix), mf.fix)   # the views and events
         for mf in fixes:
             if mf.result.status in ("ok", "ambiguous"):
                 self.publish(self.pub_for(keys.pose(rx, mf.method), PoseInFrame), pose_in_frame(mf.fix, mf.result.R))
