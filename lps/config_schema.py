@@ -56,7 +56,7 @@ _NONNEG = Field(float, ge=0.0)
 SCHEMA: dict[str, dict[str, Field]] = {
     "deployment": {"name": _S, "services": Field(list, items=str, nonempty=True, unique=True),
                    "layout": Field(str, choices=("stage", "per-receiver")), "replicas": Field(dict),
-                   "realtime_depth": Field(int, ge=1), "gather_ms": Field(float, ge=0.0, le=100.0),,
+                   "realtime_depth": Field(int, ge=1), "gather_ms": Field(float, ge=0.0, le=100.0),
                    "pose_groups": Field(list, nonempty=True)},
     "bus": {"zenoh_config": _S, "security": Field(str, choices=("mtls", "none")), "credentials": _S,
             "host": _S, "listen": Field(list, items=str, nonempty=True), "connect": Field(list, items=str),

@@ -378,7 +378,7 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
         n_ok, n_cmin, n_C6, n_plan, n_topt, n_c = analyses(nfr, np.array([a_done[k][5] for k in new]),
                                                            np.array([a_done[k][6] for k in new]))
     # gather the analyses: ml-level's rows or the new ones
-    sel_ok, sel_cmin, sel_C6, sel_t, sel_topt, sel_c, sel_plan_rows = [], [], [], [], [], [], []
+    sel_ok, sel_cmin, sel_C6, sel_topt, sel_c = [], [], [], [], []
     n = plan["n_r"] * plan["n_p"]
     keys = ("t_hat", "Vs", "ls", "basis")
     stacks = {k: [] for k in keys}
