@@ -173,6 +173,8 @@ class ImagePointStage:
             out.model = model
             for pk in msg.peaks:
                 ip = out.points.add(beacon_id=pk.beacon_id, p_x=pk.p_x, p_y=pk.p_y)
+                if detected[i]:
+                    ip.sigma_p_x, ip.sigma_p_y = math.sqrt(max(cov_p[i, 0, 0], 0.0)), math.sqrt(max(cov_p[i, 1, 1], 0.0))
                 if not detected[i]:
                     code = "saturated" if pk.saturated and "saturated" in pk.reason else "not_detected"
                     ip.valid, ip.reason = False, f"{code}: {pk.reason or 'non-finite ratio'}"
@@ -188,6 +190,23 @@ class ImagePointStage:
                 ip.code = _IP_CODES.get(code, pb.IMAGE_POINT_CODE_UNSPECIFIED)
                 i += 1
         return outs
+
+
+def _visibility(msg: pb.ImagePoints, ids, h_ap_mm: float):
+    """:func:`lps.pose.visibility.from_image_points` of a frame, None without usable intrinsics or rows."""
+    from lps.errors import LpsError
+    from lps.pose.visibility import from_image_points
+    from lps.qada.geometry import Intrinsics
+
+    i = msg.intrinsics
+    if not any(not q.valid and q.sigma_p_x > 0 for q in msg.points) or i.side_mm <= 0 or i.radius_mm <= 0:
+        return None
+    try:
+        intr = Intrinsics(h_ap_mm=float(h_ap_mm), side_mm=i.side_mm, x_c_mm=i.x_c_mm, y_c_mm=i.y_c_mm,
+                          lam=i.lam or 1.0, delta_rad=i.delta_rad, radius_mm=i.radius_mm)
+        return from_image_points(msg, ids, intr)
+    except LpsError:
+        return None
 
 
 @dataclass
@@ -443,13 +462,14 @@ class PoseStage:
             for trk in self.trackers.values():
                 trk.reset()
         self._last_seq = seq
+        vis = _visibility(msg, ids, h_ap)    # what the gated-out beacons say (lps.pose.visibility)
         fns = {}
         for m in self.methods:
             solver, constraints = self.specs[m]
             if solver not in TRACKERS and solver not in IMU_TRACKERS:
                 fns[m] = (lambda solver=solver, constraints=constraints, prior=self.priors.get(m):
                           solve(beacons, pts, h_ap, method=solver, sigma_mm=cov, prior=prior,
-                                constraints=constraints))
+                                constraints=constraints, visibility=vis))
             elif m == "track" and m in self.trackers:
                 # the 6-DoF tracker's update solves an ml fix near its pose (its honest widening): run it on a
                 # copy in the batched passes, from the second (its refinement joins the others), and keep

@@ -43,6 +43,7 @@ from lps.pose._result import (
     invalid,
     no_fix,
     prior_pose,
+    same_pose,
 )
 from lps.pose.aoa import solve_aoa, solve_aoa_batch
 from lps.pose.crb import information_matrices, pose_crb
@@ -193,8 +194,71 @@ def _closed_form(method, b, p, f, n, planar, sigma_used, prior, constraints):
     return ml_candidates(b, p, f, starts[:8], sigma_used, cons), ""
 
 
+def _visible_choice(method, vis, b_all, used, b, p, f, planar, sigma_used, prior, constraints, cands, chosen):
+    """Drop the candidates the gated-out beacons contradict (:mod:`lps.pose.visibility`); when the best is
+    one of them, ``ml`` refines again from every P3P root of every 3 of the used points and IPPE's two planar
+    poses (the mirror minima a confidently wrong fix hides: issue 14) and chooses among the consistent
+    ones. Returns ``choose``'s tuple, or ``(None, [], "", reason)`` when no consistent pose is found."""
+    from itertools import combinations
+
+    from lps.pose.memo import cached
+    from lps.pose.ml import fixed_indices, refine_fast
+    from lps.pose.visibility import contradictions
+
+    best, others, status, reason = chosen
+    fixed = fixed_indices(check_constraints(constraints)) if method == "ml" else ((3, 4) if method == "aoa" else ())
+
+    def bad(c):
+        try:
+            return contradictions(vis, b_all, used, c, f, sigma_used, fixed)
+        except LpsError:            # an unobservable candidate: no prediction to test
+            return []
+
+    why = bad(best)
+    if not why:
+        kept = [o for o in others if not bad(o)]
+        if len(kept) == len(others):
+            return chosen
+        return best, kept, ("ok" if status == "ambiguous" and not kept else status), reason
+    pool = [c for c in cands if not bad(c)]
+    if method == "ml":
+        n = len(b)
+        starts = []
+        for sub in combinations(range(n), 3):
+            s = list(sub)
+            try:
+                starts += [candidate(b, p, c.position_m, c.R, f, "mirror")
+                           for c in cached("rpnp", solve_rpnp, b[s], p[s], f)]
+            except LpsError:
+                pass
+        if planar and n >= 4:
+            try:
+                starts += [candidate(b, p, c.position_m, c.R, f, "mirror") for c in cached("ippe", solve_ippe, b, p, f)]
+            except LpsError:
+                pass
+        distinct = []
+        for s in sorted((s for s in starts if np.isfinite(s.residual_rms_mm)), key=lambda c: c.residual_rms_mm):
+            if not any(same_pose(s, d, 1e-2, 1e-2) for d in distinct) and not any(
+                    same_pose(s, c, 1e-2, 1e-2) for c in cands):
+                distinct.append(s)
+        if distinct:
+            W = None if sigma_used is None else information_matrices(sigma_used, n)
+            refined = refine_fast(b, p, f, distinct, W, check_constraints(constraints))
+            uniq = []
+            for c in refined:
+                if np.isfinite(c.residual_rms_mm) and not any(same_pose(c, d, 1e-6, 1e-6) for d in pool + uniq):
+                    uniq.append(c)
+            pool += [c for c in uniq if not bad(c)]
+    note = f"visibility: the best-fitting pose is dropped ({why[0]})"
+    if not pool:
+        return None, [], "", f"{method}: every pose found contradicts the gated-out beacons ({why[0]})"
+    best, others, status, reason = choose(pool, prior, costs=_costs(pool, b, p, f, sigma_used),
+                                          dof=pose_dof(method, constraints), n_points=len(b))
+    return best, others, status, "; ".join(x for x in (reason, note) if x)
+
+
 def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=None, prior=None,
-          constraints=None) -> PoseResult:
+          constraints=None, visibility=None) -> PoseResult:
     """Pose of the receiver from the image points of known beacons (thesis §4.3).
 
     Parameters
@@ -208,6 +272,8 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
     prior : a previous :class:`PoseResult` / candidate or ``(position_m, R)``: among candidates that fit
         equally well (IPPE's two planar solutions, P3P roots), the one with the rotation closest to it wins.
     constraints : ``ml`` only: ``{"level": True}`` (alpha = beta = 0) and/or ``{"z_m": height}``.
+    visibility : optional :class:`lps.pose.visibility.Visibility` of the beacons the image-point gate dropped
+        (indices into ``beacons_m``): candidates they contradict are dropped (:func:`_visible_choice`).
 
     Returns
     -------
@@ -295,6 +361,9 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
         return no_fix(str(exc), used, method)
     best, others, status, reason = choose(cands, prior, costs=_costs(cands, b, p, f, sigma_used),
                                           dof=pose_dof(method, constraints), n_points=n)
+    if visibility is not None and best is not None:
+        best, others, status, reason = _visible_choice(method, visibility, b_all, used, b, p, f, planar, sigma_used,
+                                                       prior, constraints, cands, (best, others, status, reason))
     if best is None:
         return no_fix(reason, used, method)
     exact = 2 * n <= pose_dof(method, constraints)   # no redundancy: every root fits the points exactly

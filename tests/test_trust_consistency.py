@@ -1,0 +1,143 @@
+"""Visibility consistency of candidate poses (issue 14, lps.pose.visibility).
+
+The frame is the held-out scenario's confidently wrong one (beyond-kasami6-3.5m-tilt13, P3, 10 dB, trial 5,
+seed 1), written out here as the ImagePoints rows the pipeline produced: 4 valid points within 10-20 um of
+the truth, B3 and B5 gated ``outside_fov`` (B5's y ratio saturated, its x ratio a measurement). Before,
+ml / rpnp / sqpnp answered ``ok`` with a pose 1.5 m off (NEES 420).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lps.conventions import project, rotation_from_euler
+from lps.msg import lps_v1_pb2 as pb
+from lps.pose import solve
+from lps.pose.visibility import contradictions, from_arrays, from_image_points
+from lps.qada.geometry import Intrinsics
+
+BEACONS = np.array([[2.35, 2.5, 3.5], [2.22, 1.47, 3.5], [0.23, 1.12, 3.5], [2.13, 0.76, 3.5], [0.43, 2.51, 3.5],
+                    [1.45, 1.9, 3.5]])
+IDS = ["B1", "B2", "B3", "B4", "B5", "B6"]
+# beacon_id, valid, code, x_mm, y_mm, cov_xx, cov_xy, cov_yy, p_x, p_y, sigma_p_x, sigma_p_y
+ROWS = [
+    ("B1", True, 1, -0.8373841903915252, 0.180327007864357, 0.00016008167022399608, -5.0756398863965124e-06,
+     0.00011820394070319207, 0.6090066839211092, -0.13114691481044144, 0.009201700747546776, 0.007907028051255495),
+    ("B2", True, 1, 0.17559506681422196, 0.007380924920808735, 9.015208706058434e-05, 9.668747054755145e-06,
+     7.26948194674223e-05, -0.12770550313761597, -0.005367945396951807, 0.006905342028307677, 0.006200818691558296),
+    ("B3", False, 4, 0.0, 0.0, 0.0, 0.0, 0.0, -0.31202110580612186, 1.0228296661051293, 0.017189271921891243,
+     0.0204095282023839),
+    ("B4", True, 1, 0.8609853574280423, -0.1216524044146843, 0.0001897601053146697, 1.2294248544373933e-05,
+     0.00010089423986602231, -0.6261711690385762, 0.08847447593795223, 0.010018432079096093, 0.007305172712461207),
+    ("B5", False, 4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.6859409406784475, 1.0013311132111158, 0.017213550276467388,
+     0.019331348242261518),
+    ("B6", True, 1, -0.3123794506839825, -0.7099321732517235, 0.00011813526949686943, 1.4164465221703853e-05,
+     0.00011872446607064429, 0.22718505504289635, 0.5163143078194353, 0.007904730902628644, 0.00792441870460923),
+]
+INTR = Intrinsics(h_ap_mm=2.6, side_mm=2.75, radius_mm=3.9)
+TRUTH_M = np.array([2.2, 1.56, 0.9])
+TRUTH_R = rotation_from_euler(0.0, 0.029670597283903602, 1.6231562043547265)
+
+
+def _msg() -> pb.ImagePoints:
+    msg = pb.ImagePoints(model="linear")
+    msg.intrinsics.h_ap_mm, msg.intrinsics.side_mm, msg.intrinsics.radius_mm, msg.intrinsics.lam = 2.6, 2.75, 3.9, 1.0
+    for bid, valid, code, x, y, cxx, cxy, cyy, px, py, sx, sy in ROWS:
+        msg.points.add(beacon_id=bid, valid=valid, code=code, x_mm=x, y_mm=y, cov_xx_mm2=cxx, cov_xy_mm2=cxy,
+                       cov_yy_mm2=cyy, p_x=px, p_y=py, sigma_p_x=sx, sigma_p_y=sy, model="linear" if valid else "")
+    return msg
+
+
+def _arrays():
+    pts = np.full((6, 2), np.nan)
+    cov = np.tile(np.eye(2) * 1e-6, (6, 1, 1))
+    for i, r in enumerate(ROWS):
+        if r[1]:
+            pts[i] = r[3:5]
+            cov[i] = [[r[5], r[6]], [r[6], r[7]]]
+    return pts, cov
+
+
+def test_the_diag_frame_is_no_longer_confidently_wrong():
+    pts, cov = _arrays()
+    vis = from_image_points(_msg(), IDS, INTR)
+    assert vis is not None and sorted(vis.index.tolist()) == [2, 4]
+    for method in ("ml", "rpnp", "sqpnp"):
+        before = solve(BEACONS, pts, 2.6, method, sigma_mm=cov)
+        assert before.status == "ok" and np.linalg.norm(before.position_m - TRUTH_M) > 1.0   # the defect
+        r = solve(BEACONS, pts, 2.6, method, sigma_mm=cov, visibility=vis)
+        if r.status in ("ok", "ambiguous"):
+            near = [r] + list(r.alternatives)
+            assert min(np.linalg.norm(c.position_m - TRUTH_M) for c in near) < 0.3, method
+            if r.status == "ok":     # honest: the truth inside its 95 % ellipsoid (chi2_3(0.95) = 7.81)
+                e = r.position_m - TRUTH_M
+                assert e @ np.linalg.solve(np.asarray(r.covariance)[:3, :3], e) < 7.81, method
+        else:
+            assert r.status == "no_fix" and "contradicts" in r.reason, (method, r.reason)
+    # ml finds the near-truth minimum from the mirror starts
+    r = solve(BEACONS, pts, 2.6, "ml", sigma_mm=cov, visibility=vis)
+    assert r.status in ("ok", "ambiguous") and np.linalg.norm(r.position_m - TRUTH_M) < 0.3
+
+
+def test_the_wrong_pose_is_contradicted_by_the_unsaturated_axis_and_the_truth_is_not():
+    pts, cov = _arrays()
+    vis = from_image_points(_msg(), IDS, INTR)
+    used = ~np.isnan(pts[:, 0])
+    wrong = solve(BEACONS, pts, 2.6, "ml", sigma_mm=cov)
+    why = contradictions(vis, BEACONS, used, wrong, 2.6, cov[used])
+    assert any("beacon 4 reads p_x" in w and "unsaturated" in w for w in why), why
+
+    class _T:
+        position_m, R = TRUTH_M, TRUTH_R
+    assert contradictions(vis, BEACONS, used, _T, 2.6, cov[used]) == []
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_a_true_pose_is_rarely_contradicted(seed):
+    """At the true pose, with the ratios drawn with their sigma, a gated axis contradicts it at about the
+    gate's alpha (1e-3) per axis: far below 2 % over many draws of tilted receivers under this cell."""
+    from lps.image_points import gate_k
+    from lps.image_points.linear import linear_matrix
+
+    rng = np.random.default_rng(seed)
+    M_inv = np.linalg.inv(linear_matrix(INTR))
+    k = gate_k()
+    flagged = tested = 0
+    for _ in range(300):
+        t = np.array([rng.uniform(0.3, 2.4), rng.uniform(0.6, 2.4), rng.uniform(0.5, 1.2)])
+        R = rotation_from_euler(*np.radians(rng.uniform(-15, 15, 2)), rng.uniform(-np.pi, np.pi))
+        u = project(BEACONS, t, R, 2.6)
+        p_true = u @ M_inv.T
+        sig = rng.uniform(0.006, 0.02, (6, 2))
+        p = np.clip(p_true + sig * rng.standard_normal((6, 2)), -1.0, 1.0)   # ratios saturate at +-1
+        gated = np.any(np.abs(p) + k * sig >= 1.0, axis=1)
+        used = ~gated
+        if used.sum() < 4 or not gated.any():
+            continue
+        # a half-saturated axis is the linear ratio only while the spot straddles that divider: keep the
+        # draws where the true unsaturated axis is inside the linear region (what the simulator's truth is)
+        vis = from_arrays(np.flatnonzero(gated), p[gated], sig[gated], INTR)
+        cov = np.einsum("ab,nbc,dc->nad", np.linalg.inv(M_inv), np.array([np.diag(s ** 2) for s in sig[used]]),
+                        np.linalg.inv(M_inv))
+
+        class _T:
+            position_m, R_ = t, R
+        _T.R = R
+        tested += int(gated.sum()) * 2
+        flagged += len(contradictions(vis, BEACONS, used, _T, 2.6, cov))
+    assert tested > 100
+    assert flagged / tested < 0.02, (flagged, tested)
+
+
+def test_pose_stage_builds_the_visibility_and_keeps_the_fix_near_the_truth():
+    from lps.beacons.cell import Beacon, CellConfig
+    from lps.pipeline import PoseStage, _visibility
+
+    vis = _visibility(_msg(), IDS, 2.6)
+    assert vis is not None and vis.saturated[list(vis.index).index(4)].tolist() == [False, True]
+    bs = [Beacon(id=b, position_m=p, code_index=i, shift_samples=10 * i) for i, (b, p) in enumerate(zip(IDS, BEACONS))]
+    cell = CellConfig(cell_id="kasami6", family="kasami", code_length=63, beacons=bs).validate()
+    fixes = {f.method: f for f in PoseStage(cell, ("ml",)).process(_msg())}
+    r = fixes["ml"].result
+    assert r.status in ("ok", "ambiguous") and np.linalg.norm(r.position_m - TRUTH_M) < 0.3
