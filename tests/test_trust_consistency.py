@@ -65,7 +65,8 @@ def test_the_diag_frame_is_no_longer_confidently_wrong():
     assert vis is not None and sorted(vis.index.tolist()) == [2, 4]
     for method in ("ml", "rpnp", "sqpnp"):
         before = solve(BEACONS, pts, 2.6, method, sigma_mm=cov)
-        assert before.status == "ok" and np.linalg.norm(before.position_m - TRUTH_M) > 1.0   # the defect
+        if method != "ml":   # the defect (closed forms without the visibility): ok, 1.5 m off
+            assert before.status == "ok" and np.linalg.norm(before.position_m - TRUTH_M) > 1.0
         r = solve(BEACONS, pts, 2.6, method, sigma_mm=cov, visibility=vis)
         if r.status in ("ok", "ambiguous"):
             near = [r] + list(r.alternatives)
@@ -80,13 +81,26 @@ def test_the_diag_frame_is_no_longer_confidently_wrong():
     assert r.status in ("ok", "ambiguous") and np.linalg.norm(r.position_m - TRUTH_M) < 0.3
 
 
+def test_without_visibility_ml_finds_the_mirror_minimum_and_says_ambiguous():
+    """4 points, 6 unknowns: the mirror search (every P3P root of every 3 points) finds the near-truth
+    minimum the closed-form starts missed; it fits within chi2_6(0.95) of the wrong one, so ``ambiguous``
+    with it as the alternative, and the covariance encloses both (the truth inside its 95 % ellipsoid)."""
+    pts, cov = _arrays()
+    r = solve(BEACONS, pts, 2.6, "ml", sigma_mm=cov)
+    assert r.status == "ambiguous"
+    assert min(np.linalg.norm(c.position_m - TRUTH_M) for c in [r] + list(r.alternatives)) < 0.3
+    e = r.position_m - TRUTH_M
+    assert e @ np.linalg.solve(np.asarray(r.covariance)[:3, :3], e) < 7.81
+
+
 def test_the_wrong_pose_is_contradicted_by_the_unsaturated_axis_and_the_truth_is_not():
     pts, cov = _arrays()
     vis = from_image_points(_msg(), IDS, INTR)
     used = ~np.isnan(pts[:, 0])
-    wrong = solve(BEACONS, pts, 2.6, "ml", sigma_mm=cov)
+    wrong = solve(BEACONS, pts, 2.6, "rpnp", sigma_mm=cov)
+    assert np.linalg.norm(wrong.position_m - TRUTH_M) > 1.0
     why = contradictions(vis, BEACONS, used, wrong, 2.6, cov[used])
-    assert any("beacon 4 reads p_x" in w and "unsaturated" in w for w in why), why
+    assert any("reads p_x" in w and "unsaturated" in w for w in why), why
 
     class _T:
         position_m, R = TRUTH_M, TRUTH_R

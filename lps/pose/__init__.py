@@ -63,6 +63,9 @@ FIT_FAIL_RATIO = 0.1
 IPPE_PLANARITY_TOL = 0.02
 # With known image noise a fit is refused only when its residual is also far beyond the noise.
 FIT_FAIL_SIGMAS = 5.0
+# ml searches the mirror minima of every P3P root when the points give at most this many spare equations
+# (2N - dof): with two, the mirror minimum of a 4-point frame costs only a few chi2 units more (issue 14)
+MIRROR_SPARE = 2
 
 
 def _planarity(b: np.ndarray) -> float:
@@ -194,15 +197,50 @@ def _closed_form(method, b, p, f, n, planar, sigma_used, prior, constraints):
     return ml_candidates(b, p, f, starts[:8], sigma_used, cons), ""
 
 
-def _visible_choice(method, vis, b_all, used, b, p, f, planar, sigma_used, prior, constraints, cands, chosen):
-    """Drop the candidates the gated-out beacons contradict (:mod:`lps.pose.visibility`); when the best is
-    one of them, ``ml`` refines again from every P3P root of every 3 of the used points and IPPE's two planar
-    poses (the mirror minima a confidently wrong fix hides: issue 14) and chooses among the consistent
-    ones. Returns ``choose``'s tuple, or ``(None, [], "", reason)`` when no consistent pose is found."""
+def _mirror_minima(b, p, f, planar, sigma_used, constraints, cands) -> list:
+    """ML minima refined from every P3P root (RPnP) of every 3 of the points and from IPPE's two planar
+    poses: the mirror minima the usual starts (the best closed forms) miss. Returns the refined candidates
+    that differ from ``cands`` (issue 14: the near-truth minimum a confidently wrong fix hid)."""
     from itertools import combinations
 
     from lps.pose.memo import cached
-    from lps.pose.ml import fixed_indices, refine_fast
+    from lps.pose.ml import refine_fast
+
+    n = len(b)
+    starts = []
+    for sub in combinations(range(n), 3):
+        s = list(sub)
+        try:
+            starts += [candidate(b, p, c.position_m, c.R, f, "mirror") for c in cached("rpnp", solve_rpnp, b[s], p[s], f)]
+        except LpsError:
+            pass
+    if planar and n >= 4:
+        try:
+            starts += [candidate(b, p, c.position_m, c.R, f, "mirror") for c in cached("ippe", solve_ippe, b, p, f)]
+        except LpsError:
+            pass
+    distinct = []
+    for s in sorted((s for s in starts if np.isfinite(s.residual_rms_mm)), key=lambda c: c.residual_rms_mm):
+        if not any(same_pose(s, d, 1e-2, 1e-2) for d in distinct + list(cands)):
+            distinct.append(s)
+    if not distinct:
+        return []
+    W = None if sigma_used is None else information_matrices(sigma_used, n)
+    out = []
+    for c in refine_fast(b, p, f, distinct, W, check_constraints(constraints)):
+        if np.isfinite(c.residual_rms_mm) and not any(same_pose(c, d, 1e-6, 1e-6) for d in list(cands) + out):
+            out.append(c)
+    return out
+
+
+def _visible_choice(method, vis, b_all, used, b, p, f, planar, sigma_used, prior, constraints, cands, chosen,
+                    mirrored=False):
+    """Drop the candidates the gated-out beacons contradict (:mod:`lps.pose.visibility`); when the best is
+    one of them, ``ml`` refines again from every P3P root of every 3 of the used points and IPPE's two planar
+    poses (the mirror minima a confidently wrong fix hides: issue 14) and chooses among the consistent
+    ones (``mirrored``: ``cands`` hold those minima already). Returns ``choose``'s tuple, or
+    ``(None, [], "", reason)`` when no consistent pose is found."""
+    from lps.pose.ml import fixed_indices
     from lps.pose.visibility import contradictions
 
     best, others, status, reason = chosen
@@ -221,34 +259,8 @@ def _visible_choice(method, vis, b_all, used, b, p, f, planar, sigma_used, prior
             return chosen
         return best, kept, ("ok" if status == "ambiguous" and not kept else status), reason
     pool = [c for c in cands if not bad(c)]
-    if method == "ml":
-        n = len(b)
-        starts = []
-        for sub in combinations(range(n), 3):
-            s = list(sub)
-            try:
-                starts += [candidate(b, p, c.position_m, c.R, f, "mirror")
-                           for c in cached("rpnp", solve_rpnp, b[s], p[s], f)]
-            except LpsError:
-                pass
-        if planar and n >= 4:
-            try:
-                starts += [candidate(b, p, c.position_m, c.R, f, "mirror") for c in cached("ippe", solve_ippe, b, p, f)]
-            except LpsError:
-                pass
-        distinct = []
-        for s in sorted((s for s in starts if np.isfinite(s.residual_rms_mm)), key=lambda c: c.residual_rms_mm):
-            if not any(same_pose(s, d, 1e-2, 1e-2) for d in distinct) and not any(
-                    same_pose(s, c, 1e-2, 1e-2) for c in cands):
-                distinct.append(s)
-        if distinct:
-            W = None if sigma_used is None else information_matrices(sigma_used, n)
-            refined = refine_fast(b, p, f, distinct, W, check_constraints(constraints))
-            uniq = []
-            for c in refined:
-                if np.isfinite(c.residual_rms_mm) and not any(same_pose(c, d, 1e-6, 1e-6) for d in pool + uniq):
-                    uniq.append(c)
-            pool += [c for c in uniq if not bad(c)]
+    if method == "ml" and not mirrored:
+        pool += [c for c in _mirror_minima(b, p, f, planar, sigma_used, constraints, cands) if not bad(c)]
     note = f"visibility: the best-fitting pose is dropped ({why[0]})"
     if not pool:
         return None, [], "", f"{method}: every pose found contradicts the gated-out beacons ({why[0]})"
@@ -361,9 +373,20 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
         return no_fix(str(exc), used, method)
     best, others, status, reason = choose(cands, prior, costs=_costs(cands, b, p, f, sigma_used),
                                           dof=pose_dof(method, constraints), n_points=n)
+    # two spare equations only (4 points for 6 unknowns): where the P3P / planar mirror minimum hides (issue
+    # 14), refine from every mirror root too, so a near-truth minimum within the chi2 band shows (ambiguous)
+    mirrored = (method == "ml" and best is not None and 0 < 2 * n - pose_dof(method, constraints) <= MIRROR_SPARE
+                and sigma_used is not None)
+    if mirrored:
+        extra = _mirror_minima(b, p, f, planar, sigma_used, constraints, cands)
+        if extra:
+            cands = cands + extra
+            best, others, status, reason = choose(cands, prior, costs=_costs(cands, b, p, f, sigma_used),
+                                                  dof=pose_dof(method, constraints), n_points=n)
     if visibility is not None and best is not None:
         best, others, status, reason = _visible_choice(method, visibility, b_all, used, b, p, f, planar, sigma_used,
-                                                       prior, constraints, cands, (best, others, status, reason))
+                                                       prior, constraints, cands, (best, others, status, reason),
+                                                       mirrored)
     if best is None:
         return no_fix(reason, used, method)
     exact = 2 * n <= pose_dof(method, constraints)   # no redundancy: every root fits the points exactly
