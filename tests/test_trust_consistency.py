@@ -109,34 +109,34 @@ def test_the_wrong_pose_is_contradicted_by_the_unsaturated_axis_and_the_truth_is
 
 @pytest.mark.parametrize("seed", [11, 12])
 def test_a_true_pose_is_rarely_contradicted(seed):
-    """At the true pose, with the ratios drawn with their sigma, a gated axis contradicts it at about the
-    gate's alpha (1e-3) per axis: far below 2 % over many draws of tilted receivers under this cell."""
+    """At the true pose, with the ratios of the QADA model (lps.qada.geometry.ratios: disc clipping and
+    saturation included) drawn with their sigma, a gated axis contradicts it at about the gate's alpha
+    (1e-3) per axis: far below 2 % over many draws of tilted receivers under this cell."""
     from lps.image_points import gate_k
-    from lps.image_points.linear import linear_matrix
+    from lps.qada.geometry import _ratios_and_sum, linear_gain_mm, spot_centre_from_image_point
 
     rng = np.random.default_rng(seed)
-    M_inv = np.linalg.inv(linear_matrix(INTR))
     k = gate_k()
     flagged = tested = 0
     for _ in range(300):
         t = np.array([rng.uniform(0.3, 2.4), rng.uniform(0.6, 2.4), rng.uniform(0.5, 1.2)])
         R = rotation_from_euler(*np.radians(rng.uniform(-15, 15, 2)), rng.uniform(-np.pi, np.pi))
-        u = project(BEACONS, t, R, 2.6)
-        p_true = u @ M_inv.T
+        s = spot_centre_from_image_point(project(BEACONS, t, R, 2.6), INTR)
+        p_true, S = _ratios_and_sum(s, INTR.side_mm, INTR.radius_mm, INTR.delta_rad)
+        lit = S > 0
         sig = rng.uniform(0.006, 0.02, (6, 2))
-        p = np.clip(p_true + sig * rng.standard_normal((6, 2)), -1.0, 1.0)   # ratios saturate at +-1
-        gated = np.any(np.abs(p) + k * sig >= 1.0, axis=1)
-        used = ~gated
+        p = p_true + sig * rng.standard_normal((6, 2))
+        gated = lit & np.any(np.abs(p) + k * sig >= 1.0, axis=1)
+        used = lit & ~gated
         if used.sum() < 4 or not gated.any():
             continue
-        # a half-saturated axis is the linear ratio only while the spot straddles that divider: keep the
-        # draws where the true unsaturated axis is inside the linear region (what the simulator's truth is)
         vis = from_arrays(np.flatnonzero(gated), p[gated], sig[gated], INTR)
-        cov = np.einsum("ab,nbc,dc->nad", np.linalg.inv(M_inv), np.array([np.diag(s ** 2) for s in sig[used]]),
-                        np.linalg.inv(M_inv))
+        # the used points' image-point covariance: the linear model's (u = -g p)
+        g = linear_gain_mm(INTR.side_mm, INTR.delta_rad) * INTR.lam
+        cov = np.array([np.diag((g * sv) ** 2) for sv in sig[used]])
 
         class _T:
-            position_m, R_ = t, R
+            position_m = t
         _T.R = R
         tested += int(gated.sum()) * 2
         flagged += len(contradictions(vis, BEACONS, used, _T, 2.6, cov))

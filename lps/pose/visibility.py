@@ -1,23 +1,24 @@
 """Visibility consistency of a candidate pose (issue 14): what the gated-out beacons still say.
 
 The image-point gate (:mod:`lps.image_points`, ``lps.qada.geometry.in_field_of_view``) drops a detected
-beacon whose ratio ``p_i`` may be saturated (``|p_i| + k σ_i >= 1`` on an axis, ``k = gate_k()``). Such a
-beacon is not silent:
+beacon whose ratio ``p_i`` may be saturated (``|p_i| + k σ_i >= 1`` on an axis, ``k = gate_k()``), or whose
+spot leaves the region where the estimator inverts the ratios. Such a beacon is not silent: its measured
+ratios ``(p_x, p_y)`` still have to be those of the spot the candidate pose predicts. The forward model is
+the QADA geometry the gate and the simulator use (``lps.qada.geometry.ratios``, Eqs. 4.1-4.4, exact with
+the disc's clipping and the saturation at ±1), so
 
-* a *saturated axis* says the spot is near or beyond that edge of the linear region: a candidate pose that
-  predicts the ratio firmly inside, ``|p̂_i| < 1 − k σ_i − k₁ σ_tot`` (where the measured ratio would have
-  passed the gate but for a ``k₁ σ`` draw), contradicts it;
-* an *unsaturated axis* of a half-saturated beacon is a measurement: the spot still straddles that
-  divider, so Eq. 4.23 / 4.39 holds on it (``p = M⁻¹ (u − c)``, ``M = linear_matrix``); a candidate whose
-  predicted ratio differs by more than ``k₁ σ_tot`` contradicts it.
+* an *unsaturated axis* of a half-saturated beacon is a measurement (a pose 1.5 m off predicts |u_x| 1.5 mm
+  where the ratio reads 0.95 mm: issue 14);
+* a *saturated axis* must be predicted saturated too (a pose that puts the spot well inside contradicts it;
+  one-sided: a prediction further out than the reading is the plateau's, not a contradiction);
+* a beacon the pose puts off the photodiode (no light) contradicts its detection.
 
-``σ_tot² = σ_p² + σ̂²``: the ratio's noise and the candidate's own uncertainty propagated to the predicted
-ratio (the CRB of the used points at the candidate, :func:`lps.pose.crb.fisher_information`), so a
-well-placed but uncertain candidate is not rejected. ``k₁ = sqrt(χ²₁(1 − alpha))`` with the gate's
-``alpha`` (:data:`lps.image_points.GATE_ALPHA`): a correct pose is flagged with probability ~alpha per
-axis. No tuned constant. Only for the linear model (its map from ratio to image point is affine); with a
-non-linear fallback the gate's region is the lit one and no axis is tested (``from_arrays`` returns None).
-A beacon that was not detected at all is not used here (that needs the channel's received power).
+The test per axis is ``|p̂ − p| > k₁ σ_tot``, ``σ_tot² = σ_p² + σ̂²``: the ratio's noise and the candidate's
+own uncertainty propagated to the predicted ratio (the CRB of the used points at the candidate,
+:func:`lps.pose.crb.image_jacobian`, times ``dp/du`` by central differences), so a well-placed but uncertain
+candidate is not rejected. ``k₁ = sqrt(χ²₁(1 − alpha))`` with the gate's ``alpha``
+(:data:`lps.image_points.GATE_ALPHA`): a correct pose is flagged with probability ~alpha per axis. No tuned
+constant. A beacon that was not detected at all is not used (that needs the channel's received power).
 """
 
 from __future__ import annotations
@@ -37,10 +38,8 @@ class Visibility:
     index: np.ndarray        # (K,) int
     p: np.ndarray            # (K, 2) measured ratios
     sigma_p: np.ndarray      # (K, 2) their standard deviations (with the noise-estimate factor)
-    saturated: np.ndarray    # (K, 2) bool: the axis may be saturated (|p| + k sigma >= 1)
-    M_inv: np.ndarray        # (2, 2) inverse of du/dp (Eq. 4.39)
-    centre_mm: np.ndarray    # (2,) optical centre c
-    k_gate: float            # the gate's k (lps.image_points.gate_k)
+    saturated: np.ndarray    # (K, 2) bool: the axis may be saturated (|p| + k sigma >= 1), for the reasons
+    intr: object             # lps.qada.geometry.Intrinsics
     alpha: float             # the gate's alpha
 
     @property
@@ -48,13 +47,12 @@ class Visibility:
         return float(np.sqrt(chi2.ppf(1.0 - self.alpha, 1)))
 
 
-def from_arrays(index, p, sigma_p, intr, model: str = "linear", gate_alpha: float | None = None):
-    """A :class:`Visibility` (or None when nothing is gated, or the model is not linear)."""
-    from lps.image_points import GATE_ALPHA, gate_k, nonlinear_fallback
-    from lps.image_points.linear import linear_matrix
+def from_arrays(index, p, sigma_p, intr, gate_alpha: float | None = None):
+    """A :class:`Visibility` (None when no row has finite ratios and positive sigmas)."""
+    from lps.image_points import GATE_ALPHA, gate_k
 
     index = np.asarray(index, int)
-    if index.size == 0 or nonlinear_fallback(intr, model):
+    if index.size == 0:
         return None
     p = np.asarray(p, float).reshape(-1, 2)
     s = np.asarray(sigma_p, float).reshape(-1, 2)
@@ -62,11 +60,9 @@ def from_arrays(index, p, sigma_p, intr, model: str = "linear", gate_alpha: floa
     if not np.any(ok):
         return None
     alpha = GATE_ALPHA if gate_alpha is None else float(gate_alpha)
-    k = gate_k(alpha)
     p, s, index = p[ok], s[ok], index[ok]
-    return Visibility(index=index, p=p, sigma_p=s, saturated=np.abs(p) + k * s >= 1.0,
-                      M_inv=np.linalg.inv(linear_matrix(intr)), centre_mm=np.array([intr.x_c_mm, intr.y_c_mm]),
-                      k_gate=k, alpha=alpha)
+    return Visibility(index=index, p=p, sigma_p=s, saturated=np.abs(p) + gate_k(alpha) * s >= 1.0, intr=intr,
+                      alpha=alpha)
 
 
 def from_image_points(msg, ids, intr, gate_alpha: float | None = None):
@@ -81,7 +77,17 @@ def from_image_points(msg, ids, intr, gate_alpha: float | None = None):
     if not rows:
         return None
     a = np.array(rows, float)
-    return from_arrays(a[:, 0].astype(int), a[:, 1:3], a[:, 3:5], intr, msg.model or "linear", gate_alpha)
+    return from_arrays(a[:, 0].astype(int), a[:, 1:3], a[:, 3:5], intr, gate_alpha)
+
+
+def _ratios(u, intr):
+    """Predicted ratios (K, 2) of image points ``u`` and a (K,) bool: the spot lights the photodiode."""
+    from lps.qada.geometry import _ratios_and_sum, spot_centre_from_image_point
+
+    s = spot_centre_from_image_point(u, intr)
+    p, S = _ratios_and_sum(s, intr.side_mm, intr.radius_mm, intr.delta_rad)
+    lit = S > 0.0
+    return np.where(lit[:, None], p, 0.0), lit
 
 
 def contradictions(vis: Visibility | None, beacons_all_m, used, cand, h_ap_mm: float, sigma_used,
@@ -103,27 +109,34 @@ def contradictions(vis: Visibility | None, beacons_all_m, used, cand, h_ap_mm: f
     if not np.any(front):
         return []
     u = -h_ap_mm * q[:, :2] / np.where(front, q[:, 2], 1.0)[:, None]
-    p_hat = (u - vis.centre_mm) @ vis.M_inv.T
+    p_hat, lit = _ratios(u, vis.intr)
+    eps = 1e-4     # mm: central differences of the ratio model (smooth inside, flat where saturated)
+    dp_du = np.stack([(_ratios(u + eps * e, vis.intr)[0] - _ratios(u - eps * e, vis.intr)[0]) / (2 * eps)
+                      for e in np.eye(2)], axis=2)                          # (K, 2 ratios, 2 image axes)
     var = np.zeros_like(p_hat)
     if sigma_used is not None:
         bu = b_all[np.asarray(used, bool)]
         W = information_matrices(sigma_used, len(bu))
         Ju = image_jacobian(bu, t, R, h_ap_mm).reshape(len(bu), 2, 6)
         C = invert_free(np.einsum("nai,nab,nbj->ij", Ju, W, Ju), fixed)
-        Jg = image_jacobian(bg, t, R, h_ap_mm).reshape(len(bg), 2, 6)
-        Jp = np.einsum("ab,nbj->naj", vis.M_inv, Jg)
+        Jp = np.einsum("nab,nbj->naj", dp_du, image_jacobian(bg, t, R, h_ap_mm).reshape(len(bg), 2, 6))
         var = np.einsum("nai,ij,naj->na", Jp, C, Jp)
         var = np.where(np.isfinite(var), np.maximum(var, 0.0), np.inf)
     s_tot = np.sqrt(vis.sigma_p ** 2 + var)
-    k1, k = vis.k1, vis.k_gate
+    k1 = vis.k1
     out = []
     for i in np.flatnonzero(front):
+        if not lit[i]:
+            out.append(f"beacon {vis.index[i]} is detected but the pose puts its spot off the photodiode")
+            continue
         for a, axis in enumerate("xy"):
-            if vis.saturated[i, a]:
-                if abs(p_hat[i, a]) + k1 * s_tot[i, a] < 1.0 - k * vis.sigma_p[i, a]:
-                    out.append(f"beacon {vis.index[i]} reads p_{axis} = {vis.p[i, a]:.3f} (saturated) but the pose "
-                               f"predicts {p_hat[i, a]:.3f}, inside the gate")
-            elif abs(p_hat[i, a] - vis.p[i, a]) > k1 * s_tot[i, a]:
+            off = abs(p_hat[i, a] - vis.p[i, a]) > k1 * s_tot[i, a]
+            if off and vis.saturated[i, a]:
+                # on the plateau the measured ratio falls short of 1 by what lights the dark half (ambient,
+                # leakage), which the model does not have: only a spot predicted further inside contradicts
+                off = abs(p_hat[i, a]) < abs(vis.p[i, a]) or p_hat[i, a] * vis.p[i, a] < 0
+            if off:
+                kind = "saturated" if vis.saturated[i, a] else "unsaturated"
                 out.append(f"beacon {vis.index[i]} reads p_{axis} = {vis.p[i, a]:.3f} ± {vis.sigma_p[i, a]:.3f} "
-                           f"(unsaturated) but the pose predicts {p_hat[i, a]:.3f}")
+                           f"({kind}) but the pose predicts {p_hat[i, a]:.3f}")
     return out
