@@ -246,11 +246,15 @@ def _visible_choice(method, vis, b_all, used, b, p, f, planar, sigma_used, prior
     best, others, status, reason = chosen
     fixed = fixed_indices(check_constraints(constraints)) if method == "ml" else ((3, 4) if method == "aoa" else ())
 
+    seen: dict = {}
+
     def bad(c):
-        try:
-            return contradictions(vis, b_all, used, c, f, sigma_used, fixed)
-        except LpsError:            # an unobservable candidate: no prediction to test
-            return []
+        if id(c) not in seen:
+            try:
+                seen[id(c)] = (c, contradictions(vis, b_all, used, c, f, sigma_used, fixed))
+            except LpsError:        # an unobservable candidate: no prediction to test
+                seen[id(c)] = (c, [])
+        return seen[id(c)][1]
 
     why = bad(best)
     if not why:

@@ -109,10 +109,12 @@ def contradictions(vis: Visibility | None, beacons_all_m, used, cand, h_ap_mm: f
     if not np.any(front):
         return []
     u = -h_ap_mm * q[:, :2] / np.where(front, q[:, 2], 1.0)[:, None]
-    p_hat, lit = _ratios(u, vis.intr)
     eps = 1e-4     # mm: central differences of the ratio model (smooth inside, flat where saturated)
-    dp_du = np.stack([(_ratios(u + eps * e, vis.intr)[0] - _ratios(u - eps * e, vis.intr)[0]) / (2 * eps)
-                      for e in np.eye(2)], axis=2)                          # (K, 2 ratios, 2 image axes)
+    steps = np.array([[0, 0], [eps, 0], [-eps, 0], [0, eps], [0, -eps]])
+    pr, lr = _ratios((u[None] + steps[:, None]).reshape(-1, 2), vis.intr)   # one call: (5 K, 2)
+    pr = pr.reshape(5, -1, 2)
+    p_hat, lit = pr[0], lr.reshape(5, -1)[0]
+    dp_du = np.stack([(pr[1] - pr[2]) / (2 * eps), (pr[3] - pr[4]) / (2 * eps)], axis=2)   # (K, 2 ratios, 2 axes)
     var = np.zeros_like(p_hat)
     if sigma_used is not None:
         bu = b_all[np.asarray(used, bool)]
