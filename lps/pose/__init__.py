@@ -24,7 +24,12 @@ no redundancy (:func:`pose_dof`: 2N equations for as many unknowns, i.e. 3 beaco
 without a prior is ``no_fix`` too, with the exact roots in ``alternatives``: every P3P root reprojects
 exactly (up to 4, often metres apart), so neither the root nor a wrong image point can be told from the
 points, and no covariance of one root is honest about the others; a prior (tracking) chooses the root;
-``invalid`` (wrong shapes, non-finite values). A method that needs more points than given answers
+``invalid`` (wrong shapes, non-finite values).
+Mirror minima and visibility (issue 14): with two spare equations only (4 points, 6 unknowns) ``ml`` also
+refines from every P3P root of every 3 points (``MIRROR_SPARE``), so a near-truth minimum within the chi2
+band shows as an alternative (``ambiguous``); with ``visibility`` (the beacons the image-point gate dropped,
+:mod:`lps.pose.visibility`) a candidate those beacons' ratios contradict is dropped, and when that drops the
+best ``ml`` searches those mirror minima; when every candidate is contradicted the answer is ``no_fix``. A method that needs more points than given answers
 ``no_fix`` with the reason instead of switching method silently. Pose fields are never NaN.
 """
 
