@@ -256,7 +256,12 @@ def _visible_choice(method, vis, b_all, used, b, p, f, planar, sigma_used, prior
     def bad(c):
         if id(c) not in seen:
             try:
-                seen[id(c)] = (c, contradictions(vis, b_all, used, c, f, sigma_used, fixed))
+                # a closed form: its own covariance (its offset from the ML point included), not the CRB
+                cov = None if method == "ml" or sigma_used is None else fix_covariance(
+                    method, b, p, f, c, [], sigma_used, constraints, search=False)
+                if cov is not None and not np.all(np.isfinite(cov)):
+                    cov = None
+                seen[id(c)] = (c, contradictions(vis, b_all, used, c, f, sigma_used, fixed, cov))
             except LpsError:        # an unobservable candidate: no prediction to test
                 seen[id(c)] = (c, [])
         return seen[id(c)][1]

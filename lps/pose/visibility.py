@@ -91,11 +91,13 @@ def _ratios(u, intr):
 
 
 def contradictions(vis: Visibility | None, beacons_all_m, used, cand, h_ap_mm: float, sigma_used,
-                   fixed=()) -> list[str]:
+                   fixed=(), pose_cov=None) -> list[str]:
     """What the gated-out beacons contradict at the candidate pose ``cand`` (empty: consistent).
 
     ``used``: (N,) bool of the beacons solved with, ``sigma_used`` their (n, 2, 2) covariances (the CRB at
     the candidate gives its predicted-ratio uncertainty; ``fixed`` pose indices held, e.g. level).
+    ``pose_cov``: the candidate's own (6, 6) covariance instead of the CRB (a closed form is not at the ML
+    point: :func:`lps.pose.uncertainty.fix_covariance` adds its offset from it).
     """
     if vis is None:
         return []
@@ -116,11 +118,14 @@ def contradictions(vis: Visibility | None, beacons_all_m, used, cand, h_ap_mm: f
     p_hat, lit = pr[0], lr.reshape(5, -1)[0]
     dp_du = np.stack([(pr[1] - pr[2]) / (2 * eps), (pr[3] - pr[4]) / (2 * eps)], axis=2)   # (K, 2 ratios, 2 axes)
     var = np.zeros_like(p_hat)
-    if sigma_used is not None:
-        bu = b_all[np.asarray(used, bool)]
-        W = information_matrices(sigma_used, len(bu))
-        Ju = image_jacobian(bu, t, R, h_ap_mm).reshape(len(bu), 2, 6)
-        C = invert_free(np.einsum("nai,nab,nbj->ij", Ju, W, Ju), fixed)
+    if pose_cov is not None or sigma_used is not None:
+        if pose_cov is not None:
+            C = np.asarray(pose_cov, float)
+        else:
+            bu = b_all[np.asarray(used, bool)]
+            W = information_matrices(sigma_used, len(bu))
+            Ju = image_jacobian(bu, t, R, h_ap_mm).reshape(len(bu), 2, 6)
+            C = invert_free(np.einsum("nai,nab,nbj->ij", Ju, W, Ju), fixed)
         Jp = np.einsum("nab,nbj->naj", dp_du, image_jacobian(bg, t, R, h_ap_mm).reshape(len(bg), 2, 6))
         var = np.einsum("nai,ij,naj->na", Jp, C, Jp)
         var = np.where(np.isfinite(var), np.maximum(var, 0.0), np.inf)
