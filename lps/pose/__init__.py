@@ -24,7 +24,12 @@ no redundancy (:func:`pose_dof`: 2N equations for as many unknowns, i.e. 3 beaco
 without a prior is ``no_fix`` too, with the exact roots in ``alternatives``: every P3P root reprojects
 exactly (up to 4, often metres apart), so neither the root nor a wrong image point can be told from the
 points, and no covariance of one root is honest about the others; a prior (tracking) chooses the root;
-``invalid`` (wrong shapes, non-finite values). A method that needs more points than given answers
+``invalid`` (wrong shapes, non-finite values).
+Mirror minima and visibility (issue 14): with two spare equations only (4 points, 6 unknowns) ``ml`` also
+refines from every P3P root of every 3 points (``MIRROR_SPARE``), so a near-truth minimum within the chi2
+band shows as an alternative (``ambiguous``); with ``visibility`` (the beacons the image-point gate dropped,
+:mod:`lps.pose.visibility`) a candidate those beacons' ratios contradict is dropped, and when that drops the
+best ``ml`` searches those mirror minima; when every candidate is contradicted the answer is ``no_fix``. A method that needs more points than given answers
 ``no_fix`` with the reason instead of switching method silently. Pose fields are never NaN.
 """
 
@@ -43,6 +48,7 @@ from lps.pose._result import (
     invalid,
     no_fix,
     prior_pose,
+    same_pose,
 )
 from lps.pose.aoa import solve_aoa, solve_aoa_batch
 from lps.pose.crb import information_matrices, pose_crb
@@ -62,6 +68,9 @@ FIT_FAIL_RATIO = 0.1
 IPPE_PLANARITY_TOL = 0.02
 # With known image noise a fit is refused only when its residual is also far beyond the noise.
 FIT_FAIL_SIGMAS = 5.0
+# ml searches the mirror minima of every P3P root when the points give at most this many spare equations
+# (2N - dof): with two, the mirror minimum of a 4-point frame costs only a few chi2 units more (issue 14)
+MIRROR_SPARE = 2
 
 
 def _planarity(b: np.ndarray) -> float:
@@ -193,8 +202,89 @@ def _closed_form(method, b, p, f, n, planar, sigma_used, prior, constraints):
     return ml_candidates(b, p, f, starts[:8], sigma_used, cons), ""
 
 
+def _mirror_minima(b, p, f, planar, sigma_used, constraints, cands) -> list:
+    """ML minima refined from every P3P root (RPnP) of every 3 of the points and from IPPE's two planar
+    poses: the mirror minima the usual starts (the best closed forms) miss. Returns the refined candidates
+    that differ from ``cands`` (issue 14: the near-truth minimum a confidently wrong fix hid)."""
+    from itertools import combinations
+
+    from lps.pose.memo import cached
+    from lps.pose.ml import refine_fast
+
+    n = len(b)
+    starts = []
+    for sub in combinations(range(n), 3):
+        s = list(sub)
+        try:
+            starts += [candidate(b, p, c.position_m, c.R, f, "mirror") for c in cached("rpnp", solve_rpnp, b[s], p[s], f)]
+        except LpsError:
+            pass
+    if planar and n >= 4:
+        try:
+            starts += [candidate(b, p, c.position_m, c.R, f, "mirror") for c in cached("ippe", solve_ippe, b, p, f)]
+        except LpsError:
+            pass
+    distinct = []
+    for s in sorted((s for s in starts if np.isfinite(s.residual_rms_mm)), key=lambda c: c.residual_rms_mm):
+        if not any(same_pose(s, d, 1e-2, 1e-2) for d in distinct + list(cands)):
+            distinct.append(s)
+    if not distinct:
+        return []
+    W = None if sigma_used is None else information_matrices(sigma_used, n)
+    out = []
+    for c in refine_fast(b, p, f, distinct, W, check_constraints(constraints)):
+        if np.isfinite(c.residual_rms_mm) and not any(same_pose(c, d, 1e-6, 1e-6) for d in list(cands) + out):
+            out.append(c)
+    return out
+
+
+def _visible_choice(method, vis, b_all, used, b, p, f, planar, sigma_used, prior, constraints, cands, chosen,
+                    mirrored=False):
+    """Drop the candidates the gated-out beacons contradict (:mod:`lps.pose.visibility`); when the best is
+    one of them, ``ml`` refines again from every P3P root of every 3 of the used points and IPPE's two planar
+    poses (the mirror minima a confidently wrong fix hides: issue 14) and chooses among the consistent
+    ones (``mirrored``: ``cands`` hold those minima already). Returns ``choose``'s tuple, or
+    ``(None, [], "", reason)`` when no consistent pose is found."""
+    from lps.pose.ml import fixed_indices
+    from lps.pose.visibility import contradictions
+
+    best, others, status, reason = chosen
+    fixed = fixed_indices(check_constraints(constraints)) if method == "ml" else ((3, 4) if method == "aoa" else ())
+
+    seen: dict = {}
+
+    def bad(c):
+        if id(c) not in seen:
+            try:
+                # a closed form: its own covariance (its offset from the ML point included), not the CRB
+                cov = None if method == "ml" or sigma_used is None else fix_covariance(
+                    method, b, p, f, c, [], sigma_used, constraints, search=False)
+                if cov is not None and not np.all(np.isfinite(cov)):
+                    cov = None
+                seen[id(c)] = (c, contradictions(vis, b_all, used, c, f, sigma_used, fixed, cov))
+            except LpsError:        # an unobservable candidate: no prediction to test
+                seen[id(c)] = (c, [])
+        return seen[id(c)][1]
+
+    why = bad(best)
+    if not why:
+        kept = [o for o in others if not bad(o)]
+        if len(kept) == len(others):
+            return chosen
+        return best, kept, ("ok" if status == "ambiguous" and not kept else status), reason
+    pool = [c for c in cands if not bad(c)]
+    if method == "ml" and not mirrored:
+        pool += [c for c in _mirror_minima(b, p, f, planar, sigma_used, constraints, cands) if not bad(c)]
+    note = f"visibility: the best-fitting pose is dropped ({why[0]})"
+    if not pool:
+        return None, [], "", f"{method}: every pose found contradicts the gated-out beacons ({why[0]})"
+    best, others, status, reason = choose(pool, prior, costs=_costs(pool, b, p, f, sigma_used),
+                                          dof=pose_dof(method, constraints), n_points=len(b))
+    return best, others, status, "; ".join(x for x in (reason, note) if x)
+
+
 def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=None, prior=None,
-          constraints=None) -> PoseResult:
+          constraints=None, visibility=None) -> PoseResult:
     """Pose of the receiver from the image points of known beacons (thesis §4.3).
 
     Parameters
@@ -208,6 +298,8 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
     prior : a previous :class:`PoseResult` / candidate or ``(position_m, R)``: among candidates that fit
         equally well (IPPE's two planar solutions, P3P roots), the one with the rotation closest to it wins.
     constraints : ``ml`` only: ``{"level": True}`` (alpha = beta = 0) and/or ``{"z_m": height}``.
+    visibility : optional :class:`lps.pose.visibility.Visibility` of the beacons the image-point gate dropped
+        (indices into ``beacons_m``): candidates they contradict are dropped (:func:`_visible_choice`).
 
     Returns
     -------
@@ -295,6 +387,20 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
         return no_fix(str(exc), used, method)
     best, others, status, reason = choose(cands, prior, costs=_costs(cands, b, p, f, sigma_used),
                                           dof=pose_dof(method, constraints), n_points=n)
+    # two spare equations only (4 points for 6 unknowns): where the P3P / planar mirror minimum hides (issue
+    # 14), refine from every mirror root too, so a near-truth minimum within the chi2 band shows (ambiguous)
+    mirrored = (method == "ml" and best is not None and 0 < 2 * n - pose_dof(method, constraints) <= MIRROR_SPARE
+                and sigma_used is not None)
+    if mirrored:
+        extra = _mirror_minima(b, p, f, planar, sigma_used, constraints, cands)
+        if extra:
+            cands = cands + extra
+            best, others, status, reason = choose(cands, prior, costs=_costs(cands, b, p, f, sigma_used),
+                                                  dof=pose_dof(method, constraints), n_points=n)
+    if visibility is not None and best is not None:
+        best, others, status, reason = _visible_choice(method, visibility, b_all, used, b, p, f, planar, sigma_used,
+                                                       prior, constraints, cands, (best, others, status, reason),
+                                                       mirrored)
     if best is None:
         return no_fix(reason, used, method)
     exact = 2 * n <= pose_dof(method, constraints)   # no redundancy: every root fits the points exactly
