@@ -132,8 +132,8 @@ def test_update_with_the_shared_fix_is_the_update_without(monkeypatch, tracker, 
 
 def test_stage_with_and_without_sharing(monkeypatch):
     """A whole run of the default six methods: with sharing the methods that are not trackers give the same
-    bytes, the trackers the same statuses and beacons, positions within 1e-5 of their own standard deviation
-    (the update's convergence, ``update_tol_m``, accumulated over the run), covariances within 1e-4 relative."""
+    bytes, the trackers the same statuses and beacons, positions within the update's convergence
+    accumulated over the run (sqrt(2e-12 n) of the widest standard deviation), covariances within 1e-4 relative."""
     cell = default_cell()
     msgs = frames(cell, 40, seed=5, tilt_rad=0.03)
     runs = {}
@@ -150,8 +150,10 @@ def test_stage_with_and_without_sharing(monkeypatch):
                 assert x.fix.SerializeToString() == y.fix.SerializeToString()
             elif x.result.has_pose:
                 n_ok += 1
-                sd_m = float(np.sqrt(np.min(np.diag(y.result.covariance)[:3])))
-                assert _delta_m(x.result, y.result) <= 1e-5 * sd_m
+                # the update stops when the MAP cost falls by <= 1e-12: its minimum is then known to
+                # sqrt(2e-12) sd along the widest axis per update, sqrt(40) updates of it at most 8.9e-6 sd
+                sd_max_m = float(np.sqrt(np.max(np.linalg.eigvalsh(np.asarray(y.result.covariance)[:3, :3]))))
+                assert _delta_m(x.result, y.result) <= np.sqrt(2e-12 * len(msgs)) * sd_max_m
                 ca, cb = np.asarray(x.result.covariance), np.asarray(y.result.covariance)
                 assert np.max(np.abs(ca - cb)) <= 1e-4 * np.max(np.abs(cb))
     assert n_ok >= 70
