@@ -64,27 +64,35 @@ class CorrelationStage:
     def process_many(self, msgs) -> list:
         """``process`` of many raw frames (any receivers of this cell), correlated in one pass
         (``CorrelationBank.correlate_many``: the same numbers as frame by frame)."""
-        from lps.correlation import detect
         from lps.correlation.clipping import clip_excess_bound
+        from lps.correlation.peaks import detect_many
 
         frames = [RawFrameData.from_proto(msg) for msg in msgs]
         t0 = time.perf_counter()
         n = self.cell.frame_samples
-        volts = []
-        for frame in frames:
-            v = frame.volts()
-            if v.shape[1] < n:  # a short frame still correlates (zero padded); its peaks say how good it is
-                v = np.pad(v, ((0, 0), (0, n - v.shape[1])))
-            elif v.shape[1] > n:
-                v = v[:, :n]
-            volts.append(v)
-        results = self.bank.correlate_many(volts)
+        if all(frame.samples.dtype.kind in "iu" for frame in frames):   # ADC codes: volts made in the bank's buffer
+            # (a short frame still correlates, zero padded; its peaks say how good it is)
+            results = self.bank.correlate_codes(
+                [frame.samples for frame in frames], [frame.adc_offset for frame in frames],
+                [np.float32(frame.codes_per_volt) * np.asarray(frame.gains, dtype=np.float32) for frame in frames])
+        else:
+            volts = []
+            for frame in frames:
+                v = frame.volts()
+                if v.shape[1] < n:
+                    v = np.pad(v, ((0, 0), (0, n - v.shape[1])))
+                elif v.shape[1] > n:
+                    v = v[:, :n]
+                volts.append(v)
+            results = self.bank.correlate_many(volts)
         ids, lags = self.cell.beacon_ids(), self.cell.expected_lags()
+        sats = [frame.saturation() for frame in frames]
+        clips = [clip_excess_bound(frame)[0] if sat.any() else None   # a few clipped samples need not cost the
+                 for frame, sat in zip(frames, sats)]                  # beacons (lps.correlation.clipping)
+        all_peaks = detect_many(results, ids, expected_lags=lags, saturated=sats, clip_excess_v=clips,
+                                **self.detect_kwargs)
         out = []
-        for msg, frame, result in zip(msgs, frames, results):
-            sat = frame.saturation()   # a few clipped samples need not cost the beacons (lps.correlation.clipping)
-            peaks = detect(result, ids, expected_lags=lags, saturated=sat, **self.detect_kwargs,
-                           clip_excess_v=clip_excess_bound(frame)[0] if sat.any() else None)
+        for msg, result, peaks in zip(msgs, results, all_peaks):
             pk = pb.CorrelationPeaks(cell_version=self.cell.version)
             copy_frame(pk.frame, msg.frame)
             for p in peaks:

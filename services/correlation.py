@@ -24,7 +24,8 @@ class CorrelationService(Service):
     """Correlate each raw frame with every beacon's code and publish the peaks."""
 
     name = "correlation"
-    BATCH_FRAMES = 8     # frames per correlation pass: the stacked products stay in cache, the peaks go out sooner
+    BATCH_FRAMES = 20    # frames per correlation pass (one fleet tick): detect_many's cost per frame falls with the
+                         # frames of a pass up to ~20 (lps.correlation.peaks.DETECT_CHUNK_FRAMES); the bank's is flat
 
     @classmethod
     def default_instance(cls, dep) -> str:

@@ -16,7 +16,8 @@ Two exact computations, picked by a cost rule (``method="auto"``):
     that factorisation once. Then ``corr[τ] = Σ_i c[i]·y[τ + i·P]`` with ``y[q] = Σ_p p[p]·v[q + p]``:
     the pulse filter costs ``n·P`` and the lags ``n_lags·L`` per beacon instead of ``n_lags·L·P``
     (10× fewer operations than plain dot products for M = 10). The chip sums of all beacons and
-    lags are one matrix product over a strided view.
+    lags are matrix products of the pulse-filtered samples, in place, with a banded (Toeplitz) matrix of
+    the chips (templates × lags), every frame of a batch in the same product.
 ``"fft"``
     Code spectra computed once (``scipy.fft.rfft`` at ``next_fast_len``), one forward transform per
     channel, the products with all K conjugate spectra batched, one batched inverse transform.
@@ -43,11 +44,11 @@ Examples
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.fft
-from numpy.lib.stride_tricks import as_strided
 
 from lps.errors import ConfigError, DecodeError
 
@@ -58,6 +59,7 @@ METHODS = ("auto", "direct", "fft")
 # Measured ratio (cost of one MAC of the direct path) / (cost of one N·log2 N unit of a transform):
 # 0.33 ns / 0.59 ns on the development machine; the rule only needs the order of magnitude.
 _FFT_TO_DIRECT_COST = 1.8
+_KEEP_BAND_BYTES = 256 << 10   # a subset bank keeps its chip band up to this size (a 4-beacon bank's is 144 kB)
 
 
 @dataclass(frozen=True)
@@ -307,9 +309,19 @@ class CorrelationBank:
         self._pulse = pulse.astype(self.dtype)
         self._runs = _pulse_runs(self._pulse)
         n_chips = Lw // self._P
-        self._n_phase_blocks = -(-m // self._P)                       # A = ceil(m / P) lags per residue
+        # The chip sums of every lag as products with a banded (Toeplitz) matrix of the chips,
+        # T[b, a·K + k] = chips[b − a, k] (zero outside 0 <= b − a < L), for a block of B lags per residue:
+        # the polyphase rows (C·P, B + L − 1) of the pulse-filtered channels, from block j's first sample on,
+        # times T (B + L − 1, B·K) give lags (j·B + a)·P + r of every beacon — one GEMM per block reading the
+        # input in place (no (A·P, L) Hankel copy per channel); B·K <= 128 columns bounds T's size.
+        A = -(-m // self._P)                                          # ceil(m / P) lags per residue
+        self._band_lags = max(1, min(A, 128 // K))                    # B
+        self._n_lag_blocks = -(-A // self._band_lags)
+        self._n_phase_blocks = self._n_lag_blocks * self._band_lags   # A rounded up to whole blocks
         self._n_blocks = self._n_phase_blocks + n_chips - 1           # y holds n_blocks · P samples
         self._direct_seg_len = self._n_blocks * self._P + self._P - 1
+        self._chips_band = None                                       # T, built at the first direct call
+        self._keep_band = True                                        # kept for the next calls (subsets: if small)
         # FFT path: conjugate code spectra at one fast size.
         self._nfft = scipy.fft.next_fast_len(self._seg_len, real=True)
         cost_fft = (3 + 3 * K) * self._nfft * np.log2(self._nfft)
@@ -324,8 +336,37 @@ class CorrelationBank:
                                                   f"got shape {template_sos.shape}")
         self.template_sos = template_sos
         self._crosstalk = None
+        self._work = threading.local()      # per-thread scratch arrays of the direct path (``_buffer``)
         if self.method == "fft":
             self._build_fft()
+
+    def _buffer(self, name: str, shape: tuple) -> np.ndarray:
+        """A scratch array of this thread, reused from call to call (grown when a call needs more rows).
+
+        The direct path's intermediates of a batch are MBs (3 channels × F frames × ~11.6k samples): fresh
+        arrays that size are mmap'ed and page-faulted in by the allocator at every call, which cost more than
+        the arithmetic (the correlation stage on the fleet's batches of 20 frames: 0.86 → 0.52 ms per frame
+        with the buffers reused)."""
+        store = self._work.__dict__
+        buf = store.get(name)
+        size = int(np.prod(shape))
+        if buf is None or buf.size < size:
+            buf = store[name] = np.empty(size, dtype=self.dtype)
+        return buf[:size].reshape(shape)
+
+    def _band(self) -> np.ndarray:
+        """The banded chip matrix T (B + L − 1, B·K) of the direct path (see ``__init__``). A subset bank (a site
+        has ~130) keeps it only up to ``_KEEP_BAND_BYTES`` and else builds it at each call (0.3 ms for 0.6 MB)."""
+        if self._chips_band is not None:
+            return self._chips_band
+        B, (L, K) = self._band_lags, self._chips_T.shape
+        band = np.zeros((B + L - 1, B, K), dtype=self.dtype)
+        for a in range(B):
+            band[a:a + L, a, :] = self._chips_T
+        band = band.reshape(B + L - 1, B * K)
+        if self._keep_band or band.nbytes <= _KEEP_BAND_BYTES:
+            self._chips_band = band
+        return band
 
     def _build_fft(self) -> None:
         if self._wspec is None:
@@ -374,17 +415,66 @@ class CorrelationBank:
 
     def correlate_many(self, frames) -> list[CorrelationResult]:
         """``correlate`` of many frames (a list of (3, n_samples) volts, e.g. one per receiver of a sync tick)
-        in one pass of the direct method over their stacked channels: the same numbers as frame by frame
-        (one matrix product per channel either way), without the per-call overhead. The FFT method, or a
-        bank whose method was overridden, correlates frame by frame."""
+        in one pass of the direct method over their stacked channels, in the bank's reused buffers: the same
+        numbers as frame by frame to float32 rounding (the same sums; BLAS may block a taller product
+        differently), without the per-call overhead. The FFT method correlates frame by frame."""
         vs = [self._check(v) for v in frames]
-        if self.method != "direct" or len(vs) < 2:
+        if self.method != "direct" or not vs:
             return [self.correlate(v) for v in vs]
-        seg = np.concatenate([self._segment(v, self._direct_seg_len) for v in vs], axis=0)   # (3F, len)
-        corr = self._direct(seg)                                                              # (3F, K, m)
+        L = self._direct_seg_len
+        seg = self._buffer("seg", (3 * len(vs), L))
+        for i, v in enumerate(vs):
+            seg[3 * i:3 * i + 3] = self._segment(v, L)
+        return self._results(self._direct(seg))
+
+    def correlate_codes(self, codes, adc_offsets, scales) -> list[CorrelationResult]:
+        """``correlate_many`` of ADC frames given as codes: frame i's volts are
+        ``(codes[i] − adc_offsets[i]) / scales[i][:, None]`` in float32 (``RawFrameData.volts``: the scale is
+        codes per volt × each channel's AGC gain), converted straight into the direct path's segment
+        buffer. The same numbers as ``correlate_many`` of those volts, without the per-frame volts arrays.
+        A frame longer than ``n_samples`` is cut, a shorter one zero padded (as ``CorrelationStage`` does).
+
+        Parameters
+        ----------
+        codes : sequence of (3, n_i) integer arrays
+        adc_offsets : sequence of float
+        scales : sequence of (3,) float
+        """
+        F = len(codes)
+        if len(adc_offsets) != F or len(scales) != F:
+            raise DecodeError(f"correlate_codes: {F} frames, {len(adc_offsets)} offsets, {len(scales)} scales")
+        for x in codes:
+            if np.ndim(x) != 2 or np.shape(x)[0] != 3 or np.asarray(x).dtype.kind not in "iu":
+                raise DecodeError(f"correlate_codes: expected (3, n) integer codes [v_sum, v_LR, v_BT], got "
+                                  f"{np.shape(x)} {np.asarray(x).dtype}")
+        if self.method != "direct" or F == 0:
+            return [self.correlate(self._volts(x, off, sc)) for x, off, sc in zip(codes, adc_offsets, scales)]
+        L, lo = self._direct_seg_len, self._lo
+        seg = self._buffer("seg", (3 * F, L))
+        for i, (x, off, sc) in enumerate(zip(codes, adc_offsets, scales)):
+            rows = seg[3 * i:3 * i + 3]
+            a, b = max(lo, 0), min(lo + L, min(x.shape[1], self.n_samples))
+            if b <= a:
+                rows[:] = 0.0
+                continue
+            rows[:, :a - lo] = 0.0
+            rows[:, b - lo:] = 0.0
+            dst = rows[:, a - lo:b - lo]
+            np.subtract(x[:, a:b], np.float32(off), out=dst, dtype=np.float32)
+            np.divide(dst, np.asarray(sc, dtype=np.float32).reshape(3, 1), out=dst)
+        return self._results(self._direct(seg))
+
+    def _volts(self, x, off, sc) -> np.ndarray:
+        """One frame's float32 volts from its codes (``correlate_codes``), cut or padded to ``n_samples``."""
+        v = (np.asarray(x).astype(np.float32) - np.float32(off)) / np.asarray(sc, dtype=np.float32).reshape(3, 1)
+        n = self.n_samples
+        return v[:, :n] if v.shape[1] >= n else np.pad(v, ((0, 0), (0, n - v.shape[1])))
+
+    def _results(self, corr: np.ndarray) -> list[CorrelationResult]:
+        """Per-frame results of a stacked (3F, K, m) direct correlation (views of it)."""
         return [CorrelationResult(self.lags, corr[3 * i:3 * i + 3], self.energy, self.coverage, self.samples_per_chip,
                                   self.expected_lags, self.search_halfwidth, "direct", bank=self)
-                for i in range(len(vs))]
+                for i in range(corr.shape[0] // 3)]
 
     def subset(self, rows) -> CorrelationBank:
         """A bank of some of this bank's beacons (``rows``, in that order) over the same lags, sharing its
@@ -416,8 +506,10 @@ class CorrelationBank:
         b.coverage = self.coverage[r]
         b.expected_lags = None if self.expected_lags is None else self.expected_lags[r]
         b._chips_T = np.ascontiguousarray(self._chips_T[:, r])
+        b._chips_band, b._keep_band = None, False     # its own T, from its chips (``_band``)
         b._wspec = None if self._wspec is None else self._wspec[r]
         b._waveforms = None                       # not needed: spectra and crosstalk are the parent's
+        b._work = threading.local()
         b._crosstalk = CrosstalkView(ct, r)
         return b
 
@@ -440,15 +532,16 @@ class CorrelationBank:
         boxes = {}
         for width in sorted({w for _, w, _ in self._runs}):
             n_box = ny + P - width
-            b = seg[:, 0:n_box].copy()
+            b = self._buffer(f"box{width}", (seg.shape[0], n_box))
+            np.copyto(b, seg[:, 0:n_box])
             for i in range(1, width):
                 b += seg[:, i:i + n_box]
             boxes[width] = b
-        y = None
-        for start, width, value in self._runs:
+        y = self._buffer("y", (seg.shape[0], ny))
+        for j, (start, width, value) in enumerate(self._runs):
             part = boxes[width][:, start:start + ny]
-            if y is None:
-                y = part * value if value != 1.0 else part.copy()
+            if j == 0:
+                np.multiply(part, value, out=y) if value != 1.0 else np.copyto(y, part)
             elif value == 1.0:
                 y += part
             elif value == -1.0:
@@ -459,19 +552,27 @@ class CorrelationBank:
 
     def _direct(self, seg: np.ndarray) -> np.ndarray:
         """``seg`` (C, len): C = 3 channels of one frame, or 3F of F frames stacked (``correlate_many``)."""
-        P, m = self._P, self.lags.size
+        P, m, K = self._P, self.lags.size, self._chips_T.shape[1]
+        B, J, nb = self._band_lags, self._n_lag_blocks, self._n_blocks
         L = self.waveform_samples // P
-        A, nb = self._n_phase_blocks, self._n_blocks
         C = seg.shape[0]
         y = self._pulse_filter(seg, nb * P)                     # (C, nb·P)
-        # Polyphase: yp[c, r, b] = y[c, b·P + r]; the chip-rate samples for lag a·P + r are the
-        # contiguous run yp[c, r, a : a + L], so the Hankel matrix below is a fast row copy.
-        yp = np.ascontiguousarray(y.reshape(C, nb, P).transpose(0, 2, 1))
-        it = yp.itemsize
-        H = as_strided(yp, shape=(C, A, P, L), strides=(P * nb * it, it, nb * it, it))
-        Y = np.ascontiguousarray(H).reshape(C, A * P, L)       # Y[c, j, i] = y[c, j + i·P]
-        out = Y @ self._chips_T                                  # (C, A·P, K)
-        return np.ascontiguousarray(out[:, :m, :].transpose(0, 2, 1))
+        # Polyphase: yp[c, r, b] = y[c, b·P + r]; lag a·P + r of beacon k is Σ_i chips[i, k]·yp[c, r, a + i],
+        # i.e. row (c, r) of yp, from sample j·B of block j on, times column (a − j·B, k) of the band.
+        yp = self._buffer("yp", (C, P, nb))
+        np.copyto(yp, y.reshape(C, nb, P).transpose(0, 2, 1))
+        # One (3·P, B + L − 1) × (B + L − 1, B·K) product per frame (stacked; C = 3 channels per frame): a
+        # frame's numbers are then the same in any batch (one taller product could be blocked differently by
+        # BLAS), as replay determinism needs (a recording reprocessed frame by frame = the live batches).
+        band = self._band()
+        F = C // 3
+        rows = yp.reshape(F, 3 * P, nb)
+        out = np.empty((J, F, 3 * P, B * K), dtype=self.dtype)
+        for j in range(J):
+            np.matmul(rows[:, :, j * B:j * B + B + L - 1], band, out=out[j])
+        # out[j, c, r, a·K + k]: lag (j·B + a)·P + r
+        out = out.reshape(J, C, P, B, K).transpose(1, 4, 0, 3, 2).reshape(C, K, J * B * P)
+        return np.ascontiguousarray(out[:, :, :m])
 
     def _fft(self, seg: np.ndarray) -> np.ndarray:
         m, nf = self.lags.size, self._nfft

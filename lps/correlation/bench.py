@@ -10,7 +10,9 @@ here from the cell's emission. Stages, each the median over ``--frames`` frames:
 * ``peaks`` — ``lps.correlation.peaks.detect``;
 * ``image_points`` — the linear model (``lps.image_points``; Eq. 4.39 from ``lps.qada.geometry``
   while that module has no estimator yet);
-* ``pose`` — ``lps.pose.solve(..., method="ippe")`` when available.
+* ``pose`` — ``lps.pose.solve(..., method="ippe")`` when available;
+* ``fleet_stages`` — the correlation and image-point stages as their services run them, CPU per receiver
+  frame on ``deploy/fleet.toml``'s traffic (``lps.correlation.stage_bench``).
 
 ``per_frame_ms`` is the median of the per-frame sum correlation + peaks + image points.
 ``baseline_ms`` is the plain approach measured in the same run: ``scipy.signal.correlate(channel,
@@ -257,11 +259,13 @@ def run(n_frames: int = 50, seed: int = 0) -> dict:
         out["image_points_error"] = ip_errors[0]
     # the simulator's and the recorder's costs (lps.acquisition.sim_bench, lps.recording.bench), same run
     from lps.acquisition.sim_bench import simulator_costs
+    from lps.correlation.stage_bench import stage_costs
     from lps.recording.bench import recorder_costs
 
     with _thread_limit()[0]:
         out.update(simulator_costs(n_frames, seed=seed))
         out["recorder_us_per_message"] = recorder_costs(max(50, 10 * n_frames), seed=seed)
+        out["fleet_stages"] = stage_costs(n_ticks=max(2, n_frames // 2))   # deploy/fleet.toml's traffic
     return out
 
 
@@ -352,6 +356,12 @@ def _text(r: dict) -> str:
         rc = r["recorder_us_per_message"]
         lines.append(f"  recorder      {rc['fix']:8.1f} us per Fix, {rc['raw_frame']:.1f} us per raw frame "
                      f"({rc['raw_frame_every_10']:.1f} us at raw_frames = \"every:10\")")
+    if "fleet_stages" in r:
+        fs = r["fleet_stages"]
+        parts = ", ".join(f"{k} {v:.3f}" for k, v in fs["correlation_parts_ms"].items())
+        lines.append(f"  fleet stages  correlation {fs['correlation_ms']:.3f} ms, image points {fs['image_points_ms']:.3f} ms "
+                     f"CPU per receiver frame (deploy/fleet.toml, {fs['stage_bench_receivers']} receivers, batches of "
+                     f"{fs['stage_bench_batch']}; correlation: {parts})")
     if r.get("pose_ms_per_frame"):
         lines.append("  pose, CPU ms per frame (with the image points' covariances; 'batch': lps.pose.solve_batch"
                      " over all frames at once):")

@@ -140,7 +140,7 @@ from lps.correlation.bank import CHANNELS, CorrelationResult
 from lps.errors import ConfigError
 
 __all__ = ["DB_CAP", "MAI", "PSR_THRESHOLD_DB", "RATIOS", "SNR_THRESHOLD_DB", "BeaconPeakData", "check_mai",
-           "check_ratio", "detect", "joint_amplitudes", "noise_covariance"]
+           "check_ratio", "detect", "detect_many", "joint_amplitudes", "noise_covariance"]
 
 DB_CAP = 200.0
 SNR_THRESHOLD_DB = 12.0   # ~4σ: below 1e-3 false alarms per beacon over ~70 correlated noise lags
@@ -148,6 +148,10 @@ PSR_THRESHOLD_DB = 3.0    # peak >= 1.41x anything outside its main lobe: LS cod
                           # the whole sequence (Fig. 3.11), which a full-range search sees
 MIN_COVERAGE = 0.9        # noise lags must overlap the frame by >= 90 % of the waveform energy
 MIN_RESIDUAL_LAGS = 8     # fewer ratio-residual lags than this: use the pooled covariance instead
+DETECT_CHUNK_FRAMES = 20  # detect_many's frames per pass (one fleet tick). Per frame it costs less the more
+                          # frames share a pass, until its (F, 3, K, n_lags) float64 intermediates grow past what
+                          # the allocator keeps on its heap and are mapped and page-faulted in at every call:
+                          # measured on fleet frames 0.14 ms (8), 0.08 (20), 0.08 (24), 0.13 (32)
 RATIOS = ("peak", "lobe")  # how the ratios are read (module docstring)
 MAI = ("joint", "none")    # multiple-access interference: cancelled jointly, or the thesis' single-code reading
 
@@ -538,6 +542,27 @@ def check_ratio(ratio) -> str:
     return ratio
 
 
+def _check_options(result: CorrelationResult, beacon_ids, expected_lags, ratio, lobe_halfwidth, mai):
+    """The checks of :func:`detect`'s options; returns the beacon ids (str) and the expected lags (or None)."""
+    check_ratio(ratio)
+    check_mai(mai)
+    if ratio == "lobe" and (isinstance(lobe_halfwidth, bool) or not isinstance(lobe_halfwidth, (int, np.integer))
+                            or not 1 <= lobe_halfwidth < result.samples_per_chip):
+        raise ConfigError("correlation.lobe_halfwidth", f"expected an integer in [1, {result.samples_per_chip - 1}] "
+                                                        f"(inside the main lobe), got {lobe_halfwidth!r}")
+    K = result.n_beacons
+    ids = [str(b) for b in beacon_ids]
+    if len(ids) != K:
+        raise ConfigError("beacon_ids", f"expected {K} ids (one per waveform), got {len(ids)}")
+    if expected_lags is None:
+        expected_lags = result.expected_lags
+    if expected_lags is not None:
+        expected_lags = np.asarray(expected_lags)
+        if expected_lags.shape != (K,):
+            raise ConfigError("expected_lags", f"expected {K} lags, got shape {expected_lags.shape}")
+    return ids, expected_lags
+
+
 def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_halfwidth: int | None = None,
            saturated=None, snr_threshold_db: float = SNR_THRESHOLD_DB,
            psr_threshold_db: float = PSR_THRESHOLD_DB, reject_saturated: bool = True,
@@ -596,26 +621,12 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
     >>> a.detected, a.lag_samples, round(a.p_x, 2), round(a.p_y, 2), b.detected
     (True, 10, 0.2, -0.1, False)
     """
-    check_ratio(ratio)
-    check_mai(mai)
-    if ratio == "lobe" and (isinstance(lobe_halfwidth, bool) or not isinstance(lobe_halfwidth, (int, np.integer))
-                            or not 1 <= lobe_halfwidth < result.samples_per_chip):
-        raise ConfigError("correlation.lobe_halfwidth", f"expected an integer in [1, {result.samples_per_chip - 1}] "
-                                                        f"(inside the main lobe), got {lobe_halfwidth!r}")
+    ids, expected_lags = _check_options(result, beacon_ids, expected_lags, ratio, lobe_halfwidth, mai)
     if min_snr_db is not None:
         snr_threshold_db = float(min_snr_db)
     if min_psr_db is not None:
         psr_threshold_db = float(min_psr_db)
     K = result.n_beacons
-    ids = [str(b) for b in beacon_ids]
-    if len(ids) != K:
-        raise ConfigError("beacon_ids", f"expected {K} ids (one per waveform), got {len(ids)}")
-    if expected_lags is None:
-        expected_lags = result.expected_lags
-    if expected_lags is not None:
-        expected_lags = np.asarray(expected_lags)
-        if expected_lags.shape != (K,):
-            raise ConfigError("expected_lags", f"expected {K} lags, got shape {expected_lags.shape}")
     if search_halfwidth is None:
         search_halfwidth = result.search_halfwidth or 2 * result.samples_per_chip
     sat = np.zeros(3, dtype=bool) if saturated is None else np.asarray(saturated, dtype=bool).reshape(-1)
@@ -738,4 +749,217 @@ def detect(result: CorrelationResult, beacon_ids, expected_lags=None, search_hal
             nu = 0.0
         out.append(BeaconPeakData(ids[k], lag, s, r, t, p_x, p_y, float(psr[k]), float(snr[k]), bool(sat.any()),
                                   detected, "; ".join(reasons), sx, sy, cxy, nu))
+    return out
+
+
+def _db_many(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """:func:`_db` element-wise."""
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        v = np.clip(20.0 * np.log10(num / den), -DB_CAP, DB_CAP)
+    return np.where(den <= 0.0, np.where(num > 0.0, DB_CAP, -DB_CAP), np.where(num <= 0.0, -DB_CAP, v))
+
+
+def detect_many(results, beacon_ids, expected_lags=None, saturated=None, clip_excess_v=None,
+                snr_threshold_db: float = SNR_THRESHOLD_DB, psr_threshold_db: float = PSR_THRESHOLD_DB,
+                reject_saturated: bool = True, min_snr_db: float | None = None, min_psr_db: float | None = None,
+                ratio: str = "peak", lobe_halfwidth: int = 2, mai: str = "joint",
+                crosstalk=None) -> list[list[BeaconPeakData]]:
+    """:func:`detect` of many frames correlated by one bank (``CorrelationBank.correlate_many``, e.g. every
+    receiver of a sync tick), the common case vectorised across the frames.
+
+    The common case is every beacon passing the single-code checks with ``mai="joint"``: then each frame's
+    peaks, noise covariance, joint (decorrelating) amplitudes over all K beacons, cleaned correlations and
+    ratio covariances are the arithmetic of :func:`detect` on stacked (F, 3, K, n_lags) arrays — one
+    batched K×K inverse, one gather of the crosstalk table, a few reductions — instead of ~150 small array
+    operations per frame. The same numbers as :func:`detect` frame by frame (the same float64 operations,
+    batched; tests/test_correlation_fleet.py holds them to 1e-12 relative). Every other frame — a beacon
+    missing or weak (the cancellation and re-detection of the module docstring), templates not separable,
+    a cleaned peak not positive, ``mai="none"``, results of different banks — goes through :func:`detect`.
+
+    Parameters
+    ----------
+    results : sequence of CorrelationResult
+    beacon_ids, expected_lags, ratio, lobe_halfwidth, mai, crosstalk, thresholds
+        As for :func:`detect` (shared by every frame).
+    saturated, clip_excess_v : sequences, optional
+        Per frame, what :func:`detect` takes for one (``None`` entries allowed).
+
+    Returns
+    -------
+    list of list[BeaconPeakData]
+        Per frame, in waveform order.
+    """
+    results = list(results)
+    F = len(results)
+    sats = [None] * F if saturated is None else list(saturated)
+    clips = [None] * F if clip_excess_v is None else list(clip_excess_v)
+    if len(sats) != F or len(clips) != F:
+        raise ConfigError("saturated", f"expected one entry per frame ({F}), got {len(sats)} saturation flags "
+                                       f"and {len(clips)} clipping bounds")
+    kw = {"snr_threshold_db": snr_threshold_db, "psr_threshold_db": psr_threshold_db,
+          "reject_saturated": reject_saturated, "min_snr_db": min_snr_db, "min_psr_db": min_psr_db, "ratio": ratio,
+          "lobe_halfwidth": lobe_halfwidth, "mai": mai, "crosstalk": crosstalk}
+    out: list = [None] * F
+
+    def one(i: int) -> None:
+        out[i] = detect(results[i], beacon_ids, expected_lags, saturated=sats[i], clip_excess_v=clips[i], **kw)
+
+    if F == 0:
+        return out
+    if F > DETECT_CHUNK_FRAMES:
+        for i in range(0, F, DETECT_CHUNK_FRAMES):
+            j = slice(i, i + DETECT_CHUNK_FRAMES)
+            out[j] = detect_many(results[j], beacon_ids, expected_lags, sats[j], clips[j], **kw)
+        return out
+    r0 = results[0]
+    bank = r0.bank
+    ids, exp = _check_options(r0, beacon_ids, expected_lags, ratio, lobe_halfwidth, mai)
+    ct = crosstalk if crosstalk is not None else r0.crosstalk()
+    if (mai != "joint" or ct is None
+            or any(r.bank is not bank or r.corr.shape != r0.corr.shape for r in results)):
+        for i in range(F):
+            one(i)
+        return out
+    rest = np.arange(F)
+    if min_snr_db is not None:
+        snr_threshold_db = float(min_snr_db)
+    if min_psr_db is not None:
+        psr_threshold_db = float(min_psr_db)
+    K = r0.n_beacons
+    halfwidth = r0.search_halfwidth or 2 * r0.samples_per_chip
+    lags, cov, energy, spc = r0.lags, r0.coverage, r0.energy, r0.samples_per_chip
+    n = lags.size
+    kk = np.arange(K)
+    corr32 = np.stack([results[i].corr for i in rest])                        # (F', 3, K, n), the bank's dtype
+    fr = np.arange(rest.size)[:, None]
+    s32 = corr32[:, 0]
+    idx = np.argmax(np.abs(s32), axis=2)                                        # (F', K)
+    peak_lags = lags[idx]
+    side = np.abs(lags[None, None, :] - peak_lags[:, :, None]) >= spc          # (F', K, n)
+    covered = cov >= MIN_COVERAGE
+    noise_lags = side & covered[None]
+    count = noise_lags.sum(axis=(1, 2))                                         # (F',)
+    # noise_covariance: z = corr · sqrt(E / coverage) on the noise lags (in the bank's dtype, as there)
+    unit = np.zeros(cov.shape)
+    np.sqrt(energy[:, None] / cov, out=unit, where=covered)
+    unit_noise = unit[None] * noise_lags                                        # sqrt(E / coverage) on the noise lags
+    z = (corr32 * unit_noise.astype(corr32.dtype)[:, None]).reshape(rest.size, 3, -1).astype(np.float64)
+    sigma_w = np.matmul(z, z.transpose(0, 2, 1)) / np.maximum(count, 1)[:, None, None]
+    has_side = side.any(axis=2)
+    sidelobes = np.max(np.abs(s32) * side, axis=2).astype(np.float64)
+    corr = corr32.astype(np.float64)
+    at_peak = corr[fr[:, :, None], np.arange(3)[None, :, None], kk[None, None, :], idx[:, None, :]]   # (F', 3, K)
+    var_scale = cov[kk[None, :], idx] / energy[None, :]
+    s_pk = at_peak[:, 0]
+    sigma_s = np.sqrt(np.maximum(sigma_w[:, 0, 0][:, None] * var_scale, 0.0))
+    snr = _db_many(np.abs(s_pk), sigma_s)
+    psr = _db_many(np.abs(s_pk), sidelobes)
+    present = (s_pk > 0.0) & (count > 0)[:, None] & ~(snr < snr_threshold_db) & ~(has_side & (psr < psr_threshold_db))
+    if exp is not None:
+        present &= np.abs(peak_lags - np.asarray(exp, dtype=np.int64)[None, :]) <= halfwidth
+    fast = present.all(axis=1)
+    # the joint amplitudes of every beacon at its peak (_joint_amplitudes with P = all K), batched
+    off = np.arange(-(spc - 1), spc)
+    cols = idx[:, :, None] + off                                                # (F', K, 2 spc - 1)
+    inside = (cols >= 0) & (cols < n)
+    cols = np.clip(cols, 0, n - 1)
+    sw = np.where(inside, np.take_along_axis(corr[:, 0], cols, axis=2), 0.0)
+    base = peak_lags - ct.peak_offset[None, :]
+    cand = base[:, :, None] + np.array([-1, 0, 1])                              # (F', K, 3)
+    x = ct.at(kk[None, :, None, None], kk[None, :, None, None], lags[cols][:, :, None, :] - cand[:, :, :, None])
+    x = np.where(inside[:, :, None, :], x, 0.0)                                 # (F', K, 3, lobe)
+    xx = np.einsum("fpcl,fpcl->fpc", x, x)
+    xs = np.einsum("fpcl,fpl->fpc", x, sw)
+    fit = np.where(xx > 0.0, xs * xs / np.where(xx > 0.0, xx, 1.0), 0.0)
+    tau = np.take_along_axis(cand, np.argmax(fit, axis=2)[:, :, None], axis=2)[:, :, 0]   # (F', K)
+    G = ct.at(kk[None, :, None], kk[None, None, :], peak_lags[:, :, None] - tau[:, None, :])   # (F', K, K)
+    Z = at_peak.transpose(0, 2, 1)                                              # (F', K, 3)
+    try:
+        B = np.linalg.inv(G)
+        sep = np.abs(G).sum(axis=1).max(axis=1) * np.abs(B).sum(axis=1).max(axis=1) < 1e9
+    except np.linalg.LinAlgError:     # some frame's matrix is singular: frame by frame
+        B, sep = np.zeros_like(G), np.zeros(rest.size, dtype=bool)
+    fast &= sep
+    A = np.matmul(B, Z)                                                         # (F', K, 3)
+    C = ct.at(kk[None, :, None], kk[None, None, :], peak_lags[:, :, None] - peak_lags[:, None, :], "W") \
+        / energy[None, None, :]
+    C = 0.5 * (C + C.transpose(0, 2, 1))
+    var_unit = np.einsum("fij,fjk,fik->fi", B, C, B)
+    inflation = var_unit * energy[None, :] * np.diagonal(G, axis1=1, axis2=2) ** 2
+    Xall = ct.at(kk[None, :, None, None], kk[None, None, :, None],
+                 lags[None, None, None, :] - tau[:, None, :, None])             # (F', K, K, n)
+    model = np.einsum("fkpn,fpc->fckn", Xall, A)
+    e = corr - model
+    clean = e + Xall[:, kk, kk][:, None] * A.transpose(0, 2, 1)[:, :, :, None]
+    c_pk = clean[fr[:, :, None], np.arange(3)[None, :, None], kk[None, None, :], idx[:, None, :]]   # (F', 3, K)
+    ok = c_pk[:, 0] > 0.0
+    fast &= ok.all(axis=1)
+    safe = np.where(ok, c_pk[:, 0], 1.0)
+    px, py = np.where(ok, c_pk[:, 1] / safe, 0.0), np.where(ok, c_pk[:, 2] / safe, 0.0)
+    n_res = noise_lags.sum(axis=2)
+    zj = (e * unit_noise[:, None]).reshape(rest.size, 3, -1)     # the white-equivalent Σ_w of the model residuals
+    Sw = np.matmul(zj, zj.transpose(0, 2, 1)) / np.maximum(count, 1)[:, None, None]
+    if getattr(ct, "filtered", False):      # one pooled Σ_w of the model residuals (see _joint_amplitudes)
+        pooled = np.stack([Sw[:, 1, 1, None] - 2 * px * Sw[:, 0, 1, None] + px * px * Sw[:, 0, 0, None],
+                           Sw[:, 2, 2, None] - 2 * py * Sw[:, 0, 2, None] + py * py * Sw[:, 0, 0, None],
+                           Sw[:, 1, 2, None] - py * Sw[:, 0, 1, None] - px * Sw[:, 0, 2, None]
+                           + px * py * Sw[:, 0, 0, None]], axis=2) / energy[None, :, None]
+    else:                                   # each beacon's own ratio residuals (the own main-lobe tail unmodelled)
+        wgt = np.zeros(noise_lags.shape)
+        np.divide(1.0, np.broadcast_to(cov[None], noise_lags.shape), out=wgt, where=noise_lags)
+        cnt = np.maximum(n_res, 1)
+        er = e[:, 1] - px[:, :, None] * e[:, 0]
+        et = e[:, 2] - py[:, :, None] * e[:, 0]
+        pooled = np.stack([np.sum(wgt * er * er, axis=2) / cnt, np.sum(wgt * et * et, axis=2) / cnt,
+                           np.sum(wgt * er * et, axis=2) / cnt], axis=2)
+    s_c, r_c, t_c = c_pk[:, 0], c_pk[:, 1], c_pk[:, 2]
+    p_x, p_y = r_c / safe, t_c / safe
+    if ratio == "lobe":                     # least squares over the lags around the peak, within the row
+        h = int(lobe_halfwidth)
+        lc = idx[:, :, None] + np.arange(-h, h + 1)
+        lin = (lc >= 0) & (lc < n)
+        lc = np.clip(lc, 0, n - 1)
+        lw = [np.where(lin, np.take_along_axis(clean[:, c], lc, axis=2), 0.0) for c in range(3)]
+        ss = np.einsum("fkl,fkl->fk", lw[0], lw[0])
+        pos = ss > 0.0
+        den = np.where(pos, ss, 1.0)
+        p_x = np.where(pos, np.einsum("fkl,fkl->fk", lw[1], lw[0]) / den, p_x)
+        p_y = np.where(pos, np.einsum("fkl,fkl->fk", lw[2], lw[0]) / den, p_y)
+    s2 = s_c * s_c
+    s2 = np.where(s2 > 0.0, s2, 1.0)
+    vx, vy, cxy = (inflation * pooled[:, :, j] / s2 for j in range(3))
+    if (n_res < MIN_RESIDUAL_LAGS).any():   # J Σ Jᵀ with the pooled Σ where a beacon has too few noise lags
+        sig = Sw[:, None] * var_scale[:, :, None, None] * inflation[:, :, None, None]
+        ss_, sr_, st_ = sig[..., 0, 0], sig[..., 0, 1], sig[..., 0, 2]
+        rr_, rt_, tt_ = sig[..., 1, 1], sig[..., 1, 2], sig[..., 2, 2]
+        few = n_res < MIN_RESIDUAL_LAGS
+        vx = np.where(few, (rr_ - 2.0 * p_x * sr_ + p_x * p_x * ss_) / s2, vx)
+        vy = np.where(few, (tt_ - 2.0 * p_y * st_ + p_y * p_y * ss_) / s2, vy)
+        cxy = np.where(few, (rt_ - p_y * sr_ - p_x * st_ + p_x * p_y * ss_) / s2, cxy)
+    sx, sy = np.sqrt(np.maximum(vx, 0.0)), np.sqrt(np.maximum(vy, 0.0))
+    rows = {name: a.tolist() for name, a in (("lag", peak_lags), ("s", s_c), ("r", r_c), ("t", t_c), ("px", p_x),
+                                              ("py", p_y), ("psr", psr), ("snr", snr), ("sx", sx), ("sy", sy),
+                                              ("cxy", cxy), ("s0", at_peak[:, 0]), ("r0", at_peak[:, 1]),
+                                              ("t0", at_peak[:, 2]))}
+    for j, i in enumerate(rest.tolist()):
+        if not fast[j]:
+            one(i)
+            continue
+        sat = np.zeros(3, dtype=bool) if sats[i] is None else np.asarray(sats[i], dtype=bool).reshape(-1)
+        if sat.shape != (3,):
+            raise ConfigError("saturated", f"expected 3 flags [v_sum, v_LR, v_BT], got {sat.shape}")
+        sat_reasons = (_saturation_reasons(results[i], sat, sigma_w[j], var_scale[j], clips[i])
+                       if reject_saturated and sat.any() else [""] * K)
+        g = {name: v[j] for name, v in rows.items()}
+        peaks = []
+        for k in range(K):
+            if sat_reasons[k]:
+                peaks.append(BeaconPeakData(ids[k], g["lag"][k], g["s0"][k], g["r0"][k], g["t0"][k], 0.0, 0.0,
+                                            g["psr"][k], g["snr"][k], bool(sat.any()), False, sat_reasons[k],
+                                            math.inf, math.inf, 0.0))
+            else:
+                peaks.append(BeaconPeakData(ids[k], g["lag"][k], g["s"][k], g["r"][k], g["t"][k], g["px"][k],
+                                            g["py"][k], g["psr"][k], g["snr"][k], bool(sat.any()), True, "",
+                                            g["sx"][k], g["sy"][k], g["cxy"][k]))
+        out[i] = peaks
     return out
