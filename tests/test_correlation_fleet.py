@@ -215,3 +215,12 @@ def test_stage_bench_reports_both_stages():
     assert r["stage_bench_frames"] == 6 and r["correlation_method"] == "direct" and r["lags_searched"] == 71
     assert r["correlation_ms"] > 0 and r["image_points_ms"] > 0
     assert set(r["correlation_parts_ms"]) == {"decode", "correlate", "detect", "encode"}
+
+
+def test_direct_bank_pins_blas_to_one_thread():
+    """A multi-threaded GEMM may sum differently with the thread count: a direct bank pins the loaded BLAS
+    to one thread, so lps simulate --jobs 1 (in-process) and its one-thread workers give the same numbers."""
+    import lps.correlation.bank as bank_mod
+
+    bank_mod._blas_pinned = False
+    assert bank_mod.pin_blas_one_thread() is True and bank_mod._blas_pinned

@@ -59,6 +59,42 @@ METHODS = ("auto", "direct", "fft")
 # Measured ratio (cost of one MAC of the direct path) / (cost of one N·log2 N unit of a transform):
 # 0.33 ns / 0.59 ns on the development machine; the rule only needs the order of magnitude.
 _FFT_TO_DIRECT_COST = 1.8
+_BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                 "openblas_set_num_threads64_", "openblas_set_num_threads", "MKL_Set_Num_Threads")
+_blas_pinned = False
+
+
+def pin_blas_one_thread() -> bool:
+    """Set every loaded OpenBLAS/MKL to one thread, once per process (ctypes; the environment variables only
+    act before numpy loads its BLAS). The direct path's GEMM is then summed the same way in every process:
+    a multi-threaded GEMM may split a product differently with the thread count, so a frame's correlations
+    would depend on the host's threads (``lps simulate --jobs 1`` in-process against its workers, which run
+    with one thread; a replay against the live services, which the launcher starts with one). Process-wide:
+    a program that needs threaded BLAS for its own work sets it back after building a bank."""
+    global _blas_pinned
+    if _blas_pinned:
+        return True
+    import ctypes
+
+    try:
+        with open("/proc/self/maps") as fh:
+            libs = sorted({ln.split()[-1] for ln in fh if "blas" in ln.lower() or "mkl" in ln.lower()})
+    except OSError:
+        libs = []
+    for path in libs:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _BLAS_SETTERS:
+            setter = getattr(lib, name, None)
+            if setter is not None:
+                setter(1)
+                _blas_pinned = True
+                break
+    return _blas_pinned
+
+
 _KEEP_BAND_BYTES = 256 << 10   # a subset bank keeps its chip band up to this size (a 4-beacon bank's is 144 kB)
 
 
@@ -337,6 +373,8 @@ class CorrelationBank:
         self.template_sos = template_sos
         self._crosstalk = None
         self._work = threading.local()      # per-thread scratch arrays of the direct path (``_buffer``)
+        if self.method == "direct":
+            pin_blas_one_thread()           # the same sums in every process (pin_blas_one_thread)
         if self.method == "fft":
             self._build_fft()
 
