@@ -85,6 +85,10 @@ def test_two_pose_groups_on_a_secured_bus(tmp_path):
     text = (ROOT / "deploy" / "realtime-20hz.toml").read_text().replace(
         'name = "realtime-20hz"\n',
         'name = "groups"\npose_groups = [["aoa", "ml-level", "track-level"], ["ml", "ippe", "track"]]\n', 1)
+    # 10 Hz: the test is about the groups' routing and identities; g1 holds track (~45 ms a frame), which a
+    # loaded CI machine need not keep up with at 20 Hz
+    assert "\nperiod_s = 0.05\n" in text
+    text = text.replace("\nperiod_s = 0.05\n", "\nperiod_s = 0.1\n", 1)
     text = text.replace('zenoh_config = "zenoh/peer.json5"', f'zenoh_config = "{ROOT / "deploy" / "zenoh" / "peer.json5"}"')
     cfg = tmp_path / "groups.toml"
     cfg.write_text(text)
@@ -102,8 +106,8 @@ def test_two_pose_groups_on_a_secured_bus(tmp_path):
     g = {"aoa": "pose/g0", "ml-level": "pose/g0", "track-level": "pose/g0", "ml": "pose/g1", "ippe": "pose/g1",
          "track": "pose/g1"}
     assert {m: s for m, s in sources.items()} == {m: {s} for m, s in g.items()}
-    # both groups solve the frames (6 s at 20 Hz, less start-up); a loaded machine may drop a few late
+    # both groups solve the frames (6 s at 10 Hz, less start-up); a loaded machine may drop a few late
     # (counted as late_dropped: this test is about the groups' routing and identities, not their speed)
     n = max(len(f) for f in frames.values())
-    assert n >= 40
+    assert n >= 25
     assert all(len(f) >= 0.9 * n for f in frames.values()), {m: len(f) for m, f in frames.items()}
