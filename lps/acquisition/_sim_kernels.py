@@ -18,21 +18,9 @@
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
-
-def njit(*args, **kw):
-    """``numba.njit`` with the on-disk cache where a cache directory can be written, else without (as
-    :func:`lps.pose._kernels.njit`)."""
-    def wrap(fn):
-        try:
-            return numba.njit(**kw)(fn)
-        except RuntimeError:
-            return numba.njit(**dict(kw, cache=False))(fn)
-
-    return wrap(args[0]) if args and callable(args[0]) else wrap
-
+from lps._numba import njit
 
 _BLOCK = 64     # samples per transposed block: 64 x rows x 4 B stays in L1 for up to ~100 rows
 

@@ -64,16 +64,9 @@ _BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_th
 _blas_pinned = False
 
 
-def pin_blas_one_thread() -> bool:
-    """Set every loaded OpenBLAS/MKL to one thread, once per process (ctypes; the environment variables only
-    act before numpy loads its BLAS). The direct path's GEMM is then summed the same way in every process:
-    a multi-threaded GEMM may split a product differently with the thread count, so a frame's correlations
-    would depend on the host's threads (``lps simulate --jobs 1`` in-process against its workers, which run
-    with one thread; a replay against the live services, which the launcher starts with one). Process-wide:
-    a program that needs threaded BLAS for its own work sets it back after building a bank."""
-    global _blas_pinned
-    if _blas_pinned:
-        return True
+def blas_thread_setters() -> list:
+    """``(set_num_threads, get_num_threads or None)`` of every OpenBLAS/MKL loaded in this process (ctypes,
+    found through ``/proc/self/maps``; empty elsewhere)."""
     import ctypes
 
     try:
@@ -81,6 +74,7 @@ def pin_blas_one_thread() -> bool:
             libs = sorted({ln.split()[-1] for ln in fh if "blas" in ln.lower() or "mkl" in ln.lower()})
     except OSError:
         libs = []
+    found = []
     for path in libs:
         try:
             lib = ctypes.CDLL(path)
@@ -89,9 +83,23 @@ def pin_blas_one_thread() -> bool:
         for name in _BLAS_SETTERS:
             setter = getattr(lib, name, None)
             if setter is not None:
-                setter(1)
-                _blas_pinned = True
+                found.append((setter, getattr(lib, name.replace("set_num", "get_num"), None)))
                 break
+    return found
+
+
+def pin_blas_one_thread() -> bool:
+    """Set every loaded OpenBLAS/MKL to one thread, once per process (the environment variables only act
+    before numpy loads its BLAS). The direct path's GEMM is then summed the same way in every process: a
+    multi-threaded GEMM may split a product differently with the thread count, so a frame's correlations
+    would depend on the host's threads (``lps simulate --jobs 1`` in-process against its workers, which run
+    with one thread; a replay against the live services, which the launcher starts with one). Process-wide:
+    a program that needs threaded BLAS for its own work sets it back after building a bank."""
+    global _blas_pinned
+    if not _blas_pinned:
+        for setter, _getter in blas_thread_setters():
+            setter(1)
+            _blas_pinned = True
     return _blas_pinned
 
 

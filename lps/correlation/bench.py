@@ -49,35 +49,16 @@ from lps.errors import ConfigError, LpsError
 __all__ = ["main", "run"]
 
 
-_BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
-                 "openblas_set_num_threads64_", "openblas_set_num_threads", "MKL_Set_Num_Threads")
-
-
 @contextlib.contextmanager
 def _blas_one_thread():
     """Set every loaded OpenBLAS/MKL to one thread (ctypes), restoring the count afterwards."""
-    import ctypes
+    from lps.correlation.bank import blas_thread_setters
 
     restore = []
-    try:
-        with open("/proc/self/maps") as fh:
-            libs = sorted({line.split()[-1] for line in fh if "blas" in line.lower() or "mkl" in line.lower()})
-    except OSError:
-        libs = []
-    for path in libs:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for name in _BLAS_SETTERS:
-            setter = getattr(lib, name, None)
-            if setter is None:
-                continue
-            getter = getattr(lib, name.replace("set_num", "get_num"), None)
-            before = int(getter()) if getter is not None else None
-            setter(1)
-            restore.append((setter, before))
-            break
+    for setter, getter in blas_thread_setters():
+        before = int(getter()) if getter is not None else None
+        setter(1)
+        restore.append((setter, before))
     try:
         yield bool(restore)
     finally:

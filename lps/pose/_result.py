@@ -204,20 +204,11 @@ def choose(cands: list[PoseCandidate], prior=None, ambiguous_if_tied: bool = Tru
         cmap = {id(c): float(k) for c, k in zip(cands, costs)}
         cands = [c for c in cands if np.isfinite(cmap[id(c)])]
     cands = [c for c in cands if np.isfinite(c.residual_rms_mm)]
-    given = {id(c): i for i, c in enumerate(cands)}
     cands.sort(key=(lambda c: cmap[id(c)]) if costs is not None else (lambda c: c.residual_rms_mm))
-    groups: list[list[PoseCandidate]] = []      # one per distinct minimum, the lowest cost first
+    uniq: list[PoseCandidate] = []
     for c in cands:
-        for g in groups:
-            if same_pose(c, g[0], 1e-6 * max(1.0, np.linalg.norm(g[0].position_m)), 1e-6):
-                g.append(c)
-                break
-        else:
-            groups.append([c])
-    # One minimum reached from several starts: the caller's first start stands for it (closed forms before
-    # the prior), not whichever ended 1e-15 lower: a fix must not depend on the previous frame's bits (replay
-    # and any worker count give the same numbers).
-    uniq = [min(g, key=lambda c: given[id(c)]) for g in groups]
+        if not any(same_pose(c, u, 1e-6 * max(1.0, np.linalg.norm(u.position_m)), 1e-6) for u in uniq):
+            uniq.append(c)
     if not uniq:
         return None, [], "no_fix", "no candidate pose with every beacon in front of the receiver"
     best = uniq[0]

@@ -134,7 +134,7 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     from lps.errors import LpsError
     from lps.pose import (FIT_FAIL_RATIO, FIT_FAIL_SIGMAS, PoseResult, _degenerate_frames, _valid_noise,
                           pose_dof)
-    from lps.pose._result import candidate, choose, prior_pose, rotation_distance_rad
+    from lps.pose._result import candidate, choose, prior_pose, rotation_distance_rad, same_pose
     from lps.pose.aoa import solve_aoa_batch
     from lps.pose.crb import image_jacobians, invert_free_batch
     from lps.pose.fast import _lm_refine, basis_for, batch_cost
@@ -251,6 +251,11 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
         used = masks[f]
         bu, pu = b[used], P[f, used]
         cands = [candidate(bu, pu, ts[i], Rs[i], h, "ml") for i in ml_rows]
+        if len(cands) == 2 and same_pose(cands[0], cands[1], 1e-6 * max(1.0, np.linalg.norm(cands[0].position_m)),
+                                          1e-6):
+            # the prior's start reached AoA's minimum: AoA's stands for it (whichever ended 1e-15 lower would
+            # make the fix depend on the previous frame's bits: replay and any worker count must agree)
+            cands, ml_rows = cands[:1], ml_rows[:1]
         cands = [c for c in cands if np.isfinite(c.residual_rms_mm)]
         if not cands:
             continue
