@@ -3,6 +3,7 @@ real zenoh session, the fleet deployment file, and the pose shell's quaternion."
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
@@ -54,6 +55,19 @@ def test_fleet_file_has_20_receivers_at_the_emission_rate():
     assert [s for s in d.services if s[0] in ("pose", "acquisition")] == [("pose", "main"), ("acquisition", "main")]
 
 
+@contextlib.contextmanager
+def _bus():
+    """A loopback router and two peers (a publisher's and the service's), closed afterwards."""
+    ep = loopback_endpoint(free_tcp_port())
+    router = open_router(listen=[ep])
+    s_pub, s_svc = open_peer(connect=[ep]), open_peer(connect=[ep])
+    try:
+        yield s_pub, s_svc
+    finally:
+        for s in (s_pub, s_svc, router):
+            s.close()
+
+
 class _Probe(Service):
     name = "probe"
 
@@ -68,10 +82,7 @@ def test_latest_frame_semantics_on_a_real_session(tmp_path):
     """10 frames of one receiver and 2 of another wait while the loop is busy: only the newest
     realtime_depth of each are handled, the others are counted late_dropped (not 'missed'); a
     configuration message is never dropped."""
-    ep = loopback_endpoint(free_tcp_port())
-    router = open_router(listen=[ep])
-    s_pub, s_svc = open_peer(connect=[ep]), open_peer(connect=[ep])
-    try:
+    with _bus() as (s_pub, s_svc):
         d = _dep(tmp_path, "realtime_depth = 2")
         svc = _Probe(d, "main", session=s_svc)
         svc.setup()
@@ -99,19 +110,13 @@ def test_latest_frame_semantics_on_a_real_session(tmp_path):
         assert [seq for k, seq in svc.got if k == keys.peaks("b")] == [0, 1]
         assert svc.late_dropped == 8 and svc.errors.get("missed", 0) == 0
         svc._report_late()
-    finally:
-        for s in (s_pub, s_svc, router):
-            s.close()
 
 
 def test_skipped_frames_do_not_fill_the_queue(tmp_path):
     """Far more frames than queue_size arrive while the loop is busy: the ones already skipped by the
     latest-frame rule are forgotten, so nothing live is lost to queue overflow (the configuration message
     that came first included), and exactly the newest realtime_depth frames are handled."""
-    ep = loopback_endpoint(free_tcp_port())
-    router = open_router(listen=[ep])
-    s_pub, s_svc = open_peer(connect=[ep]), open_peer(connect=[ep])
-    try:
+    with _bus() as (s_pub, s_svc):
         svc = _Probe(_dep(tmp_path, "realtime_depth = 2"), "main", session=s_svc)
         svc.queue_size = 16
         svc.setup()
@@ -132,9 +137,6 @@ def test_skipped_frames_do_not_fill_the_queue(tmp_path):
         assert ("cfg", 1) in svc.got
         assert [seq for k, seq in svc.got if k == keys.peaks("a")] == [98, 99]
         assert svc.late_dropped == 98 and svc.errors.get("queue_overflow", 0) == 0
-    finally:
-        for s in (s_pub, s_svc, router):
-            s.close()
 
 
 def test_gather_window_takes_a_whole_tick_in_one_wake_up(tmp_path):
@@ -143,10 +145,7 @@ def test_gather_window_takes_a_whole_tick_in_one_wake_up(tmp_path):
     are in, long before the window ends; without a second receiver's frame it gives up at the window."""
     import threading
 
-    ep = loopback_endpoint(free_tcp_port())
-    router = open_router(listen=[ep])
-    s_pub, s_svc = open_peer(connect=[ep]), open_peer(connect=[ep])
-    try:
+    with _bus() as (s_pub, s_svc):
         svc = _Probe(_dep(tmp_path, "gather_ms = 100"), "main", session=s_svc)
         svc.setup()
         pubs = {rx: TypedPublisher(s_pub, keys.peaks(rx), pb.CorrelationPeaks, "test") for rx in ("a", "b")}
@@ -177,9 +176,6 @@ def test_gather_window_takes_a_whole_tick_in_one_wake_up(tmp_path):
         with pytest.raises(ConfigError) as e:
             _Probe(_dep(tmp_path, "gather_ms = 500"), "main", session=s_svc)
         assert "gather_ms" in str(e.value)
-    finally:
-        for s in (s_pub, s_svc, router):
-            s.close()
 
 
 def test_pose_quaternion_matches_scipy():
