@@ -99,7 +99,12 @@ class AcquisitionService(Service):
                                   f"got {sorted(periods)}")
             self.sim = self.sims[0][1]
             self.raw_pub = self.sims[0][2]
-            self.tick_period_s = self.sim.frame_period_s
+            self.frame_period_s = self.sim.frame_period_s
+            # The loop calls tick() again as soon as a frame is out: frame k+1 is simulated while frame k+1 is
+            # being "acquired" and held until its window ends (below). A tick every frame period instead would
+            # keep for good any lag the first frames took (start-up, a CPU hiccup): the loop lets a periodic
+            # tick catch up by one period at most, so the simulator never got back onto the sync grid.
+            self.tick_period_s = min(0.005, self.frame_period_s / 10)
             self.gauges["receivers"] = float(len(self.sims))
             from lps.acquisition.sim_source import warm_up      # compile/load the simulator's kernels before frame 0
 
@@ -127,7 +132,7 @@ class AcquisitionService(Service):
         if self.source_kind == "sim":
             for _rx, _sim, raw_pub, *_ in self.sims[1:]:
                 raw_pub.wait_for_subscribers(take(t, "start_wait_s", float, 10.0, where="acquisition"))
-            t0 = sync_start_ns(time.time_ns(), self.tick_period_s)
+            t0 = sync_start_ns(time.time_ns(), self.frame_period_s)
             for _rx, sim, *_ in self.sims:  # frame k is acquired at start + k * period (one sync for the cell)
                 sim.start_time_ns = t0
             self.gauges["sync_start_s"] = t0 * 1e-9
