@@ -75,6 +75,7 @@ from scipy.stats import chi2
 
 from lps.conventions import euler_from_rotation, project, rotation_from_euler, wrap_angle
 from lps.errors import LpsError
+from lps.pose import _track_kernels as _tk
 from lps.pose._result import PoseResult, no_fix, reprojection_rms_mm
 from lps.pose.crb import information_matrices
 from lps.pose.ml import _right_jacobian
@@ -257,6 +258,10 @@ class PoseTracker:
     ('ok', [0.54, 0.8, 0.0])
     """
 
+    #: "numba": the compiled kernels of :mod:`lps.pose._track_kernels` (the default); "numpy": the reference
+    #: implementation they are tested against (tests/test_track_kernels.py), the same numbers to rounding.
+    backend = "numba"
+
     def __init__(self, h_ap_mm: float, accel_std_m_s2: float = 0.5, ang_accel_std_rad_s2: float = 0.5,
                  init_velocity_std_m_s: float = 0.5, init_rate_std_rad_s: float = 0.5,
                  max_rejected_updates: int = 3, level: bool = False, max_coast_s: float = 1.0,
@@ -429,12 +434,14 @@ class PoseTracker:
         Bs = [Q[np.ix_(_POSE, _POSE)] for Q in Qs] + [Bp]
         A = Cf
         keep = np.diag(Cf) + sum(np.diag(B) for B in Bs) > 0   # a level tracker's fixed tilt rows are all zero
-        A, d = A[np.ix_(keep, keep)], d[keep]
+        A, d = np.ascontiguousarray(A[np.ix_(keep, keep)]), np.ascontiguousarray(d[keep])
         Bs = np.array([B[np.ix_(keep, keep)] for B in Bs])
         m = len(Bs)
 
         def nll(log_lams: np.ndarray) -> np.ndarray:
             """-2 log-likelihood (less a constant) at each row of log-scales (k, m), vectorised."""
+            if self.backend == "numba":
+                return _tk.nll_grid(A, Bs, d, np.ascontiguousarray(log_lams, dtype=float))
             lam = np.exp(log_lams)
             S = A[None] + np.einsum("km,mij->kij", lam, Bs)
             sign, logdet = np.linalg.slogdet(S)
@@ -443,10 +450,10 @@ class PoseTracker:
             out = logdet + q
             return np.where((sign > 0) & np.isfinite(out), out, np.inf)
 
-        # The maximum over a deterministic coarse-to-fine grid of the log-scales (steps 1 then 1/8, i.e.
-        # the scales to 6 %): cheap (two vectorised passes of a few hundred 6x6 determinants) and a smooth,
-        # path-free function of the frame — a quasi-Newton search cost ~140 ms per update and its path
-        # moved with the fix's last bits.
+        # The maximum over a deterministic coarse-to-fine grid of the log-scales (steps 1 then 1/4, i.e. the
+        # scales to 13 %; 16^3 + 9^3 points): a smooth, path-free function of the frame — a quasi-Newton search
+        # cost ~140 ms per update and its path moved with the fix's last bits. The compiled backend factorises
+        # the product grid per (lambda_r, mu) pair (lps.pose._track_kernels.nll_axes): the same values.
         hi = np.log(MAX_PROCESS_SCALE)
         n0 = nll(np.zeros((1, m)))[0]
         if not np.isfinite(n0):
@@ -455,6 +462,16 @@ class PoseTracker:
         for step, half in ((1.0, hi), (0.25, 1.0)):
             axes = [np.unique(np.clip(np.arange(c - half, c + half + step / 2, step), 0.0, hi)) for c in
                     ((0.0,) * m if step == 1.0 else best)]
+            if self.backend == "numba" and m == 3:
+                vals = _tk.nll_axes(A, Bs[0], Bs[1], Bs[2], d, *axes).reshape(-1)
+                if step == 1.0:
+                    vals = np.append(vals, nll(np.full((1, m), hi)))
+                k = int(np.argmin(vals))
+                if np.isfinite(vals[k]) and vals[k] <= n0:
+                    shape = tuple(len(a) for a in axes)
+                    best = (np.full(m, hi) if k == int(np.prod(shape)) else
+                            np.array([a[i] for a, i in zip(axes, np.unravel_index(k, shape))]))
+                continue
             grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, m)
             if step == 1.0:
                 grid = np.vstack([grid, [[hi] * m]])
@@ -500,9 +517,24 @@ class PoseTracker:
 
         best = None
         sols = []
+        if self.backend == "numba":
+            P_c = np.ascontiguousarray(P, dtype=float)
+            Pi_c, bi_c = np.ascontiguousarray(Pi), np.ascontiguousarray(bi, dtype=float)
+            z_c, R_ref = np.ascontiguousarray(z, dtype=float), np.ascontiguousarray(self.R_ref)
         for ts, Rs in starts:
             x = self._state_delta(ts, Rs)
             x[[3, 4, 5, 9, 10, 11]] = x_pred[[3, 4, 5, 9, 10, 11]]
+            if self.backend == "numba":
+                status, x, c, H, K = _tk.iekf_solve(bi_c, z_c, Wz, Rz, P_c, Pi_c, x_pred, x, R_ref,
+                                                    self.h_ap_mm, IEKF_MAX_ITER)
+                if status == 1:
+                    continue
+                if status == 2:
+                    return False
+                sols.append((c, x[0:3].copy()))
+                if best is None or c < best[0]:
+                    best = (c, x, H, K)
+                continue
             c = map_cost(x)
             if not np.isfinite(c):
                 continue
@@ -619,6 +651,14 @@ class PoseTracker:
         Kr = np.linalg.solve(Pl[:3, :3], Pl[:3, 6:9]).T        # (3, 3) rotation on position
         u = np.zeros((npt, kv + 3))
         u[:, kv:] = x_map[6:9] + dt @ Kr.T
+        if self.backend == "numba":
+            u, c = _tk.profile_lm(np.ascontiguousarray(T0, dtype=float), np.ascontiguousarray(Vs, dtype=float),
+                                  np.ascontiguousarray(b), np.ascontiguousarray(z), np.ascontiguousarray(Lw),
+                                  np.ascontiguousarray(Lp), np.ascontiguousarray(LJd),
+                                  np.ascontiguousarray(tp), np.ascontiguousarray(thp),
+                                  np.ascontiguousarray(self.R_ref), self.h_ap_mm, u, PROFILE_MAX_ITER,
+                                  PROFILE_COST_TOL)
+            return self._profile_close(b, z, Wm, x_map, tp, thp, Ppi, plan, T0, Vs, kv, u, c, others)
         c, A, g = cost_jac(u)
         mu = np.full(npt, 1e-3)
         for _ in range(PROFILE_MAX_ITER):
@@ -635,6 +675,12 @@ class PoseTracker:
             c, A, g = cost_jac(u)
             if np.max(gain) < PROFILE_COST_TOL:
                 break
+        return self._profile_close(b, z, Wm, x_map, tp, thp, Ppi, plan, T0, Vs, kv, u, c, others)
+
+    def _profile_close(self, b, z, Wm, x_map, tp, thp, Ppi, plan, T0, Vs, kv, u, c, others):
+        """The covariance of the traced profile (:meth:`_posterior_extent`'s end): its zero, its boundary."""
+        from lps.pose.uncertainty import _profile_finish
+
         d0 = np.concatenate([x_map[0:3] - tp, x_map[6:9] - thp])
         r0 = z - project(b, x_map[0:3], self.R_ref @ _exp(x_map[6:9]), self.h_ap_mm)
         c0 = float(np.einsum("bi,bij,bj->", r0, Wm, r0) + d0 @ Ppi @ d0)   # the profile's zero
@@ -747,6 +793,15 @@ class PoseTracker:
                 zs = project(b[idx], ts, Rs, self.h_ap_mm)
                 G = image_jacobian_rotvec(b[idx], ts, Rs, self.h_ap_mm)
                 dx = self._state_delta(ts, Rs)
+                if self.backend == "numba":
+                    nis = _tk.gate_nis(np.ascontiguousarray(b[idx]), np.ascontiguousarray(p[idx]),
+                                       np.ascontiguousarray(Rm, dtype=float), np.asarray(ts, float),
+                                       np.ascontiguousarray(Rs, dtype=float), self.h_ap_mm,
+                                       np.ascontiguousarray(ekf.P[np.ix_(_POSE, _POSE)]),
+                                       (ekf.x.ravel() - dx)[_POSE])
+                    if best_nis is None or np.sum(np.minimum(nis, 1e6)) < np.sum(np.minimum(best_nis, 1e6)):
+                        best_nis = nis
+                    continue
                 nis = np.full(len(idx), np.inf)
                 for k in range(len(idx)):
                     if not np.all(np.isfinite(zs[k])):
