@@ -27,7 +27,7 @@ import numpy as np
 
 from lps._numba import njit
 
-__all__ = ["iekf_solve", "nll_axes", "nll_grid", "gate_nis", "profile_lm", "warm_up"]
+__all__ = ["iekf_solve", "nll_axes", "nll_grid", "gate_nis", "profile_lm", "psd_inverse", "warm_up", "widen_valley_k"]
 
 
 @njit(cache=True, error_model="numpy")
@@ -639,6 +639,110 @@ def profile_lm(T0, Vs, b, z, Lw, Lp, LJd, tp, thp, R_ref, h, u0, max_iter, cost_
     return u, c
 
 
+# -- covariance algebra (lps.pose.tracking) ---------------------------------------------------------------
+
+@njit(cache=True, error_model="numpy")
+def psd_inverse(P):
+    """The pseudo-inverse of a covariance whose zero rows and columns are exact (a level tracker's held tilt):
+    the inverse of its positive definite block on the other rows, zeros elsewhere; (P^+, ok). ``ok`` is False
+    when that block is not positive definite (the caller then takes numpy's ``pinv``). Equal to
+    ``np.linalg.pinv(P, hermitian=True)`` to rounding for a block of condition below 1e15 (pinv's cut-off)."""
+    n = P.shape[0]
+    idx = np.empty(n, np.int64)
+    k = 0
+    for i in range(n):
+        if P[i, i] != 0.0:
+            idx[k] = i
+            k += 1
+    S = np.empty((k, k))
+    for i in range(k):
+        for j in range(k):
+            S[i, j] = 0.5 * (P[idx[i], idx[j]] + P[idx[j], idx[i]])
+    L = np.empty((k, k))
+    out = np.zeros((n, n))
+    if not _cholesky(S, L):
+        return out, False
+    e = np.zeros(k)
+    col = np.empty(k)
+    for j in range(k):
+        e[:] = 0.0
+        e[j] = 1.0
+        _chol_solve_vec(L, e, col)
+        for i in range(k):
+            out[idx[i], idx[j]] = col[i]
+    for i in range(n):              # exactly symmetric, as pinv(hermitian=True) is to rounding
+        for j in range(i):
+            v = 0.5 * (out[i, j] + out[j, i])
+            out[i, j] = v
+            out[j, i] = v
+    return out, True
+
+
+@njit(cache=True, error_model="numpy")
+def widen_valley_k(P, C_new, pos, rot):
+    """:func:`lps.pose.tracking.widen_valley` (the same algebra); (P', ok), ok False when the position block
+    of P or C_new is not positive definite (numpy's Cholesky raises there)."""
+    n = P.shape[0]
+    k = pos.shape[0]
+    kr = rot.shape[0]
+    A = np.empty((k, k))
+    Bn = np.empty((k, k))
+    for i in range(k):
+        for j in range(k):
+            A[i, j] = 0.5 * (P[pos[i], pos[j]] + P[pos[j], pos[i]])
+            Bn[i, j] = 0.5 * (C_new[i, j] + C_new[j, i])
+    La = np.empty((k, k))
+    Lb = np.empty((k, k))
+    out = np.empty((n, n))
+    if not (_cholesky(A, La) and _cholesky(Bn, Lb)):
+        return out, False
+    # M = Lb La^-1: solve M La = Lb row by row (La lower triangular)
+    M = np.zeros((k, k))
+    for r in range(k):
+        for j in range(k - 1, -1, -1):
+            s = Lb[r, j]
+            for c in range(j + 1, k):
+                s -= M[r, c] * La[c, j]
+            M[r, j] = s / La[j, j]
+    # K = (A^-1 P[pos, rot]).T  (kr, k)
+    Kt = np.empty((k, kr))
+    col = np.empty(k)
+    tmp = np.empty(k)
+    for j in range(kr):
+        for i in range(k):
+            col[i] = P[pos[i], rot[j]]
+        _chol_solve_vec(La, col, tmp)
+        for i in range(k):
+            Kt[i, j] = tmp[i]
+    T = np.zeros((n, n))
+    for i in range(n):
+        T[i, i] = 1.0
+    for i in range(k):
+        for j in range(k):
+            T[pos[i], pos[j]] = M[i, j]
+    for i in range(kr):                 # T[rot, pos] = K (M - I)
+        for j in range(k):
+            s = 0.0
+            for c in range(k):
+                s += Kt[c, i] * (M[c, j] - (1.0 if c == j else 0.0))
+            T[rot[i], pos[j]] = s
+    TP = np.zeros((n, n))
+    for i in range(n):
+        for c in range(n):
+            t = T[i, c]
+            if t != 0.0:
+                for j in range(n):
+                    TP[i, j] += t * P[c, j]
+    for i in range(n):                  # T P T.T, symmetric: the lower triangle mirrored
+        for j in range(i + 1):
+            s = 0.0
+            for c in range(n):
+                s += TP[i, c] * T[j, c]
+            out[i, j] = s
+            out[j, i] = s
+    return out, True
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) the tracker's kernels with the argument types the tracker uses."""
     b = np.array([[0.3, 0.3, 3.0], [-0.3, 0.3, 3.0], [-0.3, -0.3, 3.0], [0.3, -0.3, 3.0]])
@@ -653,6 +757,9 @@ def warm_up() -> None:
     nll_axes(np.eye(6), np.diag([1.0, 1, 1, 0, 0, 0]), np.diag([0.0, 0, 0, 1, 1, 1]), np.eye(6), np.ones(6), ax, ax, ax)
     Rm = np.broadcast_to(np.eye(2) * 1e-6, (n, 2, 2)).copy()
     gate_nis(b, np.zeros((n, 2)), Rm, np.zeros(3), np.eye(3), 2.6, np.eye(6) * 1e-2, np.zeros(6))
+    psd_inverse(np.diag([1.0, 1.0, 0.0]))
+    for n in (12, 6):
+        widen_valley_k(np.eye(n), np.eye(3), np.arange(3), np.arange(n - 3, n))
     Vs = np.array([[0.0], [0.0], [1.0]])
     profile_lm(np.zeros((2, 3)), Vs, b, np.zeros((n, 2)), np.broadcast_to(np.eye(2) * 1e3, (n, 2, 2)).copy(),
                np.eye(6), np.zeros((6, 4)), np.zeros(3), np.zeros(3), np.eye(3), 2.6, np.zeros((2, 4)), 2, 1e-4)

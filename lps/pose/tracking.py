@@ -85,10 +85,15 @@ __all__ = ["GATE_CHI2_2DOF_99", "PoseTracker", "image_jacobian_rotvec", "widen_v
 GATE_CHI2_2DOF_99 = float(chi2.ppf(0.99, 2))  # 9.21
 _POSE = [0, 1, 2, 6, 7, 8]  # state indices of (x, y, z, dtheta)
 _TILT = [6, 7, 9, 10]       # body-x, body-y parts of dtheta and of the rate (held at zero by a level tracker)
+_POSE_IX = np.ix_(_POSE, _POSE)
+_TILT_IX = np.ix_(_TILT, _TILT)
+_POS3, _ROT3 = np.arange(3), np.array([6, 7, 8])
 _EPS = 1e-7                 # finite-difference step (rad) of the Euler <-> dtheta conversions
 MAX_PROCESS_SCALE = 1e6     # upper bound of the estimated process-noise scale (numerical guard only)
 PROFILE_MAX_ITER = 15      # Levenberg-Marquardt iterations of the posterior's profile (lps.pose.uncertainty: 10)
 PROFILE_COST_TOL = 1e-4    # stop when no point's MAP cost fell by more (chi-square units; the 95 % level is 7.8)
+_HI = float(np.log(MAX_PROCESS_SCALE))
+_COARSE_AXIS = np.unique(np.clip(np.arange(-_HI, _HI + 0.5, 1.0), 0.0, _HI))   # the scale grid's first pass
 IEKF_MAX_ITER = 100         # Gauss-Newton iterations of the iterated update (a cap; it stops when converged)
 
 
@@ -211,6 +216,29 @@ def widen_valley(P, C_tt_new, pos=(0, 1, 2), rot=(6, 7, 8)) -> np.ndarray:
     return 0.5 * (out + out.T)
 
 
+def _euler_rates(R) -> np.ndarray | None:
+    """d(alpha, beta, gamma) / d(dtheta) at R in closed form: the inverse of :func:`_dtheta_rates`' matrix,
+    ``[[1, sa sb/cb, ca sb/cb], [0, ca, -sa], [0, sa/cb, ca/cb]]`` (from ``R``: ``cb = hypot(r21, r22)``,
+    ``(sa, ca) = (r21, r22) / cb``, ``sb = -r20``); None within 1e-3 rad of beta = ±90° (gimbal lock, where
+    the central differences of :func:`_euler_of_dtheta` are used)."""
+    (_, _, _), (_, _, _), (r20, r21, r22) = np.asarray(R, dtype=float).tolist()
+    cb = math.hypot(r21, r22)
+    if not cb > 1e-3:
+        return None
+    sb = -r20
+    return np.array([[1.0, r21 * sb / cb**2, r22 * sb / cb**2], [0.0, r22 / cb, -r21 / cb],
+                     [0.0, r21 / cb**2, r22 / cb**2]])
+
+
+def _dtheta_rates(angles) -> np.ndarray:
+    """d(dtheta) / d(alpha, beta, gamma) in closed form: the body angular rate of ``R = Rz(gamma) Ry(beta)
+    Rx(alpha)`` is ``omega = [[1, 0, -sb], [0, ca, sa cb], [0, -sa, ca cb]] (alpha', beta', gamma')``
+    (the derivative :func:`_dtheta_of_euler` takes by central differences)."""
+    a, b, _ = (float(v) for v in np.asarray(angles, dtype=float).reshape(3))
+    sa, ca, sb, cb = math.sin(a), math.cos(a), math.sin(b), math.cos(b)
+    return np.array([[1.0, 0.0, -sb], [0.0, ca, sa * cb], [0.0, -sa, ca * cb]])
+
+
 def _euler_of_dtheta(R) -> np.ndarray:
     """d(alpha, beta, gamma) / d(dtheta) at R (3, 3), by central differences (singular only at beta = ±90°)."""
     J = np.zeros((3, 3))
@@ -304,16 +332,16 @@ class PoseTracker:
 
     # -- model --------------------------------------------------------------------------------
     def _F_Q(self, dt: float):
+        """Constant-velocity transition and white-acceleration process noise over ``dt``."""
         F = np.eye(12)
         Q = np.zeros((12, 12))
-        q = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
-        for k in range(3):
-            for base, var in ((0, self.accel_var), (6, self.ang_accel_var)):
-                i, j = base + k, base + 3 + k
-                F[i, j] = dt
-                Q[np.ix_([i, j], [i, j])] = q * var
+        q11, q12, q22 = dt**4 / 4, dt**3 / 2, dt**2
+        for base, var in ((0, self.accel_var), (6, self.ang_accel_var)):
+            i = np.arange(base, base + 3)
+            F[i, i + 3] = dt
+            Q[i, i], Q[i, i + 3], Q[i + 3, i], Q[i + 3, i + 3] = q11 * var, q12 * var, q12 * var, q22 * var
         if self.level:                 # alpha, beta and their rates stay exactly zero
-            Q[np.ix_(_TILT, _TILT)] = 0.0
+            Q[_TILT_IX] = 0.0
         return F, Q
 
     def _pose(self, x):
@@ -333,8 +361,9 @@ class PoseTracker:
     def _pose_covariance(self, R) -> np.ndarray:
         """(6, 6) covariance of (position, alpha, beta, gamma) from the state's (t, dtheta) block."""
         T = np.eye(6)
-        T[3:, 3:] = _euler_of_dtheta(R)
-        C = T @ self.ekf.P[np.ix_(_POSE, _POSE)] @ T.T
+        J = _euler_rates(R) if self.backend == "numba" else None
+        T[3:, 3:] = _euler_of_dtheta(R) if J is None else J
+        C = T @ self.ekf.P[_POSE_IX] @ T.T
         if self.level:
             C[3:5, :] = 0.0
             C[:, 3:5] = 0.0
@@ -356,7 +385,7 @@ class PoseTracker:
         P = np.diag([0.1**2] * 3 + [self.init_velocity_var] * 3 + [0.1**2] * 3 + [self.init_rate_var] * 3)
         if fix.covariance is not None:
             C = self._fix_covariance(np.asarray(beacons_m, float), sigma_mm, fix)
-            P[np.ix_(_POSE, _POSE)] = 0.5 * (C + C.T) + np.diag([1e-12] * 6)
+            P[_POSE_IX] = 0.5 * (C + C.T) + np.diag([1e-12] * 6)
         if self.level:
             P[_TILT, :] = 0.0
             P[:, _TILT] = 0.0
@@ -387,7 +416,8 @@ class PoseTracker:
         A level fix has no valley: its covariance is only converted.
         """
         T = np.eye(6)
-        T[3:, 3:] = _dtheta_of_euler(fix.rotation_rad)
+        T[3:, 3:] = (_dtheta_rates(fix.rotation_rad) if self.backend == "numba" else
+                     _dtheta_of_euler(fix.rotation_rad))
         Cf = T @ np.asarray(fix.covariance, float) @ T.T
         if self.level or fix.used is None:
             return Cf
@@ -399,9 +429,29 @@ class PoseTracker:
             W = information_matrices(s, int(used.sum()))
             G = image_jacobian_rotvec(b[used], fix.position_m, fix.R, self.h_ap_mm)
             L = np.linalg.inv(np.einsum("nai,nab,nbj->ij", G, W, G))
-            return widen_valley(L, Cf[:3, :3], pos=(0, 1, 2), rot=(3, 4, 5))
+            return self._widen(L, Cf[:3, :3], _POS3, _POS3 + 3)
         except (np.linalg.LinAlgError, LpsError):
             return Cf
+
+    def _widen(self, P, C_tt_new, pos, rot) -> np.ndarray:
+        """:func:`widen_valley` (compiled with the numba backend; LinAlgError where its Cholesky fails)."""
+        if self.backend != "numba":
+            return widen_valley(P, C_tt_new, pos=pos, rot=rot)
+        out, ok = _tk.widen_valley_k(np.ascontiguousarray(P, dtype=float),
+                                     np.ascontiguousarray(C_tt_new, dtype=float), pos, rot)
+        if not ok:
+            raise np.linalg.LinAlgError("widen_valley: a position block is not positive definite")
+        return out
+
+    def _pinv(self, P) -> np.ndarray:
+        """``pinv(P)`` of a covariance (hermitian); the numba backend inverts its positive definite block
+        (:func:`lps.pose._track_kernels.psd_inverse`: a level tracker's held rows are exact zeros), falling
+        back to ``pinv`` when that block is not positive definite."""
+        if self.backend == "numba":
+            Pi, ok = _tk.psd_inverse(np.ascontiguousarray(P, dtype=float))
+            if ok:
+                return Pi
+        return np.linalg.pinv(0.5 * (P + P.T), hermitian=True)
 
     def _state_delta(self, t, R) -> np.ndarray:
         """The 12-state vector whose pose is ``(t, R)`` (dtheta relative to R_ref), other states as now."""
@@ -430,8 +480,8 @@ class PoseTracker:
             Cf = self._fix_covariance(b, sigma_mm, fix)
         except Exception:   # noqa: BLE001 - a gimbal-locked fix: no scale estimate from it
             return 1.0, 1.0, 1.0
-        Bp = P0[np.ix_(_POSE, _POSE)]
-        Bs = [Q[np.ix_(_POSE, _POSE)] for Q in Qs] + [Bp]
+        Bp = P0[_POSE_IX]
+        Bs = [Q[_POSE_IX] for Q in Qs] + [Bp]
         A = Cf
         keep = np.diag(Cf) + sum(np.diag(B) for B in Bs) > 0   # a level tracker's fixed tilt rows are all zero
         A, d = np.ascontiguousarray(A[np.ix_(keep, keep)]), np.ascontiguousarray(d[keep])
@@ -460,8 +510,8 @@ class PoseTracker:
             return (1.0,) * m
         best = np.zeros(m)
         for step, half in ((1.0, hi), (0.25, 1.0)):
-            axes = [np.unique(np.clip(np.arange(c - half, c + half + step / 2, step), 0.0, hi)) for c in
-                    ((0.0,) * m if step == 1.0 else best)]
+            axes = ([_COARSE_AXIS] * m if step == 1.0 else
+                    [np.unique(np.clip(np.arange(c - half, c + half + step / 2, step), 0.0, hi)) for c in best])
             if self.backend == "numba" and m == 3:
                 vals = _tk.nll_axes(A, Bs[0], Bs[1], Bs[2], d, *axes).reshape(-1)
                 if step == 1.0:
@@ -493,7 +543,7 @@ class PoseTracker:
         for m in range(n):
             Rz[2 * m:2 * m + 2, 2 * m:2 * m + 2] = Rm[m]
         try:
-            Pi = np.linalg.pinv(0.5 * (P + P.T), hermitian=True)
+            Pi = self._pinv(P)
             Wz = np.linalg.inv(Rz)
         except np.linalg.LinAlgError:
             return False
@@ -571,7 +621,7 @@ class PoseTracker:
             try:
                 C_tt = self._posterior_extent(bi, zi, np.linalg.inv(Rm), x, x_pred, P, others)
                 if C_tt is not None:
-                    ekf.P = widen_valley(ekf.P, C_tt)
+                    ekf.P = self._widen(ekf.P, C_tt, _POS3, _ROT3)
             except (np.linalg.LinAlgError, ValueError):
                 pass
         self._fold()
@@ -594,8 +644,8 @@ class PoseTracker:
         """
         from lps.pose.uncertainty import _profile_finish, _profile_plan
 
-        Pp = P[np.ix_(_POSE, _POSE)]
-        Ppi = np.linalg.pinv(0.5 * (Pp + Pp.T), hermitian=True)
+        Pp = P[_POSE_IX]
+        Ppi = self._pinv(Pp)
         tp, thp = x_pred[0:3], x_pred[6:9]
         plan = _profile_plan(x_map[0:3], self.ekf.P[:3, :3])
         T0, Vs = plan["T"], plan["Vs"]            # (n, 3) ray points, (3, 1) the optimised position direction
@@ -790,18 +840,18 @@ class PoseTracker:
             starts = [(t_pred, R_pred)] + ([(fix.position_m, fix.R)] if fix is not None else [])
             best_nis = None
             for ts, Rs in starts:
-                zs = project(b[idx], ts, Rs, self.h_ap_mm)
-                G = image_jacobian_rotvec(b[idx], ts, Rs, self.h_ap_mm)
                 dx = self._state_delta(ts, Rs)
                 if self.backend == "numba":
                     nis = _tk.gate_nis(np.ascontiguousarray(b[idx]), np.ascontiguousarray(p[idx]),
                                        np.ascontiguousarray(Rm, dtype=float), np.asarray(ts, float),
                                        np.ascontiguousarray(Rs, dtype=float), self.h_ap_mm,
-                                       np.ascontiguousarray(ekf.P[np.ix_(_POSE, _POSE)]),
+                                       np.ascontiguousarray(ekf.P[_POSE_IX]),
                                        (ekf.x.ravel() - dx)[_POSE])
                     if best_nis is None or np.sum(np.minimum(nis, 1e6)) < np.sum(np.minimum(best_nis, 1e6)):
                         best_nis = nis
                     continue
+                zs = project(b[idx], ts, Rs, self.h_ap_mm)
+                G = image_jacobian_rotvec(b[idx], ts, Rs, self.h_ap_mm)
                 nis = np.full(len(idx), np.inf)
                 for k in range(len(idx)):
                     if not np.all(np.isfinite(zs[k])):
