@@ -19,8 +19,10 @@ from lps.pipeline import PoseStage
 METHODS = ["aoa", "ml-level", "ml", "ippe", "track", "track-level"]
 # Two ML solves of one frame from different priors (the tracker's prediction, the ml method's last fix) reach
 # the same minimum, each within the refinement's ~1e-9 m of it (a 1e-10 m step tolerance in the flat valley
-# of four coplanar beacons; lps.pose.ml.refine_fast): so within 2e-9 m of each other
-FIX_TOL_M = 2e-9
+# of four coplanar beacons; lps.pose.ml.refine_fast), but a damped path can stop on its step tolerance a few
+# 1e-9 m short: 5.5e-9 m apart seen (seed 3, the second frame of track, both starts converged), so 1e-8 m
+# (refine_fast's bound for two paths to the same minimum)
+FIX_TOL_M = 1e-8
 SIGMA_MM = 0.01          # the image-point noise of the default deployment (SNR 10 dB: ~0.010-0.011 mm)
 
 

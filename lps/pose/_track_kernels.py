@@ -374,6 +374,7 @@ def nll_axes(A, B0, B1, B2, d, ax0, ax1, ax2):
     M = np.empty((ns, ns))
     T = np.empty((ns, ns))
     L22 = np.empty((ns, ns))
+    D = np.empty(ns)
     y1 = np.empty(nr)
     e = np.empty(ns)
     y2 = np.empty(ns)
@@ -392,7 +393,7 @@ def nll_axes(A, B0, B1, B2, d, ax0, ax1, ax2):
             for i in range(nr):
                 for j in range(nr):
                     L11[i, j] = C[i, j]
-            if not _cholesky(L11.copy(), L11):
+            if not _cholesky(L11, L11):          # (in place: each entry is read before it is written)
                 for i0 in range(n0):
                     out[i0, i1, i2] = np.inf
                 continue
@@ -422,21 +423,37 @@ def nll_axes(A, B0, B1, B2, d, ax0, ax1, ax2):
                     M[r, c] = v
                     M[c, r] = v
             for i0 in range(n0):
+                # the Schur complement's L D L.T (no square roots; one logarithm of the pivots' product)
                 l0 = lam0[i0]
                 for r in range(ns):
-                    for c in range(ns):
+                    for c in range(r + 1):
                         T[r, c] = M[r, c] + l0 * B0p[nr + r, nr + c]
-                if not _cholesky(T, L22):
+                pd = True
+                det = 1.0
+                q = 0.0
+                for j in range(ns):
+                    dj = T[j, j]
+                    for kk in range(j):
+                        dj -= L22[j, kk] * L22[j, kk] * D[kk]
+                    if not dj > 0.0:
+                        pd = False
+                        break
+                    D[j] = dj
+                    det *= dj
+                    for i in range(j + 1, ns):
+                        s = T[i, j]
+                        for kk in range(j):
+                            s -= L22[i, kk] * L22[j, kk] * D[kk]
+                        L22[i, j] = s / dj
+                    s = e[j]
+                    for kk in range(j):
+                        s -= L22[j, kk] * y2[kk]
+                    y2[j] = s
+                    q += s * s / dj
+                if not pd:
                     out[i0, i1, i2] = np.inf
                     continue
-                v = base
-                for r in range(ns):
-                    v += 2.0 * math.log(L22[r, r])
-                    s = e[r]
-                    for kk in range(r):
-                        s -= L22[r, kk] * y2[kk]
-                    y2[r] = s / L22[r, r]
-                    v += y2[r] * y2[r]
+                v = base + math.log(det) + q
                 out[i0, i1, i2] = v if math.isfinite(v) else np.inf
     return out
 
@@ -546,13 +563,11 @@ def _profile_point(T0, Vs, b, z, Lw, Lp, LJd, tp, thp, R_ref, h, u, want, E, R, 
                     j1 = G13 * Jr[0, c] + G14 * Jr[1, c] + G15 * Jr[2, c]
                 JE[2 * i, a] = -(Lw[i, 0, 0] * j0 + Lw[i, 0, 1] * j1)
                 JE[2 * i + 1, a] = -(Lw[i, 1, 0] * j0 + Lw[i, 1, 1] * j1)
-    dd = np.empty(6)
-    dd[0], dd[1], dd[2] = t0 - tp[0], t1 - tp[1], t2 - tp[2]
-    dd[3], dd[4], dd[5] = w0 - thp[0], w1 - thp[1], w2 - thp[2]
+    dd0, dd1, dd2 = t0 - tp[0], t1 - tp[1], t2 - tp[2]
+    dd3, dd4, dd5 = w0 - thp[0], w1 - thp[1], w2 - thp[2]
     for i in range(6):
-        s = 0.0
-        for j in range(6):
-            s += Lp[i, j] * dd[j]
+        s = (Lp[i, 0] * dd0 + Lp[i, 1] * dd1 + Lp[i, 2] * dd2 + Lp[i, 3] * dd3 + Lp[i, 4] * dd4
+             + Lp[i, 5] * dd5)
         Ev[2 * N + i] = s
         if want:
             for a in range(npar):

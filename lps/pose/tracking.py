@@ -97,6 +97,11 @@ _COARSE_AXIS = np.unique(np.clip(np.arange(-_HI, _HI + 0.5, 1.0), 0.0, _HI))   #
 IEKF_MAX_ITER = 100         # Gauss-Newton iterations of the iterated update (a cap; it stops when converged)
 
 
+def _sorted_unique(a: np.ndarray) -> np.ndarray:
+    """``np.unique`` of an array that is already sorted (a clipped ``arange``), without the sort."""
+    return a[np.concatenate([[True], a[1:] != a[:-1]])]
+
+
 def _exp(w) -> np.ndarray:
     """Rodrigues' formula for one rotation vector (scalar maths: a scipy Rotation per call cost ~45 us,
     called ~40 times per update)."""
@@ -511,7 +516,7 @@ class PoseTracker:
         best = np.zeros(m)
         for step, half in ((1.0, hi), (0.25, 1.0)):
             axes = ([_COARSE_AXIS] * m if step == 1.0 else
-                    [np.unique(np.clip(np.arange(c - half, c + half + step / 2, step), 0.0, hi)) for c in best])
+                    [_sorted_unique(np.clip(np.arange(c - half, c + half + step / 2, step), 0.0, hi)) for c in best])
             if self.backend == "numba" and m == 3:
                 vals = _tk.nll_axes(A, Bs[0], Bs[1], Bs[2], d, *axes).reshape(-1)
                 if step == 1.0:
