@@ -58,6 +58,12 @@ gap: the filter re-initialises from the latest one (``restarts``). :meth:`reset`
 predicts — its covariance grows with the process noise — and ``max_coast_s`` (default 1 s) after the last
 accepted measurement it answers ``no_fix`` and drops the state: the next measurement initialises it again.
 
+Cost (issue 15). The hot loops -- the iterated update, the scale grid, the gate, the profile of the posterior
+and the covariance algebra -- run as compiled kernels (:mod:`lps.pose._track_kernels`, ``backend = "numba"``);
+``PoseTracker.backend = "numpy"`` keeps the reference they are tested against (tests/test_track_kernels.py):
+the same gate decisions and scales, positions within 1e-6 m (both stop converged, ~1e-6 standard deviations
+apart). Replayed on a 20 Hz default recording: 6-DoF ~18 -> ~3 ms, level ~7 -> ~1.5 ms of CPU per update.
+
 ``level=True`` is the thesis' robot case (a receiver kept level, alpha = beta = 0): the body-x and body-y
 parts of ``dtheta`` and of the rate hold zero variance and no process noise (``R_ref = Rz(gamma)``, so
 body z is world z), and the filter tracks (x, y, z, gamma) only — the
