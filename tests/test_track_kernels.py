@@ -112,3 +112,41 @@ def test_tracker_is_deterministic():
 
 def test_warm_up_runs():
     tk.warm_up()
+
+
+def test_widen_valley_kernel_is_widen_valley():
+    from lps.pose.tracking import widen_valley
+
+    rng = np.random.default_rng(5)
+    for n, rot in ((12, np.array([6, 7, 8])), (6, np.array([3, 4, 5]))):
+        P = _spd(rng, n, 1e-2)
+        C = _spd(rng, 3, 3e-2)
+        got, ok = tk.widen_valley_k(P, C, np.arange(3), rot)
+        assert ok
+        np.testing.assert_allclose(got, widen_valley(P, C, pos=(0, 1, 2), rot=tuple(rot)), rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(got[:3, :3], C, rtol=1e-9)          # the position block is the new one
+        assert not tk.widen_valley_k(P, -C, np.arange(3), rot)[1]      # not a covariance: refused
+
+
+def test_psd_inverse_is_pinv_of_a_covariance_with_held_rows():
+    rng = np.random.default_rng(6)
+    P = _spd(rng, 12, 1e-2)
+    P[[6, 7, 9, 10], :] = 0.0                                          # a level tracker's held tilt
+    P[:, [6, 7, 9, 10]] = 0.0
+    got, ok = tk.psd_inverse(P)
+    assert ok
+    np.testing.assert_allclose(got, np.linalg.pinv(P, hermitian=True), rtol=1e-9, atol=1e-9)
+    assert not tk.psd_inverse(-np.eye(3))[1]
+
+
+def test_closed_form_euler_rates_are_the_central_differences():
+    from lps.pose.tracking import _dtheta_of_euler, _dtheta_rates, _euler_of_dtheta, _euler_rates
+
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        ang = np.array([rng.uniform(-np.pi, np.pi), rng.uniform(-1.4, 1.4), rng.uniform(-np.pi, np.pi)])
+        R = rotation_from_euler(*ang)
+        np.testing.assert_allclose(_dtheta_rates(ang), _dtheta_of_euler(ang), atol=1e-7)
+        np.testing.assert_allclose(_euler_rates(R), _euler_of_dtheta(R), atol=1e-6)
+        np.testing.assert_allclose(_euler_rates(R) @ _dtheta_rates(ang), np.eye(3), atol=1e-12)
+    assert _euler_rates(rotation_from_euler(0.2, np.pi / 2 - 1e-5, 0.3)) is None   # gimbal lock: differences
