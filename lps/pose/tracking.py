@@ -61,8 +61,9 @@ accepted measurement it answers ``no_fix`` and drops the state: the next measure
 Cost (issue 15). The hot loops -- the iterated update, the scale grid, the gate, the profile of the posterior
 and the covariance algebra -- run as compiled kernels (:mod:`lps.pose._track_kernels`, ``backend = "numba"``);
 ``PoseTracker.backend = "numpy"`` keeps the reference they are tested against (tests/test_track_kernels.py):
-the same gate decisions and scales, positions within 1e-6 m (both stop converged, ~1e-6 standard deviations
-apart). Replayed on a 20 Hz default recording: 6-DoF ~18 -> ~3 ms, level ~7 -> ~1.5 ms of CPU per update.
+the same gate decisions and scales, positions within 1e-6 m over 30 updates and 3.3e-6 m over the 402 frames
+of a 20 s realtime-20hz recording (both stop converged, ~1e-6 standard deviations apart). Replayed on such a
+recording (thread CPU per update, same machine and load): 6-DoF 14.6 -> 2.0 ms, level 5.8 -> 1.0 ms.
 
 ``level=True`` is the thesis' robot case (a receiver kept level, alpha = beta = 0): the body-x and body-y
 parts of ``dtheta`` and of the rate hold zero variance and no process noise (``R_ref = Rz(gamma)``, so
