@@ -58,6 +58,13 @@ gap: the filter re-initialises from the latest one (``restarts``). :meth:`reset`
 predicts — its covariance grows with the process noise — and ``max_coast_s`` (default 1 s) after the last
 accepted measurement it answers ``no_fix`` and drops the state: the next measurement initialises it again.
 
+Cost (issue 15). The hot loops -- the iterated update, the scale grid, the gate, the profile of the posterior
+and the covariance algebra -- run as compiled kernels (:mod:`lps.pose._track_kernels`, ``backend = "numba"``);
+``PoseTracker.backend = "numpy"`` keeps the reference they are tested against (tests/test_track_kernels.py):
+the same gate decisions and scales, positions within 1e-6 m over 30 updates and 3.3e-6 m over the 402 frames
+of a 20 s realtime-20hz recording (both stop converged, ~1e-6 standard deviations apart). Replayed on such a
+recording (thread CPU per update, same machine and load): 6-DoF 14.6 -> 2.0 ms, level 5.8 -> 1.0 ms.
+
 ``level=True`` is the thesis' robot case (a receiver kept level, alpha = beta = 0): the body-x and body-y
 parts of ``dtheta`` and of the rate hold zero variance and no process noise (``R_ref = Rz(gamma)``, so
 body z is world z), and the filter tracks (x, y, z, gamma) only — the
@@ -75,6 +82,7 @@ from scipy.stats import chi2
 
 from lps.conventions import euler_from_rotation, project, rotation_from_euler, wrap_angle
 from lps.errors import LpsError
+from lps.pose import _track_kernels as _tk
 from lps.pose._result import PoseResult, no_fix, reprojection_rms_mm
 from lps.pose.crb import information_matrices
 from lps.pose.ml import _right_jacobian
@@ -84,11 +92,21 @@ __all__ = ["GATE_CHI2_2DOF_99", "PoseTracker", "image_jacobian_rotvec", "widen_v
 GATE_CHI2_2DOF_99 = float(chi2.ppf(0.99, 2))  # 9.21
 _POSE = [0, 1, 2, 6, 7, 8]  # state indices of (x, y, z, dtheta)
 _TILT = [6, 7, 9, 10]       # body-x, body-y parts of dtheta and of the rate (held at zero by a level tracker)
+_POSE_IX = np.ix_(_POSE, _POSE)
+_TILT_IX = np.ix_(_TILT, _TILT)
+_POS3, _ROT3 = np.arange(3), np.array([6, 7, 8])
 _EPS = 1e-7                 # finite-difference step (rad) of the Euler <-> dtheta conversions
 MAX_PROCESS_SCALE = 1e6     # upper bound of the estimated process-noise scale (numerical guard only)
 PROFILE_MAX_ITER = 15      # Levenberg-Marquardt iterations of the posterior's profile (lps.pose.uncertainty: 10)
 PROFILE_COST_TOL = 1e-4    # stop when no point's MAP cost fell by more (chi-square units; the 95 % level is 7.8)
+_HI = float(np.log(MAX_PROCESS_SCALE))
+_COARSE_AXIS = np.unique(np.clip(np.arange(-_HI, _HI + 0.5, 1.0), 0.0, _HI))   # the scale grid's first pass
 IEKF_MAX_ITER = 100         # Gauss-Newton iterations of the iterated update (a cap; it stops when converged)
+
+
+def _sorted_unique(a: np.ndarray) -> np.ndarray:
+    """``np.unique`` of an array that is already sorted (a clipped ``arange``), without the sort."""
+    return a[np.concatenate([[True], a[1:] != a[:-1]])]
 
 
 def _exp(w) -> np.ndarray:
@@ -210,6 +228,29 @@ def widen_valley(P, C_tt_new, pos=(0, 1, 2), rot=(6, 7, 8)) -> np.ndarray:
     return 0.5 * (out + out.T)
 
 
+def _euler_rates(R) -> np.ndarray | None:
+    """d(alpha, beta, gamma) / d(dtheta) at R in closed form: the inverse of :func:`_dtheta_rates`' matrix,
+    ``[[1, sa sb/cb, ca sb/cb], [0, ca, -sa], [0, sa/cb, ca/cb]]`` (from ``R``: ``cb = hypot(r21, r22)``,
+    ``(sa, ca) = (r21, r22) / cb``, ``sb = -r20``); None within 1e-3 rad of beta = ±90° (gimbal lock, where
+    the central differences of :func:`_euler_of_dtheta` are used)."""
+    (_, _, _), (_, _, _), (r20, r21, r22) = np.asarray(R, dtype=float).tolist()
+    cb = math.hypot(r21, r22)
+    if not cb > 1e-3:
+        return None
+    sb = -r20
+    return np.array([[1.0, r21 * sb / cb**2, r22 * sb / cb**2], [0.0, r22 / cb, -r21 / cb],
+                     [0.0, r21 / cb**2, r22 / cb**2]])
+
+
+def _dtheta_rates(angles) -> np.ndarray:
+    """d(dtheta) / d(alpha, beta, gamma) in closed form: the body angular rate of ``R = Rz(gamma) Ry(beta)
+    Rx(alpha)`` is ``omega = [[1, 0, -sb], [0, ca, sa cb], [0, -sa, ca cb]] (alpha', beta', gamma')``
+    (the derivative :func:`_dtheta_of_euler` takes by central differences)."""
+    a, b, _ = (float(v) for v in np.asarray(angles, dtype=float).reshape(3))
+    sa, ca, sb, cb = math.sin(a), math.cos(a), math.sin(b), math.cos(b)
+    return np.array([[1.0, 0.0, -sb], [0.0, ca, sa * cb], [0.0, -sa, ca * cb]])
+
+
 def _euler_of_dtheta(R) -> np.ndarray:
     """d(alpha, beta, gamma) / d(dtheta) at R (3, 3), by central differences (singular only at beta = ±90°)."""
     J = np.zeros((3, 3))
@@ -257,6 +298,10 @@ class PoseTracker:
     ('ok', [0.54, 0.8, 0.0])
     """
 
+    #: "numba": the compiled kernels of :mod:`lps.pose._track_kernels` (the default); "numpy": the reference
+    #: implementation they are tested against (tests/test_track_kernels.py), the same numbers to rounding.
+    backend = "numba"
+
     def __init__(self, h_ap_mm: float, accel_std_m_s2: float = 0.5, ang_accel_std_rad_s2: float = 0.5,
                  init_velocity_std_m_s: float = 0.5, init_rate_std_rad_s: float = 0.5,
                  max_rejected_updates: int = 3, level: bool = False, max_coast_s: float = 1.0,
@@ -299,16 +344,16 @@ class PoseTracker:
 
     # -- model --------------------------------------------------------------------------------
     def _F_Q(self, dt: float):
+        """Constant-velocity transition and white-acceleration process noise over ``dt``."""
         F = np.eye(12)
         Q = np.zeros((12, 12))
-        q = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
-        for k in range(3):
-            for base, var in ((0, self.accel_var), (6, self.ang_accel_var)):
-                i, j = base + k, base + 3 + k
-                F[i, j] = dt
-                Q[np.ix_([i, j], [i, j])] = q * var
+        q11, q12, q22 = dt**4 / 4, dt**3 / 2, dt**2
+        for base, var in ((0, self.accel_var), (6, self.ang_accel_var)):
+            i = np.arange(base, base + 3)
+            F[i, i + 3] = dt
+            Q[i, i], Q[i, i + 3], Q[i + 3, i], Q[i + 3, i + 3] = q11 * var, q12 * var, q12 * var, q22 * var
         if self.level:                 # alpha, beta and their rates stay exactly zero
-            Q[np.ix_(_TILT, _TILT)] = 0.0
+            Q[_TILT_IX] = 0.0
         return F, Q
 
     def _pose(self, x):
@@ -328,8 +373,9 @@ class PoseTracker:
     def _pose_covariance(self, R) -> np.ndarray:
         """(6, 6) covariance of (position, alpha, beta, gamma) from the state's (t, dtheta) block."""
         T = np.eye(6)
-        T[3:, 3:] = _euler_of_dtheta(R)
-        C = T @ self.ekf.P[np.ix_(_POSE, _POSE)] @ T.T
+        J = _euler_rates(R) if self.backend == "numba" else None
+        T[3:, 3:] = _euler_of_dtheta(R) if J is None else J
+        C = T @ self.ekf.P[_POSE_IX] @ T.T
         if self.level:
             C[3:5, :] = 0.0
             C[:, 3:5] = 0.0
@@ -351,7 +397,7 @@ class PoseTracker:
         P = np.diag([0.1**2] * 3 + [self.init_velocity_var] * 3 + [0.1**2] * 3 + [self.init_rate_var] * 3)
         if fix.covariance is not None:
             C = self._fix_covariance(np.asarray(beacons_m, float), sigma_mm, fix)
-            P[np.ix_(_POSE, _POSE)] = 0.5 * (C + C.T) + np.diag([1e-12] * 6)
+            P[_POSE_IX] = 0.5 * (C + C.T) + np.diag([1e-12] * 6)
         if self.level:
             P[_TILT, :] = 0.0
             P[:, _TILT] = 0.0
@@ -382,7 +428,8 @@ class PoseTracker:
         A level fix has no valley: its covariance is only converted.
         """
         T = np.eye(6)
-        T[3:, 3:] = _dtheta_of_euler(fix.rotation_rad)
+        T[3:, 3:] = (_dtheta_rates(fix.rotation_rad) if self.backend == "numba" else
+                     _dtheta_of_euler(fix.rotation_rad))
         Cf = T @ np.asarray(fix.covariance, float) @ T.T
         if self.level or fix.used is None:
             return Cf
@@ -394,9 +441,29 @@ class PoseTracker:
             W = information_matrices(s, int(used.sum()))
             G = image_jacobian_rotvec(b[used], fix.position_m, fix.R, self.h_ap_mm)
             L = np.linalg.inv(np.einsum("nai,nab,nbj->ij", G, W, G))
-            return widen_valley(L, Cf[:3, :3], pos=(0, 1, 2), rot=(3, 4, 5))
+            return self._widen(L, Cf[:3, :3], _POS3, _POS3 + 3)
         except (np.linalg.LinAlgError, LpsError):
             return Cf
+
+    def _widen(self, P, C_tt_new, pos, rot) -> np.ndarray:
+        """:func:`widen_valley` (compiled with the numba backend; LinAlgError where its Cholesky fails)."""
+        if self.backend != "numba":
+            return widen_valley(P, C_tt_new, pos=pos, rot=rot)
+        out, ok = _tk.widen_valley_k(np.ascontiguousarray(P, dtype=float),
+                                     np.ascontiguousarray(C_tt_new, dtype=float), pos, rot)
+        if not ok:
+            raise np.linalg.LinAlgError("widen_valley: a position block is not positive definite")
+        return out
+
+    def _pinv(self, P) -> np.ndarray:
+        """``pinv(P)`` of a covariance (hermitian); the numba backend inverts its positive definite block
+        (:func:`lps.pose._track_kernels.psd_inverse`: a level tracker's held rows are exact zeros), falling
+        back to ``pinv`` when that block is not positive definite."""
+        if self.backend == "numba":
+            Pi, ok = _tk.psd_inverse(np.ascontiguousarray(P, dtype=float))
+            if ok:
+                return Pi
+        return np.linalg.pinv(0.5 * (P + P.T), hermitian=True)
 
     def _state_delta(self, t, R) -> np.ndarray:
         """The 12-state vector whose pose is ``(t, R)`` (dtheta relative to R_ref), other states as now."""
@@ -425,16 +492,18 @@ class PoseTracker:
             Cf = self._fix_covariance(b, sigma_mm, fix)
         except Exception:   # noqa: BLE001 - a gimbal-locked fix: no scale estimate from it
             return 1.0, 1.0, 1.0
-        Bp = P0[np.ix_(_POSE, _POSE)]
-        Bs = [Q[np.ix_(_POSE, _POSE)] for Q in Qs] + [Bp]
+        Bp = P0[_POSE_IX]
+        Bs = [Q[_POSE_IX] for Q in Qs] + [Bp]
         A = Cf
         keep = np.diag(Cf) + sum(np.diag(B) for B in Bs) > 0   # a level tracker's fixed tilt rows are all zero
-        A, d = A[np.ix_(keep, keep)], d[keep]
+        A, d = np.ascontiguousarray(A[np.ix_(keep, keep)]), np.ascontiguousarray(d[keep])
         Bs = np.array([B[np.ix_(keep, keep)] for B in Bs])
         m = len(Bs)
 
         def nll(log_lams: np.ndarray) -> np.ndarray:
             """-2 log-likelihood (less a constant) at each row of log-scales (k, m), vectorised."""
+            if self.backend == "numba":
+                return _tk.nll_grid(A, Bs, d, np.ascontiguousarray(log_lams, dtype=float))
             lam = np.exp(log_lams)
             S = A[None] + np.einsum("km,mij->kij", lam, Bs)
             sign, logdet = np.linalg.slogdet(S)
@@ -443,18 +512,28 @@ class PoseTracker:
             out = logdet + q
             return np.where((sign > 0) & np.isfinite(out), out, np.inf)
 
-        # The maximum over a deterministic coarse-to-fine grid of the log-scales (steps 1 then 1/8, i.e.
-        # the scales to 6 %): cheap (two vectorised passes of a few hundred 6x6 determinants) and a smooth,
-        # path-free function of the frame — a quasi-Newton search cost ~140 ms per update and its path
-        # moved with the fix's last bits.
+        # The maximum over a deterministic coarse-to-fine grid of the log-scales (steps 1 then 1/4, i.e. the
+        # scales to 13 %; 16^3 + 9^3 points): a smooth, path-free function of the frame — a quasi-Newton search
+        # cost ~140 ms per update and its path moved with the fix's last bits. The compiled backend factorises
+        # the product grid per (lambda_r, mu) pair (lps.pose._track_kernels.nll_axes): the same values.
         hi = np.log(MAX_PROCESS_SCALE)
         n0 = nll(np.zeros((1, m)))[0]
         if not np.isfinite(n0):
             return (1.0,) * m
         best = np.zeros(m)
         for step, half in ((1.0, hi), (0.25, 1.0)):
-            axes = [np.unique(np.clip(np.arange(c - half, c + half + step / 2, step), 0.0, hi)) for c in
-                    ((0.0,) * m if step == 1.0 else best)]
+            axes = ([_COARSE_AXIS] * m if step == 1.0 else
+                    [_sorted_unique(np.clip(np.arange(c - half, c + half + step / 2, step), 0.0, hi)) for c in best])
+            if self.backend == "numba" and m == 3:
+                vals = _tk.nll_axes(A, Bs[0], Bs[1], Bs[2], d, *axes).reshape(-1)
+                if step == 1.0:
+                    vals = np.append(vals, nll(np.full((1, m), hi)))
+                k = int(np.argmin(vals))
+                if np.isfinite(vals[k]) and vals[k] <= n0:
+                    shape = tuple(len(a) for a in axes)
+                    best = (np.full(m, hi) if k == int(np.prod(shape)) else
+                            np.array([a[i] for a, i in zip(axes, np.unravel_index(k, shape))]))
+                continue
             grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, m)
             if step == 1.0:
                 grid = np.vstack([grid, [[hi] * m]])
@@ -476,7 +555,7 @@ class PoseTracker:
         for m in range(n):
             Rz[2 * m:2 * m + 2, 2 * m:2 * m + 2] = Rm[m]
         try:
-            Pi = np.linalg.pinv(0.5 * (P + P.T), hermitian=True)
+            Pi = self._pinv(P)
             Wz = np.linalg.inv(Rz)
         except np.linalg.LinAlgError:
             return False
@@ -500,9 +579,24 @@ class PoseTracker:
 
         best = None
         sols = []
+        if self.backend == "numba":
+            P_c = np.ascontiguousarray(P, dtype=float)
+            Pi_c, bi_c = np.ascontiguousarray(Pi), np.ascontiguousarray(bi, dtype=float)
+            z_c, R_ref = np.ascontiguousarray(z, dtype=float), np.ascontiguousarray(self.R_ref)
         for ts, Rs in starts:
             x = self._state_delta(ts, Rs)
             x[[3, 4, 5, 9, 10, 11]] = x_pred[[3, 4, 5, 9, 10, 11]]
+            if self.backend == "numba":
+                status, x, c, H, K = _tk.iekf_solve(bi_c, z_c, Wz, Rz, P_c, Pi_c, x_pred, x, R_ref,
+                                                    self.h_ap_mm, IEKF_MAX_ITER)
+                if status == 1:
+                    continue
+                if status == 2:
+                    return False
+                sols.append((c, x[0:3].copy()))
+                if best is None or c < best[0]:
+                    best = (c, x, H, K)
+                continue
             c = map_cost(x)
             if not np.isfinite(c):
                 continue
@@ -539,7 +633,7 @@ class PoseTracker:
             try:
                 C_tt = self._posterior_extent(bi, zi, np.linalg.inv(Rm), x, x_pred, P, others)
                 if C_tt is not None:
-                    ekf.P = widen_valley(ekf.P, C_tt)
+                    ekf.P = self._widen(ekf.P, C_tt, _POS3, _ROT3)
             except (np.linalg.LinAlgError, ValueError):
                 pass
         self._fold()
@@ -562,8 +656,8 @@ class PoseTracker:
         """
         from lps.pose.uncertainty import _profile_finish, _profile_plan
 
-        Pp = P[np.ix_(_POSE, _POSE)]
-        Ppi = np.linalg.pinv(0.5 * (Pp + Pp.T), hermitian=True)
+        Pp = P[_POSE_IX]
+        Ppi = self._pinv(Pp)
         tp, thp = x_pred[0:3], x_pred[6:9]
         plan = _profile_plan(x_map[0:3], self.ekf.P[:3, :3])
         T0, Vs = plan["T"], plan["Vs"]            # (n, 3) ray points, (3, 1) the optimised position direction
@@ -619,6 +713,14 @@ class PoseTracker:
         Kr = np.linalg.solve(Pl[:3, :3], Pl[:3, 6:9]).T        # (3, 3) rotation on position
         u = np.zeros((npt, kv + 3))
         u[:, kv:] = x_map[6:9] + dt @ Kr.T
+        if self.backend == "numba":
+            u, c = _tk.profile_lm(np.ascontiguousarray(T0, dtype=float), np.ascontiguousarray(Vs, dtype=float),
+                                  np.ascontiguousarray(b), np.ascontiguousarray(z), np.ascontiguousarray(Lw),
+                                  np.ascontiguousarray(Lp), np.ascontiguousarray(LJd),
+                                  np.ascontiguousarray(tp), np.ascontiguousarray(thp),
+                                  np.ascontiguousarray(self.R_ref), self.h_ap_mm, u, PROFILE_MAX_ITER,
+                                  PROFILE_COST_TOL)
+            return self._profile_close(b, z, Wm, x_map, tp, thp, Ppi, plan, T0, Vs, kv, u, c, others)
         c, A, g = cost_jac(u)
         mu = np.full(npt, 1e-3)
         for _ in range(PROFILE_MAX_ITER):
@@ -635,6 +737,12 @@ class PoseTracker:
             c, A, g = cost_jac(u)
             if np.max(gain) < PROFILE_COST_TOL:
                 break
+        return self._profile_close(b, z, Wm, x_map, tp, thp, Ppi, plan, T0, Vs, kv, u, c, others)
+
+    def _profile_close(self, b, z, Wm, x_map, tp, thp, Ppi, plan, T0, Vs, kv, u, c, others):
+        """The covariance of the traced profile (:meth:`_posterior_extent`'s end): its zero, its boundary."""
+        from lps.pose.uncertainty import _profile_finish
+
         d0 = np.concatenate([x_map[0:3] - tp, x_map[6:9] - thp])
         r0 = z - project(b, x_map[0:3], self.R_ref @ _exp(x_map[6:9]), self.h_ap_mm)
         c0 = float(np.einsum("bi,bij,bj->", r0, Wm, r0) + d0 @ Ppi @ d0)   # the profile's zero
@@ -744,9 +852,18 @@ class PoseTracker:
             starts = [(t_pred, R_pred)] + ([(fix.position_m, fix.R)] if fix is not None else [])
             best_nis = None
             for ts, Rs in starts:
+                dx = self._state_delta(ts, Rs)
+                if self.backend == "numba":
+                    nis = _tk.gate_nis(np.ascontiguousarray(b[idx]), np.ascontiguousarray(p[idx]),
+                                       np.ascontiguousarray(Rm, dtype=float), np.asarray(ts, float),
+                                       np.ascontiguousarray(Rs, dtype=float), self.h_ap_mm,
+                                       np.ascontiguousarray(ekf.P[_POSE_IX]),
+                                       (ekf.x.ravel() - dx)[_POSE])
+                    if best_nis is None or np.sum(np.minimum(nis, 1e6)) < np.sum(np.minimum(best_nis, 1e6)):
+                        best_nis = nis
+                    continue
                 zs = project(b[idx], ts, Rs, self.h_ap_mm)
                 G = image_jacobian_rotvec(b[idx], ts, Rs, self.h_ap_mm)
-                dx = self._state_delta(ts, Rs)
                 nis = np.full(len(idx), np.inf)
                 for k in range(len(idx)):
                     if not np.all(np.isfinite(zs[k])):
