@@ -591,7 +591,8 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
 
 
 def warm_up(background: bool = False, on_done=None) -> float | None:
-    """Compile (or load from the cache) the pose kernels (:mod:`lps.pose._kernels`) now; returns seconds taken.
+    """Compile (or load from the cache) the pose kernels (:mod:`lps.pose._kernels`, and the trackers'
+    :mod:`lps.pose._track_kernels`) now; returns seconds taken.
 
     numba compiles a kernel at its first call (~15 s for all of them on this machine, idle), caching the
     machine code in ``__pycache__`` (or ``NUMBA_CACHE_DIR``) so that later processes only load it (~0.25 s).
@@ -631,4 +632,7 @@ def warm_up(background: bool = False, on_done=None) -> float | None:
     v, i0, j0, c12, d12, c, _ = _kernels.rpnp_polynomial(b[0], np.array([[0.1, 0.1], [-0.1, 0.1], [-0.1, -0.1],
                                                                          [0.1, -0.12]]), 2.6)
     _kernels.rpnp_poses(_kernels.polish_roots(np.array([1.0]), c), v, i0, j0, c12, d12, b[0])
+    from lps.pose import _track_kernels      # the trackers' (track, track-level)
+
+    _track_kernels.warm_up()
     return time.perf_counter() - t0
