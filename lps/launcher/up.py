@@ -36,7 +36,6 @@ from lps.bus import keys
 from lps.bus.session import bus_security, free_tcp_port, loopback_endpoint, open_deployment_router
 from lps.bus.typed import TypedPublisher, decode_sample
 from lps.config import REPO_ROOT, load_deployment
-from lps.config_schema import require_valid
 from lps.errors import DecodeError, LpsError
 from lps.msg import pb
 
@@ -300,12 +299,41 @@ class Tally:
         return n / window_s
 
 
+def validate_in_child(dep) -> None:
+    """:func:`lps.config_schema.require_valid` of ``dep``, run in a short-lived child process.
+
+    Checking every table imports what the services use (the pose methods: OpenCV, scipy; ~100 MB of
+    RSS): the launcher, which also hosts the router and lives as long as the deployment, would keep it
+    for good (issue 15: the fleet's peak RSS). The child loads the same file and prints the mistakes as
+    JSON; ``DeploymentInvalid`` is raised here with them (exit 2, one line per mistake, nothing started).
+    A child that cannot run (no interpreter) falls back to checking in this process."""
+    from lps.config_schema import DeploymentInvalid, require_valid
+
+    code = ("import json, sys\n"
+            "from lps.config import load_deployment\n"
+            "from lps.config_schema import validate_deployment\n"
+            "p = sys.argv[1] or None\n"
+            "print(json.dumps(validate_deployment(load_deployment(p))))\n")
+    path = "" if getattr(dep, "path", None) is None else str(dep.path)
+    try:
+        r = subprocess.run([sys.executable, "-c", code, path], capture_output=True, text=True, timeout=600,
+                           env=dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1"))
+        lines = json.loads(r.stdout.strip().splitlines()[-1]) if r.returncode == 0 and r.stdout.strip() else None
+    except (OSError, subprocess.SubprocessError, ValueError, IndexError):
+        lines = None
+    if lines is None:          # the child failed (its own error, e.g. a file it cannot read): check here
+        require_valid(dep)
+        return
+    if lines:
+        raise DeploymentInvalid(dep.path, [str(x) for x in lines])
+
+
 class Launcher:
     def __init__(self, args: argparse.Namespace):
         self.args = args
         self.config_path = Path(args.config).resolve() if args.config else None
         self.dep = load_deployment(self.config_path)
-        require_valid(self.dep)   # every table checked before anything starts (exit 2, one line per mistake)
+        validate_in_child(self.dep)   # every table checked before anything starts (exit 2, one line per mistake)
         self.children: list[Child] = []
         self.tally = Tally()
         self.stop_requested = threading.Event()
