@@ -36,6 +36,7 @@ import sys
 import threading
 import time
 import traceback
+from pathlib import Path
 from collections import defaultdict, deque
 from collections.abc import Callable
 
@@ -658,9 +659,21 @@ def service_main(cls: type[Service], argv: list[str] | None = None) -> int:
     import faulthandler
 
     faulthandler.register(signal.SIGUSR1, all_threads=True)   # `kill -USR1 PID`: every thread's stack in the log
+    prof_dir = os.environ.get("LPS_PROFILE_DIR")   # a cProfile of the service loop's thread, written at exit
+    prof = None
+    if prof_dir:
+        import cProfile
+
+        prof = cProfile.Profile(time.thread_time)   # CPU of this thread (wall time would count the load)
+        prof.enable()
     try:
         return svc.run()
     except LpsError as exc:
         print(f"lps service {cls.name}: error: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if prof is not None:
+            prof.disable()
+            Path(prof_dir).mkdir(parents=True, exist_ok=True)
+            prof.dump_stats(str(Path(prof_dir) / f"{cls.name}-{svc.instance}.prof"))
 

@@ -31,11 +31,47 @@ PEER_CONFIG = DEPLOY_DIR / "zenoh" / "peer.json5"
 ROUTER_CONFIG = DEPLOY_DIR / "zenoh" / "router.json5"
 
 
+ZENOH_DEFAULT_SHM_POOL = 16 << 20     # zenoh 1.x: transport/shared_memory/transport_optimization/pool_size
+SHM_POOL_BYTES = 4 << 20              # ours, unless the zenoh config file sets its own (see _shm_pool)
+
+
+def _shm_pool(cfg: zenoh.Config, where: Path) -> zenoh.Config:
+    """The shared-memory pool of the session's transport optimisation, smaller than zenoh's default.
+
+    Zenoh puts every message above 3 kB (our raw frames, ~70 kB) into a shared-memory pool of the
+    publishing session, 16 MiB by default; every process that receives them maps that pool, and as the
+    pool cycles its pages count in each one's RSS: the router, correlation and recorder held ~65 MB of
+    /dev/shm each in the 20-receiver fleet (issue 15: ~240 MB of its 1.6 GB summed RSS). 4 MiB holds
+    ~60 raw frames, three sync ticks of 20 receivers; a message that finds the pool full goes over the
+    link as an ordinary copy (zenoh's fallback), so nothing is lost. A config file that sets its own
+    ``pool_size`` keeps it; ``LPS_ZENOH_SHM_POOL_MB`` overrides (0: no shared memory at all)."""
+    env = os.environ.get("LPS_ZENOH_SHM_POOL_MB")
+    try:
+        size = SHM_POOL_BYTES if env is None else int(float(env) * (1 << 20))
+    except ValueError:
+        raise ConfigError("LPS_ZENOH_SHM_POOL_MB", f"must be a number of MiB, got {env!r}") from None
+    try:
+        current = json.loads(cfg.get_json("transport/shared_memory/transport_optimization/pool_size"))
+    except Exception:          # a zenoh without shared memory: nothing to size
+        return cfg
+    if env is None and current != ZENOH_DEFAULT_SHM_POOL:
+        return cfg             # the file chose its own
+    try:
+        if size <= 0:
+            cfg.insert_json5("transport/shared_memory/enabled", "false")
+        else:
+            cfg.insert_json5("transport/shared_memory/transport_optimization/pool_size", str(size))
+    except Exception as exc:
+        raise ConfigError("bus.zenoh_config", f"cannot size the shared-memory pool of {where}: {exc}") from exc
+    return cfg
+
+
 def _load(path: Path) -> zenoh.Config:
     try:
-        return zenoh.Config.from_file(str(path))
+        cfg = zenoh.Config.from_file(str(path))
     except Exception as exc:  # zenoh raises ZError with the parser's message
         raise ConfigError("bus.zenoh_config", f"cannot load zenoh config {path}: {exc}") from exc
+    return _shm_pool(cfg, path)
 
 
 def _endpoints(value: str) -> list[str]:
