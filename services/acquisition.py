@@ -163,8 +163,10 @@ class AcquisitionService(Service):
             early_s = (end_ns - time.time_ns()) * 1e-9
             self.gauges["ready_before_end_ms"] = early_s * 1e3     # > 0: the simulator was that much ahead
             self.gauges["frame_duration_ms"] = (end_ns - frames[0][0].acq_time_ns) * 1e-6
-            if early_s > 0:
-                self._stop.wait(early_s)
+            if early_s > 0 and self._stop.wait(early_s):
+                # stopped before the frame's end (the hold is up to a frame period since the loop ticks again as
+                # soon as a frame is out): a board stopped then never sends that frame, so neither do we
+                return
             for (rx, sim, raw_pub, truth_pub, target_pubs), (frame, truth) in zip(self.sims, frames):
                 frame.cell_version = self.cell.version
                 if rx in self.imu_pubs:    # the period's IMU samples first: the pose stage needs them by the frame
