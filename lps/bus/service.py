@@ -36,9 +36,9 @@ import sys
 import threading
 import time
 import traceback
-from pathlib import Path
 from collections import defaultdict, deque
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import zenoh

@@ -52,7 +52,7 @@ def _shm_pool(cfg: zenoh.Config, where: Path) -> zenoh.Config:
         raise ConfigError("LPS_ZENOH_SHM_POOL_MB", f"must be a number of MiB, got {env!r}") from None
     try:
         current = json.loads(cfg.get_json("transport/shared_memory/transport_optimization/pool_size"))
-    except Exception:          # a zenoh without shared memory: nothing to size
+    except (zenoh.ZError, ValueError):    # a zenoh without shared memory: nothing to size
         return cfg
     if env is None and current != ZENOH_DEFAULT_SHM_POOL:
         return cfg             # the file chose its own
@@ -61,7 +61,7 @@ def _shm_pool(cfg: zenoh.Config, where: Path) -> zenoh.Config:
             cfg.insert_json5("transport/shared_memory/enabled", "false")
         else:
             cfg.insert_json5("transport/shared_memory/transport_optimization/pool_size", str(size))
-    except Exception as exc:
+    except zenoh.ZError as exc:
         raise ConfigError("bus.zenoh_config", f"cannot size the shared-memory pool of {where}: {exc}") from exc
     return cfg
 

@@ -316,7 +316,7 @@ def validate_in_child(dep) -> None:
             "print(json.dumps(validate_deployment(load_deployment(p))))\n")
     path = "" if getattr(dep, "path", None) is None else str(dep.path)
     try:
-        r = subprocess.run([sys.executable, "-c", code, path], capture_output=True, text=True, timeout=600,
+        r = subprocess.run([sys.executable, "-c", code, path], capture_output=True, text=True, timeout=600, check=False,
                            env=dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1"))
         lines = json.loads(r.stdout.strip().splitlines()[-1]) if r.returncode == 0 and r.stdout.strip() else None
     except (OSError, subprocess.SubprocessError, ValueError, IndexError):
