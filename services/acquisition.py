@@ -132,14 +132,22 @@ class AcquisitionService(Service):
         if self.source_kind == "sim":
             for _rx, _sim, raw_pub, *_ in self.sims[1:]:
                 raw_pub.wait_for_subscribers(take(t, "start_wait_s", float, 10.0, where="acquisition"))
-            t0 = sync_start_ns(time.time_ns(), self.frame_period_s)
-            for _rx, sim, *_ in self.sims:  # frame k is acquired at start + k * period (one sync for the cell)
-                sim.start_time_ns = t0
-            self.gauges["sync_start_s"] = t0 * 1e-9
+            self._t_setup_end = time.perf_counter()
+
+    def _start_on_sync(self) -> None:
+        # At the first tick, not at the end of setup: what the service does in between (its liveliness token,
+        # its first events) must not become a lag of every frame (frame 0 came out up to 0.5 s late).
+        t0 = sync_start_ns(time.time_ns(), self.frame_period_s)
+        for _rx, sim, *_ in self.sims:  # frame k is acquired at start + k * period (one sync for the cell)
+            sim.start_time_ns = t0
+        self.gauges["sync_start_s"] = t0 * 1e-9
+        self.gauges["setup_to_first_tick_ms"] = (time.perf_counter() - self._t_setup_end) * 1e3
 
     def tick(self, now_s: float) -> None:
         if self.max_frames is not None and self.k >= self.max_frames:
             return
+        if self.source_kind == "sim" and self.k == 0:
+            self._start_on_sync()
         if self.source_kind == "sim":
             # Every frame, in order (the simulated AGC runs frame after frame: skipping ahead would cost every
             # skipped frame anyway). A simulator slower than the sync falls behind the clock: ``lag_ms`` says
@@ -183,6 +191,8 @@ class AcquisitionService(Service):
                 if len(self.sims) == 1:
                     self.gauges.update({f"gain_{i}": float(g) for i, g in enumerate(frame.gains)})
             self.gauges["publish_cpu_s"] = self.gauges.get("publish_cpu_s", 0.0) + (time.thread_time() - c1)
+            if k == 0:
+                self.gauges["first_frame_lag_ms"] = self.gauges.get("lag_ms", 0.0)
         else:
             frames = self.serial.poll(timeout=0.005)
             imu = self.serial.poll_imu()
