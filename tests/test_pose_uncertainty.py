@@ -133,3 +133,49 @@ def test_closed_form_in_a_rejected_basin_is_enclosed_with_the_ml_minimum():
     assert float(e @ np.linalg.solve(own, e)) > 7.81          # the basin's own extent misses the truth
     C = fix_covariance("ippe", b, p, F, wrong, [], S)[:3, :3]
     assert float(e @ np.linalg.solve(C, e)) < 7.81             # with the ML minimum: honest
+
+
+def _synthetic_profile(P, profile):
+    """A plan around the origin for the Laplace covariance ``P`` and a profile ``Lambda = profile(rho, ray)`` on
+    straight rays (the traced path: the ray points themselves), as _likelihood_analysis hands them over."""
+    from lps.pose.uncertainty import _profile_plan
+
+    plan = _profile_plan(np.zeros(3), P)
+    n_r, n_p = plan["n_r"], plan["n_p"]
+    rho = np.asarray(plan["rho"])
+    dc = np.array([[profile(r, j) for r in rho] for j in range(n_r)])
+    return plan, plan["T"].copy(), dc.reshape(-1)
+
+
+@pytest.mark.parametrize("batch", [False, True])
+def test_profile_covariance_is_the_valley_moment_not_its_enclosure(batch):
+    """A 95 % region that is not an ellipse (one ray reaches 1.5x further) keeps its mean extent: the old
+    smallest enclosing factor (every boundary point inside) made it 2.25x wider along that ray and about 1.5x
+    overall (10 dB fixes of beyond-ls4-irregular: median NEES 1.63 instead of ~2.4). A valley that flattens
+    beyond the 95 % region (its 5-sigma crossing 1.3x further out than a Gaussian's) widens it by the
+    5-sigma region's mean extent, 1.3² (module doc)."""
+    from lps.pose.uncertainty import _profile_finish, profile_finish_batch
+
+    P = np.diag([4e-4, 1e-4, 1e-6])
+
+    def finish(plan, t, dc):
+        if batch:
+            from lps.pose.uncertainty import profile_plans_batch
+            pb = profile_plans_batch(np.zeros((1, 3)), P[None])
+            return profile_finish_batch(pb, t, dc, np.zeros(1), [()])[0]
+        return _profile_finish(plan, t, dc, 0.0)[0]
+
+    plan, t, dc = _synthetic_profile(P, lambda r, j: r * r)              # Gaussian: P back exactly
+    assert np.allclose(finish(plan, t, dc), P, rtol=1e-9)
+    stretch = lambda j: 1.5 if j == 0 else 1.0                               # noqa: E731
+    plan, t, dc = _synthetic_profile(P, lambda r, j: (r / stretch(j)) ** 2)
+    C = finish(plan, t, dc)
+    assert np.trace(np.linalg.solve(P, C)) / 3 < 1.2                        # the region's moments, not 2.25x
+    from lps.pose.uncertainty import LEVEL_5SIGMA, LEVEL_95
+    r95, r5 = np.sqrt(LEVEL_95[3]), np.sqrt(LEVEL_5SIGMA[3])
+    # sqrt(Lambda) = rho up to the 95 % radius, then slower: the 5-sigma level reached at 1.3x its Gaussian radius
+    slope = (r5 - r95) / (1.3 * r5 - r95)
+    slow = lambda r, j: (r if r <= r95 else r95 + (r - r95) * slope) ** 2  # noqa: E731
+    plan, t, dc = _synthetic_profile(P, slow)
+    C = finish(plan, t, dc)
+    assert np.trace(np.linalg.solve(P, C)) / 3 > 1.3

@@ -25,14 +25,28 @@ are optimised at every point, so the traced path follows the valley where it cur
 view it is nearly a sphere about the beacons: a receiver displaced sideways and tilted back toward them
 sees almost the same image, and sits lower). On every ray it finds the point where ``Lambda`` reaches the
 chi-square 95 % quantile by interpolating ``sqrt(Lambda)`` (linear in the radius for a Gaussian
-likelihood); along the optimised direction the Laplace radius is kept. The covariance is the scatter of
-these boundary points (equal to the Laplace covariance when the likelihood is Gaussian: then nothing
-changes), enlarged by the smallest factor that puts every boundary point, and every other local minimum
-of the cost whose likelihood ratio is within the 95 % (else the 5-sigma) level, inside the ellipsoid of
-that level. So the reported 95 % ellipsoid contains the traced 95 % likelihood-ratio region. (Enclosing
-the 5-sigma boundary too was tried: in the default deployment it left 99.7 % of fixes inside the 95 %
-ellipsoid, over-covering; the 95 % enclosure gave 95.7 %.) Beyond the largest traced radius
-the profile is extrapolated as quadratic (conservative for a flattening valley).
+likelihood); along the optimised direction the Laplace radius is kept. The covariance is the scatter
+``S_L`` of these boundary points at level ``L`` (``(m/n) Σ_u x_u x_uᵀ / L`` over the n rays spanning the m
+wide directions, plus the Laplace points of the stiff one), equal to the Laplace covariance when the
+likelihood is Gaussian: then nothing changes. By the ray design (``Σ u uᵀ = (n/m) I``) the boundary points'
+weighted mean of ``x_uᵀ S_L⁻¹ x_u / L`` is exactly 1: ``S_L`` is the ellipsoid with the traced region's
+mean squared radius (in the valley's plane, the region's area ``½∮r² dθ``). The reported covariance is
+``κ S_95`` with ``κ = max(1, tr(S_95⁻¹ S_5σ) / k)``: where the valley flattens beyond the 95 % region
+(heavier tails than the Gaussian), the 5-sigma region's mean extent sets the scale, so that neither level
+is promised tighter than the likelihood traces it. Every other local minimum of the cost whose likelihood
+ratio is within the 95 % (else the 5-sigma) level is then put inside the ellipsoid of that level (a
+second basin is not part of the valley's moments).
+
+Why not enclose every boundary point (the rule until session 8): the largest ratio ``x_uᵀ S⁻¹ x_u / L``
+of 8 rays is >= their mean 1 whenever the region is not exactly an ellipse, so a smallest enclosing factor
+widens every mildly curved valley: on deploy/scenarios/beyond-ls4-irregular.toml at 10 dB (240 frames,
+158 ``ml`` fixes, image points consistent: 2-D NEES median 1.50, chi2_2 1.39) its factor had median 1.47
+and the fixes' median NEES was 1.63 (Laplace 2.66 with 1.3 % beyond 5 sigma; ``S_95`` alone 2.31, 91 %
+inside; this rule 1.90, 93 %, 0 beyond 5 sigma, factor median 1.21); held-out generated scenarios at
+10 dB had medians 0.85-0.99. ``S_95`` alone was too tight in the narrow-field 6-DoF case (the default
+geometry's tests/test_pose_uncertainty: 1.7 % beyond 5 sigma, 88 % inside; with ``κ``: 0 %, 92 %).
+Beyond the largest traced radius the profile is extrapolated as quadratic (conservative for a flattening
+valley).
 
 Nothing here is tuned: the levels are chi-square quantiles, the ray radii are multiples of the Laplace
 radii, and the result reduces to the Laplace covariance for a Gaussian likelihood.
@@ -184,15 +198,15 @@ def _profile_finish(plan: dict, t_opt, c, c_min: float, extra=()):
         sp = [s * np.sqrt(level * ls[i]) * Vs[:, i] for i in range(k - m) for s in (1.0, -1.0)]
         return pts, np.array(sp).reshape(-1, k)
 
-    B95, S95 = boundary(l95)
-    # scatter normalised so that a Gaussian likelihood gives back P exactly
-    S = (m / len(U)) * (B95.T @ B95) / l95 + (0.5 * (S95.T @ S95) / l95 if len(S95) else 0.0)
-    S = 0.5 * (S + S.T)
+    def scatter(level):     # normalised so that a Gaussian likelihood gives back P exactly
+        B, Sp = boundary(level)
+        S = (m / len(U)) * (B.T @ B) / level + (0.5 * (Sp.T @ Sp) / level if len(Sp) else 0.0)
+        return 0.5 * (S + S.T)
+
+    S = scatter(l95)
     Si = np.linalg.inv(S)
-    kappa = 1.0
-    for pts, lev in ((B95, l95), (S95, l95)):
-        if len(pts):
-            kappa = max(kappa, float(np.max(np.einsum("ui,ij,uj->u", pts, Si, pts))) / lev)
+    # the 5-sigma region's mean extent where the valley flattens beyond the 95 % one (module doc)
+    kappa = max(1.0, float(np.trace(Si @ scatter(l5))) / k)
     for t_alt, dcost in extra:
         if dcost <= l5:
             x = (np.asarray(t_alt, float) - t_hat)[free]
@@ -593,33 +607,33 @@ def profile_finish_batch(plan: dict, t_opt, c, c_min, extras=None):
     # _crossing, every frame and ray at once (searchsorted on a non-decreasing row: the count below)
     s = np.sqrt(np.maximum.accumulate(np.maximum(dc, 0.0), axis=2))
     s = np.concatenate([np.zeros((F, n_r, 1)), s], axis=2)
-    target = np.sqrt(l95)
-    i = np.sum(s < target, axis=2)
-    reached = i < len(r_all)
-    ic = np.minimum(i, len(r_all) - 1)
-    s0 = np.take_along_axis(s, (ic - 1)[..., None], axis=2)[..., 0]
-    s1 = np.take_along_axis(s, ic[..., None], axis=2)[..., 0]
-    r_in = r_all[ic - 1] + (r_all[ic] - r_all[ic - 1]) * (target - s0) / np.maximum(s1 - s0, 1e-300)
-    r_out = r_all[-1] * target / np.maximum(s[..., -1], 1e-12)
-    r = np.where(reached, r_in, r_out)                                                 # (F, n_r)
-    # boundary(): the traced path at those radii
-    j = np.minimum(np.sum(r_all < r[..., None], axis=2), len(r_all) - 1)
-    fr = (r - r_all[j - 1]) / (r_all[j] - r_all[j - 1])
-    p0 = np.take_along_axis(path, (j - 1)[..., None, None], axis=2)[:, :, 0]
-    p1 = np.take_along_axis(path, j[..., None, None], axis=2)[:, :, 0]
-    B95 = p0 + fr[..., None] * (p1 - p0)                                               # (F, n_r, k)
-    sp = [sg * np.sqrt(l95 * ls[:, q])[:, None] * Vs[:, :, q] for q in range(k - m) for sg in (1.0, -1.0)]
-    S95 = np.stack(sp, axis=1) if sp else np.zeros((F, 0, k))
-    Bt = np.swapaxes(B95, 1, 2)
-    S = (m / len(U)) * (Bt @ B95) / l95
-    if S95.shape[1]:
-        S = S + 0.5 * (np.swapaxes(S95, 1, 2) @ S95) / l95
-    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+
+    def scatter(level):     # _profile_finish's scatter(level), every frame at once
+        target = np.sqrt(level)
+        i = np.sum(s < target, axis=2)
+        reached = i < len(r_all)
+        ic = np.minimum(i, len(r_all) - 1)
+        s0 = np.take_along_axis(s, (ic - 1)[..., None], axis=2)[..., 0]
+        s1 = np.take_along_axis(s, ic[..., None], axis=2)[..., 0]
+        r_in = r_all[ic - 1] + (r_all[ic] - r_all[ic - 1]) * (target - s0) / np.maximum(s1 - s0, 1e-300)
+        r_out = r_all[-1] * target / np.maximum(s[..., -1], 1e-12)
+        r = np.where(reached, r_in, r_out)                                             # (F, n_r)
+        # boundary(): the traced path at those radii
+        j = np.minimum(np.sum(r_all < r[..., None], axis=2), len(r_all) - 1)
+        fr = (r - r_all[j - 1]) / (r_all[j] - r_all[j - 1])
+        p0 = np.take_along_axis(path, (j - 1)[..., None, None], axis=2)[:, :, 0]
+        p1 = np.take_along_axis(path, j[..., None, None], axis=2)[:, :, 0]
+        B = p0 + fr[..., None] * (p1 - p0)                                             # (F, n_r, k)
+        sp = [sg * np.sqrt(level * ls[:, q])[:, None] * Vs[:, :, q] for q in range(k - m) for sg in (1.0, -1.0)]
+        Sp = np.stack(sp, axis=1) if sp else np.zeros((F, 0, k))
+        S = (m / len(U)) * (np.swapaxes(B, 1, 2) @ B) / level
+        if Sp.shape[1]:
+            S = S + 0.5 * (np.swapaxes(Sp, 1, 2) @ Sp) / level
+        return 0.5 * (S + np.swapaxes(S, 1, 2))
+
+    S = scatter(l95)
     Si = np.linalg.inv(S)
-    kappa = np.ones(F)
-    for pts in (B95, S95):
-        if pts.shape[1]:
-            kappa = np.maximum(kappa, np.max(np.einsum("fui,fij,fuj->fu", pts, Si, pts), axis=1) / l95)
+    kappa = np.maximum(1.0, np.trace(Si @ scatter(l5), axis1=1, axis2=2) / k)   # _profile_finish
     for f, ex in enumerate(extras or ()):
         for t_alt, dcost in ex:
             if dcost <= l5:
