@@ -34,7 +34,7 @@ from lps.correlation.clipping import clip_excess_bound
 from lps.correlation.peaks import detect, detect_many
 from lps.pipeline import CorrelationStage
 
-FIELDS = ("s", "r", "t", "p_x", "p_y", "psr_db", "snr_db", "sigma_p_x", "sigma_p_y", "cov_p_xy")
+FIELDS = ("s", "r", "t", "p_x", "p_y", "psr_db", "snr_db", "sigma_p_x", "sigma_p_y", "cov_p_xy", "noise_dof")
 N_RX, N_TICKS = 6, 4
 
 

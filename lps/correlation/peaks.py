@@ -256,12 +256,12 @@ def noise_dof_terms(result: CorrelationResult, mask: np.ndarray, ct=None) -> tup
     with ``ν = n² / S`` degrees of freedom (Isserlis; pooled rows: ``(Σ n_k)² / Σ S_k``). ``S`` is zero
     without a crosstalk table (unknown)."""
     m = np.asarray(mask, dtype=np.float64)
-    n = m.sum(axis=1)
+    n = m.sum(axis=-1)
     ct = ct if ct is not None else result.crosstalk()
     if ct is None:
         return n, np.zeros_like(n)
-    K = m.shape[0]
-    D = min(2 * int(result.samples_per_chip), m.shape[1] - 1)
+    K = m.shape[-2]
+    D = min(2 * int(result.samples_per_chip), m.shape[-1] - 1)
     J = max(int(ct.delta[-1]) - D + 1, 1)
     h = _impulse_response(getattr(result.bank, "template_sos", None) if ct.filtered else None, J)
     d = np.arange(-D, D + 1)
@@ -269,8 +269,9 @@ def noise_dof_terms(result: CorrelationResult, mask: np.ndarray, ct=None) -> tup
     X = ct.at(k[:, None, None], k[:, None, None], d[None, :, None] + np.arange(J)[None, None, :])   # (K, 2D+1, J)
     R = X @ h                                                                        # (K, 2D+1)
     rho = R / np.where(R[:, D:D + 1] != 0.0, R[:, D:D + 1], 1.0)
-    c = np.stack([np.sum(m[:, :m.shape[1] - abs(v)] * m[:, abs(v):], axis=1) for v in d], axis=1)   # pair counts
-    return n, np.sum(c * rho * rho, axis=1)
+    L = m.shape[-1]
+    c = np.stack([np.sum(m[..., :L - abs(v)] * m[..., abs(v):], axis=-1) for v in d], axis=-1)   # pair counts
+    return n, np.sum(c * rho * rho, axis=-1)          # a mask (..., K, n_lags) of several frames: (..., K)
 
 
 def noise_covariance(result: CorrelationResult, peak_index=None, side=None) -> tuple[np.ndarray, int]:
@@ -937,10 +938,21 @@ def detect_many(results, beacon_ids, expected_lags=None, saturated=None, clip_ex
         vy = np.where(few, (tt_ - 2.0 * p_y * st_ + p_y * p_y * ss_) / s2, vy)
         cxy = np.where(few, (rt_ - p_y * sr_ - p_x * st_ + p_x * p_y * ss_) / s2, cxy)
     sx, sy = np.sqrt(np.maximum(vx, 0.0)), np.sqrt(np.maximum(vy, 0.0))
+    # noise_dof as detect gives it (every beacon in the joint model): pooled over the rows when Σ_w is pooled
+    # (filtered templates) or a beacon has too few noise lags, else its own lags' (noise_dof_terms)
+    try:
+        n_k, S_k = noise_dof_terms(r0, noise_lags, ct)                          # (F', K)
+    except ConfigError:             # a lag window the crosstalk table does not cover: unknown
+        n_k, S_k = np.zeros((rest.size, K)), np.zeros((rest.size, K))
+    nu_own = np.divide(n_k * n_k, S_k, out=np.zeros_like(S_k), where=S_k > 0.0)
+    S_sum = S_k.sum(axis=1, keepdims=True)
+    nu_pool = np.divide(n_k.sum(axis=1, keepdims=True) ** 2, S_sum, out=np.zeros_like(S_sum), where=S_sum > 0.0)
+    nu = np.where((n_res < MIN_RESIDUAL_LAGS) | bool(getattr(ct, "filtered", False)),
+                  np.broadcast_to(nu_pool, nu_own.shape), nu_own)
     rows = {name: a.tolist() for name, a in (("lag", peak_lags), ("s", s_c), ("r", r_c), ("t", t_c), ("px", p_x),
                                               ("py", p_y), ("psr", psr), ("snr", snr), ("sx", sx), ("sy", sy),
                                               ("cxy", cxy), ("s0", at_peak[:, 0]), ("r0", at_peak[:, 1]),
-                                              ("t0", at_peak[:, 2]))}
+                                              ("t0", at_peak[:, 2]), ("nu", nu))}
     for j, i in enumerate(rest.tolist()):
         if not fast[j]:
             one(i)
@@ -960,6 +972,6 @@ def detect_many(results, beacon_ids, expected_lags=None, saturated=None, clip_ex
             else:
                 peaks.append(BeaconPeakData(ids[k], g["lag"][k], g["s"][k], g["r"][k], g["t"][k], g["px"][k],
                                             g["py"][k], g["psr"][k], g["snr"][k], bool(sat.any()), True, "",
-                                            g["sx"][k], g["sy"][k], g["cxy"][k]))
+                                            g["sx"][k], g["sy"][k], g["cxy"][k], g["nu"][k]))
         out[i] = peaks
     return out
