@@ -263,12 +263,18 @@ def noise_dof_terms(result: CorrelationResult, mask: np.ndarray, ct=None) -> tup
     K = m.shape[-2]
     D = min(2 * int(result.samples_per_chip), m.shape[-1] - 1)
     J = max(int(ct.delta[-1]) - D + 1, 1)
-    h = _impulse_response(getattr(result.bank, "template_sos", None) if ct.filtered else None, J)
+    sos = getattr(result.bank, "template_sos", None) if ct.filtered else None
+    key = (K, D, J, None if sos is None else np.asarray(sos, dtype=np.float64).tobytes())
+    cache = ct.__dict__.setdefault("_noise_rho", {})      # the lag correlation depends on the templates only
+    rho = cache.get(key)
+    if rho is None:
+        h = _impulse_response(sos, J)
+        d = np.arange(-D, D + 1)
+        k = np.arange(K)
+        X = ct.at(k[:, None, None], k[:, None, None], d[None, :, None] + np.arange(J)[None, None, :])  # (K, 2D+1, J)
+        R = X @ h                                                                    # (K, 2D+1)
+        rho = cache[key] = R / np.where(R[:, D:D + 1] != 0.0, R[:, D:D + 1], 1.0)
     d = np.arange(-D, D + 1)
-    k = np.arange(K)
-    X = ct.at(k[:, None, None], k[:, None, None], d[None, :, None] + np.arange(J)[None, None, :])   # (K, 2D+1, J)
-    R = X @ h                                                                        # (K, 2D+1)
-    rho = R / np.where(R[:, D:D + 1] != 0.0, R[:, D:D + 1], 1.0)
     L = m.shape[-1]
     c = np.stack([np.sum(m[..., :L - abs(v)] * m[..., abs(v):], axis=-1) for v in d], axis=-1)   # pair counts
     return n, np.sum(c * rho * rho, axis=-1)          # a mask (..., K, n_lags) of several frames: (..., K)
