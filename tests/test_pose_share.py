@@ -80,6 +80,19 @@ def update_tol_m(trk, result) -> float:
     return 1e-9 + np.sqrt(1e-12 * chi2.ppf(0.999, 2 * n)) * sd_m
 
 
+def fix_tol_m(result) -> float:
+    """How far apart two ML solves of one frame from different starts may stop: ``FIX_TOL_M``, or the float64
+    limit of locating a minimum in a flat valley when that is larger: a cost known to ``eps c`` places the
+    minimum within ``sqrt(2 eps c)`` standard deviations along the flattest direction (each solve; ``c`` bounded
+    by the chi-square 99.9 % quantile of the 2n measurements, the standard deviation by the fix's largest
+    position one)."""
+    from scipy.stats import chi2
+
+    n = int(np.count_nonzero(result.used))
+    sd_m = float(np.sqrt(np.max(np.linalg.eigvalsh(np.asarray(result.covariance)[:3, :3]))))
+    return max(FIX_TOL_M, 2.0 * np.sqrt(2.0 * np.finfo(float).eps * chi2.ppf(0.999, 2 * n)) * sd_m)
+
+
 def _delta_m(x, y) -> float:
     return float(np.max(np.abs(np.asarray(x.position_m) - np.asarray(y.position_m))))
 
@@ -121,7 +134,7 @@ def test_update_with_the_shared_fix_is_the_update_without(monkeypatch, tracker, 
         if len(calls) < len(own_solves):          # shared: one ML solve fewer
             shared += 1
             own_fix = own_solves[0][0]         # the update's own frame fix (prior: the prediction)
-            assert _delta_m(own_fix, fixes[partner]) <= max(batch_tol_m, FIX_TOL_M)
+            assert _delta_m(own_fix, fixes[partner]) <= max(batch_tol_m, fix_tol_m(own_fix))
             scale = float(np.max(np.abs(own_fix.covariance)))
             assert np.max(np.abs(own_fix.covariance - fixes[partner].covariance)) <= 1e-6 * scale   # the level batch's bound
             assert _delta_m(own, with_fix) <= update_tol_m(trk, own) + batch_tol_m
