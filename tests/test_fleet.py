@@ -134,6 +134,9 @@ def test_skipped_frames_do_not_fill_the_queue(tmp_path):
         assert svc.frames_in == 100
         assert len(svc._fifo) <= svc.queue_size
         assert svc._dispatch_all(svc._take(0.1))
+        deadline = time.monotonic() + 5     # two keys: zenoh may deliver the configuration after the frames
+        while ("cfg", 1) not in svc.got and time.monotonic() < deadline:
+            assert svc._dispatch_all(svc._take(0.05))
         assert ("cfg", 1) in svc.got
         assert [seq for k, seq in svc.got if k == keys.peaks("a")] == [98, 99]
         assert svc.late_dropped == 98 and svc.errors.get("queue_overflow", 0) == 0
