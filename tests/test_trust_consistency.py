@@ -155,3 +155,40 @@ def test_pose_stage_builds_the_visibility_and_keeps_the_fix_near_the_truth():
     fixes = {f.method: f for f in PoseStage(cell, ("ml",)).process(_msg())}
     r = fixes["ml"].result
     assert r.status in ("ok", "ambiguous") and np.linalg.norm(r.position_m - TRUTH_M) < 0.3
+
+
+def _exact_cost(vis, pts, cov, t, R):
+    """The ML cost with the gated beacons' unsaturated axes under the exact QADA ratio model (no linearising)."""
+    from lps.pose.visibility import _predicted
+
+    used = ~np.isnan(pts[:, 0])
+    e = pts[used] - project(BEACONS[used], t, R, 2.6)
+    c = float(np.einsum("na,nab,nb->", e, np.linalg.inv(cov[used]), e))
+    _, _, p_hat, _, _ = _predicted(vis, BEACONS, t, R, 2.6)
+    m = ~vis.saturated
+    return c + float(np.sum(((vis.p - p_hat)[m] / vis.sigma_p[m]) ** 2))
+
+
+def test_ml_fits_the_unsaturated_axes_and_lands_on_the_exact_likelihood_stationary_point():
+    """ml with the gated beacons' unsaturated axes inside the fit (lps.pose.ml.refine_with_ratios): on the
+    diagnosed frame it lands within 5 cm of the truth (13 cm with the axes as a check only), with the truth
+    inside its 95 % ellipsoid, and the pose is a stationary point of the exact cost (the ratio model not
+    linearised): no small move of the position lowers it by more than round-off."""
+    from lps.pose.visibility import ratio_rows
+
+    pts, cov = _arrays()
+    vis = from_image_points(_msg(), IDS, INTR)
+    r = solve(BEACONS, pts, 2.6, "ml", sigma_mm=cov, visibility=vis)
+    assert r.status == "ok" and "ratio rows" in r.reason
+    e = r.position_m - TRUTH_M
+    assert np.linalg.norm(e) < 0.05
+    assert e @ np.linalg.solve(np.asarray(r.covariance)[:3, :3], e) < 7.81
+    rows = ratio_rows(vis, BEACONS, r.position_m, r.R, 2.6)
+    assert rows is not None and sorted(rows.index.tolist()) == [2, 4]
+    assert all(np.linalg.matrix_rank(W, tol=1e-6 * np.abs(W).max()) == 1 for W in rows.W)   # one axis each
+    c0 = _exact_cost(vis, pts, cov, r.position_m, r.R)
+    for k in range(3):
+        for s in (-1e-4, 1e-4):      # 0.1 mm: the quadratic rise is ~1e-3 of the cost scale, a slope 10x that
+            d = np.zeros(3)
+            d[k] = s
+            assert _exact_cost(vis, pts, cov, r.position_m + d, r.R) > c0 - 1e-6

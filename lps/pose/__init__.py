@@ -283,6 +283,40 @@ def _visible_choice(method, vis, b_all, used, b, p, f, planar, sigma_used, prior
     return best, others, status, "; ".join(x for x in (reason, note) if x)
 
 
+def _with_ratio_rows(vis, b_all, used, b, p, f, sigma_used, prior, constraints, chosen):
+    """``ml`` with the unsaturated axes of the gated-out beacons inside the fit (issue 14): the chosen pose
+    and its alternatives refined with those readings as rows of the likelihood
+    (:func:`lps.pose.ml.refine_with_ratios`), chosen again on the whole cost. Returns ``choose``'s tuple and
+    the augmented ``(beacons, points, covariances)`` the covariance is taken on (None, and ``chosen``
+    unchanged, when no axis applies or the refined best contradicts a saturated axis)."""
+    from lps.pose.ml import fixed_indices, refine_with_ratios
+    from lps.pose.visibility import contradictions
+
+    best, others, status, reason = chosen
+    n = len(b)
+    W = information_matrices(sigma_used, n)
+    got = [refine_with_ratios(b, p, f, c, W, vis, b_all, constraints) for c in [best] + list(others)]
+    if got[0][1] is None:
+        return (*chosen, None)
+    pool, costs, rows_of = [], [], {}
+    for c, rows in got:
+        if rows is None:
+            continue
+        ba, pa, Wa = np.vstack([b, b_all[rows.index]]), np.vstack([p, rows.u0]), np.concatenate([W, rows.W])
+        costs.append(float(_costs([c, c], ba, pa, f, None, Wa)[0]))
+        pool.append(c)
+        rows_of[id(c)] = rows
+    nb, no, ns, nr = choose(pool, prior, costs=costs, dof=pose_dof("ml", constraints), n_points=n)
+    fixed = fixed_indices(check_constraints(constraints))
+    if nb is None or contradictions(vis, b_all, used, nb, f, sigma_used, fixed):
+        return (*chosen, None)
+    rows = rows_of[id(nb)]
+    cov = np.concatenate([np.linalg.inv(W), rows.cov])
+    note = f"ratio rows: {len(rows.index)} gated-out beacon(s) in the fit"
+    aug = (np.vstack([b, b_all[rows.index]]), np.vstack([p, rows.u0]), cov)
+    return nb, no, ns, "; ".join(x for x in (nr, note) if x), aug
+
+
 def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=None, prior=None,
           constraints=None, visibility=None) -> PoseResult:
     """Pose of the receiver from the image points of known beacons (thesis §4.3).
@@ -401,6 +435,10 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
         best, others, status, reason = _visible_choice(method, visibility, b_all, used, b, p, f, planar, sigma_used,
                                                        prior, constraints, cands, (best, others, status, reason),
                                                        mirrored)
+    aug = None
+    if method == "ml" and visibility is not None and best is not None and sigma_used is not None:
+        best, others, status, reason, aug = _with_ratio_rows(visibility, b_all, used, b, p, f, sigma_used, prior,
+                                                             constraints, (best, others, status, reason))
     if best is None:
         return no_fix(reason, used, method)
     exact = 2 * n <= pose_dof(method, constraints)   # no redundancy: every root fits the points exactly
@@ -428,7 +466,8 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
     if sigma_used is not None:  # every method: an honest covariance (lps.pose.uncertainty)
         # with no redundancy the prior, not the likelihood, chose among the exact roots: the covariance is
         # the chosen root's (the others fit as well, enclosing them would say the prior told nothing)
-        cov = fix_covariance(method, b, p, f, best, [] if exact else others, sigma_used, constraints,
+        bc, pc, sc = (b, p, sigma_used) if aug is None else aug
+        cov = fix_covariance(method, bc, pc, f, best, [] if exact else others, sc, constraints,
                              search=not exact)
     elif method == "ml":        # unknown noise: scaled by the residual variance
         cov = ml_covariance(b, p, f, best, sigma_used, constraints)

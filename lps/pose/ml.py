@@ -26,7 +26,7 @@ from lps.errors import ConfigError, LpsError
 from lps.pose._result import PoseCandidate, candidate, same_pose
 from lps.pose.crb import _drot, fisher_information, information_matrices, invert_free
 
-__all__ = ["check_constraints", "ml_candidates", "ml_covariance", "refine", "refine_fast"]
+__all__ = ["check_constraints", "ml_candidates", "ml_covariance", "refine", "refine_fast", "refine_with_ratios"]
 
 
 def check_constraints(constraints) -> dict:
@@ -76,8 +76,13 @@ def _right_jacobian(w: np.ndarray) -> np.ndarray:
 
 
 def _whitener(W: np.ndarray) -> np.ndarray:
-    """L_i with L_i.T L_i = W_i, so that |L_i r_i|^2 = r_i.T W_i r_i."""
-    return np.swapaxes(np.linalg.cholesky(W), 1, 2)
+    """L_i with L_i.T L_i = W_i, so that |L_i r_i|^2 = r_i.T W_i r_i (a rank-1 W_i, one measured axis of a
+    half-saturated beacon, :func:`refine_with_ratios`: from its eigen-decomposition)."""
+    try:
+        return np.swapaxes(np.linalg.cholesky(W), 1, 2)
+    except np.linalg.LinAlgError:
+        lam, V = np.linalg.eigh(W)
+        return np.sqrt(np.maximum(lam, 0.0))[..., :, None] * np.swapaxes(V, 1, 2)
 
 
 def refine(beacons_m, image_points_mm, h_ap_mm, start: PoseCandidate, W=None, constraints=None,
@@ -224,3 +229,42 @@ def refine_fast(beacons_m, image_points_mm, h_ap_mm, starts: list[PoseCandidate]
                  else refine(b, p, h_ap_mm, starts[i], W, constraints))
             out[i] = c if keys[i] is None else memo.store(keys[i], c)
     return out
+
+
+def refine_with_ratios(beacons_m, image_points_mm, h_ap_mm, start: PoseCandidate, W, vis, beacons_all_m,
+                       constraints=None, max_outer: int = 6, tol_m: float = 1e-9):
+    """``start`` refined with the unsaturated axes of the gated-out beacons as extra rows of the likelihood
+    (issue 14; :func:`lps.pose.visibility.ratio_rows`): the ML cost of thesis §4.3.2 plus
+    ``Σ_a (p_a − p_a(t, R))² / σ_a²`` over those readings, the exact QADA ratio model relinearised in the
+    image point at each new pose (Gauss-Newton on the model, LM on the pose: :func:`refine_fast`) until the
+    pose moves less than ``tol_m`` (a fixed point is a stationary point of the exact cost, the row and its
+    slope being exact there). Returns ``(candidate, rows)`` (``rows`` None when no axis applies, and then
+    ``start`` unchanged); the candidate's ``residual_rms_mm`` is over the used points only."""
+    from lps.pose.visibility import ratio_rows
+
+    b = np.asarray(beacons_m, float)
+    p = np.asarray(image_points_mm, float)
+    b_all = np.asarray(beacons_all_m, float)
+    W = np.asarray(W, float)
+    cons = check_constraints(constraints)
+    cur, rows = start, None
+    for _ in range(max_outer):
+        r = ratio_rows(vis, b_all, cur.position_m, cur.R, h_ap_mm)
+        if r is None:
+            break
+        rows = r
+        ba, pa, Wa = np.vstack([b, b_all[r.index]]), np.vstack([p, r.u0]), np.concatenate([W, r.W])
+        try:
+            got = refine_fast(ba, pa, h_ap_mm, [cur], Wa, cons)[0]
+        except (LpsError, np.linalg.LinAlgError):
+            return start, None
+        if not np.isfinite(got.residual_rms_mm):
+            return start, None
+        moved = float(np.max(np.abs(np.asarray(got.position_m) - np.asarray(cur.position_m))))
+        cur = candidate(b, p, got.position_m, got.R, h_ap_mm, "ml")
+        if moved <= tol_m:
+            break
+    if rows is None:
+        return start, None
+    final = ratio_rows(vis, b_all, cur.position_m, cur.R, h_ap_mm)
+    return cur, final if final is not None else rows

@@ -147,3 +147,79 @@ def contradictions(vis: Visibility | None, beacons_all_m, used, cand, h_ap_mm: f
                 out.append(f"beacon {vis.index[i]} reads p_{axis} = {vis.p[i, a]:.3f} ± {vis.sigma_p[i, a]:.3f} "
                            f"({kind}) but the pose predicts {p_hat[i, a]:.3f}")
     return out
+
+
+@dataclass(frozen=True)
+class RatioRows:
+    """The unsaturated axes of the gated-out beacons as extra rows of the ML fit (issue 14), linearised in
+    the image point at a pose: row ``j`` is beacon ``index[j]`` with a pseudo image point ``u0`` (2,) and an
+    information ``W`` (2, 2) of rank 1 (one axis) or 2, so that ``(u0 - u)ᵀ W (u0 - u)`` is
+    ``Σ_a (p_a − p̂_a(u))² / σ_a²`` to first order about the predicted image point; ``cov`` is a covariance
+    with that information on the measured directions and :data:`UNMEASURED_VAR_MM2` along an unmeasured one
+    (for the solvers that take covariances)."""
+
+    index: np.ndarray     # (k,) beacon indices (into the full list)
+    u0: np.ndarray        # (k, 2) mm
+    W: np.ndarray         # (k, 2, 2) 1/mm²
+    cov: np.ndarray       # (k, 2, 2) mm²
+
+
+# variance (mm²) given to the unmeasured (saturated) direction of a half-saturated beacon's row in ``cov``:
+# the photodiode is a few mm across, so (10 mm)² carries no information there (1e-8 of a ratio's ~1 µm²)
+UNMEASURED_VAR_MM2 = 100.0
+
+
+def _predicted(vis: Visibility, beacons_all_m, t, R, h_ap_mm: float):
+    """Predicted image points (K, 2), in-front mask (K,), ratios (K, 2), lit (K,) and dp/du (K, 2, 2) of
+    the gated-out beacons at the pose (t, R): the exact ratio model (Eqs. 4.1-4.4) by central differences."""
+    bg = np.asarray(beacons_all_m, float)[vis.index]
+    q = (bg - np.asarray(t, float)) @ np.asarray(R, float)
+    front = q[:, 2] > 0
+    u = -h_ap_mm * q[:, :2] / np.where(front, q[:, 2], 1.0)[:, None]
+    eps = 1e-4
+    steps = np.array([[0, 0], [eps, 0], [-eps, 0], [0, eps], [0, -eps]])
+    pr, lr = _ratios((u[None] + steps[:, None]).reshape(-1, 2), vis.intr)
+    pr = pr.reshape(5, -1, 2)
+    lit = np.all(lr.reshape(5, -1), axis=0)
+    dp_du = np.stack([(pr[1] - pr[2]) / (2 * eps), (pr[3] - pr[4]) / (2 * eps)], axis=2)
+    return u, front, pr[0], lit, dp_du
+
+
+def ratio_rows(vis: Visibility | None, beacons_all_m, t, R, h_ap_mm: float) -> RatioRows | None:
+    """:class:`RatioRows` of the unsaturated axes of ``vis`` linearised at the pose (t, R), or None.
+
+    An axis is a measurement when its reading is not saturated (``vis.saturated`` false: ``|p| + kσ < 1``,
+    the gate's own test) and the pose puts the spot in front, on the photodiode and on the sloped part of
+    that axis (``|p̂_a| < 1`` with a slope: on the plateau the reading says nothing more than the check of
+    :func:`contradictions`). The model is the exact QADA ratio model the simulator and the gate use
+    (``lps.qada.geometry``, Eqs. 4.1-4.4, with the disc's clipping): ``p_a(u) ≈ p̂_a + g_aᵀ (u − û)``,
+    ``g_a = ∂p_a/∂u`` at the predicted ``û``, so the row's cost ``(p_a − p_a(u))² / σ_a²`` is
+    ``(m_a − g_aᵀ u)² / σ_a²`` with ``m_a = p_a − p̂_a + g_aᵀ û`` — the ML fit of thesis §4.3.2 with these
+    readings added to its Mahalanobis sum; relinearised at the new pose (:func:`lps.pose.ml.refine_with_ratios`)
+    its fixed point is a stationary point of the exact likelihood.
+    """
+    if vis is None:
+        return None
+    u, front, p_hat, lit, G = _predicted(vis, beacons_all_m, t, R, float(h_ap_mm))
+    idx, U0, Ws, Cs = [], [], [], []
+    for i in range(len(vis.index)):
+        if not (front[i] and lit[i]):
+            continue
+        axes = [a for a in range(2) if not vis.saturated[i, a] and abs(p_hat[i, a]) < 1.0
+                and np.linalg.norm(G[i, a]) > 1e-6]
+        if not axes:
+            continue
+        Ga = G[i, axes]                                   # (k_a, 2)
+        r = vis.p[i, axes] - p_hat[i, axes]               # (k_a,)
+        Wi = Ga.T @ (Ga / vis.sigma_p[i, axes][:, None] ** 2)
+        u0 = u[i] + np.linalg.pinv(Ga) @ r                # on the measured directions; û along the rest
+        if len(axes) == 2:
+            Ci = np.linalg.inv(Wi)
+        else:
+            n_ = Ga[0] / np.linalg.norm(Ga[0])
+            m_ = np.array([-n_[1], n_[0]])
+            Ci = (vis.sigma_p[i, axes[0]] ** 2 / (Ga[0] @ Ga[0])) * np.outer(n_, n_) + UNMEASURED_VAR_MM2 * np.outer(m_, m_)
+        idx.append(vis.index[i]); U0.append(u0); Ws.append(Wi); Cs.append(0.5 * (Ci + Ci.T))
+    if not idx:
+        return None
+    return RatioRows(index=np.array(idx, int), u0=np.array(U0), W=np.array(Ws), cov=np.array(Cs))
