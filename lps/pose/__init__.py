@@ -308,8 +308,13 @@ def _with_ratio_rows(vis, b_all, used, b, p, f, sigma_used, prior, constraints, 
         rows_of[id(c)] = rows
     nb, no, ns, nr = choose(pool, prior, costs=costs, dof=pose_dof("ml", constraints), n_points=n)
     fixed = fixed_indices(check_constraints(constraints))
-    if nb is None or contradictions(vis, b_all, used, nb, f, sigma_used, fixed):
+    if nb is None:
         return (*chosen, None)
+    try:
+        if contradictions(vis, b_all, used, nb, f, sigma_used, fixed):
+            return (*chosen, None)
+    except LpsError:        # unobservable from the used points alone: no prediction to test (as _visible_choice)
+        pass
     rows = rows_of[id(nb)]
     cov = np.concatenate([np.linalg.inv(W), rows.cov])
     note = f"ratio rows: {len(rows.index)} gated-out beacon(s) in the fit"
@@ -467,8 +472,13 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
         # with no redundancy the prior, not the likelihood, chose among the exact roots: the covariance is
         # the chosen root's (the others fit as well, enclosing them would say the prior told nothing)
         bc, pc, sc = (b, p, sigma_used) if aug is None else aug
-        cov = fix_covariance(method, bc, pc, f, best, [] if exact else others, sc, constraints,
-                             search=not exact)
+        try:
+            cov = fix_covariance(method, bc, pc, f, best, [] if exact else others, sc, constraints,
+                                 search=not exact)
+        except LpsError:
+            if aug is None:
+                raise
+            cov = None      # reported without a covariance rather than with one the rows do not support
     elif method == "ml":        # unknown noise: scaled by the residual variance
         cov = ml_covariance(b, p, f, best, sigma_used, constraints)
     if cov is not None and not np.all(np.isfinite(cov)):
