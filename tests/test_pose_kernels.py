@@ -201,3 +201,44 @@ def test_rpnp_closed_form_kernel_degenerate_signalled():
     for fn in (rpnp._closed_candidates_numpy, rpnp._closed_candidates):
         with pytest.raises(LpsError):
             fn(b[:2], np.zeros((2, 2)), H)
+
+
+def test_rank_one_rows_same_minimum_on_both_backends():
+    """A gated-out beacon's unsaturated axis enters the fit as a row of rank-1 information
+    (lps.pose.visibility.ratio_rows): kernel and reference agree with such rows in the stack."""
+    rng = np.random.default_rng(31)
+    for trial in range(12):
+        n = 4 + trial % 4
+        b, p, W, t0, R0 = _stack(rng, n)
+        for k in range(n - 2, n):            # the last two: one measured direction each
+            g = rng.normal(0, 1, 2)
+            W[:, k] = np.outer(g, g) / (2e-3) ** 2
+        ref = fast._lm_refine(b, p, W, t0, R0, H, None, 30, 1e-10, True, backend="numpy")
+        got = fast._lm_refine(b, p, W, t0, R0, H, None, 30, 1e-10, True, backend="numba")
+        assert np.max(np.abs(got[0] - ref[0])) <= 1e-6
+        assert np.max(np.abs(got[1] - ref[1])) <= 1e-6
+        assert np.allclose(got[2], ref[2], rtol=1e-9, atol=1e-9)
+
+
+def test_ml_with_ratio_rows_same_fix_on_both_backends(monkeypatch):
+    """ml with the gated beacons' unsaturated axes in the fit (the diagnosed frame of
+    tests/test_trust_consistency.py) gives the same fix and covariance on both backends."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_trust_consistency import BEACONS, IDS, INTR, _arrays, _msg
+
+    from lps.pose.visibility import from_image_points
+
+    pts, cov = _arrays()
+    vis = from_image_points(_msg(), IDS, INTR)
+    out = {}
+    for backend in ("numpy", "numba"):
+        monkeypatch.setattr(fast, "BACKEND", backend)
+        out[backend] = solve(BEACONS, pts, H, "ml", cov, visibility=vis)
+    a, c = out["numpy"], out["numba"]
+    assert a.status == c.status == "ok" and "ratio rows" in a.reason
+    assert np.max(np.abs(a.position_m - c.position_m)) <= 1e-6
+    rel = np.max(np.abs(a.covariance - c.covariance)) / np.max(np.abs(a.covariance))
+    assert rel <= 1e-6
