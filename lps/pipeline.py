@@ -457,7 +457,8 @@ class PoseStage:
                 ml, ao = solve_level_frames(jobs[g[0]]["beacons"], np.array([jobs[i]["pts"] for i in g]), h,
                                             np.array([jobs[i]["cov"] for i in g]),
                                             [items[i][0].priors.get("ml-level") for i in g],
-                                            [items[i][0].priors.get("aoa") for i in g], aoa=aoa)
+                                            [items[i][0].priors.get("aoa") for i in g], aoa=aoa,
+                                            visibility=[jobs[i].get("vis") for i in g])
             except Exception:     # noqa: BLE001 - the frames go through lps.pose.solve, which reports
                 if errors != "return":
                     raise
@@ -514,7 +515,8 @@ class PoseStage:
         self._last_seq = seq
         vis = _visibility(msg, ids, h_ap)    # what the gated-out beacons say (lps.pose.visibility)
         fns = {}
-        job = dict(memo={}, fns=fns, ids=ids, pts=pts, cov=cov, h_ap=h_ap, beacons=beacons, done={}, on_fix=on_fix)
+        job = dict(memo={}, fns=fns, ids=ids, pts=pts, cov=cov, h_ap=h_ap, beacons=beacons, done={}, on_fix=on_fix,
+                   vis=vis)
 
         def final(m, r):     # a method's final answer (not a collect pass' provisional one) goes out now
             if on_fix is not None and not memo.collecting():

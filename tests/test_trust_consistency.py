@@ -192,3 +192,20 @@ def test_ml_fits_the_unsaturated_axes_and_lands_on_the_exact_likelihood_stationa
             d = np.zeros(3)
             d[k] = s
             assert _exact_cost(vis, pts, cov, r.position_m + d, r.R) > c0 - 1e-6
+
+
+def test_the_level_batch_leaves_a_frame_with_gated_beacons_to_solve():
+    """lps.pose.batch.solve_level_frames: a frame with a visibility is not vectorised (lps.pose.solve tests
+    its candidates and fits its unsaturated axes); the frame without one is solved in the batch as before."""
+    from lps.pose.batch import solve_level_frames
+
+    pts, cov = _arrays()
+    vis = from_image_points(_msg(), IDS, INTR)
+    P, S = np.array([pts, pts]), np.array([cov, cov])
+    ml, ao = solve_level_frames(BEACONS, P, 2.6, S, [None, None], [None, None], aoa=True, visibility=[vis, None])
+    assert ml[0] is None and ao[0] is None
+    assert ml[1] is not None and ao[1] is not None
+    ml0, _ = solve_level_frames(BEACONS, P[1:], 2.6, S[1:], [None], [None], aoa=True)
+    assert np.array_equal(ml0[0].position_m, ml[1].position_m)
+    r = solve(BEACONS, pts, 2.6, "ml", sigma_mm=cov, constraints={"level": True}, visibility=vis)
+    assert r.status == "ok" and "ratio rows" in r.reason     # what the pipeline gives that frame instead

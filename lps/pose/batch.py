@@ -98,7 +98,7 @@ LEVEL_METHODS = ("aoa", "ml-level")
 
 
 def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, priors_ml, priors_aoa=None,
-                       aoa: bool = True) -> tuple[list, list]:
+                       aoa: bool = True, visibility=None) -> tuple[list, list]:
     """``ml-level`` (and ``aoa``) of F frames of one cell, as :func:`lps.pose.solve` gives them, vectorised.
 
     What :func:`lps.pose.solve` does for ``method="ml", constraints={"level": True}`` and for ``"aoa"`` with
@@ -119,6 +119,9 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     beacons_m : (N, 3); image_points_mm : (F, N, 2), NaN rows missing; sigma_mm : (F, N, 2, 2).
     priors_ml, priors_aoa : one prior (a previous result or None) per frame for each method.
     aoa : also solve ``aoa``.
+    visibility : one :class:`lps.pose.visibility.Visibility` (or None) per frame, the beacons the image-point
+        gate dropped: a frame with one is left to :func:`lps.pose.solve`, which tests the candidates against
+        them and puts their unsaturated axes into the ``ml`` fit (issue 14; not vectorised: a few frames).
 
     Returns
     -------
@@ -151,6 +154,8 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     masks = ~np.isnan(P[:, :, 0])
     take = (masks.sum(axis=1) >= 4) & np.all(np.isnan(P[:, :, 1]) == ~masks, axis=1) & np.all(np.isfinite(b))
     take &= _valid_noise(sig, masks) & np.all(np.isfinite(np.where(masks[..., None], P, 0.0)), axis=(1, 2))
+    if visibility is not None:
+        take &= np.array([v is None for v in visibility], bool)
     groups = []
     by_mask: dict = {}
     for f in np.flatnonzero(take).tolist():     # the frames by their detected beacons (np.unique, without its sort)
