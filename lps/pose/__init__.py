@@ -29,7 +29,9 @@ Mirror minima and visibility (issue 14): with two spare equations only (4 points
 refines from every P3P root of every 3 points (``MIRROR_SPARE``), so a near-truth minimum within the chi2
 band shows as an alternative (``ambiguous``); with ``visibility`` (the beacons the image-point gate dropped,
 :mod:`lps.pose.visibility`) a candidate those beacons' ratios contradict is dropped, and when that drops the
-best ``ml`` searches those mirror minima; when every candidate is contradicted the answer is ``no_fix``. A method that needs more points than given answers
+best ``ml`` searches those mirror minima; when every candidate is contradicted the answer is ``no_fix``;
+``ml`` then puts the unsaturated axes of those beacons into its likelihood (:func:`_with_ratio_rows`: the
+exact QADA ratio model, :func:`lps.pose.visibility.ratio_rows`) and takes its covariance on them too. A method that needs more points than given answers
 ``no_fix`` with the reason instead of switching method silently. Pose fields are never NaN.
 """
 

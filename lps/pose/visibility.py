@@ -19,6 +19,13 @@ own uncertainty propagated to the predicted ratio (the CRB of the used points at
 candidate is not rejected. ``k₁ = sqrt(χ²₁(1 − alpha))`` with the gate's ``alpha``
 (:data:`lps.image_points.GATE_ALPHA`): a correct pose is flagged with probability ~alpha per axis. No tuned
 constant. A beacon that was not detected at all is not used (that needs the channel's received power).
+
+Inside the fit (:func:`ratio_rows`, :func:`lps.pose.ml.refine_with_ratios`): an unsaturated axis is also a
+measurement of the ``ml`` likelihood, not only a check. Its row is the exact ratio model linearised in the
+image point at the current pose (a pseudo image point with rank-1 information ``g gᵀ / σ_p²``,
+``g = ∂p_a/∂u``), so the kernels of :mod:`lps.pose.fast` take it unchanged; relinearised until the pose
+stops moving, the answer is a stationary point of the exact cost. The saturated axes stay a one-sided check
+(:func:`contradictions`), as the plateau's reading is short of 1 by what the model does not have.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
-__all__ = ["Visibility", "contradictions", "from_image_points"]
+__all__ = ["RatioRows", "Visibility", "contradictions", "from_image_points", "ratio_rows"]
 
 
 @dataclass(frozen=True)
