@@ -209,19 +209,3 @@ def test_the_level_batch_leaves_a_frame_with_gated_beacons_to_solve():
     assert np.array_equal(ml0[0].position_m, ml[1].position_m)
     r = solve(BEACONS, pts, 2.6, "ml", sigma_mm=cov, constraints={"level": True}, visibility=vis)
     assert r.status == "ok" and "ratio rows" in r.reason     # what the pipeline gives that frame instead
-
-
-@pytest.mark.parametrize("drop", [0, 1, 5])
-def test_three_points_and_the_measured_axes_give_a_fix_with_an_honest_covariance(drop):
-    """3 used beacons are 6 equations for 6 unknowns (no_fix without a prior: every P3P root fits); the two
-    gated beacons' unsaturated axes add two (lps.pose.visibility.ratio_rows), so the roots no longer tie:
-    a fix near the truth, the truth inside its 95 % ellipsoid."""
-    pts, cov = _arrays()
-    pts[drop] = np.nan
-    vis = from_image_points(_msg(), IDS, INTR)
-    assert solve(BEACONS, pts, 2.6, "ml", sigma_mm=cov).status == "no_fix"
-    r = solve(BEACONS, pts, 2.6, "ml", sigma_mm=cov, visibility=vis)
-    assert r.status in ("ok", "ambiguous") and "ratio rows" in r.reason
-    e = r.position_m - TRUTH_M
-    assert np.linalg.norm(e) < 0.3
-    assert e @ np.linalg.solve(np.asarray(r.covariance)[:3, :3], e) < 7.81

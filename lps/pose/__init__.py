@@ -320,8 +320,7 @@ def _with_ratio_rows(vis, b_all, used, b, p, f, sigma_used, prior, constraints, 
     rows = rows_of[id(nb)]
     cov = np.concatenate([np.linalg.inv(W), rows.cov])
     note = f"ratio rows: {len(rows.index)} gated-out beacon(s) in the fit"
-    n_eq = 2 * n + sum(int(np.linalg.matrix_rank(w, tol=1e-9 * np.abs(w).max())) for w in rows.W)
-    aug = (np.vstack([b, b_all[rows.index]]), np.vstack([p, rows.u0]), cov, n_eq)
+    aug = (np.vstack([b, b_all[rows.index]]), np.vstack([p, rows.u0]), cov)
     return nb, no, ns, "; ".join(x for x in (nr, note) if x), aug
 
 
@@ -449,9 +448,7 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
                                                              constraints, (best, others, status, reason))
     if best is None:
         return no_fix(reason, used, method)
-    # no redundancy: every root fits the points exactly (the gated beacons' measured axes, in the ml fit, add
-    # equations: 3 points and one such axis are 7 equations for 6 unknowns, and the roots no longer tie)
-    exact = (2 * n if aug is None else aug[3]) <= pose_dof(method, constraints)
+    exact = 2 * n <= pose_dof(method, constraints)   # no redundancy: every root fits the points exactly
     if exact and prior is None:
         return PoseResult("no_fix", reason=(
             f"{n} beacons for {pose_dof(method, constraints)} unknowns: no redundancy (every P3P root fits "
@@ -476,7 +473,7 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
     if sigma_used is not None:  # every method: an honest covariance (lps.pose.uncertainty)
         # with no redundancy the prior, not the likelihood, chose among the exact roots: the covariance is
         # the chosen root's (the others fit as well, enclosing them would say the prior told nothing)
-        bc, pc, sc = (b, p, sigma_used) if aug is None else aug[:3]
+        bc, pc, sc = (b, p, sigma_used) if aug is None else aug
         try:
             cov = fix_covariance(method, bc, pc, f, best, [] if exact else others, sc, constraints,
                                  search=not exact)
