@@ -285,6 +285,43 @@ def _visible_choice(method, vis, b_all, used, b, p, f, planar, sigma_used, prior
     return best, others, status, "; ".join(x for x in (reason, note) if x)
 
 
+def _level_misfit(method, b, p, f, sigma_used, constraints, cands) -> str | None:
+    """:func:`lps.pose._result.level_test` of a level method's frame (issue 14): the reason the level-receiver
+    model is rejected, or None. The statistic is the level model's minimum Mahalanobis cost over the used
+    points: ``ml`` (level): the lowest of its refined candidates; ``aoa`` (the thesis' LSE, not itself a
+    minimum of that cost: its cost at the closed form exceeds the minimum by the LSE's inefficiency) the
+    level likelihood's minimum as its covariance takes it (AoA refined to its local minimum, and the ``ml``
+    starts: :func:`lps.pose.uncertainty._ml_minima`). dof = 2n - :func:`pose_dof` (4 unknowns, 3 with a known
+    height): the same test for both, the model is what is tested, not the estimator."""
+    from lps.conventions import rot_z
+    from lps.pose._result import level_test
+    from lps.pose.fast import basis_for, batch_cost, lm_refine
+
+    n = len(b)
+    dof = 2 * n - pose_dof(method, constraints)
+    if dof <= 0:
+        return None
+    W = information_matrices(sigma_used, n)
+    if method == "aoa":
+        from lps.pose.uncertainty import _ml_minima
+
+        c0 = cands[0]
+        R0 = rot_z(float(np.arctan2(c0.R[1, 0], c0.R[0, 0])))
+        basis = basis_for(True, False)
+        t_, R_, _, conv = lm_refine(b, p, W, np.asarray(c0.position_m, float)[None], R0[None], f, basis=basis)
+        if not conv[0]:
+            t_, R_, _, conv = lm_refine(b, p, W, t_, R_, f, basis=basis, max_iter=200)
+        t_ml, R_ml, _ = _ml_minima(b, p, f, sigma_used, {"level": True}, t_[0], R_[0], W)
+        T, Rs = np.asarray(t_ml, float)[None], np.asarray(R_ml, float)[None]
+    else:
+        T, Rs = np.array([c.position_m for c in cands]), np.array([c.R for c in cands])
+    k = len(T)
+    cost = batch_cost(np.broadcast_to(b, (k,) + b.shape), np.broadcast_to(p, (k,) + p.shape),
+                      np.broadcast_to(W, (k,) + W.shape), T, Rs, float(f))
+    cost = cost[np.isfinite(cost)]
+    return level_test(float(np.min(cost)), dof) if len(cost) else None
+
+
 def _with_ratio_rows(vis, b_all, used, b, p, f, sigma_used, prior, constraints, chosen):
     """``ml`` with the unsaturated axes of the gated-out beacons inside the fit (issue 14): the chosen pose
     and its alternatives refined with those readings as rows of the likelihood
@@ -438,6 +475,10 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
             cands = cands + extra
             best, others, status, reason = choose(cands, prior, costs=_costs(cands, b, p, f, sigma_used),
                                                   dof=pose_dof(method, constraints), n_points=n)
+    if best is not None and sigma_used is not None and (method == "aoa" or check_constraints(constraints).get("level")):
+        why_not = _level_misfit(method, b, p, f, sigma_used, constraints, cands)   # issue 14: a tilted receiver
+        if why_not:
+            return no_fix(why_not, used, method)
     if visibility is not None and best is not None:
         best, others, status, reason = _visible_choice(method, visibility, b_all, used, b, p, f, planar, sigma_used,
                                                        prior, constraints, cands, (best, others, status, reason),

@@ -14,12 +14,15 @@ from lps.conventions import euler_from_rotation, project
 __all__ = [
     "AMBIGUITY_LEVEL",
     "AMBIGUITY_RATIO",
+    "LEVEL_TEST_ALPHA",
     "STATUSES",
     "ambiguity_limits",
     "PoseCandidate",
     "PoseResult",
     "candidate",
     "invalid",
+    "level_rejected",
+    "level_test",
     "no_fix",
     "reprojection_rms_mm",
     "rotation_distance_rad",
@@ -35,6 +38,13 @@ STATUSES = ("ok", "no_fix", "ambiguous", "invalid")
 # the RMS ratio limit ambiguity_limits() returns. AMBIGUITY_RATIO is that limit's value for the thesis'
 # case (N = 4 beacons, d = 6) only, kept for its name: choose() derives its limit per call.
 AMBIGUITY_LEVEL = 0.95
+# Goodness of fit of the level-receiver model (aoa, ml with {"level": True}; issue 14): after the level fit the
+# Mahalanobis cost c_min = sum_i e_i' W_i e_i (W_i the image points' own information) of a correct model is
+# chi2 with 2n - d degrees of freedom (n used points, d = pose_dof: 4 for x, y, z, gamma; 3 with a known
+# height); the level model is rejected (status no_fix, "not level: ...") when c_min > chi2_{2n-d}(1 - alpha).
+# alpha is the false-alarm rate on a level receiver: the same 1e-3 as the image-point gate
+# (lps.image_points.GATE_ALPHA). See level_test().
+LEVEL_TEST_ALPHA = 1e-3
 # floor (mm) under which two reprojection residuals are both "exact" (noise-free data)
 RESIDUAL_FLOOR_MM = 1e-9
 
@@ -232,3 +242,56 @@ def choose(cands: list[PoseCandidate], prior=None, ambiguous_if_tied: bool = Tru
                       f"{', '.join(f'{c.residual_rms_mm:.3g}' for c in tied)} mm); give a prior to choose")
     others = [c for c in uniq if c is not best]
     return best, others, status, reason
+
+
+LEVEL_REJECT_PREFIX = "not level"
+
+
+@functools.lru_cache(maxsize=256)
+def _level_quantile(dof: int, alpha: float) -> float:
+    from scipy.stats import chi2
+
+    return float(chi2.isf(alpha, dof))
+
+
+def level_test(cost: float, dof: int, alpha: float = LEVEL_TEST_ALPHA) -> str | None:
+    """The level-receiver model's goodness-of-fit test (issue 14): ``None`` when it holds, else the reason.
+
+    ``cost``: the level fit's minimum Mahalanobis reprojection cost ``c_min = sum_i e_i' W_i e_i`` over the
+    used points, with their own covariances (the ML cost of thesis §4.3.2 with alpha = beta = 0, the
+    receiver of §4.3.1); ``dof`` = 2n - d, n points and d the level pose's unknowns
+    (:func:`lps.pose.pose_dof`: x, y, z, gamma). With the model right and the image noise Gaussian with the
+    stated covariances, ``c_min`` ~ chi2_dof (the minimum of a least-squares cost linear near the
+    truth), so ``c_min > chi2_dof(1 - alpha)`` rejects a level receiver with probability alpha. A tilted
+    receiver adds a residual the 4 unknowns cannot absorb (a tilt moves the image points as a lateral shift
+    does only to first order: the perspective differences remain), whose non-centrality grows with the
+    SNR: at 50 dB a 1.7 deg tilt is far beyond any quantile, at 10 dB small tilts are within the noise.
+
+    The noise estimate (``BeaconPeak.noise_dof`` = nu): with an estimated noise scale shared by the
+    frame the cost is ``m F(m, nu)`` (Hotelling), not chi2_m. The image points reach the pose stage already
+    inflated by ``3 F_{3,nu}(0.95) / chi2_3(0.95)`` (:func:`lps.pose.uncertainty.noise_estimate_factor`, in
+    lps.pipeline) and without nu (lps.v1.ImagePoint does not carry it), so the chi2 quantile is applied to
+    the inflated cost: for nu = 67 its false-alarm rate is 1.4e-3 (m = 2) to 2.3e-3 (m = 8) instead of 1e-3,
+    for nu = 200 1.1-1.4e-3 (the F quantile would need nu in the ImagePoints message).
+
+    No redundancy (``dof <= 0``: 2 points for the 4 unknowns) leaves no residual to test: ``None`` (solve()
+    answers ``no_fix`` for fewer than 3 points anyway).
+
+    >>> level_test(10.0, 4) is None, level_test(30.0, 4)
+    (True, 'not level: chi2 = 30 > 18.5 (dof 4, alpha 0.001): the level-receiver model does not fit the image points')
+    """
+    dof = int(dof)
+    if dof <= 0 or not np.isfinite(cost):
+        return None
+    q = _level_quantile(dof, float(alpha))
+    if cost <= q:
+        return None
+    return (f"{LEVEL_REJECT_PREFIX}: chi2 = {cost:.3g} > {q:.3g} (dof {dof}, alpha {alpha:g}): the level-receiver "
+            "model does not fit the image points")
+
+
+def level_rejected(result) -> bool:
+    """True for a result whose level model :func:`level_test` rejected (a no_fix that the level tracker coasts
+    through rather than updates from)."""
+    return (result is not None and result.status == "no_fix"
+            and (result.reason or "").startswith(LEVEL_REJECT_PREFIX))

@@ -105,7 +105,8 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     the image noise known, with the frames of every receiver waiting stacked: the screening (degeneracy,
     noise validity, the refusal limit), the AoA closed form (:func:`lps.pose.aoa.solve_aoa_batch`), every
     Levenberg-Marquardt refinement (the ML starts: AoA and the prior, as :func:`lps.pose.solve_batch`; AoA's
-    own minimum), the candidate choice (:func:`lps.pose._result.choose`, per frame) and the honest
+    own minimum), the candidate choice (:func:`lps.pose._result.choose`, per frame), the level model's
+    goodness-of-fit test (:func:`lps.pose._result.level_test`: ``no_fix`` "not level", issue 14) and the honest
     covariances (:mod:`lps.pose.uncertainty`: the Laplace covariance, the profile traced in one batch, the
     enclosure of the other minima, AoA's propagated covariance and its cover), each step over the stack.
     AoA's likelihood analysis is ``ml-level``'s when AoA's ML point is that minimum (the frame memo's
@@ -137,7 +138,8 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     from lps.errors import LpsError
     from lps.pose import (FIT_FAIL_RATIO, FIT_FAIL_SIGMAS, PoseResult, _degenerate_frames, _valid_noise,
                           pose_dof)
-    from lps.pose._result import candidate, choose, prior_pose, rotation_distance_rad, same_pose
+    from lps.pose._result import (candidate, choose, level_test, no_fix, prior_pose, rotation_distance_rad,
+                                  same_pose)
     from lps.pose.aoa import solve_aoa_batch
     from lps.pose.crb import image_jacobians, invert_free_batch
     from lps.pose.fast import _lm_refine, basis_for, batch_cost
@@ -274,6 +276,12 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
             continue
         if not (np.all(np.isfinite(best.position_m)) and np.all(np.isfinite(best.R))):
             continue
+        # the level model's goodness of fit (issue 14; lps.pose._level_misfit): its lowest minimum's cost
+        cst = [float(rcost[i]) for i in ml_rows if np.isfinite(rcost[i])]
+        why_not = level_test(min(cst), 2 * int(used.sum()) - dof) if cst else None
+        if why_not:
+            out_ml[f] = no_fix(why_not, used, "ml")
+            continue
         done.append((f, used, best, others, status, reason))
     if not done:
         return out_ml, out_aoa
@@ -373,6 +381,10 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
                        and rotation_distance_rad(m_[1], u_[1]) <= 1e-6 for u_ in uniq):
                 uniq.append(m_)
         if not uniq:
+            continue
+        why_not = level_test(float(uniq[0][2]), 2 * int(used.sum()) - dof)    # issue 14, as for ml-level
+        if why_not:
+            out_aoa[f] = no_fix(why_not, used, "aoa")
             continue
         t_m, R_m = uniq[0][0], uniq[0][1]
         minima = [candidate(bu, pu, u_[0], u_[1], h, "ml") for u_ in uniq[1:]]

@@ -83,7 +83,7 @@ from scipy.stats import chi2
 from lps.conventions import euler_from_rotation, project, rotation_from_euler, wrap_angle
 from lps.errors import LpsError
 from lps.pose import _track_kernels as _tk
-from lps.pose._result import PoseResult, no_fix, reprojection_rms_mm
+from lps.pose._result import PoseResult, level_rejected, no_fix, reprojection_rms_mm
 from lps.pose.crb import information_matrices
 from lps.pose.ml import _right_jacobian
 
@@ -823,6 +823,7 @@ class PoseTracker:
         # the frame's own ML fix (started at the prediction): the second start of the update, and what the
         # process-noise scale is estimated from (module docstring, "Process noise")
         fix = None
+        not_level = False   # the frame's level fix rejected the level model (issue 14): no update, the track coasts
         if len(idx) >= 3:
             from lps.pose import solve
             from lps.pose.memo import shared_frame_fix
@@ -832,6 +833,8 @@ class PoseTracker:
                 pp = np.where(det[:, None], p, np.nan)
                 fix = solve(b, pp, self.h_ap_mm, method="ml", sigma_mm=sigma_mm, prior=(t_pred, R_pred),
                             constraints={"level": True} if self.level else None)
+            not_level = self.level and level_rejected(fix)
+            fix_reason = fix.reason
             if not fix.has_pose or fix.covariance is None:
                 fix = None
         Qt, Qr = Q0.copy(), Q0.copy()       # the translational and the rotational parts of the process noise
@@ -846,7 +849,7 @@ class PoseTracker:
 
         z_pred = project(b[idx], t_pred, R_pred, self.h_ap_mm)
         accepted, rejected = [], []
-        if len(idx):
+        if len(idx) and not not_level:
             # the gate at the best of the two starts (prediction, frame fix): a manoeuvre the linearisation at
             # the prediction cannot follow is not an outlier when the frame's own fix explains it
             starts = [(t_pred, R_pred)] + ([(fix.position_m, fix.R)] if fix is not None else [])
@@ -895,7 +898,7 @@ class PoseTracker:
                 return no_fix("the filter's update failed (singular innovation covariance); it will "
                               "re-initialise", used, "ekf")
             used[idx[acc]] = True
-        elif len(idx):
+        elif len(idx) and not not_level:
             self._all_rejected_run += 1
             if self._all_rejected_run >= self.max_rejected_updates:
                 prior = self._pose(ekf.x)
@@ -918,6 +921,8 @@ class PoseTracker:
         notes = []
         if rejected:
             notes.append(f"rejected beacons {rejected} (innovation beyond the chi2(2) 99% gate)")
+        if not_level:
+            notes.append(f"the frame's level fix is rejected ({fix_reason})")
         if not accepted:
             notes.append(f"prediction only (no beacon accepted; coasting {coast:.3g} s of {self.max_coast_s:g} s)")
         resid = (reprojection_rms_mm(b[used], p[used], t, R, self.h_ap_mm) if used.any() else None)
