@@ -93,7 +93,9 @@ def test_level_tracker_holds_alpha_beta_and_beats_the_6dof_tracker_and_per_frame
         if k >= 20:
             e_lvl.append(np.linalg.norm(a.position_m - t))
             e_full.append(np.linalg.norm(f.position_m - t))
-            e_fix.append(np.linalg.norm(fix.position_m - t))
+            if fix.has_pose:       # the level model's test rejects a level frame with probability 1e-3
+                e_fix.append(np.linalg.norm(fix.position_m - t))
+    assert len(e_fix) >= 100 - 2
     rms = {n: float(np.sqrt(np.mean(np.square(e)))) for n, e in (("level", e_lvl), ("full", e_full), ("fix", e_fix))}
     print("RMS 3D error (m):", rms)
     assert rms["level"] < 0.25 * rms["full"] and rms["level"] < 0.8 * rms["fix"], rms
