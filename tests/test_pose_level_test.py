@@ -101,3 +101,17 @@ def test_track_level_coasts_through_a_rejected_frame():
         p, C = frame(3.0, rng)
         r = trk.update(0.25 + 0.05 * k, B, p, C)
     assert r.status == "no_fix"
+
+
+def test_solve_batch_level_rejects_as_solve_does():
+    from lps.pose import solve_batch
+
+    rng = np.random.default_rng(7)
+    frames = [frame(t, rng) for t in (0.0, 2.0, 0.0)]
+    P = np.array([f[0] for f in frames])
+    C = np.array([f[1] for f in frames])
+    got = solve_batch(B, P, 2.6, "ml", C, constraints={"level": True})
+    for k in range(3):
+        ref = solve(B, P[k], 2.6, "ml", C[k], constraints={"level": True})
+        assert got[k].status == ref.status and got[k].reason == ref.reason
+    assert [r.status for r in got] == ["ok", "no_fix", "ok"]

@@ -25,6 +25,12 @@ without a prior is ``no_fix`` too, with the exact roots in ``alternatives``: eve
 exactly (up to 4, often metres apart), so neither the root nor a wrong image point can be told from the
 points, and no covariance of one root is honest about the others; a prior (tracking) chooses the root;
 ``invalid`` (wrong shapes, non-finite values).
+Level methods (``aoa``, ``ml`` with ``{"level": True}``; issue 14): the level-receiver model is tested by its
+goodness of fit (:func:`lps.pose._result.level_test`): the level fit's minimum Mahalanobis cost over the
+used points is chi2 with 2N - d degrees of freedom when the receiver is level; above its
+``1 - LEVEL_TEST_ALPHA`` quantile the answer is ``no_fix`` ("not level: chi2 = ... > q (dof ...)") with no
+position (:func:`_level_misfit`; the same test in :func:`solve_batch` and
+:func:`lps.pose.batch.solve_level_frames`). Without the image noise there is no test.
 Mirror minima and visibility (issue 14): with two spare equations only (4 points, 6 unknowns) ``ml`` also
 refines from every P3P root of every 3 points (``MIRROR_SPARE``), so a near-truth minimum within the chi2
 band shows as an alternative (``ambiguous``); with ``visibility`` (the beacons the image-point gate dropped,
@@ -659,6 +665,19 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
                 continue
             if best.residual_rms_mm > limit[f]:
                 continue   # solve() words the refusal
+            if level:      # the level model's goodness of fit, as solve() (_level_misfit): its lowest minimum
+                from lps.pose._result import level_test
+                from lps.pose.fast import batch_cost
+
+                kk = len(cands)
+                cst = batch_cost(np.broadcast_to(bu, (kk,) + bu.shape), np.broadcast_to(pu, (kk,) + pu.shape),
+                                 np.broadcast_to(Wall[f][used], (kk,) + Wall[f][used].shape),
+                                 np.array([c.position_m for c in cands]), np.array([c.R for c in cands]), h)
+                cst = cst[np.isfinite(cst)]
+                why_not = level_test(float(np.min(cst)), 2 * len(bu) - pose_dof("ml", constraints)) if len(cst) else None
+                if why_not:
+                    out[f] = no_fix(why_not, used, "ml")
+                    continue
             done.append((f, used, best, others, status, reason))
         if covariance == "laplace":
             covs = []

@@ -65,6 +65,10 @@ the same gate decisions and scales, positions within 1e-6 m over 30 updates and 
 of a 20 s realtime-20hz recording (both stop converged, ~1e-6 standard deviations apart). Replayed on such a
 recording (thread CPU per update, same machine and load): 6-DoF 14.6 -> 2.0 ms, level 5.8 -> 1.0 ms.
 
+A level tracker does not update from a frame whose level fix the level model's goodness-of-fit test rejects
+(:func:`lps.pose._result.level_test`, a tilted receiver, issue 14): it coasts on its prediction (status ``ok``,
+the covariance growing) and turns ``no_fix`` after ``max_coast_s`` without an update.
+
 ``level=True`` is the thesis' robot case (a receiver kept level, alpha = beta = 0): the body-x and body-y
 parts of ``dtheta`` and of the rate hold zero variance and no process noise (``R_ref = Rz(gamma)``, so
 body z is world z), and the filter tracks (x, y, z, gamma) only — the
