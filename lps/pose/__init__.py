@@ -25,6 +25,12 @@ without a prior is ``no_fix`` too, with the exact roots in ``alternatives``: eve
 exactly (up to 4, often metres apart), so neither the root nor a wrong image point can be told from the
 points, and no covariance of one root is honest about the others; a prior (tracking) chooses the root;
 ``invalid`` (wrong shapes, non-finite values).
+Level methods (``aoa``, ``ml`` with ``{"level": True}``; issue 14): the level-receiver model is tested by its
+goodness of fit (:func:`lps.pose._result.level_test`): the level fit's minimum Mahalanobis cost over the
+used points is chi2 with 2N - d degrees of freedom when the receiver is level; above its
+``1 - LEVEL_TEST_ALPHA`` quantile the answer is ``no_fix`` ("not level: chi2 = ... > q (dof ...)") with no
+position (:func:`_level_misfit`; the same test in :func:`solve_batch` and
+:func:`lps.pose.batch.solve_level_frames`). Without the image noise there is no test.
 Mirror minima and visibility (issue 14): with two spare equations only (4 points, 6 unknowns) ``ml`` also
 refines from every P3P root of every 3 points (``MIRROR_SPARE``), so a near-truth minimum within the chi2
 band shows as an alternative (``ambiguous``); with ``visibility`` (the beacons the image-point gate dropped,
@@ -285,6 +291,43 @@ def _visible_choice(method, vis, b_all, used, b, p, f, planar, sigma_used, prior
     return best, others, status, "; ".join(x for x in (reason, note) if x)
 
 
+def _level_misfit(method, b, p, f, sigma_used, constraints, cands) -> str | None:
+    """:func:`lps.pose._result.level_test` of a level method's frame (issue 14): the reason the level-receiver
+    model is rejected, or None. The statistic is the level model's minimum Mahalanobis cost over the used
+    points: ``ml`` (level): the lowest of its refined candidates; ``aoa`` (the thesis' LSE, not itself a
+    minimum of that cost: its cost at the closed form exceeds the minimum by the LSE's inefficiency) the
+    level likelihood's minimum as its covariance takes it (AoA refined to its local minimum, and the ``ml``
+    starts: :func:`lps.pose.uncertainty._ml_minima`). dof = 2n - :func:`pose_dof` (4 unknowns, 3 with a known
+    height): the same test for both, the model is what is tested, not the estimator."""
+    from lps.conventions import rot_z
+    from lps.pose._result import level_test
+    from lps.pose.fast import basis_for, batch_cost, lm_refine
+
+    n = len(b)
+    dof = 2 * n - pose_dof(method, constraints)
+    if dof <= 0:
+        return None
+    W = information_matrices(sigma_used, n)
+    if method == "aoa":
+        from lps.pose.uncertainty import _ml_minima
+
+        c0 = cands[0]
+        R0 = rot_z(float(np.arctan2(c0.R[1, 0], c0.R[0, 0])))
+        basis = basis_for(True, False)
+        t_, R_, _, conv = lm_refine(b, p, W, np.asarray(c0.position_m, float)[None], R0[None], f, basis=basis)
+        if not conv[0]:
+            t_, R_, _, conv = lm_refine(b, p, W, t_, R_, f, basis=basis, max_iter=200)
+        t_ml, R_ml, _ = _ml_minima(b, p, f, sigma_used, {"level": True}, t_[0], R_[0], W)
+        T, Rs = np.asarray(t_ml, float)[None], np.asarray(R_ml, float)[None]
+    else:
+        T, Rs = np.array([c.position_m for c in cands]), np.array([c.R for c in cands])
+    k = len(T)
+    cost = batch_cost(np.broadcast_to(b, (k,) + b.shape), np.broadcast_to(p, (k,) + p.shape),
+                      np.broadcast_to(W, (k,) + W.shape), T, Rs, float(f))
+    cost = cost[np.isfinite(cost)]
+    return level_test(float(np.min(cost)), dof) if len(cost) else None
+
+
 def _with_ratio_rows(vis, b_all, used, b, p, f, sigma_used, prior, constraints, chosen):
     """``ml`` with the unsaturated axes of the gated-out beacons inside the fit (issue 14): the chosen pose
     and its alternatives refined with those readings as rows of the likelihood
@@ -438,6 +481,10 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
             cands = cands + extra
             best, others, status, reason = choose(cands, prior, costs=_costs(cands, b, p, f, sigma_used),
                                                   dof=pose_dof(method, constraints), n_points=n)
+    if best is not None and sigma_used is not None and (method == "aoa" or check_constraints(constraints).get("level")):
+        why_not = _level_misfit(method, b, p, f, sigma_used, constraints, cands)   # issue 14: a tilted receiver
+        if why_not:
+            return no_fix(why_not, used, method)
     if visibility is not None and best is not None:
         best, others, status, reason = _visible_choice(method, visibility, b_all, used, b, p, f, planar, sigma_used,
                                                        prior, constraints, cands, (best, others, status, reason),
@@ -618,6 +665,19 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
                 continue
             if best.residual_rms_mm > limit[f]:
                 continue   # solve() words the refusal
+            if level:      # the level model's goodness of fit, as solve() (_level_misfit): its lowest minimum
+                from lps.pose._result import level_test
+                from lps.pose.fast import batch_cost
+
+                kk = len(cands)
+                cst = batch_cost(np.broadcast_to(bu, (kk,) + bu.shape), np.broadcast_to(pu, (kk,) + pu.shape),
+                                 np.broadcast_to(Wall[f][used], (kk,) + Wall[f][used].shape),
+                                 np.array([c.position_m for c in cands]), np.array([c.R for c in cands]), h)
+                cst = cst[np.isfinite(cst)]
+                why_not = level_test(float(np.min(cst)), 2 * len(bu) - pose_dof("ml", constraints)) if len(cst) else None
+                if why_not:
+                    out[f] = no_fix(why_not, used, "ml")
+                    continue
             done.append((f, used, best, others, status, reason))
         if covariance == "laplace":
             covs = []
