@@ -99,8 +99,11 @@ def test_tracker_backends_agree(level, beacons):
             assert np.max(np.abs(r0.position_m - r1.position_m)) < 1e-6
             scale = np.max(np.abs(r0.covariance))
             assert np.max(np.abs(r0.covariance - r1.covariance)) < 1e-4 * scale
-        if level or beacons == "square":                # (a 6-DoF fix of five beacons absorbs the reflection)
-            assert any(rej for *_, rej in got)          # the gate was exercised
+        # The gate is exercised by the 6-DoF square (a 6-DoF fix of five beacons absorbs the reflection; a level
+        # tracker's frame with a 200-sigma reflection fails the level model's goodness-of-fit test first, and the
+        # track coasts over it: lps.pose._result.level_test)
+        if not level and beacons == "square":
+            assert any(rej for *_, rej in got)
         assert any(max(lam) > 1.0 or mu > 1.0 for _, lam, mu, _ in got)   # and the scale estimate
 
 

@@ -753,7 +753,7 @@ class PoseTracker:
         if not np.isfinite(c0):
             return None
         t_opt = T0 + u[:, :kv] @ Vs.T
-        C, _diag = _profile_finish(plan, t_opt, c, min(c0, float(np.min(c))), others)
+        C, _diag = _profile_finish(plan, t_opt, c, min(c0, float(np.min(c))), others, enclose=True)
         if not np.all(np.isfinite(C)):
             return None
         return C

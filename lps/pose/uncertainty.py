@@ -176,7 +176,12 @@ def _profile_plan(position_m, P_tt, free=(0, 1, 2), rot_basis=None) -> dict:
                 basis=basis)
 
 
-def _profile_finish(plan: dict, t_opt, c, c_min: float, extra=()):
+def _profile_finish(plan: dict, t_opt, c, c_min: float, extra=(), enclose: bool = False):
+    """The traced profile's covariance (module doc): ``κ S_95``. ``enclose=True``: ``κ`` is instead the
+    smallest factor putting every traced 95 % boundary point inside (the rule of a fix until session 8),
+    which the 6-DoF tracker's posterior keeps (:meth:`lps.pose.tracking.PoseTracker`): with the moments
+    rule its 20 Hz posterior was overconfident (default deployment at a 50 ms sync: 81 % of fixes inside
+    the 95 % ellipsoid, 1.5 % beyond 5 sigma; with this one 6 of 6 methods met)."""
     free, k, m, t_hat, Vs, ls, U, rho, n_r, n_p = (plan[x] for x in ("free", "k", "m", "t_hat", "Vs", "ls", "U",
                                                                     "rho", "n_r", "n_p"))
     dc = (c - c_min).reshape(n_r, n_p)
@@ -205,8 +210,13 @@ def _profile_finish(plan: dict, t_opt, c, c_min: float, extra=()):
 
     S = scatter(l95)
     Si = np.linalg.inv(S)
-    # the 5-sigma region's mean extent where the valley flattens beyond the 95 % one (module doc)
-    kappa = max(1.0, float(np.trace(Si @ scatter(l5))) / k)
+    if enclose:
+        kappa = 1.0
+        for pts in boundary(l95):
+            if len(pts):
+                kappa = max(kappa, float(np.max(np.einsum("ui,ij,uj->u", pts, Si, pts))) / l95)
+    else:   # the 5-sigma region's mean extent where the valley flattens beyond the 95 % one (module doc)
+        kappa = max(1.0, float(np.trace(Si @ scatter(l5))) / k)
     for t_alt, dcost in extra:
         if dcost <= l5:
             x = (np.asarray(t_alt, float) - t_hat)[free]
