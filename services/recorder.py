@@ -25,7 +25,6 @@ Counters in ``ServiceStatus``: ``error_counts`` ``dropped`` and ``oversize`` (an
 from __future__ import annotations
 
 import os
-import queue
 import time
 
 from lps.bus import keys
@@ -111,18 +110,8 @@ class RecorderService(Service):
         items from the fair queue, in its round-robin order. A loop that takes ``self._queue.get`` one at
         a time gets the same queue through ``self._queue``."""
         out = []
-        try:
-            item = self._fair.get(timeout=max(0.0, timeout_s))
-        except queue.Empty:
-            item = None
-        while item is not None:
+        for item in self._fair.get_many(self.TAKE_MAX, timeout=max(0.0, timeout_s)):
             out.append([item, None, None, True, False] if item is _STOP else [item[0], None, None, True, False])
-            if item is _STOP or len(out) >= self.TAKE_MAX:
-                break
-            try:
-                item = self._fair.get_nowait()
-            except queue.Empty:
-                item = None
         if self._stop.is_set() and not (out and out[-1][0] is _STOP):
             out.append([_STOP, None, None, True, False])
         return out

@@ -209,6 +209,23 @@ class FairQueue:
     def get_nowait(self):
         return self.get(block=False)
 
+    def get_many(self, max_items: int, timeout: float | None = None) -> list:
+        """Up to ``max_items`` items in ``get``'s round-robin order, under one lock (after waiting up to
+        ``timeout`` for the first; [] when none came): the same items a loop of ``get`` /
+        ``get_nowait`` would take, without a lock round per item."""
+        with self._cv:
+            if not self._n:
+                deadline = None if timeout is None else time.monotonic() + timeout
+                while not self._n:
+                    left = None if deadline is None else deadline - time.monotonic()
+                    if left is not None and left <= 0:
+                        return []
+                    self._cv.wait(left)
+            out = []
+            while self._n and len(out) < max_items:
+                out.append(self._pop())
+            return out
+
     def qsize(self) -> int:
         return self._n
 

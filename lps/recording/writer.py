@@ -29,6 +29,18 @@ LIBRARY = "lps-qada"
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")   # opcode 0x05, record length, channel id, sequence, log time, publish time
 
 
+class _FastMessageIndex(MessageIndex):
+    """``mcap.records.MessageIndex`` written in one ``struct.pack`` (the library writes two ``write8``
+    calls per message: ~1 µs per recorded message at every chunk's end, ~12 % of a fleet recorder's loop
+    under cProfile). Same bytes: opcode 0x07, record length, channel id, records length, then the
+    (log time, offset) pairs, little endian."""
+
+    def write(self, stream) -> None:
+        n = len(self.records)
+        stream.write(struct.pack(f"<BQHI{2 * n}Q", 0x07, 6 + 16 * n, self.channel_id, 16 * n,
+                                 *[v for rec in self.records for v in rec]))
+
+
 class _FastWriter(Writer):
     """``mcap.writer.Writer`` whose ``add_message`` into a chunk packs the Message record in one
     ``struct.pack`` (the library writes it field by field: ~5.5 µs per message against ~2.3, a fleet's
@@ -55,7 +67,7 @@ class _FastWriter(Writer):
             cb.message_end_time = log_time
         idx = cb.message_indices.get(channel_id)
         if not idx:
-            idx = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            idx = cb.message_indices[channel_id] = _FastMessageIndex(channel_id=channel_id, records=[])
         buf = cb.record_writer._buffer
         idx.records.append((log_time, buf.tell()))
         cb.num_messages += 1
