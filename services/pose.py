@@ -1,5 +1,8 @@
 """Pose: image points → the receiver's position and rotation (thesis §4.3), several methods side
-by side (``[pose] methods``), each published as ``lps.v1.Fix`` and as ``foxglove.PoseInFrame``.
+by side (``[pose] methods``), each published as ``lps.v1.Fix`` and as ``foxglove.PoseInFrame``
+(``[pose] pose_rate_hz``: at most this many ``PoseInFrame`` per second per receiver and method, by the
+frames' acquisition times, so a replay decimates alike; 0, the default: one per fix. A fleet sets it: the
+``Fix`` carries the same pose, and the viewer shows a ``PoseInFrame`` only without its ``Fix`` twin).
 
 A method's previous fix is its prior (it picks between the two IPPE solutions); the state (priors,
 trackers) is per receiver, and one process serves many receivers (``Service.serve_receivers``). The
@@ -67,7 +70,7 @@ class PoseService(Service):
 
     def setup(self) -> None:
         t = self.deployment.table("pose")
-        reject_unknown(t, {"methods", "primary", "h_ap_mm"}, "pose")
+        reject_unknown(t, {"methods", "primary", "h_ap_mm", "pose_rate_hz"}, "pose")
         methods = take(t, "methods", list, ["aoa", "ml-level", "ml"], where="pose")
         for i, m in enumerate(methods):
             if not isinstance(m, str):
@@ -87,6 +90,11 @@ class PoseService(Service):
         self.groups = groups
         self.methods = methods
         self.h_ap_mm = take(t, "h_ap_mm", float, None, where="pose")
+        rate = take(t, "pose_rate_hz", float, 0.0, where="pose")
+        if not (np.isfinite(rate) and rate >= 0.0):
+            raise ConfigError("pose.pose_rate_hz", f"must be a finite number >= 0, got {rate!r}")
+        self.pose_period_ns = int(round(1e9 / rate)) if rate > 0 else 0
+        self.next_pose_ns: dict[tuple[str, str], int] = {}   # (rx, method) -> acquisition time of the next PoseInFrame
         self.cell = fetch_cell(self)
         self.stages: dict[str, PoseStage] = {}
         self.rx_subs: dict = {}
@@ -194,6 +202,17 @@ class PoseService(Service):
             else:
                 self.publish_fixes(rx, mfs, fixes_published=True)
 
+    def _pose_due(self, rx: str, method: str, acq_ns: int) -> bool:
+        """``[pose] pose_rate_hz``: is this fix's PoseInFrame due (by acquisition time)?"""
+        if not self.pose_period_ns:
+            return True
+        key = (rx, method)
+        due = self.next_pose_ns.get(key)
+        if due is not None and acq_ns < due and acq_ns >= due - 2 * self.pose_period_ns:   # (a clock jump back: due now)
+            return False
+        self.next_pose_ns[key] = int(acq_ns) + self.pose_period_ns
+        return True
+
     def on_image_points(self, rx: str, stage: PoseStage, msg: pb.ImagePoints) -> None:
         self.publish_fixes(rx, stage.process(msg))
 
@@ -201,7 +220,7 @@ class PoseService(Service):
         for mf in (() if fixes_published else fixes):   # the fixes first (their latency is the figure), then
             self.publish(self.pub_for(keys.fix(rx, mf.method), pb.Fix), mf.fix)   # the views and events
         for mf in fixes:
-            if mf.result.status in ("ok", "ambiguous"):
+            if mf.result.status in ("ok", "ambiguous") and self._pose_due(rx, mf.method, mf.fix.frame.acq_time_ns):
                 self.publish(self.pub_for(keys.pose(rx, mf.method), PoseInFrame), pose_in_frame(mf.fix, mf.result.R))
             if self.last_status.get((rx, mf.method)) != mf.fix.status:
                 ok = mf.fix.status == pb.FIX_OK
