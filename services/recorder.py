@@ -105,16 +105,28 @@ class RecorderService(Service):
     TAKE_MAX = 256                # items per wake-up of a batch-taking loop (status and ticks stay regular)
 
     def _take(self, timeout_s: float) -> list:
-        """For a service loop that takes its items in batches (``items = self._take(timeout)``, items
-        ``[sample, msg_cls, handler, live, batch]``, a ``_STOP`` sample ends the loop): up to ``TAKE_MAX``
-        items from the fair queue, in its round-robin order. A loop that takes ``self._queue.get`` one at
-        a time gets the same queue through ``self._queue``."""
-        out = []
-        for item in self._fair.get_many(self.TAKE_MAX, timeout=max(0.0, timeout_s)):
-            out.append([item, None, None, True, False] if item is _STOP else [item[0], None, None, True, False])
-        if self._stop.is_set() and not (out and out[-1][0] is _STOP):
-            out.append([_STOP, None, None, True, False])
+        """Up to ``TAKE_MAX`` items ``(sample, None, None)`` from the fair queue, in its round-robin order
+        (after waiting up to ``timeout_s`` for the first), ``_STOP`` last when the service stops. A loop that
+        takes ``self._queue.get`` one at a time gets the same queue through ``self._queue``."""
+        out = self._fair.get_many(self.TAKE_MAX, timeout=max(0.0, timeout_s))
+        if self._stop.is_set() and not (out and out[-1] is _STOP):
+            out.append(_STOP)
         return out
+
+    HEARTBEAT_EVERY = 64          # items between two status checks within one wake-up
+
+    def _dispatch_all(self, items: list) -> bool:
+        """The recorder's own loop body over :meth:`_take`'s items (the shell's generic one builds and
+        unpacks a five-field item per message and checks the status clock at each: a tenth of the
+        recorder's loop at fleet rates); False at ``_STOP``."""
+        dispatch = self._dispatch
+        for i, item in enumerate(items):
+            if item is _STOP:
+                return False
+            if not i % self.HEARTBEAT_EVERY:
+                self.heartbeat()
+            dispatch(item[0], None, None)
+        return True
 
     def tick(self, now_s: float) -> None:
         self.recorder.flush_if_due()

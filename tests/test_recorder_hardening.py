@@ -240,11 +240,20 @@ def test_recorder_take_serves_a_batch_taking_loop(tmp_path):
         svc._fair.put_nowait((_Key("flood"), None, None))
     svc._fair.put_nowait((_Key("genuine"), None, None))
     first = svc._take(0.1)
-    assert len(first) == RecorderService.TAKE_MAX and all(len(it) == 5 for it in first)
+    assert len(first) == RecorderService.TAKE_MAX and all(len(it) == 3 for it in first)   # (sample, None, None)
     assert [it[0].key_expr for it in first[:2]] == ["flood", "genuine"]     # round-robin: not behind the flood
     svc.stop()
     rest = svc._take(0.1)
-    assert rest[-1][0] is _STOP and len(rest) == 300 + 1 - RecorderService.TAKE_MAX + 1
+    assert rest[-1] is _STOP and len(rest) == 300 + 1 - RecorderService.TAKE_MAX + 1
+    # the recorder's loop body: every item to _dispatch in order, the status checked, False at the stop
+    seen = []
+    svc._dispatch = lambda sample, _c, _h: seen.append(sample.key_expr)
+    beats = []
+    svc.heartbeat = lambda: beats.append(1)
+    assert svc._dispatch_all(first) is True and seen == [it[0].key_expr for it in first]
+    assert len(beats) == -(-len(first) // RecorderService.HEARTBEAT_EVERY)
+    seen.clear()
+    assert svc._dispatch_all(rest) is False and len(seen) == len(rest) - 1
 
 
 def test_foxglove_pose_rate_limit_keeps_every_fix_status_change_and_trail_point():
