@@ -92,9 +92,17 @@ def batch_cost(b, p, W, t, R, h, backend: str | None = None):
     _kernels = _compiled()
     p = np.asarray(p, float)
     F, N = p.shape[:2]
-    return _kernels.cost_batch(_lead(b, F, (N, 3)), np.ascontiguousarray(p), _lead(W, F, (N, 2, 2)),
-                               np.ascontiguousarray(np.broadcast_to(np.asarray(t, float), (F, 3))),
-                               np.ascontiguousarray(np.broadcast_to(np.asarray(R, float), (F, 3, 3))), float(h))
+    return _kernels.cost_batch(_writable(_lead(b, F, (N, 3))), _writable(p), _writable(_lead(W, F, (N, 2, 2))),
+                               _writable(np.broadcast_to(np.asarray(t, float), (F, 3))),
+                               _writable(np.broadcast_to(np.asarray(R, float), (F, 3, 3))), float(h))
+
+
+def _writable(x) -> np.ndarray:
+    """``x`` C-contiguous and writeable: numba compiles a kernel once per argument layout *and* read-only
+    flag, so read-only inputs (memoised arrays, broadcast views) would compile four more ``cost_batch``
+    variants mid-run (~7 s of a pose service's CPU on its first frames), which ``lps.pose.warm_up`` does not."""
+    x = np.ascontiguousarray(x, dtype=float)
+    return x if x.flags.writeable else x.copy()
 
 
 def _batch_cost_numpy(b, p, W, t, R, h):
