@@ -32,7 +32,7 @@ ROUTER_CONFIG = DEPLOY_DIR / "zenoh" / "router.json5"
 
 
 ZENOH_DEFAULT_SHM_POOL = 16 << 20     # zenoh 1.x: transport/shared_memory/transport_optimization/pool_size
-SHM_POOL_BYTES = 4 << 20              # ours, unless the zenoh config file sets its own (see _shm_pool)
+SHM_POOL_BYTES = 8 << 20              # ours, unless the zenoh config file sets its own (see _shm_pool)
 
 
 def _shm_pool(cfg: zenoh.Config, where: Path) -> zenoh.Config:
@@ -41,9 +41,12 @@ def _shm_pool(cfg: zenoh.Config, where: Path) -> zenoh.Config:
     Zenoh puts every message above 3 kB (our raw frames, ~70 kB) into a shared-memory pool of the
     publishing session, 16 MiB by default; every process that receives them maps that pool, and as the
     pool cycles its pages count in each one's RSS: the router, correlation and recorder held ~65 MB of
-    /dev/shm each in the 20-receiver fleet (issue 15: ~240 MB of its 1.6 GB summed RSS). 4 MiB holds
-    ~60 raw frames, three sync ticks of 20 receivers; a message that finds the pool full goes over the
-    link as an ordinary copy (zenoh's fallback), so nothing is lost. A config file that sets its own
+    /dev/shm each in the 20-receiver fleet (issue 15: ~240 MB of its 1.6 GB summed RSS). 8 MiB holds
+    ~120 raw frames, six sync ticks of 20 receivers; a message that finds the pool full goes over the
+    link as an ordinary copy (zenoh's fallback), so nothing is lost, but that copy costs ~3x the CPU: with
+    4 MiB (three ticks) a sink lagging a few ticks behind (the recorder runs nicer than the stages) kept
+    the pool full, and two 30 s fleet runs took 59-68 s of CPU with 1051-1109 frames dropped by pose (the
+    acquisition once 1.25 s behind), against 62 s and 332 with 8 MiB (peak RSS 1431 MB; 16 MiB: 1557). A config file that sets its own
     ``pool_size`` keeps it; ``LPS_ZENOH_SHM_POOL_MB`` overrides (0: no shared memory at all)."""
     env = os.environ.get("LPS_ZENOH_SHM_POOL_MB")
     try:
