@@ -146,9 +146,9 @@ class AcquisitionService(Service):
     def tick(self, now_s: float) -> None:
         if self.max_frames is not None and self.k >= self.max_frames:
             return
-        if self.source_kind == "sim" and self.k == 0:
-            self._start_on_sync()
         if self.source_kind == "sim":
+            if self.k == 0:
+                self._start_on_sync()
             # Every frame, in order (the simulated AGC runs frame after frame: skipping ahead would cost every
             # skipped frame anyway). A simulator slower than the sync falls behind the clock: ``lag_ms`` says
             # by how much after the frame's end, when a board would have sent it (it is in the fix latency too,

@@ -141,7 +141,7 @@ def _synthetic_profile(P, profile):
     from lps.pose.uncertainty import _profile_plan
 
     plan = _profile_plan(np.zeros(3), P)
-    n_r, n_p = plan["n_r"], plan["n_p"]
+    n_r = plan["n_r"]
     rho = np.asarray(plan["rho"])
     dc = np.array([[profile(r, j) for r in rho] for j in range(n_r)])
     return plan, plan["T"].copy(), dc.reshape(-1)

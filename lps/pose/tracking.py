@@ -658,7 +658,7 @@ class PoseTracker:
         second start reached, within the 5-sigma level (``_profile_finish``, as a fix encloses its twin).
         For a Gaussian posterior it is the Laplace covariance.
         """
-        from lps.pose.uncertainty import _profile_finish, _profile_plan
+        from lps.pose.uncertainty import _profile_plan
 
         Pp = P[_POSE_IX]
         Ppi = self._pinv(Pp)
