@@ -255,3 +255,34 @@ def test_headroom_rules_hold_in_band_step_down_above_and_cap_the_climb():
     assert np.all(sat < steps)                                  # a clipped frame still steps down (0.85x)
     with pytest.raises(ConfigError, match="n_samples"):
         fe.agc_update(np.zeros(3), np.zeros(3, dtype=bool))
+
+
+def test_the_bound_is_scipy_stats_formula_to_the_bit():
+    """clip_excess_bound (scipy.special) gives the module's formula in scipy.stats' norm / poisson to the bit:
+    a few clipped samples on either rail, many (not a noise tail), and none."""
+    rng = np.random.default_rng(5)
+    for trial in range(30):
+        sd = rng.uniform(200.0, 700.0)
+        x = np.clip(np.rint(2000 + sd * rng.standard_normal((3, 11560))), 0, 4000).astype(np.int16)
+        x[0, :trial % 5] = 4000
+        x[1, 100:100 + trial % 3] = 0
+        x[2, :trial * 20] = 4000
+        frame = RawFrameData("rx0", 0, 0, x, np.array([30.0, 150.0, 150.0]))
+        got, _ = clip_excess_bound(frame)
+        for c in range(3):
+            hi, lo = x[c] >= 4000, x[c] <= 0
+            k_hi, k_lo = int(hi.sum()), int(lo.sum())
+            k = k_hi + k_lo
+            if k == 0:
+                assert got[c] == 0.0
+                continue
+            u = x[c][~(hi | lo)].astype(np.float64)
+            sigma, mu = float(u.std()), float(u.mean())
+            d_hi, d_lo = (4000 - mu) / sigma, mu / sigma
+            lam = x.shape[1] * (stats.norm.sf(d_hi) + stats.norm.sf(d_lo))
+            if stats.poisson.sf(k - 1, lam) < CLIP_ALPHA:
+                assert np.isinf(got[c])
+                continue
+            total = sum(kk * sigma * (float(stats.norm.isf(CLIP_ALPHA / k * stats.norm.sf(d))) - d)
+                        for kk, d in ((k_hi, d_hi), (k_lo, d_lo)) if kk)
+            assert got[c] == total / (float(frame.codes_per_volt) * 30.0 * (1 if c == 0 else 5))

@@ -36,7 +36,7 @@ f² (1 %) to the peak's mean-squared error, and at most ``(1 + |p|)·f/sqrt(1 + 
 from __future__ import annotations
 
 import numpy as np
-from scipy import stats
+from scipy import special
 
 __all__ = ["CLIP_ALPHA", "CLIP_BIAS_FRACTION", "clip_excess_bound"]
 
@@ -99,14 +99,16 @@ def clip_excess_bound(frame, alpha: float = CLIP_ALPHA) -> tuple[np.ndarray, lis
             continue
         mu = float(u.mean())
         d_hi, d_lo = (fs - mu) / sigma, mu / sigma
-        lam = n * (stats.norm.sf(d_hi) + stats.norm.sf(d_lo))
-        if stats.poisson.sf(k - 1, lam) < alpha:
+        # scipy.stats' norm.sf, poisson.sf and norm.isf are these special functions (the same numbers) behind
+        # ~0.1 ms of argument handling each: 2 ms per clipped frame, against a few µs here
+        lam = n * (special.ndtr(-d_hi) + special.ndtr(-d_lo))          # Q(d) = norm.sf(d)
+        if special.pdtrc(k - 1, lam) < alpha:                           # poisson.sf(k - 1, lam)
             bound[c] = np.inf
             why[c] = f"{k} clipped samples, more than the noise tail explains ({lam:.2g} expected)"
             continue
         total = 0.0
         for kk, d in ((k_hi, d_hi), (k_lo, d_lo)):
             if kk:
-                total += kk * sigma * (float(stats.norm.isf(alpha / k * stats.norm.sf(d))) - d)
+                total += kk * sigma * (float(-special.ndtri(alpha / k * special.ndtr(-d))) - d)   # norm.isf
         bound[c] = total / (float(frame.codes_per_volt) * gains[c])
     return bound, why
