@@ -224,3 +224,27 @@ def test_direct_bank_pins_blas_to_one_thread():
 
     bank_mod._blas_pinned = False
     assert bank_mod.pin_blas_one_thread() is True and bank_mod._blas_pinned
+
+
+def test_noise_dof_terms_counts_pairs_as_the_float_products_did(fleet):
+    """``noise_dof_terms``' pair counts (booleans counted, ±v once) are the float sums of 0/1 products of every
+    lag -D..D to the bit: boolean masks of one frame and of a batch, and a float mask (the float path)."""
+    cell, frontend, frames = fleet
+    stage = CorrelationStage(cell, frontend=frontend)
+    results = _correlate(stage, frames[:3])
+    r0, ct = results[0], results[0].crosstalk()
+    assert ct is not None
+    rng = np.random.default_rng(3)
+    n_lags = r0.s.shape[-1]
+    for shape in ((len(cell.beacons), n_lags), (3, len(cell.beacons), n_lags)):
+        mask = rng.random(shape) < 0.7
+        n, S = peaks_mod.noise_dof_terms(r0, mask, ct)
+        m = mask.astype(np.float64)
+        D = min(2 * int(r0.samples_per_chip), m.shape[-1] - 1)
+        rho = next(iter(ct.__dict__["_noise_rho"].values()))
+        L = m.shape[-1]
+        c = np.stack([np.sum(m[..., :L - abs(v)] * m[..., abs(v):], axis=-1) for v in range(-D, D + 1)], axis=-1)
+        np.testing.assert_array_equal(n, m.sum(axis=-1))
+        np.testing.assert_array_equal(S, np.sum(c * rho * rho, axis=-1))
+        n_f, S_f = peaks_mod.noise_dof_terms(r0, m, ct)
+        np.testing.assert_array_equal(S_f, S)

@@ -275,9 +275,13 @@ def noise_dof_terms(result: CorrelationResult, mask: np.ndarray, ct=None) -> tup
         X = ct.at(k[:, None, None], k[:, None, None], d[None, :, None] + np.arange(J)[None, None, :])  # (K, 2D+1, J)
         R = X @ h                                                                    # (K, 2D+1)
         rho = cache[key] = R / np.where(R[:, D:D + 1] != 0.0, R[:, D:D + 1], 1.0)
-    d = np.arange(-D, D + 1)
     L = m.shape[-1]
-    c = np.stack([np.sum(m[..., :L - abs(v)] * m[..., abs(v):], axis=-1) for v in d], axis=-1)   # pair counts
+    # pair counts at lag v = ±0..D (the same at -v as at v): a boolean mask's are integers, counted exactly
+    # on the booleans (the float sum of 0/1 products gives the same integers, 8x the memory traffic)
+    mb = mask if isinstance(mask, np.ndarray) and mask.dtype == np.bool_ else None
+    half = [np.count_nonzero(mb[..., :L - v] & mb[..., v:], axis=-1).astype(np.float64) if mb is not None
+            else np.sum(m[..., :L - v] * m[..., v:], axis=-1) for v in range(D + 1)]
+    c = np.stack(half[:0:-1] + half, axis=-1)          # lags -D..D
     return n, np.sum(c * rho * rho, axis=-1)          # a mask (..., K, n_lags) of several frames: (..., K)
 
 
