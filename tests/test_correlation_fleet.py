@@ -247,4 +247,5 @@ def test_noise_dof_terms_counts_pairs_as_the_float_products_did(fleet):
         np.testing.assert_array_equal(n, m.sum(axis=-1))
         np.testing.assert_array_equal(S, np.sum(c * rho * rho, axis=-1))
         n_f, S_f = peaks_mod.noise_dof_terms(r0, m, ct)
+        np.testing.assert_array_equal(n_f, n)
         np.testing.assert_array_equal(S_f, S)
