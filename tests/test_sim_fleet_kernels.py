@@ -33,35 +33,6 @@ def test_bandpass_rows_is_scipys_sosfilt_from_the_first_sample_steady_state(dtyp
         np.testing.assert_array_equal(got, want)
 
 
-
-def test_standard_normal_f32_draws_numpys_very_samples():
-    """The compiled ziggurat gives Generator.standard_normal(dtype=float32)'s bits from the same fresh generator:
-    frame-sized draws of the fleet's generators (every table entry, the wedges and the tail are hit in 3.6 M
-    samples), odd sizes, a single sample, and a word budget too small (the refill path)."""
-    from lps.acquisition.sim_source import frame_rng
-
-    n_tail = 0
-    for j in range(100):
-        want = np.empty((3, 12060), np.float32)
-        frame_rng(101 + j % 20, f"rx{j % 20:02d}", j).standard_normal(dtype=np.float32, out=want)
-        got = np.empty_like(want)
-        K.standard_normal_f32(frame_rng(101 + j % 20, f"rx{j % 20:02d}", j), got)
-        np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
-        n_tail += int((np.abs(want) > K._ZIG_R[0]).sum())
-    assert n_tail > 100                     # the tail beyond r (~2.6e-4 of the samples) was exercised
-    for n in (1, 2, 3, 1001):
-        want = np.random.default_rng(n).standard_normal(n, dtype=np.float32)
-        got = np.empty(n, np.float32)
-        K.standard_normal_f32(np.random.default_rng(n), got)
-        np.testing.assert_array_equal(got, want)
-    gen, want = np.random.default_rng(7), np.random.default_rng(7).standard_normal(5000, dtype=np.float32)
-    words = gen.bit_generator.random_raw(2400).view(np.uint32)    # too few: -1, then enough with more words
-    got = np.empty(5000, np.float32)
-    assert K.ziggurat_f32(words, got, K._ZIG_KI, K._ZIG_WI, K._ZIG_FI, K._ZIG_R) == -1
-    words = np.concatenate([words, gen.bit_generator.random_raw(400).view(np.uint32)])
-    assert K.ziggurat_f32(words, got, K._ZIG_KI, K._ZIG_WI, K._ZIG_FI, K._ZIG_R) > 5000
-    np.testing.assert_array_equal(got, want)
-
 @pytest.mark.parametrize("m", [0, 1, 3])
 def test_adc_kernels_are_digitise_max_value_and_clipped_counts(m):
     """Codes, extremes and clipped counts as FrontEnd.digitise / max_value / clipped_counts give them, clipping

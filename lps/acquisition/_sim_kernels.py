@@ -13,23 +13,14 @@
   (:meth:`FrontEnd.digitise`) with the per-channel extreme codes and clipped-sample counts the AGC needs
   (:meth:`FrontEnd.max_value`, :meth:`FrontEnd.clipped_counts`), in one pass.
 
-* :func:`standard_normal_f32` — numpy's float32 standard normals (``Generator.standard_normal(dtype=np.float32,
-  out=x)``: the same bits from the same generator), its ziggurat (``random_standard_normal_f`` of numpy's
-  ``distributions.c``, tables in :mod:`lps.acquisition._ziggurat_tables`) compiled here over the generator's raw
-  64-bit words (``bit_generator.random_raw``, taken as the 32-bit halves numpy's ``next_uint32`` hands out, low
-  half first): numpy's loop calls the bit generator through a function pointer per sample, ~2.5x the CPU.
-
-``tests/test_sim_fleet_kernels.py`` checks them against scipy, numpy and the front end's numpy methods.
+``tests/test_sim_fleet_kernels.py`` checks them against scipy and the front end's numpy methods.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from lps._numba import njit
-from lps.acquisition import _ziggurat_tables as _zt
 
 _BLOCK = 64     # samples per transposed block: 64 x rows x 4 B stays in L1 for up to ~100 rows
 
@@ -134,72 +125,6 @@ def adc_frame(clean, noise, offset, gcpv, adc_offset, full_scale, codes, code_ma
         _digitise_row(codes, c, g, adc_offset, full_scale, code_max, code_min, clipped)
 
 
-_ZIG_KI = np.array(_zt.KI_FLOAT, np.uint32)
-_ZIG_WI = np.array(_zt.WI_FLOAT_BITS, np.uint32).view(np.float32)
-_ZIG_FI = np.array(_zt.FI_FLOAT_BITS, np.uint32).view(np.float32)
-_ZIG_R = np.array([_zt.NOR_R_F_BITS, _zt.NOR_INV_R_F_BITS], np.uint32).view(np.float32)
-
-
-@njit(cache=True)
-def ziggurat_f32(words, out, ki, wi, fi, r_inv_r):
-    """Fill ``out`` (C-contiguous float32) with numpy's float32 ziggurat normals from the 32-bit ``words``
-    (numpy's ``random_standard_normal_f``, in the same precision: float32 except the wedge test's
-    ``exp(-x²/2)`` in float64; uniforms ``(w >> 8)·2⁻²⁴``). Returns the words used, or -1 when they ran out
-    (the caller gives more of the same stream and calls again)."""
-    flat = out.reshape(-1)
-    nw = words.size
-    r_f, inv_r_f = r_inv_r[0], r_inv_r[1]
-    to_unit = np.float32(1.0 / 16777216.0)
-    p = 0
-    for i in range(flat.size):
-        while True:
-            if p >= nw:
-                return -1
-            r = words[p]
-            p += 1
-            idx = r & 0xFF
-            rabs = (r >> 9) & 0x7FFFFF
-            x = np.float32(rabs) * wi[idx]
-            if (r >> 8) & 1:
-                x = -x
-            if rabs < ki[idx]:        # 99.3 % of the samples
-                flat[i] = x
-                break
-            if idx == 0:              # the tail beyond r
-                while True:
-                    if p + 2 > nw:
-                        return -1
-                    xx = -inv_r_f * np.log1p(-(np.float32(words[p] >> 8) * to_unit))
-                    yy = -np.log1p(-(np.float32(words[p + 1] >> 8) * to_unit))
-                    p += 2
-                    if yy + yy > xx * xx:
-                        v = r_f + xx
-                        flat[i] = -v if (rabs >> 8) & 1 else v
-                        break
-                break
-            if p >= nw:
-                return -1
-            u = np.float32(words[p] >> 8) * to_unit
-            p += 1
-            if (fi[idx - 1] - fi[idx]) * u + fi[idx] < math.exp(-0.5 * np.float64(x) * np.float64(x)):
-                flat[i] = x
-                break
-    return p
-
-
-def standard_normal_f32(gen: np.random.Generator, out: np.ndarray) -> None:
-    """``gen.standard_normal(dtype=np.float32, out=out)``, the same bits (module docstring), for a fresh
-    generator (nothing drawn from it yet: numpy would first hand out a 32-bit half it holds). ``out``:
-    C-contiguous float32. The generator ends further on than numpy's would (the words drawn ahead)."""
-    if out.dtype != np.float32 or not out.flags.c_contiguous:
-        gen.standard_normal(dtype=np.float32, out=out)
-        return
-    n = out.size
-    words = gen.bit_generator.random_raw(n // 2 + n // 64 + 64).view(np.uint32)   # ~1.2 % of samples take 2+
-    while ziggurat_f32(words, out, _ZIG_KI, _ZIG_WI, _ZIG_FI, _ZIG_R) < 0:        # (almost never) more words
-        words = np.concatenate([words, gen.bit_generator.random_raw(n // 64 + 64).view(np.uint32)])
-
-
 def warm_up() -> float:
     """Compile (or load from numba's cache) every kernel with the argument types the simulator uses; returns
     the seconds taken. The acquisition service calls it before its first frame, so that the first frames do
@@ -217,5 +142,4 @@ def warm_up() -> float:
         bandpass_rows(X, np.ones(3, dtype), sos.astype(dtype), np.zeros((1, 2), dtype))
         adc_frame4(a, ef, X, 2, gcpv, 2000.0, 4000.0, codes, *stats)
         adc_frame(np.zeros((3, n)), X, 2, gcpv, 2000.0, 4000.0, codes, *stats)
-    standard_normal_f32(np.random.default_rng(0), np.empty(4, np.float32))
     return time.perf_counter() - t0

@@ -16,8 +16,7 @@ the acquisition service computes them (``simulate_frames`` over all of them per 
   ``RawFrameData.to_proto`` and ``truth_to_proto``, serialised), measured as a whole;
 * the pieces, each timed on its own with the same inputs: ``geometry_ms`` (trajectory poses and the
   line-of-sight amplitudes, ``beacon_signals_many``), ``noise_draws_ms`` (the per-frame generators and three
-  float32 rows of standard normals per receiver: the compiled ziggurat, and ``noise_draws_numpy_ms``, numpy's
-  ``standard_normal`` as before it, the same draws), ``bandpass_ms`` (the band-pass of those rows: the compiled
+  float32 rows of standard normals per receiver), ``bandpass_ms`` (the band-pass of those rows: the compiled
   kernel, and ``bandpass_scipy_ms``, ``scipy.signal.sosfilt`` as before it), ``adc_ms`` (clean channels, noise,
   gains, ADC codes and the AGC's statistics: the compiled kernel, and ``adc_numpy_ms``, ``A @ BP(E)``,
   ``FrontEnd.digitise`` and ``max_value`` as before it). What the pieces leave of ``total_ms`` is the Python
@@ -96,7 +95,7 @@ def fleet_costs(config: str | Path = "deploy/fleet.toml", n_frames: int = 40, re
     """CPU ms per receiver frame of a deployment's simulated receivers, total and by piece (module docstring)."""
     from scipy import signal
 
-    from lps.acquisition.sim_source import _kernels, frame_rng, simulate_frames, truth_to_proto
+    from lps.acquisition.sim_source import frame_rng, simulate_frames, truth_to_proto
     from lps.world.simulator import beacon_signals_many
 
     sims = _fleet(config)
@@ -140,14 +139,9 @@ def fleet_costs(config: str | Path = "deploy/fleet.toml", n_frames: int = 40, re
 
     def draws(k):
         for i, s in enumerate(sims):
-            _kernels().standard_normal_f32(frame_rng(s.seed, s.receiver_id, k), X[3 * i:3 * i + 3])
-
-    def numpy_draws(k):
-        for i, s in enumerate(sims):
             frame_rng(s.seed, s.receiver_id, k).standard_normal(dtype=np.float32, out=X[3 * i:3 * i + 3])
 
     res["noise_draws_ms"] = best(draws)
-    res["noise_draws_numpy_ms"] = best(numpy_draws)
     fe = sims[0].frontend
     sos32, zi32 = fe._sos.astype(np.float32), fe._zi.astype(np.float32)
     scale = np.full(3 * R, 1e-3, np.float32)
@@ -303,8 +297,8 @@ def main(argv=None) -> int:
         print(json.dumps(res, indent=1))
         return 0
     print(f"{res['config']}: {res['receivers']} receivers, CPU ms per receiver frame (min of {args.repeats} runs)")
-    for key in ("total_ms", "encode_ms", "geometry_ms", "noise_draws_ms", "noise_draws_numpy_ms", "bandpass_ms",
-                "bandpass_scipy_ms", "adc_ms", "adc_numpy_ms"):
+    for key in ("total_ms", "encode_ms", "geometry_ms", "noise_draws_ms", "bandpass_ms", "bandpass_scipy_ms",
+                "adc_ms", "adc_numpy_ms"):
         if key in res:
             print(f"  {key:18s} {res[key]:7.3f}")
     return 0

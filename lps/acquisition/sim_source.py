@@ -78,9 +78,8 @@ extremes and clipped counts for the AGC) run in compiled kernels (:mod:`lps.acqu
 ``sosfilt`` recursion stepping all rows side by side, then one pass per channel), loaded at first use;
 ``LPS_SIM_BACKEND=numpy`` runs ``sosfilt`` and numpy instead (no numba in the process): the same frames (the
 clean channels ``A·BP(E)`` are summed in another order than BLAS's, so a code may differ on an exact .5).
-``python -m lps.acquisition.sim_bench`` measures the CPU per receiver frame and its pieces; the largest is
-drawing the noise (three rows of float32 standard normals per frame: numpy's ziggurat, compiled over the
-generator's raw words in :func:`lps.acquisition._sim_kernels.standard_normal_f32`, the same draws).
+``python -m lps.acquisition.sim_bench`` measures the CPU per receiver frame and its pieces; half of it is
+drawing the noise (three rows of float32 standard normals per frame, numpy's ziggurat).
 """
 
 from __future__ import annotations
@@ -610,7 +609,6 @@ def _acquire_many(items) -> list[tuple[AcquiredFrame, Rendered, np.ndarray, np.n
             gkey = (fe._sos.tobytes() if fe.options.bandpass else None, pre + n, np.dtype(dtype).str)
             groups.setdefault(gkey, []).append(i)
     noise_rows: list = [None] * len(items)          # (group buffer, first row) per receiver
-    K = _kernels()
     for gkey, members in groups.items():
         L, dtype = gkey[1], np.dtype(gkey[2])
         X = np.empty((sum(specs[i][5] for i in members), L), dtype)
@@ -627,7 +625,7 @@ def _acquire_many(items) -> list[tuple[AcquiredFrame, Rendered, np.ndarray, np.n
                     gen.standard_normal(out=x)
                     x *= 4.0 * sigma
                 elif not ambient:   # four iid quadrant noises of σ_q: three iid channel noises of 2·σ_q,
-                    K.standard_normal_f32(gen, x)    # numpy's float32 draws; scaled in float32 by the band-pass kernel
+                    gen.standard_normal(dtype=np.float32, out=x)    # scaled in float32 by the band-pass kernel
                     scale[r0:r0 + m] = 2.0 * sigma
                 else:
                     w32 = gen.standard_normal((3, L), dtype=np.float32)
@@ -645,10 +643,11 @@ def _acquire_many(items) -> list[tuple[AcquiredFrame, Rendered, np.ndarray, np.n
             r0 += m
         fe = items[members[0]][0].frontend
         if gkey[0] is not None:     # one band-pass over every receiver's noise rows (lps.acquisition._sim_kernels)
-            K.bandpass_rows(X, scale, fe._sos.astype(dtype), fe._zi.astype(dtype))
+            _kernels().bandpass_rows(X, scale, fe._sos.astype(dtype), fe._zi.astype(dtype))
         elif np.any(scale != 1):
             X *= scale[:, None]
     out = []
+    K = _kernels()
     none32 = np.zeros((0, 1), np.float32)
     for i, (rx, k) in enumerate(items):
         a, ef, sigma, common, ambient, m, dtype, pre, n = specs[i]
@@ -692,10 +691,6 @@ class _NumpyKernels:
     @staticmethod
     def warm_up() -> float:
         return 0.0
-
-    @staticmethod
-    def standard_normal_f32(gen, out):
-        gen.standard_normal(dtype=np.float32, out=out)
 
     @staticmethod
     def bandpass_rows(X, scale, sos, zi):
