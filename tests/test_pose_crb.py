@@ -64,11 +64,15 @@ def test_ml_is_efficient(name, b, t, ang, sigma):
     p0 = project(b, t, R, 2.6)
     bound = np.sqrt(np.trace(pose_crb(b, t, R, 2.6, sigma)[:3, :3]))
     rng = np.random.default_rng(2024)
-    err = []
+    err, refused = [], 0
     for _ in range(500):
         r = solve(b, p0 + rng.normal(0, sigma, p0.shape), 2.6, method="ml", sigma_mm=sigma)
+        if not r.has_pose and r.reason.startswith("inconsistent fit"):
+            refused += 1      # the goodness-of-fit test refuses a right frame with probability 1e-3 by design
+            continue
         assert r.has_pose, r.reason
         err.append(r.position_m - t)
+    assert refused <= 3       # Binomial(500, 1e-3): P(> 3) = 1.7e-3
     rmse = np.sqrt(np.mean(np.sum(np.square(err), axis=1)))
     ratio = rmse / bound
     print(f"{name}: ML RMSE {rmse * 1e3:.2f} mm, CRB {bound * 1e3:.2f} mm, ratio {ratio:.3f}")

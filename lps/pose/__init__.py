@@ -60,7 +60,7 @@ from lps.pose._result import (
 )
 from lps.pose.aoa import solve_aoa, solve_aoa_batch
 from lps.pose.crb import information_matrices, pose_crb
-from lps.pose.ml import check_constraints, ml_candidates, ml_covariance
+from lps.pose.ml import check_constraints, fit_test, ml_candidates, ml_covariance
 from lps.pose.pnp import MIN_POINTS, solve_epnp, solve_ippe, solve_sqpnp
 from lps.pose.rpnp import solve_rpnp
 from lps.pose.uncertainty import fix_covariance
@@ -485,6 +485,10 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
         why_not = _level_misfit(method, b, p, f, sigma_used, constraints, cands)   # issue 14: a tilted receiver
         if why_not:
             return no_fix(why_not, used, method)
+    elif best is not None and sigma_used is not None:   # 6-DoF: the pose model's goodness of fit (issue 14)
+        why_not = fit_test(b, p, f, sigma_used, [best] + list(others), constraints)
+        if why_not:
+            return no_fix(why_not, used, method)
     if visibility is not None and best is not None:
         best, others, status, reason = _visible_choice(method, visibility, b_all, used, b, p, f, planar, sigma_used,
                                                        prior, constraints, cands, (best, others, status, reason),
@@ -675,6 +679,13 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
                                  np.array([c.position_m for c in cands]), np.array([c.R for c in cands]), h)
                 cst = cst[np.isfinite(cst)]
                 why_not = level_test(float(np.min(cst)), 2 * len(bu) - pose_dof("ml", constraints)) if len(cst) else None
+                if why_not:
+                    out[f] = no_fix(why_not, used, "ml")
+                    continue
+            else:          # 6-DoF: the goodness of fit, as solve() (lps.pose.ml.fit_test)
+                from lps.pose.ml import fit_test
+
+                why_not = fit_test(bu, pu, h, sig[f][used], [best] + list(others), constraints)
                 if why_not:
                     out[f] = no_fix(why_not, used, "ml")
                     continue

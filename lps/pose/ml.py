@@ -268,3 +268,89 @@ def refine_with_ratios(beacons_m, image_points_mm, h_ap_mm, start: PoseCandidate
         return start, None
     final = ratio_rows(vis, b_all, cur.position_m, cur.R, h_ap_mm)
     return cur, final if final is not None else rows
+
+
+# probability that a right model and right image noise fail :func:`fit_test` (as the level test's alpha,
+# lps.pose._result.LEVEL_TEST_ALPHA): one frame in a thousand refused
+FIT_TEST_ALPHA = 1e-3
+
+
+def _fit_quantile(dof: int, alpha: float) -> float:
+    from scipy.stats import chi2
+
+    key = (int(dof), float(alpha))
+    q = _FIT_Q.get(key)
+    if q is None:
+        q = _FIT_Q[key] = float(chi2.isf(alpha, int(dof)))
+    return q
+
+
+_FIT_Q: dict = {}
+
+
+def fit_test(beacons_m, image_points_mm, h_ap_mm, sigma_mm, cands, constraints=None,
+             alpha: float = FIT_TEST_ALPHA) -> str | None:
+    """The goodness of fit of the pose model to the used image points (issue 14): ``None`` when it holds,
+    else the reason a fix must not be given.
+
+    The statistic is the frame's minimum Mahalanobis reprojection cost ``c_min = Σ e_iᵀ W_i e_i`` (the ML
+    cost of thesis §4.3.2 with the points' own covariances) over the minima refined from ``cands`` (a
+    method's candidates: the ML minima themselves for ``ml``, the basins a closed form lies in otherwise —
+    the model is tested, not the estimator). With every image point what the pinhole model and its
+    covariance say, ``c_min ~ χ²_m``, ``m = 2n − d`` (d the pose's unknowns, 6 less the constraints'), so
+    ``c_min > χ²_m(1 − alpha)`` refuses a right frame with probability ``alpha``. One image point off its
+    model by many sigma — a saturated ratio that passed the field-of-view gate by a noise excursion (the
+    gate's own false-pass rate, Φ(−k) per axis, lps.image_points): its spot placed at the edge of the
+    linear region while it lies beyond, 22 σ off at 50 dB in deploy/gen_scenarios.py --seed 523 index 7 —
+    leaves a residual the pose cannot absorb once there is redundancy; without this test that frame's
+    ``ml`` and ``ippe`` fixes were 1-2 cm off under 1 mm covariances (NEES 100-145). No redundancy
+    (``m <= 0``) leaves nothing to test: ``None``.
+
+    >>> import numpy as np
+    >>> from lps.conventions import project, rotation_from_euler
+    >>> b = np.array([[1.33, 0.66, 3.4], [1.33, 1.33, 3.4], [0.66, 1.33, 3.4], [0.66, 0.66, 3.4], [1.0, 1.0, 3.4]])
+    >>> R = rotation_from_euler(0.1, 0.05, 2.0)
+    >>> p = project(b, [0.5, 0.8, 0.0], R, 2.6)
+    >>> c = [candidate(b, p, np.array([0.5, 0.8, 0.0]), R, 2.6, "ml")]
+    >>> fit_test(b, p, 2.6, 1e-3, c) is None
+    True
+    >>> p[0, 0] += 0.02                      # one point 20 sigma off
+    >>> fit_test(b, p, 2.6, 1e-3, c).split(":")[0]
+    'inconsistent fit'
+    """
+    from lps.pose.fast import basis_for, batch_cost, lm_refine
+
+    if sigma_mm is None or not cands:
+        return None
+    b = np.asarray(beacons_m, float)
+    p = np.asarray(image_points_mm, float)
+    n = len(b)
+    cons = check_constraints(constraints)
+    level, zfix = bool(cons.get("level", False)), cons.get("z_m")
+    dof = 2 * n - (6 - 2 * level - (zfix is not None))
+    if dof <= 0:
+        return None
+    W = information_matrices(sigma_mm, n)
+    T = np.array([c.position_m for c in cands], float)
+    Rs = np.array([c.R for c in cands], float)
+    if zfix is not None:
+        T[:, 2] = zfix
+    if level:
+        Rs = np.array([rot_z(euler_from_rotation(R)[2]) for R in Rs])
+    k = len(T)
+    ts, Rr, _, conv = lm_refine(b, np.broadcast_to(p, (k, n, 2)), W, T, Rs, float(h_ap_mm),
+                                basis=basis_for(level, zfix is not None), max_iter=40)
+    # a start the budget leaves unconverged still bounds the minimum from above: the lowest cost found
+    cost = batch_cost(np.broadcast_to(b, (2 * k,) + b.shape), np.broadcast_to(p, (2 * k, n, 2)),
+                      np.broadcast_to(W, (2 * k,) + W.shape), np.concatenate([T, ts]), np.concatenate([Rs, Rr]),
+                      float(h_ap_mm))
+    cost = cost[np.isfinite(cost)]
+    if not len(cost):
+        return None
+    c_min = float(np.min(cost))
+    q = _fit_quantile(dof, float(alpha))
+    if c_min <= q:
+        return None
+    return (f"inconsistent fit: chi2 = {c_min:.3g} > {q:.3g} (dof {dof}, alpha {alpha:g}): the image points do not "
+            "fit one pose within their covariances (an image point off its model, e.g. a saturated ratio that "
+            "passed the field-of-view gate)")
