@@ -42,3 +42,37 @@ def test_no_redundancy_is_not_tested():
     p[0, 0] += 0.05
     r = solve(B5[:3], p, 2.6, method="ml", sigma_mm=SIGMA)
     assert not r.reason.startswith("inconsistent fit")
+
+
+def test_three_beacons_and_the_unsaturated_axes_of_gated_ones_give_a_fix():
+    """Issue 14 Build 1 (low ceiling, deploy/scenarios/beyond-kasami6-2.6m-tilt12.toml): 3 beacons inside
+    the linear region and 3 with one axis saturated. The 3 points alone fit every P3P root exactly (no_fix);
+    the unsaturated axes of the others are the redundancy: ml answers the right root, consistently."""
+    from lps.pose.crb import pose_crb
+    from lps.pose.visibility import from_arrays
+    from lps.qada.geometry import Intrinsics, in_field_of_view, ratios, spot_centre_from_image_point
+
+    intr = Intrinsics(h_ap_mm=2.6, side_mm=2.75)
+    b = np.array([[0.5, 0.4, 2.6], [1.9, 0.3, 2.6], [2.6, 1.5, 2.6], [1.6, 2.0, 2.6], [0.4, 2.9, 2.6],
+                  [2.3, 3.1, 2.6]])
+    t, R = np.array([2.0, 2.2, 0.5]), rotation_from_euler(0.0, np.radians(-5.0), np.radians(40.0))
+    u = project(b, t, R, 2.6)
+    s = spot_centre_from_image_point(u, intr)
+    inside = in_field_of_view(s, intr, "linear")
+    assert inside.sum() == 3
+    sig_p = 2e-4
+    rng = np.random.default_rng(3)
+    pr = np.clip(ratios(s, intr) + rng.normal(0, sig_p, (6, 2)), -1.0, 1.0)
+    sig_u = 0.5 * intr.side_mm * sig_p
+    pts = np.where(inside[:, None], u + rng.normal(0, sig_u, u.shape), np.nan)
+    cov = np.broadcast_to(np.eye(2) * sig_u ** 2, (6, 2, 2))
+    alone = solve(b, pts, 2.6, method="ml", sigma_mm=cov)
+    assert alone.status == "no_fix" and alone.position_m is None
+    gated = np.flatnonzero(~inside)
+    vis = from_arrays(gated, pr[gated], np.full((len(gated), 2), sig_p), intr)
+    r = solve(b, pts, 2.6, method="ml", sigma_mm=cov, visibility=vis)
+    assert r.status in ("ok", "ambiguous"), r.reason
+    assert "ratio rows" in r.reason
+    e = np.asarray(r.position_m) - t
+    assert e @ np.linalg.solve(np.asarray(r.covariance)[:3, :3], e) < 25.0       # within 5 sigma
+    assert np.linalg.norm(e) < 5 * np.sqrt(np.trace(pose_crb(b[inside], t, R, 2.6, sig_u)[:3, :3]))

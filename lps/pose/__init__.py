@@ -363,7 +363,8 @@ def _with_ratio_rows(vis, b_all, used, b, p, f, sigma_used, prior, constraints, 
     rows = rows_of[id(nb)]
     cov = np.concatenate([np.linalg.inv(W), rows.cov])
     note = f"ratio rows: {len(rows.index)} gated-out beacon(s) in the fit"
-    aug = (np.vstack([b, b_all[rows.index]]), np.vstack([p, rows.u0]), cov)
+    aug = (np.vstack([b, b_all[rows.index]]), np.vstack([p, rows.u0]), cov,
+           2 * n + int(sum(np.linalg.matrix_rank(w) for w in rows.W)))     # equations: points and axes
     return nb, no, ns, "; ".join(x for x in (nr, note) if x), aug
 
 
@@ -500,6 +501,13 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
     if best is None:
         return no_fix(reason, used, method)
     exact = 2 * n <= pose_dof(method, constraints)   # no redundancy: every root fits the points exactly
+    if exact and aug is not None and aug[3] > pose_dof(method, constraints):
+        # the unsaturated axes of gated-out beacons give the redundancy (issue 14 Build 1: where the model can
+        # still place a beacon, use it): the roots no longer fit alike, and the fit is tested on them all
+        why_not = fit_test(aug[0], aug[1], f, aug[2], [best], constraints, n_equations=aug[3])
+        if why_not:
+            return no_fix(why_not, used, method)
+        exact = False
     if exact and prior is None:
         return PoseResult("no_fix", reason=(
             f"{n} beacons for {pose_dof(method, constraints)} unknowns: no redundancy (every P3P root fits "
@@ -524,7 +532,7 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
     if sigma_used is not None:  # every method: an honest covariance (lps.pose.uncertainty)
         # with no redundancy the prior, not the likelihood, chose among the exact roots: the covariance is
         # the chosen root's (the others fit as well, enclosing them would say the prior told nothing)
-        bc, pc, sc = (b, p, sigma_used) if aug is None else aug
+        bc, pc, sc = (b, p, sigma_used) if aug is None else aug[:3]
         try:
             cov = fix_covariance(method, bc, pc, f, best, [] if exact else others, sc, constraints,
                                  search=not exact)

@@ -289,7 +289,7 @@ _FIT_Q: dict = {}
 
 
 def fit_test(beacons_m, image_points_mm, h_ap_mm, sigma_mm, cands, constraints=None,
-             alpha: float = FIT_TEST_ALPHA) -> str | None:
+             alpha: float = FIT_TEST_ALPHA, n_equations: int | None = None) -> str | None:
     """The goodness of fit of the pose model to the used image points (issue 14): ``None`` when it holds,
     else the reason a fix must not be given.
 
@@ -304,7 +304,8 @@ def fit_test(beacons_m, image_points_mm, h_ap_mm, sigma_mm, cands, constraints=N
     linear region while it lies beyond, 22 σ off at 50 dB in deploy/gen_scenarios.py --seed 523 index 7 —
     leaves a residual the pose cannot absorb once there is redundancy; without this test that frame's
     ``ml`` and ``ippe`` fixes were 1-2 cm off under 1 mm covariances (NEES 100-145). No redundancy
-    (``m <= 0``) leaves nothing to test: ``None``.
+    (``m <= 0``) leaves nothing to test: ``None``. ``n_equations``: the equations when some rows measure one
+    axis only (the ratio rows of gated-out beacons, :func:`lps.pose.visibility.ratio_rows`), else ``2n``.
 
     >>> import numpy as np
     >>> from lps.conventions import project, rotation_from_euler
@@ -327,7 +328,7 @@ def fit_test(beacons_m, image_points_mm, h_ap_mm, sigma_mm, cands, constraints=N
     n = len(b)
     cons = check_constraints(constraints)
     level, zfix = bool(cons.get("level", False)), cons.get("z_m")
-    dof = 2 * n - (6 - 2 * level - (zfix is not None))
+    dof = (2 * n if n_equations is None else int(n_equations)) - (6 - 2 * level - (zfix is not None))
     if dof <= 0:
         return None
     W = information_matrices(sigma_mm, n)
