@@ -79,6 +79,11 @@ FIT_FAIL_SIGMAS = 5.0
 # ml searches the mirror minima of every P3P root when the points give at most this many spare equations
 # (2N - dof): with two, the mirror minimum of a 4-point frame costs only a few chi2 units more (issue 14)
 MIRROR_SPARE = 2
+# ml on 3 beacons takes the unsaturated axes of gated-out beacons as its redundancy when they give at least
+# this many spare equations (issue 14 Build 1). With one (a single axis) the fit was within its noise of a
+# pose 0.8 m off under a 15 cm covariance at 10 dB (gen_scenarios --seed 409 index 0, --seed 523 index 1:
+# NEES 41-47, the only fixes beyond 5 sigma of the 3-beacon path); two, as the four-point frames have
+RATIO_SPARE = 2
 
 
 def _planarity(b: np.ndarray) -> float:
@@ -501,7 +506,7 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
     if best is None:
         return no_fix(reason, used, method)
     exact = 2 * n <= pose_dof(method, constraints)   # no redundancy: every root fits the points exactly
-    if exact and aug is not None and aug[3] > pose_dof(method, constraints):
+    if exact and aug is not None and aug[3] - pose_dof(method, constraints) >= RATIO_SPARE:
         # the unsaturated axes of gated-out beacons give the redundancy (issue 14 Build 1: where the model can
         # still place a beacon, use it): the roots no longer fit alike, and the fit is tested on them all
         why_not = fit_test(aug[0], aug[1], f, aug[2], [best], constraints, n_equations=aug[3])
