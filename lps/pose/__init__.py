@@ -37,7 +37,12 @@ band shows as an alternative (``ambiguous``); with ``visibility`` (the beacons t
 :mod:`lps.pose.visibility`) a candidate those beacons' ratios contradict is dropped, and when that drops the
 best ``ml`` searches those mirror minima; when every candidate is contradicted the answer is ``no_fix``;
 ``ml`` then puts the unsaturated axes of those beacons into its likelihood (:func:`_with_ratio_rows`: the
-exact QADA ratio model, :func:`lps.pose.visibility.ratio_rows`) and takes its covariance on them too. A method that needs more points than given answers
+exact QADA ratio model, :func:`lps.pose.visibility.ratio_rows`) and takes its covariance on them too; with 3
+beacons those axes are its redundancy when they give ``RATIO_SPARE`` spare equations (the low ceiling).
+Goodness of fit (6-DoF, issue 14): with redundancy and the image noise known, a frame whose minimum
+Mahalanobis cost exceeds ``chi2_{2n-d}(1 - 1e-3)`` (:func:`lps.pose.ml.fit_test`, on the augmented equations
+in the 3-beacon case) is ``no_fix`` "inconsistent fit": an image point is off its model (a saturated
+ratio that passed the gate by noise). A method that needs more points than given answers
 ``no_fix`` with the reason instead of switching method silently. Pose fields are never NaN.
 """
 
