@@ -37,7 +37,12 @@ band shows as an alternative (``ambiguous``); with ``visibility`` (the beacons t
 :mod:`lps.pose.visibility`) a candidate those beacons' ratios contradict is dropped, and when that drops the
 best ``ml`` searches those mirror minima; when every candidate is contradicted the answer is ``no_fix``;
 ``ml`` then puts the unsaturated axes of those beacons into its likelihood (:func:`_with_ratio_rows`: the
-exact QADA ratio model, :func:`lps.pose.visibility.ratio_rows`) and takes its covariance on them too. A method that needs more points than given answers
+exact QADA ratio model, :func:`lps.pose.visibility.ratio_rows`) and takes its covariance on them too; with 3
+beacons those axes are its redundancy when they give ``RATIO_SPARE`` spare equations (the low ceiling).
+Goodness of fit (6-DoF, issue 14): with redundancy and the image noise known, a frame whose minimum
+Mahalanobis cost exceeds ``chi2_{2n-d}(1 - 1e-3)`` (:func:`lps.pose.ml.fit_test`, on the augmented equations
+in the 3-beacon case) is ``no_fix`` "inconsistent fit": an image point is off its model (a saturated
+ratio that passed the gate by noise). A method that needs more points than given answers
 ``no_fix`` with the reason instead of switching method silently. Pose fields are never NaN.
 """
 
@@ -60,7 +65,7 @@ from lps.pose._result import (
 )
 from lps.pose.aoa import solve_aoa, solve_aoa_batch
 from lps.pose.crb import information_matrices, pose_crb
-from lps.pose.ml import check_constraints, ml_candidates, ml_covariance
+from lps.pose.ml import check_constraints, fit_test, ml_candidates, ml_covariance
 from lps.pose.pnp import MIN_POINTS, solve_epnp, solve_ippe, solve_sqpnp
 from lps.pose.rpnp import solve_rpnp
 from lps.pose.uncertainty import fix_covariance
@@ -79,6 +84,11 @@ FIT_FAIL_SIGMAS = 5.0
 # ml searches the mirror minima of every P3P root when the points give at most this many spare equations
 # (2N - dof): with two, the mirror minimum of a 4-point frame costs only a few chi2 units more (issue 14)
 MIRROR_SPARE = 2
+# ml on 3 beacons takes the unsaturated axes of gated-out beacons as its redundancy when they give at least
+# this many spare equations (issue 14 Build 1). With one (a single axis) the fit was within its noise of a
+# pose 0.8 m off under a 15 cm covariance at 10 dB (gen_scenarios --seed 409 index 0, --seed 523 index 1:
+# NEES 41-47, the only fixes beyond 5 sigma of the 3-beacon path); two, as the four-point frames have
+RATIO_SPARE = 2
 
 
 def _planarity(b: np.ndarray) -> float:
@@ -363,7 +373,8 @@ def _with_ratio_rows(vis, b_all, used, b, p, f, sigma_used, prior, constraints, 
     rows = rows_of[id(nb)]
     cov = np.concatenate([np.linalg.inv(W), rows.cov])
     note = f"ratio rows: {len(rows.index)} gated-out beacon(s) in the fit"
-    aug = (np.vstack([b, b_all[rows.index]]), np.vstack([p, rows.u0]), cov)
+    aug = (np.vstack([b, b_all[rows.index]]), np.vstack([p, rows.u0]), cov,
+           2 * n + int(sum(np.linalg.matrix_rank(w) for w in rows.W)))     # equations: points and axes
     return nb, no, ns, "; ".join(x for x in (nr, note) if x), aug
 
 
@@ -485,6 +496,10 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
         why_not = _level_misfit(method, b, p, f, sigma_used, constraints, cands)   # issue 14: a tilted receiver
         if why_not:
             return no_fix(why_not, used, method)
+    elif best is not None and sigma_used is not None:   # 6-DoF: the pose model's goodness of fit (issue 14)
+        why_not = fit_test(b, p, f, sigma_used, [best] + list(others), constraints)
+        if why_not:
+            return no_fix(why_not, used, method)
     if visibility is not None and best is not None:
         best, others, status, reason = _visible_choice(method, visibility, b_all, used, b, p, f, planar, sigma_used,
                                                        prior, constraints, cands, (best, others, status, reason),
@@ -496,6 +511,13 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
     if best is None:
         return no_fix(reason, used, method)
     exact = 2 * n <= pose_dof(method, constraints)   # no redundancy: every root fits the points exactly
+    if exact and aug is not None and aug[3] - pose_dof(method, constraints) >= RATIO_SPARE:
+        # the unsaturated axes of gated-out beacons give the redundancy (issue 14 Build 1: where the model can
+        # still place a beacon, use it): the roots no longer fit alike, and the fit is tested on them all
+        why_not = fit_test(aug[0], aug[1], f, aug[2], [best], constraints, n_equations=aug[3])
+        if why_not:
+            return no_fix(why_not, used, method)
+        exact = False
     if exact and prior is None:
         return PoseResult("no_fix", reason=(
             f"{n} beacons for {pose_dof(method, constraints)} unknowns: no redundancy (every P3P root fits "
@@ -520,7 +542,7 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
     if sigma_used is not None:  # every method: an honest covariance (lps.pose.uncertainty)
         # with no redundancy the prior, not the likelihood, chose among the exact roots: the covariance is
         # the chosen root's (the others fit as well, enclosing them would say the prior told nothing)
-        bc, pc, sc = (b, p, sigma_used) if aug is None else aug
+        bc, pc, sc = (b, p, sigma_used) if aug is None else aug[:3]
         try:
             cov = fix_covariance(method, bc, pc, f, best, [] if exact else others, sc, constraints,
                                  search=not exact)
@@ -675,6 +697,13 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
                                  np.array([c.position_m for c in cands]), np.array([c.R for c in cands]), h)
                 cst = cst[np.isfinite(cst)]
                 why_not = level_test(float(np.min(cst)), 2 * len(bu) - pose_dof("ml", constraints)) if len(cst) else None
+                if why_not:
+                    out[f] = no_fix(why_not, used, "ml")
+                    continue
+            else:          # 6-DoF: the goodness of fit, as solve() (lps.pose.ml.fit_test)
+                from lps.pose.ml import fit_test
+
+                why_not = fit_test(bu, pu, h, sig[f][used], [best] + list(others), constraints)
                 if why_not:
                     out[f] = no_fix(why_not, used, "ml")
                     continue
