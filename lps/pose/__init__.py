@@ -85,10 +85,11 @@ FIT_FAIL_SIGMAS = 5.0
 # (2N - dof): with two, the mirror minimum of a 4-point frame costs only a few chi2 units more (issue 14)
 MIRROR_SPARE = 2
 # ml on 3 beacons takes the unsaturated axes of gated-out beacons as its redundancy when they give at least
-# this many spare equations (issue 14 Build 1). With one (a single axis) the fit was within its noise of a
-# pose 0.8 m off under a 15 cm covariance at 10 dB (gen_scenarios --seed 409 index 0, --seed 523 index 1:
-# NEES 41-47, the only fixes beyond 5 sigma of the 3-beacon path); two, as the four-point frames have
-RATIO_SPARE = 2
+# this many spare equations (issue 14 Build 1): the redundancy the fewest beacons of any other 6-DoF fix give
+# (4 points, 2*4 - 6 = 2, MIRROR_SPARE's case), so the 3-beacon path is held to the same standard of evidence
+# for choosing among P3P roots. Seen with one (a single axis): the fit was within its noise of a pose 0.8 m off
+# under a 15 cm covariance at 10 dB (gen_scenarios --seed 409 index 0, --seed 523 index 1: NEES 41-47).
+RATIO_SPARE = 2 * 4 - 6
 
 
 def _planarity(b: np.ndarray) -> float:

@@ -86,14 +86,16 @@ def noise_estimate_factor(nu, k: int = 3, level: float = 0.95) -> np.ndarray:
     >>> noise_estimate_factor([0.0, 67.0, 1e9]).round(3).tolist()
     [1.0, 1.052, 1.0]
     """
-    from scipy.stats import f as fdist
+    # scipy.special's functions behind f.ppf and chi2.ppf (the same bits, without scipy.stats' ~0.1 ms of
+    # argument handling per call: the image-point stage calls this once per batch)
+    from scipy.special import fdtri, gammaincinv
 
     nu = np.asarray(nu, dtype=float)
     out = np.ones(nu.shape)
     ok = np.isfinite(nu) & (nu > 0.0)
     if ok.any():
         uniq, inv = np.unique(nu[ok], return_inverse=True)
-        out[ok] = (k * fdist.ppf(level, k, uniq) / chi2.ppf(level, k))[inv]
+        out[ok] = (k * fdtri(k, uniq, level) / (2.0 * gammaincinv(k / 2.0, level)))[inv]
     return out
 
 
