@@ -5,7 +5,11 @@
 ceiling 2.5-4 m high (a quarter of them at mixed heights, a sloped/stepped ceiling, within 0.6 m), LS-1151
 (shift 10) or Kasami-1023 (shift 5; every layout with more than four beacons, as LS-1151 has four codes),
 five receiver points under the layout 0-1 m above the floor, tilted up to 15 deg in total (a quarter of the
-scenarios level, with ``aoa`` and ``ml-level`` added to the methods), every scenario at 10 dB and 50 dB.
+scenarios level), every scenario at 10 dB and 50 dB. Every scenario lists the level methods ``aoa`` and
+``ml-level`` too (the judges may list them on tilted receivers): a scenario's ``[receiver] attitude`` defaults
+to "free" when a rotation tilts the receiver (lps.evaluation.scenario), and on a receiver not declared level
+those methods answer ``no_fix`` ("level method on a receiver not declared level (attitude = free)", issue 14)
+instead of a confident fix of the wrong model; on the level scenarios they solve and are judged.
 
 The draws are uniform over those ranges; nothing in them was chosen after looking at a result. The files
 are for judging the chain on scenarios nobody designed it on:
@@ -93,7 +97,7 @@ def draw_scenario(seed: int, index: int) -> dict:
         a, b = tilt * np.cos(phi), tilt * np.sin(phi)
         alpha = [0.0, float(np.round(a, 1))]
         beta = [float(np.round(b, 1))]
-        methods = list(METHODS_6DOF)
+        methods = METHODS_LEVEL + list(METHODS_6DOF)     # no_fix on this "free" receiver (module docstring)
     gamma = [float(np.round(rng.uniform(0, 360), 0))]
     tilt_max = max(float(np.hypot(x, y)) for x in alpha for y in beta)
     code = ("kasami", 1023, 5) if family == "kasami" else ("ls", 1151, 10)

@@ -178,3 +178,17 @@ def pose_groups(dep: Deployment) -> dict[str, list[str]] | None:
     if missing:
         raise ConfigError("deployment.pose_groups", f"pose.methods {missing} are in no group", str(dep.path))
     return {f"g{i}": list(g) for i, g in enumerate(groups)}
+
+
+def receiver_attitude(dep: Deployment, rx: str) -> str:
+    """``[receivers.<rx>] attitude``: the receiver's declared mount (issue 14; :data:`lps.pose._result.ATTITUDES`),
+    ``"level"`` (default: the thesis' receiver, kept level, alpha = beta = 0) or ``"free"`` (it may tilt: the
+    level methods ``aoa``, ``ml-level`` and ``track-level`` answer ``no_fix`` on it, their covariances being a
+    promise only for a level receiver). A receiver without a table is level. Anything else is a ConfigError
+    naming the key."""
+    from lps.pose._result import check_attitude
+
+    rt = dep.table("receivers").get(rx)
+    if not isinstance(rt, dict) or "attitude" not in rt:
+        return "level"
+    return check_attitude(rt["attitude"], f"receivers.{rx}.attitude", str(dep.path))

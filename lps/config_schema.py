@@ -12,7 +12,8 @@ Two kinds of rules:
   ``trace_rate_hz``; ``methods = []``);
 - the project's own parsers of the structured tables, run up front and their ConfigError reported:
   ``[cell]`` (``CellConfig.from_dict(...).validate()``), each ``[receivers.<id>]`` of a simulated
-  deployment (``SimulatedReceiver.from_config``), ``[image_points] intrinsics``, pose method names.
+  deployment (``SimulatedReceiver.from_config``) and its ``attitude`` (``lps.config.receiver_attitude``),
+  ``[image_points] intrinsics``, pose method names.
 
 Tables with open key sets (``[fusion]``, ``[ultrasonic]``: filter and system parameters) have their
 shell's own keys checked here and the rest left to their parsers at service start.
@@ -199,6 +200,12 @@ def validate_deployment(dep) -> list[str]:
             if not isinstance(rt, dict):
                 out.append(f"receivers.{rid}: must be a table, got {rt!r}")
                 continue
+            if "attitude" in rt:        # the declared mount (lps.config.receiver_attitude)
+                from lps.pose._result import ATTITUDES
+
+                if rt["attitude"] not in ATTITUDES:
+                    out.append(f"receivers.{rid}.attitude: expected one of {', '.join(ATTITUDES)} (the receiver's "
+                               f"declared mount: level methods need \"level\"), got {rt['attitude']!r}")
             snr = rt.get("snr_db")
             if isinstance(snr, (int, float)) and not isinstance(snr, bool):
                 lo, hi = SNR_DB_RANGE

@@ -183,6 +183,7 @@ class ImagePointStage:
                 ip = out.points.add(beacon_id=pk.beacon_id, p_x=pk.p_x, p_y=pk.p_y)
                 if detected[i]:
                     ip.sigma_p_x, ip.sigma_p_y = math.sqrt(max(cov_p[i, 0, 0], 0.0)), math.sqrt(max(cov_p[i, 1, 1], 0.0))
+                    ip.noise_dof = pk.noise_dof      # the level test's limit (lps.pose._result.level_test)
                 if not detected[i]:
                     code = "saturated" if pk.saturated and "saturated" in pk.reason else "not_detected"
                     ip.valid, ip.reason = False, f"{code}: {pk.reason or 'non-finite ratio'}"
@@ -282,10 +283,19 @@ class _Failed:
 
 
 class PoseStage:
-    """ImagePoints → one Fix per method (thesis §4.3). A method's last good fix is its prior."""
+    """ImagePoints → one Fix per method (thesis §4.3). A method's last good fix is its prior.
+
+    ``attitude``: the receiver's declared attitude (``[receivers.<id>] attitude``, a scenario's ``[receiver]
+    attitude``; :data:`lps.pose._result.ATTITUDES`): "level" (default) or "free", on which the level methods
+    (``aoa``, ``ml-level``, ``track-level``) answer ``no_fix`` "level method on a receiver not declared level
+    (attitude = free)" (issue 14). The points' ``ImagePoint.noise_dof`` goes to the level test.
+    """
 
     def __init__(self, cell: CellConfig, methods=("ippe", "ml"), h_ap_mm: float | None = None,
-                 tracker_options: dict | None = None):
+                 tracker_options: dict | None = None, attitude: str = "level"):
+        from lps.pose._result import check_attitude
+
+        self.attitude = check_attitude(attitude, "attitude")
         self.cell = cell
         self.tracker_options = dict(tracker_options or {})   # e.g. {"max_coast_s": 1.0}
         self._last_seq: int | None = None
@@ -308,7 +318,7 @@ class PoseStage:
         from lps.conventions import project
         from lps.qada.geometry import Intrinsics
 
-        stage = PoseStage(self.cell, self.methods, self.h_ap_override, self.tracker_options)
+        stage = PoseStage(self.cell, self.methods, self.h_ap_override, self.tracker_options, self.attitude)
         ids = self.cell.beacon_ids()[:6]
         b = self.cell.beacon_positions_m()[:len(ids)]
         h = float(self.h_ap_override or Intrinsics().h_ap_mm)
@@ -446,7 +456,8 @@ class PoseStage:
         groups: dict = {}
         for i in idx:
             st, job = items[i][0], jobs[i]
-            if "ml-level" not in job["fns"] or st.specs.get("ml-level") != ("ml", {"level": True}):
+            if ("ml-level" not in job["fns"] or st.specs.get("ml-level") != ("ml", {"level": True})
+                    or st.attitude != "level"):     # (not declared level: solve() answers no_fix at once)
                 continue
             key = (float(job["h_ap"]), job["beacons"].shape, job["beacons"].tobytes())
             groups.setdefault(key, []).append(i)
@@ -458,7 +469,8 @@ class PoseStage:
                                             np.array([jobs[i]["cov"] for i in g]),
                                             [items[i][0].priors.get("ml-level") for i in g],
                                             [items[i][0].priors.get("aoa") for i in g], aoa=aoa,
-                                            visibility=[jobs[i].get("vis") for i in g])
+                                            visibility=[jobs[i].get("vis") for i in g],
+                                            noise_dof=np.array([jobs[i]["nu"] for i in g]))
             except Exception:     # noqa: BLE001 - the frames go through lps.pose.solve, which reports
                 if errors != "return":
                     raise
@@ -494,11 +506,13 @@ class PoseStage:
         index = {b: i for i, b in enumerate(ids)}
         pts = np.full((len(ids), 2), np.nan)
         cov = np.tile(np.eye(2) * 1e-6, (len(ids), 1, 1))
+        nu = np.zeros(len(ids))      # the noise estimate's degrees of freedom per point (0: unknown)
         for ip in msg.points:
             i = index.get(ip.beacon_id)
             if i is None or not ip.valid:
                 continue
             pts[i] = (ip.x_mm, ip.y_mm)
+            nu[i] = ip.noise_dof
             cxx, cxy, cyy = ip.cov_xx_mm2, ip.cov_xy_mm2, ip.cov_yy_mm2
             # finite, positive definite (the 2 x 2 determinant written out: no array per point)
             if math.isfinite(cxx) and math.isfinite(cxy) and math.isfinite(cyy) and cxx > 0 and cxx * cyy - cxy * cxy > 0:
@@ -516,7 +530,8 @@ class PoseStage:
         vis = _visibility(msg, ids, h_ap)    # what the gated-out beacons say (lps.pose.visibility)
         fns = {}
         job = dict(memo={}, fns=fns, ids=ids, pts=pts, cov=cov, h_ap=h_ap, beacons=beacons, done={}, on_fix=on_fix,
-                   vis=vis)
+                   vis=vis, nu=nu)
+        att = self.attitude
 
         def final(m, r):     # a method's final answer (not a collect pass' provisional one) goes out now
             if on_fix is not None and not memo.collecting():
@@ -529,14 +544,15 @@ class PoseStage:
                 fns[m] = (lambda solver=solver, constraints=constraints, prior=self.priors.get(m), m=m:
                           final(m, memo.store_result(m, solve(beacons, pts, h_ap, method=solver, sigma_mm=cov,
                                                               prior=prior, constraints=constraints,
-                                                              visibility=vis))))
+                                                              visibility=vis, attitude=att, noise_dof=nu))))
             elif m in TRACKERS and m in self.trackers:
                 # a tracker's update solves an ml fix near its pose (its process noise, its start; track's honest
                 # widening): run it on a copy in the batched passes, from the second (its refinement joins the
                 # others), and keep the copy that finished — the tracker's state after exactly one update
                 def update_copy(m=m, t_s=msg.frame.acq_time_ns * 1e-9):
                     trk = copy.deepcopy(self.trackers[m])
-                    return final(m, (trk, trk.update(t_s, beacons, pts, cov, frame_fix=self._frame_fix(m, h_ap, trk))))
+                    return final(m, (trk, trk.update(t_s, beacons, pts, cov, frame_fix=self._frame_fix(m, h_ap, trk),
+                                                     noise_dof=nu)))
 
                 update_copy.first_pass = 2
                 fns[m] = update_copy
@@ -563,9 +579,10 @@ class PoseStage:
 
                     trk = self.trackers.get(m)
                     if trk is None:
-                        trk = self.trackers[m] = PoseTracker(h_ap, level=(m == "track-level"), **self.tracker_options)
+                        trk = self.trackers[m] = PoseTracker(h_ap, level=(m == "track-level"), attitude=self.attitude,
+                                                             **self.tracker_options)
                     result = trk.update(msg.frame.acq_time_ns * 1e-9, beacons, pts, cov,
-                                        frame_fix=self._frame_fix(m, h_ap, trk, results))
+                                        frame_fix=self._frame_fix(m, h_ap, trk, results), noise_dof=job["nu"])
                 else:
                     result = results[m]
                 out.append(self._done(msg, job, m, result))

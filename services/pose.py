@@ -20,7 +20,7 @@ from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from lps.beacons.cell import CellConfig
 from lps.bus import keys
 from lps.bus.service import Service, service_main
-from lps.config import reject_unknown, take
+from lps.config import receiver_attitude, reject_unknown, take
 from lps.errors import ConfigError
 from lps.msg import pb
 from lps.pipeline import IMU_TRACKERS, PoseStage, method_spec
@@ -90,6 +90,8 @@ class PoseService(Service):
         self.groups = groups
         self.methods = methods
         self.h_ap_mm = take(t, "h_ap_mm", float, None, where="pose")
+        # each receiver's declared mount ([receivers.<id>] attitude, issue 14): a bad value fails here, by its key
+        self.attitudes = {rx: receiver_attitude(self.deployment, rx) for rx in self.deployment.receivers}
         rate = take(t, "pose_rate_hz", float, 0.0, where="pose")
         if not (np.isfinite(rate) and rate >= 0.0):
             raise ConfigError("pose.pose_rate_hz", f"must be a finite number >= 0, got {rate!r}")
@@ -123,7 +125,8 @@ class PoseService(Service):
 
     def assign(self, rx: str) -> None:
         # a receiver taken over starts afresh: its priors and tracks were the previous replica's
-        self.stages[rx] = PoseStage(self.cell, self.methods, self.h_ap_mm)
+        self.stages[rx] = PoseStage(self.cell, self.methods, self.h_ap_mm,
+                                    attitude=self.attitudes.get(rx, receiver_attitude(self.deployment, rx)))
         self.rx_subs[rx] = self.subscribe(keys.image_points(rx), pb.ImagePoints, self.on_batch, realtime=True,
                                           batch=True)
         if any(m in IMU_TRACKERS for m in self.methods):   # track-imu: the receiver's IMU samples, every batch

@@ -74,6 +74,7 @@ CASES = [
      "bus.zenoh_config"),
     ("compression", _sub("chunk_kb = 256", "chunk_kb = 256\ncompression = \"gzip\""), "recorder.compression"),
     ("receiver key", _sub("snr_db = 10.0", "snr_db = 10.0\nsnr = 3"), "receivers.rx0.snr"),
+    ("attitude", _sub("snr_db = 10.0", "snr_db = 10.0\nattitude = \"tilted\""), "receivers.rx0.attitude"),
     ("unknown service", _sub('name = "default"', 'name = "default"\nservices = ["pose/rx0", "teleport/x"]'),
      "deployment.services[1]"),
     ("correlation rate 0", _append("[correlation]\ntrace_rate_hz = 0"), "correlation.trace_rate_hz"),

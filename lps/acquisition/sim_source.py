@@ -435,7 +435,8 @@ class SimulatedReceiver:
     _KEYS = ("position_m", "rotation_deg", "rotation_rad", "trajectory", "snr_db", "seed", "multipath", "noise",
              "patch_size_m", "reflect_floor", "reflect_ceiling", "led_cone", "transimpedance_v_per_a",
              "noise_density_v_per_sqrt_hz", "intrinsics", "ambient", "room", "frontend", "n_preroll",
-             "start_time_ns", "targets", "noise_model", "imu", "blank")
+             "start_time_ns", "targets", "noise_model", "imu", "blank",
+             "attitude")   # attitude: the declared mount, read by the pose stage (lps.config.receiver_attitude)
 
     @classmethod
     def from_config(cls, receiver_table: dict, cell, receiver_id: str = "rx0", source: str | None = None,

@@ -117,7 +117,7 @@ def _stages(v: int):
         intr_est = scn.receiver.estimator_intrinsics
         ratio = scn.variants[v].ratio or scn.ratio
         st = (CorrelationStage(cell, ratio=ratio, mai=scn.variants[v].mai or scn.mai), ImagePointStage(intr_est, scn.receiver.image_model),
-              PoseStage(cell, scn.methods, h_ap_mm=intr_est.h_ap_mm))
+              PoseStage(cell, scn.methods, h_ap_mm=intr_est.h_ap_mm, attitude=scn.receiver.attitude))
         _STATE["stages"][v] = st
     return st
 

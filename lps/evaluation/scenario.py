@@ -32,6 +32,10 @@ A scenario is a TOML file (see ``deploy/scenarios/thesis-*.toml``)::
     agc = "settled"                   # "settled": gains fixed where the AGC settles (per point);
                                       # "run": the AGC runs frame after frame (trials not independent)
     image_model = "auto"              # lps.image_points model: auto | linear | nonlinear
+    attitude = "level"                # the receiver's declared mount (lps.pose._result.ATTITUDES): "level"
+                                      # or "free"; on "free" the level methods (aoa, ml-level, track-level)
+                                      # answer no_fix. Default: "level" when every rotation has
+                                      # alpha = beta = 0, else "free" (the scenario describes the mount)
     room = { size_m = [4.0, 4.0, 3.4], origin_m = [-1.0, -1.0, 0.0] }
     [receiver.intrinsics]             # the true receiver (lps.qada.geometry.Intrinsics fields)
     h_ap_mm = 2.6
@@ -102,7 +106,7 @@ NOISE_PREFIX = "noise-"           # variant names of the extra noise models: "no
 _TOP = {"scenario", "cell", "variants", "receiver", "points", "rotations", "estimator", "coverage"}
 _SCENARIO_KEYS = {"name", "description", "kind", "trials", "seed", "methods", "thesis"}
 _RECEIVER_KEYS = {"snr_db", "noise_model", "multipath", "agc", "image_model", "room", "intrinsics",
-                  "assumed_intrinsics", "frontend", "patch_size_m"}
+                  "assumed_intrinsics", "frontend", "patch_size_m", "attitude"}
 _COVERAGE_KEYS = {"cases", "x_m", "y_m", "beam_angle_deg", "n_required", "z_step_m"}
 _CASE_KEYS = {"name", "side_mm", "h_ap_mm", "criterion", "z_t_m"}
 
@@ -139,6 +143,7 @@ class ReceiverSpec:
     assumed_intrinsics: Intrinsics | None = None
     frontend: dict = field(default_factory=dict)
     patch_size_m: float | None = None
+    attitude: str = "level"           # the declared mount ([receiver] attitude; default from the rotations)
 
     @property
     def estimator_intrinsics(self) -> Intrinsics:
@@ -413,6 +418,11 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
     from lps.acquisition.frontend import FrontEndOptions
 
     FrontEndOptions.from_dict(frontend, "receiver.frontend", source)
+    attitude = None
+    if "attitude" in rc:
+        from lps.pose._result import check_attitude
+
+        attitude = check_attitude(rc["attitude"], "receiver.attitude", source)
     patch = rc.get("patch_size_m")
     if patch is not None:
         patch = float(_num(patch, "receiver.patch_size_m", source, positive=True))
@@ -497,6 +507,9 @@ def scenario_from_dict(data: dict, name: str | None = None, source: str | None =
             if p.position_m[2] >= top:
                 raise _err("points", f"point {p.label} at z = {p.position_m[2]} m is not below the beacons "
                                      f"(lowest at {top} m)", source)
+    if attitude is None:     # the mount the scenario describes: level when no rotation tilts the receiver
+        attitude = "level" if all(a == 0.0 and b_ == 0.0 for a, b_, _ in rotations) else "free"
+    receiver.attitude = attitude
     return Scenario(name=name, source=source or "", kind=kind, description=description, trials=trials, seed=seed,
                     methods=list(methods), thesis=thesis, variants=variants, receiver=receiver, points=points,
                     grid_shape=grid_shape, rotations_deg=rotations, beacon_sigma_m=sigma, beacon_index=b_idx, ratio=ratio,

@@ -332,7 +332,8 @@ def main(argv: list[str] | None = None) -> int:
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     run = {"scenario": scn.name, "file": str(args.scenario), "kind": scn.kind, "thesis": scn.thesis,
            "description": scn.description, "command": command, "trials": trials, "seed": seed, "jobs": args.jobs,
-           "methods": scn.methods, "variants": [v.name for v in scn.variants], "points": len(scn.points),
+           "methods": scn.methods, "attitude": scn.receiver.attitude,
+           "variants": [v.name for v in scn.variants], "points": len(scn.points),
            "rotations": len(scn.rotations_deg), "wall_time_s": round(wall, 2)}
     (out / "run.json").write_text(json.dumps(run, indent=1) + "\n")
     print(f"{scn.name}: {wall:.1f} s, results in {out}")

@@ -30,7 +30,18 @@ goodness of fit (:func:`lps.pose._result.level_test`): the level fit's minimum M
 used points is chi2 with 2N - d degrees of freedom when the receiver is level; above its
 ``1 - LEVEL_TEST_ALPHA`` quantile the answer is ``no_fix`` ("not level: chi2 = ... > q (dof ...)") with no
 position (:func:`_level_misfit`; the same test in :func:`solve_batch` and
-:func:`lps.pose.batch.solve_level_frames`). Without the image noise there is no test.
+:func:`lps.pose.batch.solve_level_frames`). Without the image noise there is no test. With the noise
+estimate's degrees of freedom (``noise_dof``, ``ImagePoint.noise_dof``) the limit is the exact quantile for
+image points whose covariances carry the noise-estimate factor, ``m F_{m,nu}(1 - alpha) / f``
+(:func:`lps.pose._result.level_quantile`), so that a level receiver is refused at the rate alpha.
+No test can detect every tilt (at 10 dB a 2 deg tilt of a narrow field of view moves the image points as a
+lateral shift does, within the noise, and the level fix is decimetres off under a centimetre covariance):
+a level method's covariance is a promise conditional on the receiver being level, which only the user can
+declare. ``attitude`` (:data:`lps.pose._result.ATTITUDES`; deployment ``[receivers.<id>] attitude``, scenario
+``[receiver] attitude``): "level" (default, the thesis' receiver) or "free"; on a receiver declared "free"
+every level method (``aoa``, ``ml-level``, ``track-level``) answers ``no_fix`` "level method on a receiver not
+declared level (attitude = free)" without a position, in :func:`solve`, :func:`solve_batch`,
+:func:`lps.pose.batch.solve_level_frames` and the level tracker (:class:`lps.pose.tracking.PoseTracker`).
 Mirror minima and visibility (issue 14): with two spare equations only (4 points, 6 unknowns) ``ml`` also
 refines from every P3P root of every 3 points (``MIRROR_SPARE``), so a near-truth minimum within the chi2
 band shows as an alternative (``ambiguous``); with ``visibility`` (the beacons the image-point gate dropped,
@@ -55,8 +66,10 @@ from lps.pose._result import (
     choose,
     invalid,
     no_fix,
+    frame_noise_dof,
     prior_pose,
     same_pose,
+    undeclared_level,
 )
 from lps.pose.aoa import solve_aoa, solve_aoa_batch
 from lps.pose.crb import information_matrices, pose_crb
@@ -291,14 +304,15 @@ def _visible_choice(method, vis, b_all, used, b, p, f, planar, sigma_used, prior
     return best, others, status, "; ".join(x for x in (reason, note) if x)
 
 
-def _level_misfit(method, b, p, f, sigma_used, constraints, cands) -> str | None:
+def _level_misfit(method, b, p, f, sigma_used, constraints, cands, noise_dof=None) -> str | None:
     """:func:`lps.pose._result.level_test` of a level method's frame (issue 14): the reason the level-receiver
     model is rejected, or None. The statistic is the level model's minimum Mahalanobis cost over the used
     points: ``ml`` (level): the lowest of its refined candidates; ``aoa`` (the thesis' LSE, not itself a
     minimum of that cost: its cost at the closed form exceeds the minimum by the LSE's inefficiency) the
     level likelihood's minimum as its covariance takes it (AoA refined to its local minimum, and the ``ml``
     starts: :func:`lps.pose.uncertainty._ml_minima`). dof = 2n - :func:`pose_dof` (4 unknowns, 3 with a known
-    height): the same test for both, the model is what is tested, not the estimator."""
+    height): the same test for both, the model is what is tested, not the estimator. ``noise_dof``: the
+    used points' noise-estimate degrees of freedom (:func:`lps.pose._result.frame_noise_dof`; inf: known)."""
     from lps.conventions import rot_z
     from lps.pose._result import level_test
     from lps.pose.fast import basis_for, batch_cost, lm_refine
@@ -325,7 +339,7 @@ def _level_misfit(method, b, p, f, sigma_used, constraints, cands) -> str | None
     cost = batch_cost(np.broadcast_to(b, (k,) + b.shape), np.broadcast_to(p, (k,) + p.shape),
                       np.broadcast_to(W, (k,) + W.shape), T, Rs, float(f))
     cost = cost[np.isfinite(cost)]
-    return level_test(float(np.min(cost)), dof) if len(cost) else None
+    return level_test(float(np.min(cost)), dof, noise_dof=noise_dof) if len(cost) else None
 
 
 def _with_ratio_rows(vis, b_all, used, b, p, f, sigma_used, prior, constraints, chosen):
@@ -368,7 +382,7 @@ def _with_ratio_rows(vis, b_all, used, b, p, f, sigma_used, prior, constraints, 
 
 
 def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=None, prior=None,
-          constraints=None, visibility=None) -> PoseResult:
+          constraints=None, visibility=None, attitude: str = "level", noise_dof=None) -> PoseResult:
     """Pose of the receiver from the image points of known beacons (thesis §4.3).
 
     Parameters
@@ -384,6 +398,12 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
     constraints : ``ml`` only: ``{"level": True}`` (alpha = beta = 0) and/or ``{"z_m": height}``.
     visibility : optional :class:`lps.pose.visibility.Visibility` of the beacons the image-point gate dropped
         (indices into ``beacons_m``): candidates they contradict are dropped (:func:`_visible_choice`).
+    attitude : the receiver's declared attitude, "level" (default) or "free"
+        (:data:`lps.pose._result.ATTITUDES`): on a "free" receiver a level method (``aoa``, ``{"level": True}``)
+        answers ``no_fix`` (:data:`lps.pose._result.NOT_DECLARED_LEVEL`) without solving.
+    noise_dof : degrees of freedom of the noise estimate behind ``sigma_mm`` (``ImagePoint.noise_dof``): a
+        scalar or one per beacon (0: unknown); the level test's limit for image points whose covariances
+        carry the noise-estimate factor (:func:`lps.pose._result.level_test`). None: the noise is known.
 
     Returns
     -------
@@ -448,6 +468,9 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
         return invalid(str(exc), N, method)
     if constraints and method != "ml":
         return invalid("constraints are supported by method 'ml' only", N, method)
+    refused = undeclared_level(attitude, method, constraints, used)   # issue 14: a level method needs the
+    if refused is not None:                                          # receiver declared level
+        return refused
     if n < 3:
         return no_fix(f"fewer than 3 beacons detected ({n} of {N})", used, method)
     b, p = b_all[used], p_all[used]
@@ -482,7 +505,8 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
             best, others, status, reason = choose(cands, prior, costs=_costs(cands, b, p, f, sigma_used),
                                                   dof=pose_dof(method, constraints), n_points=n)
     if best is not None and sigma_used is not None and (method == "aoa" or check_constraints(constraints).get("level")):
-        why_not = _level_misfit(method, b, p, f, sigma_used, constraints, cands)   # issue 14: a tilted receiver
+        why_not = _level_misfit(method, b, p, f, sigma_used, constraints, cands,   # issue 14: a tilted receiver
+                                frame_noise_dof(noise_dof, used))
         if why_not:
             return no_fix(why_not, used, method)
     if visibility is not None and best is not None:
@@ -539,7 +563,7 @@ def solve(beacons_m, image_points_mm, h_ap_mm, method: str = "ippe", sigma_mm=No
 
 
 def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_mm=None, constraints=None,
-                priors=None, covariance: str = "honest") -> list[PoseResult]:
+                priors=None, covariance: str = "honest", attitude: str = "level", noise_dof=None) -> list[PoseResult]:
     """:func:`solve` for a stack of frames (F, N, 2) of one receiver geometry, refined in one batch.
 
     ``method``: "ml" (with ``constraints`` as in :func:`solve`, e.g. ``{"level": True}`` for ``ml-level``);
@@ -552,6 +576,7 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
     The answers are :func:`solve`'s
     (same minimum to ~1e-9 m, tests/test_pose_fast.py). ``covariance``: "honest" (as :func:`solve`) or
     "laplace" (the CRB at the estimate only, for timing or when the caller does its own analysis).
+    ``attitude``, ``noise_dof`` (one per frame, or (F, N) per point): as :func:`solve`.
     """
     from lps.conventions import rot_z
     from lps.pose.crb import image_jacobians, invert_free_batch
@@ -562,12 +587,16 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
     F, N = P.shape[:2]
     b = np.asarray(beacons_m, float)
     priors = list(priors) if priors is not None else [None] * F
+    nus = [None] * F if noise_dof is None else list(np.broadcast_to(np.asarray(noise_dof, float),
+                                                                   (F,) + np.shape(noise_dof)[1:]))
+    if F and undeclared_level(attitude, method, constraints) is not None:     # a receiver not declared level
+        return [undeclared_level(attitude, method, constraints, np.zeros(N, dtype=bool)) for _ in range(F)]
     sig = None if sigma_mm is None else np.broadcast_to(np.asarray(sigma_mm, float),
                                                          (F,) + np.shape(sigma_mm)[-3:] if np.ndim(sigma_mm) >= 3
                                                          else (F,) + np.shape(sigma_mm))
     if method != "ml" or sig is None or sig.shape[1:] != (N, 2, 2):
-        return [solve(b, P[f], h_ap_mm, method, None if sig is None else sig[f], priors[f], constraints)
-                for f in range(F)]
+        return [solve(b, P[f], h_ap_mm, method, None if sig is None else sig[f], priors[f], constraints,
+                      attitude=attitude, noise_dof=nus[f]) for f in range(F)]
     cons = check_constraints(constraints)
     level, zfix = cons.get("level", False), cons.get("z_m")
     out: list[PoseResult | None] = [None] * F
@@ -674,7 +703,8 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
                                  np.broadcast_to(Wall[f][used], (kk,) + Wall[f][used].shape),
                                  np.array([c.position_m for c in cands]), np.array([c.R for c in cands]), h)
                 cst = cst[np.isfinite(cst)]
-                why_not = level_test(float(np.min(cst)), 2 * len(bu) - pose_dof("ml", constraints)) if len(cst) else None
+                why_not = (level_test(float(np.min(cst)), 2 * len(bu) - pose_dof("ml", constraints),
+                                      noise_dof=frame_noise_dof(nus[f], used)) if len(cst) else None)
                 if why_not:
                     out[f] = no_fix(why_not, used, "ml")
                     continue
@@ -697,7 +727,8 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
             out[f] = PoseResult(status=status, position_m=best.position_m, R=best.R,
                                 rotation_rad=best.rotation_rad, covariance=cov, reason=reason, used=used,
                                 residual_rms_mm=best.residual_rms_mm, method="ml", alternatives=others)
-    return [r if r is not None else solve(b, P[f], h_ap_mm, "ml", sig[f], priors[f], constraints)
+    return [r if r is not None else solve(b, P[f], h_ap_mm, "ml", sig[f], priors[f], constraints,
+                                          attitude=attitude, noise_dof=nus[f])
             for f, r in enumerate(out)]
 
 

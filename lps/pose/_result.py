@@ -14,9 +14,16 @@ from lps.conventions import euler_from_rotation, project
 __all__ = [
     "AMBIGUITY_LEVEL",
     "AMBIGUITY_RATIO",
+    "ATTITUDES",
     "LEVEL_TEST_ALPHA",
+    "NOT_DECLARED_LEVEL",
     "STATUSES",
     "ambiguity_limits",
+    "check_attitude",
+    "frame_noise_dof",
+    "is_level_method",
+    "level_quantile",
+    "undeclared_level",
     "PoseCandidate",
     "PoseResult",
     "candidate",
@@ -246,46 +253,126 @@ def choose(cands: list[PoseCandidate], prior=None, ambiguous_if_tied: bool = Tru
 
 LEVEL_REJECT_PREFIX = "not level"
 
+# The receiver's declared attitude (issue 14): "level" (the thesis' robot case, alpha = beta = 0 by the mount:
+# the level methods apply, their covariance a promise conditional on it) or "free" (any tilt: the level
+# methods answer no_fix). No test can stand in for the declaration: at 10 dB a 2 deg tilt moves the image
+# points of a narrow field of view as a lateral shift does, within the noise, and the level fix is then
+# decimetres off with a centimetre covariance. Deployment: [receivers.<id>] attitude (default "level");
+# scenario: [receiver] attitude (default from its rotations).
+ATTITUDES = ("level", "free")
+NOT_DECLARED_LEVEL = "level method on a receiver not declared level (attitude = free)"
 
-@functools.lru_cache(maxsize=256)
-def _level_quantile(dof: int, alpha: float) -> float:
-    from scipy.stats import chi2
 
-    return float(chi2.isf(alpha, dof))
+def check_attitude(value, key: str = "attitude", source: str | None = None) -> str:
+    """``value`` if it is one of :data:`ATTITUDES`, else a ConfigError naming ``key``."""
+    if not isinstance(value, str) or value not in ATTITUDES:
+        from lps.errors import ConfigError
+
+        raise ConfigError(key, f"expected one of {', '.join(ATTITUDES)} (the receiver's declared mount: "
+                               f"level methods need \"level\"), got {value!r}", source)
+    return value
 
 
-def level_test(cost: float, dof: int, alpha: float = LEVEL_TEST_ALPHA) -> str | None:
+def is_level_method(method: str, constraints=None) -> bool:
+    """True for a solver call that assumes a level receiver: ``aoa``, or ``ml`` with ``{"level": True}``."""
+    return method == "aoa" or bool((constraints or {}).get("level"))
+
+
+def undeclared_level(attitude, method: str, constraints=None, used=None) -> PoseResult | None:
+    """The ``no_fix`` a level method answers on a receiver declared ``"free"`` (:data:`NOT_DECLARED_LEVEL`,
+    no position, no beacon used), else None (``attitude`` "level" or None, or a method that does not assume
+    a level receiver). An attitude outside :data:`ATTITUDES` raises ConfigError."""
+    if attitude is None or check_attitude(attitude) == "level" or not is_level_method(method, constraints):
+        return None
+    n = 0 if used is None else len(used)
+    return no_fix(NOT_DECLARED_LEVEL, np.zeros(n, dtype=bool), method)
+
+
+def frame_noise_dof(noise_dof, used=None) -> float:
+    """The degrees of freedom of the noise estimate behind a frame's used image points (``ImagePoint.noise_dof``,
+    one per point or one for the frame), for :func:`level_test`: the smallest of the used points' (the
+    heaviest-tailed; with the default band-passed templates the estimate is pooled over the frame and every
+    point has the same). ``inf`` (no estimate: the chi-square test) when not given or when a used point's is
+    unknown (0: its covariance was not inflated either)."""
+    if noise_dof is None:
+        return math.inf
+    nu = np.atleast_1d(np.asarray(noise_dof, dtype=float))
+    if used is not None and nu.shape == np.shape(used):
+        nu = nu[np.asarray(used, dtype=bool)]
+    if nu.size == 0 or not np.all(np.isfinite(nu) & (nu > 0.0)):
+        return math.inf
+    return float(nu.min())
+
+
+@functools.lru_cache(maxsize=512)
+def _level_quantile(dof: int, alpha: float, nu: float) -> tuple[float, float]:
+    from scipy.stats import chi2, f as fdist
+
+    if not math.isfinite(nu):
+        return float(chi2.isf(alpha, dof)), 1.0
+    from lps.pose.uncertainty import noise_estimate_factor
+
+    infl = float(noise_estimate_factor(nu))
+    return float(dof * fdist.isf(alpha, dof, nu) / infl), infl
+
+
+def level_quantile(dof: int, alpha: float = LEVEL_TEST_ALPHA, noise_dof: float = math.inf) -> float:
+    """The rejection limit of :func:`level_test` for the cost of the image points as the pose stage gets them:
+    ``chi2_dof(1 - alpha)`` with the noise known (``noise_dof`` inf), else ``dof F_{dof, nu}(1 - alpha) / f``
+    with ``f = 3 F_{3, nu}(0.95) / chi2_3(0.95)`` the inflation already applied to their covariances
+    (:func:`lps.pose.uncertainty.noise_estimate_factor`; derivation in :func:`level_test`).
+
+    >>> round(level_quantile(4), 2), round(level_quantile(4, noise_dof=67.0), 2)
+    (18.47, 19.87)
+    """
+    return _level_quantile(int(dof), float(alpha), float(noise_dof))[0]
+
+
+def level_test(cost: float, dof: int, alpha: float = LEVEL_TEST_ALPHA, noise_dof: float = math.inf) -> str | None:
     """The level-receiver model's goodness-of-fit test (issue 14): ``None`` when it holds, else the reason.
 
     ``cost``: the level fit's minimum Mahalanobis reprojection cost ``c_min = sum_i e_i' W_i e_i`` over the
     used points, with their own covariances (the ML cost of thesis §4.3.2 with alpha = beta = 0, the
-    receiver of §4.3.1); ``dof`` = 2n - d, n points and d the level pose's unknowns
+    receiver of §4.3.1); ``dof`` = m = 2n - d, n points and d the level pose's unknowns
     (:func:`lps.pose.pose_dof`: x, y, z, gamma). With the model right and the image noise Gaussian with the
-    stated covariances, ``c_min`` ~ chi2_dof (the minimum of a least-squares cost linear near the
-    truth), so ``c_min > chi2_dof(1 - alpha)`` rejects a level receiver with probability alpha. A tilted
+    stated covariances, ``c_min`` ~ chi2_m (the minimum of a least-squares cost linear near the
+    truth), so ``c_min > chi2_m(1 - alpha)`` rejects a level receiver with probability alpha. A tilted
     receiver adds a residual the 4 unknowns cannot absorb (a tilt moves the image points as a lateral shift
     does only to first order: the perspective differences remain), whose non-centrality grows with the
-    SNR: at 50 dB a 1.7 deg tilt is far beyond any quantile, at 10 dB small tilts are within the noise.
+    SNR: at 50 dB a 1.7 deg tilt is far beyond any quantile, at 10 dB small tilts are within the noise --
+    which is why a level method also needs the receiver *declared* level (:data:`ATTITUDES`).
 
-    The noise estimate (``BeaconPeak.noise_dof`` = nu): with an estimated noise scale shared by the
-    frame the cost is ``m F(m, nu)`` (Hotelling), not chi2_m. The image points reach the pose stage already
-    inflated by ``3 F_{3,nu}(0.95) / chi2_3(0.95)`` (:func:`lps.pose.uncertainty.noise_estimate_factor`, in
-    lps.pipeline) and without nu (lps.v1.ImagePoint does not carry it), so the chi2 quantile is applied to
-    the inflated cost: for nu = 67 its false-alarm rate is 1.4e-3 (m = 2) to 2.3e-3 (m = 8) instead of 1e-3,
-    for nu = 200 1.1-1.4e-3 (the F quantile would need nu in the ImagePoints message).
+    The noise estimate (``noise_dof`` = nu, ``BeaconPeak.noise_dof`` carried to the pose stage as
+    ``ImagePoint.noise_dof``; :func:`frame_noise_dof`): the image-point covariances rest on the frame's
+    estimated noise covariance, one estimate shared by the frame's beacons, so to first order they are
+    ``s C_i`` with ``s ~ chi2_nu / nu`` independent of the errors (the noise lags lie outside the peaks' main
+    lobes), and lps.pipeline has multiplied them by ``f = 3 F_{3,nu}(0.95) / chi2_3(0.95)``
+    (:func:`lps.pose.uncertainty.noise_estimate_factor`, for the fixes' 95 % ellipsoids). A common scale of
+    the weights does not move the minimiser, so the cost the pose stage computes is
+    ``c = c_true / (f s)``, with ``c_true ~ chi2_m``: ``f c = chi2_m / (chi2_nu / nu) = m F(m, nu)`` (the
+    one-dimensional-scale case of Hotelling's T^2), and the exact limit for false-alarm rate alpha is
+    ``m F_{m,nu}(1 - alpha) / f`` (:func:`level_quantile`). The chi2 limit on the inflated cost gave
+    1.4e-3 (m = 2) to 2.3e-3 (m = 8) for nu = 67.
 
     No redundancy (``dof <= 0``: 2 points for the 4 unknowns) leaves no residual to test: ``None`` (solve()
     answers ``no_fix`` for fewer than 3 points anyway).
 
     >>> level_test(10.0, 4) is None, level_test(30.0, 4)
     (True, 'not level: chi2 = 30 > 18.5 (dof 4, alpha 0.001): the level-receiver model does not fit the image points')
+    >>> level_test(19.0, 4) is None, level_test(19.0, 4, noise_dof=67.0) is None   # chi2_4: 18.47; nu = 67: 19.87
+    (False, True)
     """
     dof = int(dof)
     if dof <= 0 or not np.isfinite(cost):
         return None
-    q = _level_quantile(dof, float(alpha))
+    nu = float(noise_dof) if noise_dof is not None and np.isfinite(noise_dof) and noise_dof > 0 else math.inf
+    q, infl = _level_quantile(dof, float(alpha), nu)
     if cost <= q:
         return None
+    if math.isfinite(nu):
+        return (f"{LEVEL_REJECT_PREFIX}: cost = {cost:.3g} > {q:.3g} (dof {dof}, noise dof {nu:.3g}: the "
+                f"{dof} F({dof}, nu) quantile over the inflation {infl:.4g}, alpha {alpha:g}): the level-receiver "
+                "model does not fit the image points")
     return (f"{LEVEL_REJECT_PREFIX}: chi2 = {cost:.3g} > {q:.3g} (dof {dof}, alpha {alpha:g}): the level-receiver "
             "model does not fit the image points")
 

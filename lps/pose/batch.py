@@ -98,7 +98,7 @@ LEVEL_METHODS = ("aoa", "ml-level")
 
 
 def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, priors_ml, priors_aoa=None,
-                       aoa: bool = True, visibility=None) -> tuple[list, list]:
+                       aoa: bool = True, visibility=None, attitude: str = "level", noise_dof=None) -> tuple[list, list]:
     """``ml-level`` (and ``aoa``) of F frames of one cell, as :func:`lps.pose.solve` gives them, vectorised.
 
     What :func:`lps.pose.solve` does for ``method="ml", constraints={"level": True}`` and for ``"aoa"`` with
@@ -123,6 +123,10 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     visibility : one :class:`lps.pose.visibility.Visibility` (or None) per frame, the beacons the image-point
         gate dropped: a frame with one is left to :func:`lps.pose.solve`, which tests the candidates against
         them and puts their unsaturated axes into the ``ml`` fit (issue 14; not vectorised: a few frames).
+    attitude : the receiver's declared attitude (:func:`lps.pose.solve`): "free" answers every frame ``no_fix``
+        (:data:`lps.pose._result.NOT_DECLARED_LEVEL`), both methods.
+    noise_dof : the noise estimate's degrees of freedom, one per frame or (F, N) per point (0: unknown), for
+        the level test's limit (:func:`lps.pose._result.level_test`); None: the noise is known.
 
     Returns
     -------
@@ -138,8 +142,8 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     from lps.errors import LpsError
     from lps.pose import (FIT_FAIL_RATIO, FIT_FAIL_SIGMAS, PoseResult, _degenerate_frames, _valid_noise,
                           pose_dof)
-    from lps.pose._result import (candidate, choose, level_test, no_fix, prior_pose, rotation_distance_rad,
-                                  same_pose)
+    from lps.pose._result import (candidate, choose, frame_noise_dof, level_test, no_fix, prior_pose,
+                                  rotation_distance_rad, same_pose, undeclared_level)
     from lps.pose.aoa import solve_aoa_batch
     from lps.pose.crb import image_jacobians, invert_free_batch
     from lps.pose.fast import _lm_refine, basis_for, batch_cost
@@ -151,6 +155,11 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     h = float(h_ap_mm)
     sig = np.asarray(sigma_mm, float)
     priors_aoa = priors_aoa if priors_aoa is not None else [None] * F
+    if undeclared_level(attitude, "aoa") is not None:      # issue 14: a receiver not declared level
+        return ([undeclared_level(attitude, "ml", {"level": True}, np.zeros(N, bool)) for _ in range(F)],
+                [undeclared_level(attitude, "aoa", None, np.zeros(N, bool)) if aoa else None for _ in range(F)])
+    ndof = [None] * F if noise_dof is None else list(np.broadcast_to(np.asarray(noise_dof, float),
+                                                                    (F,) + np.shape(noise_dof)[1:]))
     out_ml: list = [None] * F
     out_aoa: list = [None] * F
     masks = ~np.isnan(P[:, :, 0])
@@ -278,7 +287,7 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
             continue
         # the level model's goodness of fit (issue 14; lps.pose._level_misfit): its lowest minimum's cost
         cst = [float(rcost[i]) for i in ml_rows if np.isfinite(rcost[i])]
-        why_not = level_test(min(cst), 2 * int(used.sum()) - dof) if cst else None
+        why_not = level_test(min(cst), 2 * int(used.sum()) - dof, noise_dof=frame_noise_dof(ndof[f], used)) if cst else None
         if why_not:
             out_ml[f] = no_fix(why_not, used, "ml")
             continue
@@ -382,7 +391,8 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
                 uniq.append(m_)
         if not uniq:
             continue
-        why_not = level_test(float(uniq[0][2]), 2 * int(used.sum()) - dof)    # issue 14, as for ml-level
+        why_not = level_test(float(uniq[0][2]), 2 * int(used.sum()) - dof,    # issue 14, as for ml-level
+                             noise_dof=frame_noise_dof(ndof[f], used))
         if why_not:
             out_aoa[f] = no_fix(why_not, used, "aoa")
             continue

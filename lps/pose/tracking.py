@@ -67,7 +67,9 @@ recording (thread CPU per update, same machine and load): 6-DoF 14.6 -> 2.0 ms, 
 
 A level tracker does not update from a frame whose level fix the level model's goodness-of-fit test rejects
 (:func:`lps.pose._result.level_test`, a tilted receiver, issue 14): it coasts on its prediction (status ``ok``,
-the covariance growing) and turns ``no_fix`` after ``max_coast_s`` without an update.
+the covariance growing) and turns ``no_fix`` after ``max_coast_s`` without an update. On a receiver not
+declared level (``attitude="free"``, :data:`lps.pose._result.ATTITUDES`) a level tracker answers every
+update ``no_fix`` (:data:`lps.pose._result.NOT_DECLARED_LEVEL`) and holds no state.
 
 ``level=True`` is the thesis' robot case (a receiver kept level, alpha = beta = 0): the body-x and body-y
 parts of ``dtheta`` and of the rate hold zero variance and no process noise (``R_ref = Rz(gamma)``, so
@@ -289,6 +291,8 @@ class PoseTracker:
     init_velocity_std_m_s, init_rate_std_rad_s : initial uncertainty of the rates (the fix gives none).
     max_rejected_updates : consecutive all-rejected updates before re-initialising from a fresh fix.
     level : track a level receiver (alpha = beta = 0 held exactly; module docstring).
+    attitude : the receiver's declared attitude, "level" or "free" (:func:`lps.pose.solve`): a level tracker on
+        a "free" receiver answers ``no_fix``.
 
     Examples
     --------
@@ -309,9 +313,12 @@ class PoseTracker:
     def __init__(self, h_ap_mm: float, accel_std_m_s2: float = 0.5, ang_accel_std_rad_s2: float = 0.5,
                  init_velocity_std_m_s: float = 0.5, init_rate_std_rad_s: float = 0.5,
                  max_rejected_updates: int = 3, level: bool = False, max_coast_s: float = 1.0,
-                 restart_after: int = 2):
+                 restart_after: int = 2, attitude: str = "level"):
+        from lps.pose._result import check_attitude
+
         self.h_ap_mm = float(h_ap_mm)
         self.level = bool(level)
+        self.attitude = check_attitude(attitude, "attitude")
         self.accel_var = float(accel_std_m_s2) ** 2
         self.ang_accel_var = float(ang_accel_std_rad_s2) ** 2
         self.init_velocity_var = float(init_velocity_std_m_s) ** 2
@@ -385,11 +392,11 @@ class PoseTracker:
             C[:, 3:5] = 0.0
         return C
 
-    def _initialise(self, t_s, beacons_m, image_points_mm, sigma_mm, prior=None) -> PoseResult:
+    def _initialise(self, t_s, beacons_m, image_points_mm, sigma_mm, prior=None, noise_dof=None) -> PoseResult:
         from lps.pose import solve  # the front door imports this module's package
 
         fix = solve(beacons_m, image_points_mm, self.h_ap_mm, method="ml", sigma_mm=sigma_mm, prior=prior,
-                    constraints={"level": True} if self.level else None)
+                    constraints={"level": True} if self.level else None, noise_dof=noise_dof)
         if not fix.has_pose:
             self.ekf = None
             return fix
@@ -759,7 +766,7 @@ class PoseTracker:
         return C
 
     # -- public --------------------------------------------------------------------------------
-    def update(self, t_s: float, beacons_m, image_points_mm, sigma_mm, frame_fix=None) -> PoseResult:
+    def update(self, t_s: float, beacons_m, image_points_mm, sigma_mm, frame_fix=None, noise_dof=None) -> PoseResult:
         """Predict to ``t_s`` and update with the detected beacons' image points (NaN rows: missing).
 
         ``sigma_mm``: scalar, (N,) or (N, 2, 2) image-point noise. Returns the filtered pose; its
@@ -767,6 +774,8 @@ class PoseTracker:
         ``frame_fix``: this frame's ML fix from the same points, noise and constraints, already solved by
         another method (``ml`` / ``ml-level`` in :class:`lps.pipeline.PoseStage`): used as the update's own
         frame fix when :func:`lps.pose.memo.shared_frame_fix` says it is the one solved here (issue 15).
+        ``noise_dof``: the noise estimate's degrees of freedom of the points (:func:`lps.pose.solve`), for the
+        level test of the frame's own level fix.
         """
         b = np.asarray(beacons_m, float)
         p = np.asarray(image_points_mm, float)
@@ -774,6 +783,14 @@ class PoseTracker:
             return PoseResult("invalid", reason=f"beacons {b.shape} and image points {p.shape} do not match",
                               method="ekf")
         n_all = len(b)
+        if self.level:
+            from lps.pose._result import undeclared_level
+
+            refused = undeclared_level(self.attitude, "ml", {"level": True}, np.zeros(n_all, dtype=bool))
+            if refused is not None:       # issue 14: no level track of a receiver not declared level
+                self.reset()
+                refused.method = "ekf"
+                return refused
         det = ~np.any(np.isnan(p), axis=1)
         s = np.asarray(sigma_mm, float)
         if s.shape in ((n_all,), (n_all, 2, 2)):
@@ -793,7 +810,7 @@ class PoseTracker:
         if not self.initialised:
             if not det.any():
                 return no_fix("no beacon detected to initialise the tracker from", det, "ekf")
-            return self._initialise(t_s, b, p, sigma_mm)
+            return self._initialise(t_s, b, p, sigma_mm, noise_dof=noise_dof)
         dt = t_s - self.t_s
         if dt < 0 or dt > self.max_coast_s:
             self.time_rejections += 1
@@ -805,7 +822,7 @@ class PoseTracker:
             if agree and det.any():
                 self.restarts += 1
                 self.reset()
-                res = self._initialise(t_s, b, p, sigma_mm)
+                res = self._initialise(t_s, b, p, sigma_mm, noise_dof=noise_dof)
                 res.reason = (f"re-initialised on a new time base ({self.restart_after} measurements "
                               f"{kind} of the filter by {dt:.3g} s); {res.reason}")
                 return res
@@ -836,7 +853,7 @@ class PoseTracker:
             if fix is None:
                 pp = np.where(det[:, None], p, np.nan)
                 fix = solve(b, pp, self.h_ap_mm, method="ml", sigma_mm=sigma_mm, prior=(t_pred, R_pred),
-                            constraints={"level": True} if self.level else None)
+                            constraints={"level": True} if self.level else None, noise_dof=noise_dof)
             not_level = self.level and level_rejected(fix)
             fix_reason = fix.reason
             if not fix.has_pose or fix.covariance is None:
@@ -906,7 +923,7 @@ class PoseTracker:
             self._all_rejected_run += 1
             if self._all_rejected_run >= self.max_rejected_updates:
                 prior = self._pose(ekf.x)
-                res = self._initialise(t_s, b, p, sigma_mm, prior=prior)
+                res = self._initialise(t_s, b, p, sigma_mm, prior=prior, noise_dof=noise_dof)
                 res.reason = f"re-initialised after {self.max_rejected_updates} all-rejected updates; {res.reason}"
                 return res
         if accepted:

@@ -54,8 +54,8 @@ class _Stamper:
 def chain_options(dep) -> dict:
     """The options a deployment gives the correlation, image-point and pose stages, read as its
     services read them: ``{"correlation": kwargs, "model": str, "methods": list | None, "h_ap_mm",
-    "intrinsics": rx -> Intrinsics | None, "frontend": rx -> table | None}``."""
-    from lps.config import take
+    "intrinsics": rx -> Intrinsics | None, "frontend": rx -> table | None, "attitude": rx -> str}``."""
+    from lps.config import receiver_attitude, take
     from lps.correlation.peaks import check_ratio
     from lps.qada.geometry import Intrinsics, intrinsics_from_file
 
@@ -85,7 +85,7 @@ def chain_options(dep) -> dict:
     return {"correlation": corr, "model": take(ip, "model", str, "auto", where="image_points"),
             "methods": take(pose, "methods", list, None, where="pose"),
             "h_ap_mm": take(pose, "h_ap_mm", float, None, where="pose"), "intrinsics": intrinsics,
-            "frontend": frontend}
+            "frontend": frontend, "attitude": lambda rx: receiver_attitude(dep, rx)}
 
 
 def reprocess(path: str | Path, out_path: str | Path, methods=None, intrinsics=None, model=None,
@@ -172,7 +172,8 @@ def reprocess(path: str | Path, out_path: str | Path, methods=None, intrinsics=N
                 intr = intrinsics or dep_intr or (Intrinsics.from_proto(intr_msg[rx]) if rx in intr_msg else Intrinsics())
                 mdl = model or (opts["model"] if opts else None) or model_by_rx.get(rx) or "auto"
                 stages[rx] = (ImagePointStage(intr, "auto" if mdl not in ("linear", "nonlinear") else mdl),
-                              PoseStage(cell, methods, opts["h_ap_mm"] if opts else None))
+                              PoseStage(cell, methods, opts["h_ap_mm"] if opts else None,
+                                        attitude=opts["attitude"](rx) if opts else "level"))
                 corrs[rx] = CorrelationStage(cell, frontend=opts["frontend"](rx) if opts else None, **corr_kw)
             ips, poses = stages[rx]
             corr = corrs[rx]
