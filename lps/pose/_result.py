@@ -352,7 +352,11 @@ def level_test(cost: float, dof: int, alpha: float = LEVEL_TEST_ALPHA, noise_dof
     ``c = c_true / (f s)``, with ``c_true ~ chi2_m``: ``f c = chi2_m / (chi2_nu / nu) = m F(m, nu)`` (the
     one-dimensional-scale case of Hotelling's T^2), and the exact limit for false-alarm rate alpha is
     ``m F_{m,nu}(1 - alpha) / f`` (:func:`level_quantile`). The chi2 limit on the inflated cost gave
-    1.4e-3 (m = 2) to 2.3e-3 (m = 8) for nu = 67.
+    1.4e-3 (m = 2) to 2.3e-3 (m = 8) for nu = 67. Measured (``lps simulate`` of
+    deploy/scenarios/beyond-ls4-level-3.6m.toml with aoa and ml-level, 2000 trials: 20000 level frames per
+    SNR, 4 beacons, m = 4, nu = 56.5 from the pooled noise estimate): the chi2 limit refused 32 (10 dB) and
+    33 (50 dB) frames, 1.6e-3 (1.82e-3 expected); this limit 18 and 23, 0.9e-3 and 1.15e-3 (Binomial(20000,
+    1e-3) 95 %: 12-29).
 
     No redundancy (``dof <= 0``: 2 points for the 4 unknowns) leaves no residual to test: ``None`` (solve()
     answers ``no_fix`` for fewer than 3 points anyway).
