@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.stats import binom, chi2, f as fdist
+from scipy.stats import binom, chi2
+from scipy.stats import f as fdist
 
 from lps.config import load_deployment, receiver_attitude
 from lps.config_schema import validate_deployment
@@ -23,8 +24,14 @@ from lps.evaluation.scenario import load_scenario, scenario_from_dict
 from lps.msg import pb
 from lps.pipeline import PoseStage
 from lps.pose import solve, solve_batch
-from lps.pose._result import (LEVEL_TEST_ALPHA, NOT_DECLARED_LEVEL, frame_noise_dof, level_quantile,
-                              level_rejected, level_test)
+from lps.pose._result import (
+    LEVEL_TEST_ALPHA,
+    NOT_DECLARED_LEVEL,
+    frame_noise_dof,
+    level_quantile,
+    level_rejected,
+    level_test,
+)
 from lps.pose.batch import solve_level_frames
 from lps.pose.tracking import PoseTracker
 from lps.pose.uncertainty import noise_estimate_factor

@@ -306,7 +306,8 @@ def frame_noise_dof(noise_dof, used=None) -> float:
 
 @functools.lru_cache(maxsize=512)
 def _level_quantile(dof: int, alpha: float, nu: float) -> tuple[float, float]:
-    from scipy.stats import chi2, f as fdist
+    from scipy.stats import chi2
+    from scipy.stats import f as fdist
 
     if not math.isfinite(nu):
         return float(chi2.isf(alpha, dof)), 1.0
