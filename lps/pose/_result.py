@@ -292,8 +292,11 @@ def frame_noise_dof(noise_dof, used=None) -> float:
     """The degrees of freedom of the noise estimate behind a frame's used image points (``ImagePoint.noise_dof``,
     one per point or one for the frame), for :func:`level_test`: the smallest of the used points' (the
     heaviest-tailed; with the default band-passed templates the estimate is pooled over the frame and every
-    point has the same). ``inf`` (no estimate: the chi-square test) when not given or when a used point's is
-    unknown (0: its covariance was not inflated either)."""
+    point has the same, the case :func:`level_test` is exact for). With independent per-beacon estimates
+    (unfiltered templates, ``lps.correlation.peaks``) the shared-scale limit is conservative: for nu = 56.5,
+    m = 4, Monte Carlo of independent scales per point pair gives 0.78e-3 for alpha = 1e-3. ``inf`` (no
+    estimate: the chi-square test) when not given or when a used point's is unknown (0: its covariance was
+    not inflated either)."""
     if noise_dof is None:
         return math.inf
     nu = np.atleast_1d(np.asarray(noise_dof, dtype=float))
