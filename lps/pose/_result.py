@@ -360,7 +360,7 @@ def level_test(cost: float, dof: int, alpha: float = LEVEL_TEST_ALPHA, noise_dof
     deploy/scenarios/beyond-ls4-level-3.6m.toml with aoa and ml-level, 2000 trials: 20000 level frames per
     SNR, 4 beacons, m = 4, nu = 56.5 from the pooled noise estimate): the chi2 limit refused 32 (10 dB) and
     33 (50 dB) frames, 1.6e-3 (1.82e-3 expected); this limit 18 and 23, 0.9e-3 and 1.15e-3 (Binomial(20000,
-    1e-3) 95 %: 12-29).
+    1e-3) 95 %: 12-29). Seed 2, 15000 frames per SNR: chi2 15 and 18, this limit 8 and 9 (95 %: 8-23).
 
     No redundancy (``dof <= 0``: 2 points for the 4 unknowns) leaves no residual to test: ``None`` (solve()
     answers ``no_fix`` for fewer than 3 points anyway).
