@@ -132,7 +132,7 @@ def reprojection_rms_mm(beacons_m, image_points_mm, position_m, R, h_ap_mm) -> f
         return float(reprojection_rms(b, _f64(image_points_mm), _f64(position_m).reshape(3),
                                       _f64(R).reshape(3, 3), float(h_ap_mm)))
     p = project(beacons_m, position_m, R, h_ap_mm)
-    if not np.all(np.isfinite(p)):
+    if not np.isfinite(p).all():
         return float("inf")
     e = p - np.asarray(image_points_mm, dtype=float)
     return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
@@ -176,7 +176,7 @@ def prior_pose(prior):
     t, R = prior
     t = np.asarray(t, dtype=float).reshape(3)
     R = np.asarray(R, dtype=float).reshape(3, 3)
-    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(R))):
+    if not (np.isfinite(t).all() and np.isfinite(R).all()):
         return None
     return t, R
 
@@ -302,7 +302,7 @@ def frame_noise_dof(noise_dof, used=None) -> float:
     nu = np.atleast_1d(np.asarray(noise_dof, dtype=float))
     if used is not None and nu.shape == np.shape(used):
         nu = nu[np.asarray(used, dtype=bool)]
-    if nu.size == 0 or not np.all(np.isfinite(nu) & (nu > 0.0)):
+    if nu.size == 0 or not (np.isfinite(nu) & (nu > 0.0)).all():
         return math.inf
     return float(nu.min())
 

@@ -176,7 +176,7 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
         mask = masks[fr[0]]
         bad = _degenerate_frames(b[mask], P[fr][:, mask], h)
         take[fr[bad]] = False
-        if np.any(~bad):
+        if (~bad).any():
             groups.append((mask, fr[~bad]))
     if not groups:
         return out_ml, out_aoa
@@ -283,7 +283,7 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
         best, others, status, reason = choose(cands, priors_ml[f], costs=costs, dof=dof, n_points=int(used.sum()))
         if best is None or best.residual_rms_mm > limit[f]:
             continue
-        if not (np.all(np.isfinite(best.position_m)) and np.all(np.isfinite(best.R))):
+        if not (np.isfinite(best.position_m).all() and np.isfinite(best.R).all()):
             continue
         # the level model's goodness of fit (issue 14; lps.pose._level_misfit): its lowest minimum's cost
         cst = [float(rcost[i]) for i in ml_rows if np.isfinite(rcost[i])]
@@ -306,7 +306,7 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
             G = image_jacobians(b, t_ml, R_ml, h)
         G = np.where(masks[fr][:, :, None, None], G, 0.0)
         C6s = invert_free_batch(np.einsum("fnai,fnab,fnbj->fij", G, W[fr], G), fixed)
-        ok = np.array([C is not None and np.all(np.isfinite(C)) for C in C6s]) & np.isfinite(c_min)
+        ok = np.array([C is not None and np.isfinite(C).all() for C in C6s]) & np.isfinite(c_min)
         C6 = np.array([C if o else np.eye(6) for C, o in zip(C6s, ok)])
         plan = unc.profile_plans_batch(t_ml, C6[:, :3, :3], free, rot_basis)
         n = plan["n_r"] * plan["n_p"]
@@ -333,7 +333,7 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
                 except np.linalg.LinAlgError:
                     Cs.append(None)
         for j in range(len(c_min)):
-            if ok[j] and Cs[j] is not None and np.all(np.isfinite(Cs[j])):
+            if ok[j] and Cs[j] is not None and np.isfinite(Cs[j]).all():
                 out[j] = Cs[j]
         return out
 
@@ -374,7 +374,7 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
         best, status, reason = candidate(bu, pu, t_aoa[f], Ra, h, "aoa"), "ok", ""
         if not np.isfinite(best.residual_rms_mm) or best.residual_rms_mm > limit[f]:
             continue
-        if not (np.all(np.isfinite(best.position_m)) and np.all(np.isfinite(best.R))):
+        if not (np.isfinite(best.position_m).all() and np.isfinite(best.R).all()):
             continue
         rk = rows_of[f]
         if not conv[rk["local"]]:
@@ -476,7 +476,7 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     for k, d in enumerate(a_done):
         f, used, best, status, reason = d[:5]
         cov = None
-        if a_covs[k] is not None and np.all(np.isfinite(Ca[k])) and np.all(np.isfinite(Cc[k])):
+        if a_covs[k] is not None and np.isfinite(Ca[k]).all() and np.isfinite(Cc[k]).all():
             cov = 0.5 * (Cc[k] + Cc[k].T)
         out_aoa[f] = PoseResult(status=status, position_m=best.position_m, R=best.R, rotation_rad=best.rotation_rad,
                                 covariance=cov, reason=reason, used=used, residual_rms_mm=best.residual_rms_mm,
