@@ -184,6 +184,18 @@ def ml_candidates(beacons_m, image_points_mm, h_ap_mm, starts: list[PoseCandidat
             if np.isfinite(c.residual_rms_mm)]
 
 
+def _constrained_starts(cands, level: bool, zfix) -> tuple[np.ndarray, np.ndarray]:
+    """The candidates' positions (k, 3) and rotations (k, 3, 3) put on the constraints' manifold: z held at
+    ``z_m``, a level receiver's rotation reduced to its yaw (R = R_z(gamma), alpha = beta = 0)."""
+    t = np.array([c.position_m for c in cands], float)
+    R = np.array([c.R for c in cands], float)
+    if zfix is not None:
+        t[:, 2] = zfix
+    if level:
+        R = np.array([rot_z(euler_from_rotation(Ri)[2]) for Ri in R])
+    return t, R
+
+
 def refine_fast(beacons_m, image_points_mm, h_ap_mm, starts: list[PoseCandidate], W=None, constraints=None,
                 max_iter: int = 40) -> list[PoseCandidate]:
     """All starts refined at once by :func:`lps.pose.fast.lm_refine` (same minimum as :func:`refine`, the
@@ -198,12 +210,7 @@ def refine_fast(beacons_m, image_points_mm, h_ap_mm, starts: list[PoseCandidate]
     cons = check_constraints(constraints)
     level, zfix = cons.get("level", False), cons.get("z_m")
     Wm = np.broadcast_to(np.eye(2), (n, 2, 2)) if W is None else np.asarray(W, float)
-    t0 = np.array([s.position_m for s in starts], float)
-    R0 = np.array([s.R for s in starts], float)
-    if zfix is not None:
-        t0[:, 2] = zfix
-    if level:
-        R0 = np.array([rot_z(euler_from_rotation(R)[2]) for R in R0])
+    t0, R0 = _constrained_starts(starts, level, zfix)
     if 2 * n < (6 - 2 * level - (zfix is not None)):
         return [refine(b, p, h_ap_mm, s, W, constraints) for s in starts]
     from lps.pose import memo
@@ -332,12 +339,7 @@ def fit_test(beacons_m, image_points_mm, h_ap_mm, sigma_mm, cands, constraints=N
     if dof <= 0:
         return None
     W = information_matrices(sigma_mm, n)
-    T = np.array([c.position_m for c in cands], float)
-    Rs = np.array([c.R for c in cands], float)
-    if zfix is not None:
-        T[:, 2] = zfix
-    if level:
-        Rs = np.array([rot_z(euler_from_rotation(R)[2]) for R in Rs])
+    T, Rs = _constrained_starts(cands, level, zfix)
     k = len(T)
     ts, Rr, _, conv = lm_refine(b, np.broadcast_to(p, (k, n, 2)), W, T, Rs, float(h_ap_mm),
                                 basis=basis_for(level, zfix is not None), max_iter=40)
