@@ -59,6 +59,25 @@ def pose_in_frame(fix: pb.Fix, R: np.ndarray) -> PoseInFrame:
     return out
 
 
+LEVEL_METHOD_NAMES = ("aoa", "ml-level", "track-level")   # the methods that need a receiver declared level
+
+
+def level_primary_on_free(primary: str | None, attitudes: dict) -> str | None:
+    """The warning for a primary method that assumes a level receiver on receivers declared ``"free"``
+    (issue 14: it answers ``no_fix`` on every frame there, by design), else None.
+
+    >>> level_primary_on_free("ml-level", {"rx0": "free", "rx1": "level"})
+    'pose.primary = "ml-level" assumes a level receiver: on rx0 (attitude = free) every primary fix is no_fix'
+    >>> level_primary_on_free("ml", {"rx0": "free"}) is None
+    True
+    """
+    free = sorted(rx for rx, a in attitudes.items() if a == "free")
+    if primary not in LEVEL_METHOD_NAMES or not free:
+        return None
+    return (f'pose.primary = "{primary}" assumes a level receiver: on {", ".join(free)} (attitude = free) every '
+            "primary fix is no_fix")
+
+
 class PoseService(Service):
     """Solve each frame's image points for the receiver pose with every configured method."""
 
@@ -92,6 +111,9 @@ class PoseService(Service):
         self.h_ap_mm = take(t, "h_ap_mm", float, None, where="pose")
         # each receiver's declared mount ([receivers.<id>] attitude, issue 14): a bad value fails here, by its key
         self.attitudes = {rx: receiver_attitude(self.deployment, rx) for rx in self.deployment.receivers}
+        why = level_primary_on_free(primary, self.attitudes)
+        if why:
+            self.event(why, pb.EVENT_WARNING)
         rate = take(t, "pose_rate_hz", float, 0.0, where="pose")
         if not (np.isfinite(rate) and rate >= 0.0):
             raise ConfigError("pose.pose_rate_hz", f"must be a finite number >= 0, got {rate!r}")

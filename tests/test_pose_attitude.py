@@ -285,3 +285,14 @@ def test_deployment_attitude(tmp_path):
             with pytest.raises(ConfigError) as exc:
                 receiver_attitude(dep, "rx0")
             assert exc.value.key == "receivers.rx0.attitude"
+
+
+def test_level_primary_on_a_free_receiver_is_warned():
+    """A level primary method on a receiver declared free answers no_fix on every frame: the pose service says so."""
+    from services.pose import level_primary_on_free
+
+    why = level_primary_on_free("track-level", {"rx1": "free", "rx0": "level", "rx2": "free"})
+    assert why is not None and "rx1, rx2" in why and "track-level" in why
+    assert level_primary_on_free("aoa", {"rx0": "level"}) is None
+    assert level_primary_on_free("ippe", {"rx0": "free"}) is None
+    assert level_primary_on_free(None, {"rx0": "free"}) is None
