@@ -424,9 +424,11 @@ class Launcher:
         return False
 
     def start_all(self, endpoint: str) -> None:
-        """Start every service in three waves: the recorder and viewer first (they must see every
-        message, including the others' first statuses), then the chain at once, then the sources
-        (which publish without being asked) once every other service is alive, so nothing is lost."""
+        """Start every service in four waves: the recorder first, then the viewer (they must see every
+        message, including the others' first statuses, and the recorder the viewer's: started together, the
+        viewer's first status could go out before the recorder's subscriptions were live), then the chain at
+        once, then the sources (which publish without being asked) once every other service is alive, so
+        nothing is lost."""
         env = self._env(endpoint)
         log_dir = self.record_dir / "logs" if self.record_dir else None
         if log_dir:
@@ -438,7 +440,8 @@ class Launcher:
                    "--instance", instance]
             self.children.append(Child(service, instance, cmd, env,
                                        log_dir / f"{service}-{instance}.log" if log_dir else None))
-        waves = [[c for c in self.children if c.service in SINKS],
+        waves = [[c for c in self.children if c.service == "recorder"],
+                 [c for c in self.children if c.service in SINKS and c.service != "recorder"],
                  [c for c in self.children if c.service not in SOURCES and c.service not in SINKS],
                  [c for c in self.children if c.service in SOURCES]]
         for wave in waves:
