@@ -70,6 +70,7 @@ from lps.pose._result import (
     candidate,
     choose,
     frame_noise_dof,
+    frames_noise_dof,
     invalid,
     no_fix,
     prior_pose,
@@ -610,8 +611,7 @@ def solve_batch(beacons_m, image_points_mm, h_ap_mm, method: str = "ml", sigma_m
     F, N = P.shape[:2]
     b = np.asarray(beacons_m, float)
     priors = list(priors) if priors is not None else [None] * F
-    nus = [None] * F if noise_dof is None else list(np.broadcast_to(np.asarray(noise_dof, float),
-                                                                   (F,) + np.shape(noise_dof)[1:]))
+    nus = frames_noise_dof(noise_dof, F)
     if F and undeclared_level(attitude, method, constraints) is not None:     # a receiver not declared level
         return [undeclared_level(attitude, method, constraints, np.zeros(N, dtype=bool)) for _ in range(F)]
     sig = None if sigma_mm is None else np.broadcast_to(np.asarray(sigma_mm, float),

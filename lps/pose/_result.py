@@ -21,6 +21,7 @@ __all__ = [
     "ambiguity_limits",
     "check_attitude",
     "frame_noise_dof",
+    "frames_noise_dof",
     "is_level_method",
     "level_quantile",
     "undeclared_level",
@@ -286,6 +287,14 @@ def undeclared_level(attitude, method: str, constraints=None, used=None) -> Pose
         return None
     n = 0 if used is None else len(used)
     return no_fix(NOT_DECLARED_LEVEL, np.zeros(n, dtype=bool), method)
+
+
+def frames_noise_dof(noise_dof, F: int) -> list:
+    """``noise_dof`` of a stack of F frames (None, one per frame, or (F, N) per point) as one entry per frame
+    (None: the noise is known), for :func:`frame_noise_dof` frame by frame."""
+    if noise_dof is None:
+        return [None] * F
+    return list(np.broadcast_to(np.asarray(noise_dof, float), (F,) + np.shape(noise_dof)[1:]))
 
 
 def frame_noise_dof(noise_dof, used=None) -> float:

@@ -142,8 +142,8 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     from lps.errors import LpsError
     from lps.pose import (FIT_FAIL_RATIO, FIT_FAIL_SIGMAS, PoseResult, _degenerate_frames, _valid_noise,
                           pose_dof)
-    from lps.pose._result import (candidate, choose, frame_noise_dof, level_test, no_fix, prior_pose,
-                                  rotation_distance_rad, same_pose, undeclared_level)
+    from lps.pose._result import (candidate, choose, frame_noise_dof, frames_noise_dof, level_test, no_fix,
+                                  prior_pose, rotation_distance_rad, same_pose, undeclared_level)
     from lps.pose.aoa import solve_aoa_batch
     from lps.pose.crb import image_jacobians, invert_free_batch
     from lps.pose.fast import _lm_refine, basis_for, batch_cost
@@ -158,8 +158,7 @@ def solve_level_frames(beacons_m, image_points_mm, h_ap_mm: float, sigma_mm, pri
     if undeclared_level(attitude, "aoa") is not None:      # issue 14: a receiver not declared level
         return ([undeclared_level(attitude, "ml", {"level": True}, np.zeros(N, bool)) for _ in range(F)],
                 [undeclared_level(attitude, "aoa", None, np.zeros(N, bool)) if aoa else None for _ in range(F)])
-    ndof = [None] * F if noise_dof is None else list(np.broadcast_to(np.asarray(noise_dof, float),
-                                                                    (F,) + np.shape(noise_dof)[1:]))
+    ndof = frames_noise_dof(noise_dof, F)
     out_ml: list = [None] * F
     out_aoa: list = [None] * F
     masks = ~np.isnan(P[:, :, 0])
